@@ -1,0 +1,29 @@
+# Two commands on a fresh machine with only Python 3.11+ and make:
+#   make demo   creates .venv, installs the project, runs the main job (hil-sim run)
+#   make test   creates .venv if needed, installs with test extras, runs the whole suite
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+
+.PHONY: demo test bench docs clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/hil-sim run
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+bench: $(VENV)/.installed
+	for f in bench/bench_*.py; do echo "== $$f"; $(PY) $$f || exit 1; done
+
+docs: $(VENV)/.installed
+	$(PY) -m joint_firmware.params --markdown > docs/PARAMETERS.md
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,124 @@
+"""End-to-end protection of safety-relevant frames (sensor, aux, command).
+
+Rules (protocol version 1):
+- ALIVE is a 4-bit counter, +1 per frame sent, modulo 16.
+- CRC is the last payload byte: CRC-8/SAE-J1850 (poly 0x1D, init 0xFF,
+  xorout 0xFF, not reflected; check value 0x4B over b"123456789"), computed
+  over the 11-bit CAN ID as two bytes little-endian followed by every payload
+  byte before the CRC byte.
+"""
+from __future__ import annotations
+
+import enum
+
+CRC8_POLY = 0x1D
+CRC8_INIT = 0xFF
+CRC8_XOROUT = 0xFF
+ALIVE_MODULO = 16
+
+
+def _make_table(poly: int) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+CRC8_TABLE = _make_table(CRC8_POLY)
+
+
+def crc8_update(state: int, data: bytes | bytearray | memoryview) -> int:
+    """Feed bytes into a running (not yet final-XORed) CRC-8/SAE-J1850 state."""
+    table = CRC8_TABLE
+    for b in data:
+        state = table[state ^ b]
+    return state
+
+
+def crc8_sae_j1850(data: bytes | bytearray | memoryview) -> int:
+    """CRC-8/SAE-J1850 of `data` (check value 0x4B for b"123456789")."""
+    return crc8_update(CRC8_INIT, data) ^ CRC8_XOROUT
+
+
+def id_prefix(arbitration_id: int) -> bytes:
+    """The two bytes the CRC covers before the payload: 11-bit ID, little-endian."""
+    return bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0x07))
+
+
+def frame_crc(arbitration_id: int, payload_without_crc: bytes | bytearray | memoryview) -> int:
+    """CRC byte of a protected frame: over id_prefix(ID) + payload before the CRC byte."""
+    state = crc8_update(CRC8_INIT, id_prefix(arbitration_id))
+    return crc8_update(state, payload_without_crc) ^ CRC8_XOROUT
+
+
+class E2eResult(enum.IntEnum):
+    OK = 0
+    CRC = 1
+    COUNTER_REPEATED = 2
+    COUNTER_SKIPPED = 3
+    LENGTH = 4
+    MISSING = 5
+
+
+class AliveCounterTx:
+    """Sender side: the next ALIVE value, 0..15, +1 per frame sent."""
+
+    __slots__ = ("value",)
+
+    def __init__(self) -> None:
+        self.value = 0
+
+    def next(self) -> int:
+        v = self.value
+        self.value = (v + 1) % ALIVE_MODULO
+        return v
+
+
+class E2eMonitor:
+    """Receiver side of one protected stream (one sender, one frame ID).
+
+    Each cycle the owner reports exactly one outcome: a frame's counter via
+    `accept_counter`, or a rejected/missing frame via `report`. After
+    `limit` consecutive bad or missing cycles `tripped` becomes True; it stays
+    True until `reset()`. The first frame after construction or reset
+    synchronises the counter without judging it.
+    """
+
+    __slots__ = ("limit", "last_counter", "consecutive_bad", "tripped", "counts", "last_error")
+
+    def __init__(self, limit: int) -> None:
+        self.limit = int(limit)
+        self.counts = {r: 0 for r in E2eResult}
+        self.reset()
+
+    def reset(self) -> None:
+        self.last_counter: int | None = None
+        self.consecutive_bad = 0
+        self.tripped = False
+        self.last_error = E2eResult.OK
+
+    def accept_counter(self, counter: int) -> E2eResult:
+        """Judge a frame whose CRC and length already passed."""
+        last = self.last_counter
+        self.last_counter = counter
+        if last is None:
+            result = E2eResult.OK
+        else:
+            delta = (counter - last) % ALIVE_MODULO
+            result = (E2eResult.OK if delta == 1 else
+                      E2eResult.COUNTER_REPEATED if delta == 0 else E2eResult.COUNTER_SKIPPED)
+        return self.report(result)
+
+    def report(self, result: E2eResult) -> E2eResult:
+        self.counts[result] += 1
+        if result is E2eResult.OK:
+            self.consecutive_bad = 0
+        else:
+            self.consecutive_bad += 1
+            self.last_error = result
+            if self.consecutive_bad >= self.limit:
+                self.tripped = True
+        return result

@@ -1,0 +1,225 @@
+"""The firmware parameter table: every parameter declared once.
+
+Each entry has a name (unit in the name), a wire index (PARAM_REQ/PARAM_RESP),
+unit, default, min, max, type, when it may be written, and one line of doc.
+Per-joint parameters are declared once as a block of seven entries at
+`base + joint - 1`, named `<name>_j<joint>`. The CAN parameter service, the
+host CLI (`jointctl param list`) and docs/PARAMETERS.md
+(`python -m joint_firmware.params --markdown`) are all generated from here.
+
+Sources of defaults:
+- Collision thresholds per joint {20,20,18,18,16,14,12} Nm (accelerating) are
+  libfranka's example setCollisionBehavior values; the constant-velocity
+  (nominal) upper thresholds are half of those, following the example's
+  20 Nm / 10 Nm split. Contact (lower) thresholds are half the upper ones.
+- Joint PD gains {600,600,600,600,250,150,50} Nm/rad and {50,50,50,50,30,25,15}
+  Nm s/rad are libfranka's joint impedance example gains.
+- Torque limits {87,87,87,87,12,12,12} Nm and velocity limits
+  {2.175 x4, 2.61 x3} rad/s are Franka's published joint limits; the
+  trajectory defaults use half of the velocity limit and a conservative
+  acceleration so the accelerating phase stays short.
+- Observer gain 100 1/s: detection within about 10 ms (the residual's time
+  constant), with K_O * dt_s = 0.1 at 1 kHz, well inside the discrete
+  observer's stability bound K_O * dt_s < 1.
+"""
+from __future__ import annotations
+
+import argparse
+import enum
+import sys
+from dataclasses import dataclass
+
+from .protocol import MAX_JOINTS, Strategy
+
+
+class Write(enum.Enum):
+    ALWAYS = "always"
+    NOT_OPERATIONAL = "not while operational"  # only with the motors disabled (INIT, DISABLED, FAULT)
+    READ_ONLY = "read only"
+
+
+class Kind(enum.Enum):
+    FLOAT = "float"
+    INT = "int"
+    BOOL = "bool"
+    ENUM = "enum"
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    index: int
+    unit: str
+    default: float
+    minimum: float
+    maximum: float
+    kind: Kind
+    write: Write
+    doc: str
+    joint: int = 0  # 1..7 for per-joint entries, 0 otherwise
+    choices: tuple[str, ...] = ()
+
+    def check(self, value: float) -> str | None:
+        """None when `value` is acceptable, else the reason (with the allowed range)."""
+        if value != value:  # NaN
+            return f"{self.name}: NaN is not a value; allowed [{self.minimum:g}, {self.maximum:g}] {self.unit}"
+        if value < self.minimum or value > self.maximum:
+            return (f"{self.name}: {value:g} outside the allowed range "
+                    f"[{self.minimum:g}, {self.maximum:g}] {self.unit}".rstrip())
+        if self.kind is not Kind.FLOAT and value != int(value):
+            return f"{self.name}: {value:g} is not a whole number ({self.kind.value})"
+        return None
+
+
+_TABLE: list[Param] = []
+
+
+def _p(name, index, unit, default, lo, hi, write, doc, kind=Kind.FLOAT, choices=()):
+    _TABLE.append(Param(name, index, unit, float(default), float(lo), float(hi), kind, write, doc,
+                        choices=tuple(choices)))
+
+
+def _per_joint(name, base, unit, defaults, lo, hi, write, doc, kind=Kind.FLOAT):
+    if isinstance(defaults, (int, float)):
+        defaults = [defaults] * MAX_JOINTS
+    for j in range(1, MAX_JOINTS + 1):
+        _TABLE.append(Param(f"{name}_j{j}", base + j - 1, unit, float(defaults[j - 1]), float(lo), float(hi),
+                            kind, write, doc, joint=j))
+
+
+NO = Write.NOT_OPERATIONAL
+FRANKA_COLLISION_ACCEL_NM = (20, 20, 18, 18, 16, 14, 12)
+
+# --- observer and detection (safety: not while operational)
+_per_joint("k_obs_1_s", 0x0100, "1/s", 100.0, 1.0, 500.0, NO,
+           "Momentum-observer gain K_O: residual r follows tau_ext through K_O/(s+K_O).")
+_per_joint("contact_accel_Nm", 0x0110, "Nm", [t / 2 for t in FRANKA_COLLISION_ACCEL_NM], 0.1, 300.0, NO,
+           "Lower (contact) residual threshold while the trajectory accelerates.")
+_per_joint("contact_nominal_Nm", 0x0120, "Nm", [t / 4 for t in FRANKA_COLLISION_ACCEL_NM], 0.1, 300.0, NO,
+           "Lower (contact) residual threshold at constant velocity or standstill.")
+_per_joint("collision_accel_Nm", 0x0130, "Nm", FRANKA_COLLISION_ACCEL_NM, 0.1, 300.0, NO,
+           "Upper (collision) residual threshold while the trajectory accelerates.")
+_per_joint("collision_nominal_Nm", 0x0140, "Nm", [t / 2 for t in FRANKA_COLLISION_ACCEL_NM], 0.1, 300.0, NO,
+           "Upper (collision) residual threshold at constant velocity or standstill.")
+_p("debounce_samples", 0x0200, "samples", 3, 1, 50, NO,
+   "Consecutive ticks above a threshold before contact/collision is declared.", Kind.INT)
+_p("isolation_fraction", 0x0201, "", 0.5, 0.05, 1.0, NO,
+   "A joint's residual is significant for isolation above this fraction of its contact threshold.")
+
+# --- reaction
+_p("reflex_strategy", 0x0210, "", int(Strategy.REFLEX), 0, max(Strategy), Write.ALWAYS,
+   "Reaction to a collision (also settable by host command; BUSY during a reaction).", Kind.ENUM,
+   choices=[s.name for s in Strategy])
+_p("k_reflex", 0x0211, "", 1.0, 0.0, 5.0, NO, "Reflex gain K_R in tau_m = g(q) + K_R r.")
+_p("k_admittance_rad_Nms", 0x0212, "rad/(N m s)", 0.05, 0.0, 1.0, NO,
+   "Admittance: reference velocity = k_admittance * r.")
+_p("reaction_time_s", 0x0213, "s", 0.3, 0.01, 10.0, NO,
+   "Time in REACTION before the arm holds and awaits acknowledge.")
+_p("auto_recovery", 0x0214, "", 0, 0, 1, NO,
+   "1: a latched collision clears by itself after auto_recovery_delay_s with the residuals below contact level.",
+   Kind.BOOL)
+_p("auto_recovery_delay_s", 0x0215, "s", 1.0, 0.1, 60.0, NO, "Quiet time before automatic recovery.")
+
+# --- fault handling
+_p("sensor_timeout_cycles", 0x0220, "cycles", 3, 1, 100, NO,
+   "Consecutive cycles without a valid sensor frame of a joint before SENSOR_TIMEOUT.", Kind.INT)
+_p("e2e_error_limit", 0x0221, "frames", 3, 1, 100, NO,
+   "Consecutive E2E-bad frames (CRC, counter, length) of a joint before an E2E fault.", Kind.INT)
+_p("deflection_limit_rad", 0x0222, "rad", 0.05, 0.001, 0.5, NO,
+   "Largest plausible spring deflection |theta - q| before DEFLECTION_LIMIT.")
+_p("encoder_jump_rad", 0x0223, "rad", 0.02, 0.0005, 1.0, NO,
+   "Largest plausible change of a measured angle in one tick before ENCODER_JUMP.")
+_p("torque_plausibility_Nm", 0x0224, "Nm", 15.0, 0.5, 200.0, NO,
+   "Largest strain-gauge vs double-encoder torque disagreement before TORQUE_PLAUSIBILITY.")
+_p("strain_gauge_check", 0x0225, "", 1, 0, 1, NO, "1: compare the strain-gauge torque with the double-encoder one.",
+   Kind.BOOL)
+_p("heartbeat_timeout_ms", 0x0226, "ms", 0, 0, 10000, NO,
+   "Host heartbeat timeout while enabled; 0 disables the check.", Kind.INT)
+
+# --- control (safety: not while operational)
+_per_joint("kp_Nm_rad", 0x0300, "Nm/rad", (600, 600, 600, 600, 250, 150, 50), 0.0, 5000.0, NO,
+           "Motor-side PD stiffness.")
+_per_joint("kd_Nms_rad", 0x0310, "Nm s/rad", (50, 50, 50, 50, 30, 25, 15), 0.0, 500.0, NO,
+           "Motor-side PD damping.")
+_per_joint("tau_max_Nm", 0x0320, "Nm", (87, 87, 87, 87, 12, 12, 12), 0.0, 320.0, NO,
+           "Commanded torque limit (link side).")
+_per_joint("dtau_max_Nm_s", 0x0330, "Nm/s", 1000.0, 1.0, 100000.0, NO, "Commanded torque rate limit.")
+_per_joint("v_max_rad_s", 0x0340, "rad/s", (1.0875, 1.0875, 1.0875, 1.0875, 1.305, 1.305, 1.305), 0.01, 3.0, NO,
+           "Trajectory velocity limit.")
+_per_joint("a_max_rad_s2", 0x0350, "rad/s^2", 4.0, 0.1, 20.0, NO, "Trajectory acceleration limit.")
+
+# --- telemetry
+_p("telemetry_period_ticks", 0x0400, "ticks", 10, 1, 1000, Write.ALWAYS,
+   "Telemetry frames (TELEM_STATE, TELEM_JOINT_j) every this many ticks.", Kind.INT)
+_p("aux_period_ticks", 0x0401, "ticks", 10, 1, 1000, Write.READ_ONLY,
+   "Expected period of JOINT_AUX frames (set by the joint modules).", Kind.INT)
+
+TABLE: tuple[Param, ...] = tuple(sorted(_TABLE, key=lambda p: p.index))
+BY_NAME: dict[str, Param] = {p.name: p for p in TABLE}
+BY_INDEX: dict[int, Param] = {p.index: p for p in TABLE}
+assert len(BY_NAME) == len(TABLE) and len(BY_INDEX) == len(TABLE), "duplicate parameter name or index"
+
+
+def lookup(key: str | int) -> Param:
+    """By name, by index (int), or by hex index string ('0x0130')."""
+    if isinstance(key, int):
+        return BY_INDEX[key]
+    if key in BY_NAME:
+        return BY_NAME[key]
+    if key.lower().startswith("0x"):
+        return BY_INDEX[int(key, 16)]
+    raise KeyError(key)
+
+
+def defaults(n_joints: int = MAX_JOINTS) -> dict[str, float]:
+    return {p.name: p.default for p in TABLE if p.joint <= n_joints}
+
+
+def per_joint(values: dict[str, float], name: str, n_joints: int) -> list[float]:
+    return [values[f"{name}_j{j}"] for j in range(1, n_joints + 1)]
+
+
+def markdown() -> str:
+    out = ["# Firmware parameters", "",
+           "Generated from `joint_firmware/params.py` by `python -m joint_firmware.params --markdown`;",
+           "a test keeps this file in step with the table. Per-joint parameters occupy seven",
+           "consecutive indices (`_j1` .. `_j7`) and are shown once with the index range.",
+           "Written over CAN with PARAM_REQ (OP=WRITE, INDEX, float32 VALUE) or `jointctl param set`.", "",
+           "| index | name | unit | default | min | max | type | write | description |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    seen = set()
+    for p in TABLE:
+        if p.joint:
+            base = p.name.rsplit("_j", 1)[0]
+            if base in seen:
+                continue
+            seen.add(base)
+            group = [q for q in TABLE if q.joint and q.name.rsplit("_j", 1)[0] == base]
+            index = f"0x{group[0].index:04X}-0x{group[-1].index:04X}"
+            name = f"{base}_j1..j7"
+            dflt = ", ".join(f"{q.default:g}" for q in group)
+            if len({q.default for q in group}) == 1:
+                dflt = f"{p.default:g}"
+        else:
+            index, name, dflt = f"0x{p.index:04X}", p.name, f"{p.default:g}"
+        kind = p.kind.value + (f" ({', '.join(f'{i}={c}' for i, c in enumerate(p.choices))})" if p.choices else "")
+        out.append(f"| {index} | `{name}` | {p.unit} | {dflt} | {p.minimum:g} | {p.maximum:g} | {kind} "
+                   f"| {p.write.value} | {p.doc} |")
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m joint_firmware.params", description="Print the parameter table.")
+    ap.add_argument("--markdown", action="store_true", help="as the Markdown of docs/PARAMETERS.md")
+    args = ap.parse_args(argv)
+    if args.markdown:
+        sys.stdout.write(markdown())
+    else:
+        for p in TABLE:
+            print(f"0x{p.index:04X} {p.name:<28} {p.default:>10g} {p.unit:<12} [{p.minimum:g}, {p.maximum:g}] "
+                  f"{p.write.value}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
