@@ -1,0 +1,291 @@
+"""Emulated joint electronics: what a controller's CAN bus would see of each joint module.
+
+Per joint module, seeded and deterministic:
+- motor-side incremental encoder on the rotor: counts = round(N theta CPR / 2 pi) + zero,
+  wrapping modulo 2^24 (the MOTOR_COUNTS field);
+- link-side absolute single-turn encoder of `link_encoder_bits` bits;
+- Gaussian encoder noise (sigma in counts) before quantization;
+- strain-gauge channel: bridge + amplifier gain/offset into a 16-bit ADC, with
+  thermal gain drift; a broken wire reads at a rail (0 or 65535);
+- motor driver: torque constant, current limit, first-order current-loop lag,
+  brake engaged whenever the driver is not enabled, fault flags (overcurrent,
+  overtemperature, command timeout) latched until a fresh enable edge;
+- E2E on the command path: JOINT_CMD_j (classic) or JOINT_CMD_FD frames that fail
+  length, CRC or the alive-counter check are dropped and counted; after
+  `cmd_timeout_cycles` consecutive cycles without a valid command the driver
+  goes to its safe state (disabled, brake engaged, FLT_CMD_TIMEOUT).
+
+Frames out are exactly per the DBC (codecs from joint_firmware.protocol, which
+is the firmware's published interface, not its internals).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from joint_firmware import protocol
+from joint_firmware.e2e import AliveCounterTx, E2eMonitor, E2eResult
+
+from .robot import Robot
+
+MOTOR_COUNTS_MODULO = 1 << 24
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass
+class SensorSettings:
+    encoder_noise_counts: float = 0.0  # sigma of Gaussian noise on both encoders, in counts
+    motor_zero_counts: int = 0  # incremental counter value at theta = 0 (calibration the firmware knows)
+    link_offset_rad: float = 0.0  # absolute link-encoder mounting offset (calibration the firmware knows)
+    stiffness_cal_error: float = 0.0  # firmware's K_cal = K (1 + error): a calibration error
+    strain_gauge: bool = True
+    sg_full_scale_factor: float = 1.5  # ADC full scale = +-factor * tau_max
+    sg_noise_counts: float = 1.0
+    sg_gain_drift_per_K: float = 2e-4  # relative gain change per kelvin from 25 degC
+    aux_period_ticks: int = 10
+    current_lag_s: float = 0.0003  # current-loop time constant
+    cmd_timeout_cycles: int = 3
+    winding_resistance_ohm: float = 0.5
+    thermal_resistance_K_W: float = 2.0
+    thermal_capacity_J_K: float = 60.0
+    ambient_C: float = 25.0
+    overtemp_C: float = 110.0
+
+    def sg_gain_counts_per_Nm(self, tau_max_Nm: float) -> float:
+        return 32767.0 / (self.sg_full_scale_factor * tau_max_Nm)
+
+
+@dataclass
+class JointFaults:
+    """Injected hardware faults of one module (set by scenarios / fault injection)."""
+
+    motor_encoder_stuck: bool = False
+    link_encoder_stuck: bool = False
+    link_encoder_wire_break: bool = False  # reads 0 and sets ENC_LINK_ERR
+    encoder_glitch_counts: int = 0  # one-shot offset added to the next link reading
+    strain_gauge_wire_break: bool = False  # ADC at the upper rail
+    driver_fault: bool = False  # gate-driver fault: driver trips
+
+
+@dataclass
+class ModuleState:
+    joint: int
+    sensors_tx: AliveCounterTx = field(default_factory=AliveCounterTx)
+    aux_tx: AliveCounterTx = field(default_factory=AliveCounterTx)
+    cmd_monitor: E2eMonitor | None = None
+    enabled: bool = False
+    brake: bool = True
+    enable_request_prev: bool = False
+    valid_cmd_this_cycle: bool = False
+    missed_cycles: int = 0
+    tau_cmd_Nm: float = 0.0
+    current_A: float = 0.0
+    temperature_C: float = 25.0
+    flt_overcurrent: bool = False
+    flt_overtemp: bool = False
+    flt_cmd_timeout: bool = False
+    flt_gate: bool = False
+    last_motor_counts: int = 0
+    last_link_counts: int = 0
+    faults: JointFaults = field(default_factory=JointFaults)
+    cmd_dropped: int = 0
+
+    @property
+    def latched_fault(self) -> bool:
+        return self.flt_overcurrent or self.flt_overtemp or self.flt_cmd_timeout or self.flt_gate
+
+
+class JointElectronics:
+    """All joint modules of one arm. Pure given its inputs; randomness from one seeded generator."""
+
+    def __init__(self, robot: Robot, settings: SensorSettings | None = None, seed: int = 0, use_fd: bool = False):
+        self.robot = robot
+        self.n = n = robot.n
+        self.s = s = settings or SensorSettings()
+        self.rng = np.random.default_rng(seed)
+        self.use_fd = use_fd
+        self.N = robot.array("gear_ratio")
+        self.cpr = robot.array("motor_encoder_cpr")
+        self.link_bits = np.array([d.link_encoder_bits for d in robot.drives])
+        self.link_modulo = (1 << self.link_bits).astype(np.int64)
+        self.K = robot.array("stiffness_Nm_rad")
+        self.D = robot.array("damping_Nms_rad")
+        self.kt_link = robot.array("motor_kt_Nm_A") * self.N  # link-side Nm per A
+        self.i_max = robot.array("current_max_A")
+        self.tau_max = robot.array("tau_max_Nm")
+        self.sg_gain = np.array([s.sg_gain_counts_per_Nm(t) for t in self.tau_max])
+        self.mods = [ModuleState(j + 1, cmd_monitor=E2eMonitor(s.cmd_timeout_cycles)) for j in range(n)]
+        self.sens_codecs = [protocol.joint_frame("JOINT_SENSORS", j + 1) for j in range(n)]
+        self.aux_codecs = [protocol.joint_frame("JOINT_AUX", j + 1) for j in range(n)]
+        self.cmd_ids = {protocol.joint_frame("JOINT_CMD", j + 1).frame_id: j for j in range(n)}
+        self.fd_codec = protocol.codec("JOINT_CMD_FD")
+        self.fd_monitor = E2eMonitor(s.cmd_timeout_cycles)
+        self.sync_count = 0
+        self.frames_rejected = {r: 0 for r in E2eResult}
+
+    # ---- sampling at SYNC
+    def sample_counts(self, q_rad: np.ndarray, theta_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Raw (motor, link) counts of the given true angles, with noise and quantization."""
+        s = self.s
+        motor_f = theta_rad * self.N * self.cpr / TWO_PI
+        link_f = (q_rad + s.link_offset_rad) * self.link_modulo / TWO_PI
+        if s.encoder_noise_counts > 0:
+            noise = self.rng.normal(0.0, s.encoder_noise_counts, 2 * self.n)
+            motor_f = motor_f + noise[: self.n]
+            link_f = link_f + noise[self.n:]
+        motor = (np.rint(motor_f).astype(np.int64) + s.motor_zero_counts) % MOTOR_COUNTS_MODULO
+        link = np.rint(link_f).astype(np.int64) % self.link_modulo
+        return motor, link
+
+    def strain_gauge_counts(self, tau_true_Nm: np.ndarray) -> np.ndarray:
+        s = self.s
+        temps = np.array([m.temperature_C for m in self.mods])
+        gain = self.sg_gain * (1.0 + s.sg_gain_drift_per_K * (temps - 25.0))
+        raw = 32768.0 + gain * tau_true_Nm
+        if s.sg_noise_counts > 0:
+            raw = raw + self.rng.normal(0.0, s.sg_noise_counts, self.n)
+        return np.clip(np.rint(raw), 0, 65535).astype(np.int64)
+
+    def on_sync(self, t_s: float, q_rad: np.ndarray, theta_rad: np.ndarray, dq_rad_s: np.ndarray,
+                dtheta_rad_s: np.ndarray) -> list[can.Message]:
+        """Sample and send: one JOINT_SENSORS_j per joint, and JOINT_AUX_j every aux period."""
+        self.sync_count += 1
+        motor, link = self.sample_counts(q_rad, theta_rad)
+        send_aux = self.s.aux_period_ticks and (self.sync_count - 1) % self.s.aux_period_ticks == 0
+        if send_aux:
+            tau_true = self.K * (theta_rad - q_rad) + self.D * (dtheta_rad_s - dq_rad_s)
+            sg = self.strain_gauge_counts(tau_true)
+        out = []
+        for j, m in enumerate(self.mods):
+            f = m.faults
+            mc = int(motor[j])
+            lc = int(link[j])
+            if f.motor_encoder_stuck:
+                mc = m.last_motor_counts
+            if f.link_encoder_stuck:
+                lc = m.last_link_counts
+            if f.encoder_glitch_counts:
+                lc = (lc + f.encoder_glitch_counts) % int(self.link_modulo[j])
+                f.encoder_glitch_counts = 0
+            link_err = f.link_encoder_wire_break
+            if link_err:
+                lc = 0
+            m.last_motor_counts, m.last_link_counts = mc, lc
+            data = self.sens_codecs[j].encode({
+                "MOTOR_COUNTS": mc, "LINK_COUNTS": lc, "ENC_MOTOR_ERR": 0, "ENC_LINK_ERR": int(link_err),
+                "DRIVER_ENABLED": int(m.enabled), "BRAKE_ENGAGED": int(m.brake),
+                "DRIVER_FAULT": int(m.latched_fault), "ALIVE": m.sensors_tx.next()})
+            out.append(can.Message(timestamp=t_s, arbitration_id=self.sens_codecs[j].frame_id,
+                                   is_extended_id=False, data=data))
+            if send_aux:
+                adc = 65535 if f.strain_gauge_wire_break else int(sg[j])
+                data = self.aux_codecs[j].encode({
+                    "STRAIN_ADC": adc, "MOTOR_CURRENT": max(-32.768, min(32.767, round(m.current_A, 3))),
+                    "TEMPERATURE": max(-40.0, min(87.5, m.temperature_C)),
+                    "FLT_OVERCURRENT": int(m.flt_overcurrent), "FLT_OVERTEMP": int(m.flt_overtemp),
+                    "FLT_UNDERVOLTAGE": 0, "FLT_CMD_TIMEOUT": int(m.flt_cmd_timeout),
+                    "FLT_GATE_DRIVER": int(m.flt_gate), "ALIVE": m.aux_tx.next()})
+                out.append(can.Message(timestamp=t_s, arbitration_id=self.aux_codecs[j].frame_id,
+                                       is_extended_id=False, data=data))
+        return out
+
+    # ---- commands in
+    def on_frame(self, msg: can.Message) -> None:
+        """Receive one frame from the bus; only command frames matter to the modules."""
+        fid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return
+        j = self.cmd_ids.get(fid)
+        if j is not None:
+            self._on_classic_cmd(j, msg)
+        elif fid == self.fd_codec.frame_id:
+            self._on_fd_cmd(msg)
+
+    def _reject(self, monitor: E2eMonitor, result: E2eResult) -> None:
+        monitor.report(result)
+        self.frames_rejected[result] += 1
+
+    def _on_classic_cmd(self, j: int, msg: can.Message) -> None:
+        m = self.mods[j]
+        codec = protocol.joint_frame("JOINT_CMD", j + 1)
+        try:
+            v = codec.decode(msg.data)
+        except protocol.CrcError:
+            return self._drop(m, E2eResult.CRC)
+        except protocol.ProtocolError:
+            return self._drop(m, E2eResult.LENGTH)
+        if m.cmd_monitor.accept_counter(int(v["ALIVE"])) is not E2eResult.OK:
+            m.cmd_dropped += 1
+            self.frames_rejected[m.cmd_monitor.last_error] += 1
+            return
+        self._apply(m, v["TAU_CMD"], bool(v["ENABLE"]), bool(v["BRAKE"]))
+
+    def _drop(self, m: ModuleState, result: E2eResult) -> None:
+        m.cmd_dropped += 1
+        self._reject(m.cmd_monitor, result)
+
+    def _on_fd_cmd(self, msg: can.Message) -> None:
+        try:
+            v = self.fd_codec.decode(msg.data)
+        except protocol.CrcError:
+            for m in self.mods:
+                m.cmd_dropped += 1
+            return self._reject(self.fd_monitor, E2eResult.CRC)
+        except protocol.ProtocolError:
+            for m in self.mods:
+                m.cmd_dropped += 1
+            return self._reject(self.fd_monitor, E2eResult.LENGTH)
+        if self.fd_monitor.accept_counter(int(v["ALIVE"])) is not E2eResult.OK:
+            self.frames_rejected[self.fd_monitor.last_error] += 1
+            for m in self.mods:
+                m.cmd_dropped += 1
+            return
+        for j, m in enumerate(self.mods):
+            self._apply(m, v[f"TAU_CMD_{j + 1}"], bool(v[f"ENABLE_{j + 1}"]), bool(v[f"BRAKE_{j + 1}"]))
+
+    def _apply(self, m: ModuleState, tau_Nm: float, enable: bool, brake: bool) -> None:
+        m.valid_cmd_this_cycle = True
+        rising = enable and not m.enable_request_prev
+        m.enable_request_prev = enable
+        if m.latched_fault and rising and not m.faults.driver_fault:
+            # a fresh enable edge clears latched faults whose cause is gone
+            m.flt_overcurrent = m.flt_cmd_timeout = m.flt_gate = False
+            m.flt_overtemp = m.temperature_C >= self.s.overtemp_C - 10.0
+        m.enabled = enable and not m.latched_fault
+        m.brake = brake or not m.enabled
+        m.tau_cmd_Nm = tau_Nm if m.enabled and not m.brake else 0.0
+
+    # ---- end of a cycle: command supervision and the driver's output
+    def end_cycle(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Supervise commands, update current loops and temperatures; return (tau_m_Nm, brake)."""
+        s = self.s
+        alpha = 1.0 - math.exp(-dt_s / s.current_lag_s) if s.current_lag_s > 0 else 1.0
+        tau = np.zeros(self.n)
+        brake = np.zeros(self.n)
+        for j, m in enumerate(self.mods):
+            if m.valid_cmd_this_cycle:
+                m.missed_cycles = 0
+            else:
+                m.missed_cycles += 1
+                if m.missed_cycles >= s.cmd_timeout_cycles and m.enabled:
+                    m.flt_cmd_timeout = True
+            m.valid_cmd_this_cycle = False
+            if m.faults.driver_fault:
+                m.flt_gate = True
+            if m.latched_fault:
+                m.enabled, m.brake, m.tau_cmd_Nm = False, True, 0.0
+            i_cmd = m.tau_cmd_Nm / self.kt_link[j]
+            if abs(i_cmd) > self.i_max[j]:
+                i_cmd = math.copysign(self.i_max[j], i_cmd)  # the driver saturates at its current limit
+            m.current_A += alpha * (i_cmd - m.current_A)
+            p_loss = s.winding_resistance_ohm * m.current_A ** 2
+            m.temperature_C += dt_s * (p_loss - (m.temperature_C - s.ambient_C) / s.thermal_resistance_K_W) \
+                / s.thermal_capacity_J_K
+            if m.temperature_C >= s.overtemp_C:
+                m.flt_overtemp = True
+            tau[j] = m.current_A * self.kt_link[j]
+            brake[j] = 1.0 if m.brake else 0.0
+        return tau, brake

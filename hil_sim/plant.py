@@ -1,0 +1,375 @@
+"""Flexible-joint arm plant: Spong's reduced model on a Pinocchio link chain.
+
+    M(q) q'' + C(q, q') q' + g(q) = tau_J + tau_ext + tau_stop - tau_f,link(q')
+    B theta'' + tau_J            = tau_m - tau_f,motor(theta')
+    tau_J = K (theta - q) + D (theta' - q')
+
+theta is the motor angle divided by the gear ratio N (link-side units), B the
+reflected rotor inertia N^2 J_rotor, tau_m the link-side motor torque. The link
+side is Pinocchio's ABA with the contact forces passed as external spatial
+forces; the rotor side is diagonal. Friction is viscous plus Coulomb smoothed
+by tanh(v / v_smooth); joint limits are one-sided spring-damper end stops that
+never pull. A locked brake holds the rotor (theta' = 0).
+
+Integration: classic RK4 with `substeps` steps per control tick (default 4 at
+1 kHz, h = 0.25 ms). The highest mode of the default 7-DoF arm (wrist rotor
+against link 7, about 650 rad/s) then has omega*h = 0.16, where RK4's
+amplitude error per step is ~(omega h)^6/144 = 1.2e-7; the energy test
+(tests/test_plant_physics.py) measures the drift this gives over 10 s.
+Transient body regions carry their own state (displacement and speed along
+the contact normal), integrated in the same RK4 step.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from .contacts import BodyRegionContact, Contact, ForceProfile, LinkPoint, SphereContact
+from .robot import Robot
+
+LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+@dataclass
+class ContactTruth:
+    """Ground truth of one contact or scripted force after a tick."""
+
+    name: str
+    link: int
+    force_N: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    in_contact: bool = False
+    onset_s: float | None = None  # first onset
+    release_s: float | None = None  # last release
+    peak_force_N: float = 0.0
+
+    @property
+    def force_mag_N(self) -> float:
+        return float(np.linalg.norm(self.force_N))
+
+
+class FlexibleJointPlant:
+    """The arm's physics. `step(dt_s, tau_m_Nm, brake)` advances one control tick."""
+
+    def __init__(self, robot: Robot, contacts: list[Contact] | tuple = (), forces: list[ForceProfile] | tuple = (),
+                 substeps: int = 4, gravity: bool = True, end_stops: bool = True,
+                 stop_stiffness_Nm_rad: float = 2.0e4, stop_damping_Nms_rad: float = 50.0,
+                 coulomb_smooth_rad_s: float = 0.01, integrator: str = "rk4"):
+        self.robot = robot
+        self.model = robot.model.copy()
+        if not gravity:
+            self.model.gravity.linear = np.zeros(3)
+        self.n = n = self.model.nv
+        self.contacts = list(contacts)
+        self.forces = list(forces)
+        for c in self.contacts + [f for f in self.forces if f.point is not None]:
+            self._attach(c.point, c.name)
+        self.data = self.model.createData()
+        self.kdata = self.model.createData()  # kinematics of contact points, separate from ABA's
+        self.substeps = int(substeps)
+        self.K = robot.array("stiffness_Nm_rad")
+        self.D = robot.array("damping_Nms_rad")
+        self.B = robot.array("B_kgm2")
+        self.fv_link = robot.array("friction_viscous_link_Nms_rad")
+        self.fc_link = robot.array("friction_coulomb_link_Nm")
+        self.fv_motor = robot.array("friction_viscous_motor_Nms_rad")
+        self.fc_motor = robot.array("friction_coulomb_motor_Nm")
+        self.has_friction = bool(np.any(self.fv_link) or np.any(self.fc_link) or np.any(self.fv_motor)
+                                 or np.any(self.fc_motor))
+        self.v_smooth = float(coulomb_smooth_rad_s)
+        self._inv_vs = 1.0 / self.v_smooth
+        self.q_min = robot.array("q_min_rad")
+        self.q_max = robot.array("q_max_rad")
+        self.end_stops = end_stops
+        self._stops_near = False
+        self._q_mid = 0.5 * (self.q_max + self.q_min)
+        self._q_half = 0.5 * (self.q_max - self.q_min) - 1e-3
+        self.k_stop = float(stop_stiffness_Nm_rad)
+        self.d_stop = float(stop_damping_Nms_rad)
+        # state x = [P, V]: P = (q, theta, one displacement per transient body region), V = its rates
+        self.body_index = {}
+        k = 2 * n
+        for c in self.contacts:
+            if getattr(c, "has_state", False):
+                self.body_index[c.name] = k
+                k += 1
+        self.npos = k
+        self.x = np.zeros(2 * k)
+        self._bodies = [(c, self.body_index[c.name]) for c in self.contacts if c.name in self.body_index]
+        self._link_forces = [f for f in self.forces if f.point is not None]
+        self._joint_forces = [f for f in self.forces if f.joint]
+        self.integrator = integrator
+        self._build_linear()
+        self.t_s = 0.0
+        self.tau_m_Nm = np.zeros(n)
+        self.free = np.ones(n)  # 1 where the rotor turns, 0 where the brake locks it
+        self._invB_free = 1.0 / self.B
+        self._fext = pin.StdVec_Force()
+        for _ in range(self.model.njoints):
+            self._fext.append(pin.Force.Zero())
+        self._near: list = []
+        self.truth = {c.name: ContactTruth(c.name, c.point.link) for c in self.contacts}
+        for f in self.forces:
+            self.truth[f.name] = ContactTruth(f.name, f.point.link if f.point else f.joint)
+        self.tau_ext_Nm = np.zeros(n)  # true external joint torque at the end of the last tick
+
+    # ---- setup
+    def _attach(self, point: LinkPoint, name: str) -> None:
+        if not 1 <= point.link <= self.model.nv:
+            raise ValueError(f"{name}: link {point.link} outside 1..{self.model.nv}")
+        point.frame_id = self.model.addFrame(pin.Frame(
+            f"contact_{name}", point.link, 0, pin.SE3(np.eye(3), np.asarray(point.offset_m, float)),
+            pin.FrameType.OP_FRAME))
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.x[: self.n]
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.x[self.n: 2 * self.n]
+
+    @property
+    def dq(self) -> np.ndarray:
+        return self.x[self.npos: self.npos + self.n]
+
+    @property
+    def dtheta(self) -> np.ndarray:
+        return self.x[self.npos + self.n: self.npos + 2 * self.n]
+
+    def gravity_Nm(self, q: np.ndarray) -> np.ndarray:
+        return pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, float)).copy()
+
+    def set_state(self, q_rad, theta_rad=None, dq_rad_s=None, dtheta_rad_s=None) -> None:
+        """Set the state; theta defaults to the static equilibrium q + K^-1 g(q)."""
+        n, npos = self.n, self.npos
+        q = np.asarray(q_rad, float)
+        self.x[:] = 0.0
+        self.x[:n] = q
+        self.x[n:2 * n] = q + self.gravity_Nm(q) / self.K if theta_rad is None else theta_rad
+        self.x[npos:npos + n] = 0.0 if dq_rad_s is None else dq_rad_s
+        self.x[npos + n:npos + 2 * n] = 0.0 if dtheta_rad_s is None else dtheta_rad_s
+
+    # ---- dynamics
+    def _contact_forces(self, t: float, x: np.ndarray):
+        """World forces on the robot at each near contact and scripted link force; body accelerations."""
+        n, npos = self.n, self.npos
+        model, kd = self.model, self.kdata
+        q, dq = x[:n], x[npos:npos + n]
+        pin.forwardKinematics(model, kd, q, dq)
+        out = []
+        body_force: dict[str, float] = {}
+        for c in self._near:
+            fid = c.point.frame_id
+            pin.updateFramePlacement(model, kd, fid)
+            p = kd.oMf[fid].translation
+            v = pin.getFrameVelocity(model, kd, fid, LWA).linear
+            if isinstance(c, SphereContact):
+                normal = c.normal_at(p)
+                s = ds = 0.0
+            else:
+                normal = c.normal
+                k = self.body_index.get(c.name)
+                s, ds = (x[k], x[npos + k]) if k is not None else (0.0, 0.0)
+            gap = c.gap_m(p, s)
+            gap_rate = float(v @ normal) - ds
+            f = 0.0
+            if gap < 0.0:
+                f = max(0.0, -c.stiffness_N_m * gap - c.damping_Ns_m * gap_rate)
+            out.append((c, p, f * normal))
+            if c.name in self.body_index:
+                body_force[c.name] = f
+        for fp in self.forces:
+            if fp.point is not None:
+                pin.updateFramePlacement(model, kd, fp.point.frame_id)
+                out.append((fp, kd.oMf[fp.point.frame_id].translation, fp.value(t) * fp.direction))
+        return out, body_force
+
+    def _build_linear(self) -> None:
+        """The affine part of the joint torques as one matrix product.
+
+        y = L @ x + b gives [tau_link, tau_rotor]: tau_link = tau_J - f_v,link q',
+        tau_rotor = tau_m - tau_J - f_v,motor theta', with tau_J = K (theta - q) + D (theta' - q').
+        Only the smoothed Coulomb terms, end stops and contact forces remain per stage.
+        """
+        n, npos = self.n, self.npos
+        L = np.zeros((2 * n, 2 * npos))
+        for j in range(n):
+            q, th, dq, dth = j, n + j, npos + j, npos + n + j
+            for row, sign in ((j, 1.0), (n + j, -1.0)):
+                L[row, q] -= sign * self.K[j]
+                L[row, th] += sign * self.K[j]
+                L[row, dq] -= sign * self.D[j]
+                L[row, dth] += sign * self.D[j]
+            L[j, dq] -= self.fv_link[j]
+            L[n + j, dth] -= self.fv_motor[j]
+        self._L = L
+        self._b = np.zeros(2 * n)
+        self._fc = np.concatenate([self.fc_link, self.fc_motor])
+        self._has_coulomb = bool(np.any(self._fc))
+
+    def _xdot(self, t: float, x: np.ndarray) -> np.ndarray:
+        """x' = [V, accelerations of q, theta and the body displacements]."""
+        n, npos = self.n, self.npos
+        y = self._L @ x + self._b
+        if self._has_coulomb:
+            y -= self._fc * np.tanh(x[npos:npos + 2 * n] * self._inv_vs)
+        tau_link = y[:n]
+        if self._stops_near:
+            tau_link = tau_link + self._stop_torque(x[:n], x[npos:npos + n])
+        if self._joint_forces:
+            tau_link = tau_link.copy()
+            for fp in self._joint_forces:
+                tau_link[fp.joint - 1] += fp.value(t)
+        q, dq = x[:n], x[npos:npos + n]
+        if not (self._near or self._link_forces or self._bodies):
+            return np.concatenate((x[npos:], pin.aba(self.model, self.data, q, dq, tau_link), y[n:] * self._invB_free))
+        forces, body_force = self._contact_forces(t, x) if (self._near or self._link_forces) else ([], {})
+        if forces:
+            fext = self._fext
+            for i in range(len(fext)):
+                fext[i].setZero()
+            for c, p, F in forces:
+                jid = c.point.link
+                oMi = self.kdata.oMi[jid]
+                R = oMi.rotation
+                f_local = R.T @ F
+                r_local = R.T @ (p - oMi.translation)
+                fext[jid] = fext[jid] + pin.Force(f_local, np.cross(r_local, f_local))
+            a_link = pin.aba(self.model, self.data, q, dq, tau_link, fext)
+        else:
+            a_link = pin.aba(self.model, self.data, q, dq, tau_link)
+        a_body = np.empty(npos - 2 * n)
+        for c, k in self._bodies:
+            # the region is pushed along -normal by the contact force; a weak, critically damped
+            # return spring (the person's posture) brings it back
+            s_m, ds_m = x[k], x[npos + k]
+            a_body[k - 2 * n] = (-body_force.get(c.name, 0.0) - c.return_stiffness_N_m * s_m
+                                 - c.return_damping_Ns_m * ds_m) / c.region.mass_kg
+        return np.concatenate((x[npos:], a_link, y[n:] * self._invB_free, a_body))
+
+    def _stop_torque(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        over = q - self.q_max
+        under = q - self.q_min
+        t_hi = np.where(over > 0, -np.maximum(0.0, self.k_stop * over + self.d_stop * dq), 0.0)
+        t_lo = np.where(under < 0, np.maximum(0.0, -self.k_stop * under - self.d_stop * dq), 0.0)
+        return t_hi + t_lo
+
+    def _prepare_tick(self, dt_s: float) -> None:
+        """Decide once per tick which contacts and end stops can act, so far ones cost nothing."""
+        n, npos = self.n, self.npos
+        q, dq = self.x[:n], self.x[npos:npos + n]
+        if self.end_stops:
+            # a stop can act within this tick if |q - mid| + |q'| dt comes within 1 mrad of the half range
+            self._stops_near = bool((np.abs(q - self._q_mid) + np.abs(dq) * dt_s > self._q_half).any())
+        if not self.contacts:
+            self._near = []
+            return
+        pin.forwardKinematics(self.model, self.kdata, q, dq)
+        near = []
+        for c in self.contacts:
+            fid = c.point.frame_id
+            pin.updateFramePlacement(self.model, self.kdata, fid)
+            p = self.kdata.oMf[fid].translation
+            v = pin.getFrameVelocity(self.model, self.kdata, fid, LWA).linear
+            k = self.body_index.get(c.name)
+            s, ds = (self.x[k], self.x[npos + k]) if k is not None else (0.0, 0.0)
+            margin = (float(np.linalg.norm(v)) + abs(ds)) * dt_s * 2.0 + 0.002
+            if c.gap_m(p, s) < margin:
+                near.append(c)
+        self._near = near
+
+    def step(self, dt_s: float, tau_m_Nm: np.ndarray | None = None, brake: np.ndarray | None = None) -> None:
+        """Advance one control tick of dt_s with the motor torques held (zero-order hold)."""
+        n, npos = self.n, self.npos
+        if tau_m_Nm is not None:
+            self.tau_m_Nm = np.asarray(tau_m_Nm, float)
+            self._b[n:] = self.tau_m_Nm
+        if brake is not None:
+            free = 1.0 - np.asarray(brake, float)
+            self.x[npos + n:npos + 2 * n] *= free  # an engaging brake stops the rotor
+            self.free = free
+            self._invB_free = free / self.B
+        self._prepare_tick(dt_s)
+        h = dt_s / self.substeps
+        x, t, f = self.x, self.t_s, self._xdot
+        if self.integrator == "rk4":
+            for _ in range(self.substeps):
+                k1 = f(t, x)
+                k2 = f(t + 0.5 * h, x + (0.5 * h) * k1)
+                k3 = f(t + 0.5 * h, x + (0.5 * h) * k2)
+                k4 = f(t + h, x + h * k3)
+                x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+                t += h
+        else:
+            # semi-implicit (symplectic) Euler, first order: kept as the cheap reference
+            # that the RK4 choice is measured against (docs/PLANT.md)
+            for _ in range(self.substeps):
+                d = f(t, x)
+                v = x[npos:] + h * d[npos:]
+                x = np.concatenate((x[:npos] + h * v, v))
+                t += h
+        self.x = x
+        self.t_s = self.t_s + dt_s
+        self._update_truth()
+
+    # ---- ground truth
+    def _update_truth(self) -> None:
+        n = self.n
+        tau_ext = np.zeros(n)
+        forces = []
+        if self._near or self._link_forces:
+            forces, _ = self._contact_forces(self.t_s, self.x)
+        active = {id(c): (p, F) for c, p, F in forces}
+        for c in self.contacts + self.forces:
+            tr = self.truth[c.name]
+            if c in self.forces and c.joint:
+                F = np.zeros(3)
+                mag = abs(c.value(self.t_s))
+                tau_ext[c.joint - 1] += c.value(self.t_s)
+            elif id(c) in active:
+                p, F = active[id(c)]
+                tau_ext += self.joint_torques_of_force(c.point.link, p, F)
+                mag = float(np.linalg.norm(F))
+            else:
+                F, mag = np.zeros(3), 0.0
+            tr.force_N = F
+            was = tr.in_contact
+            tr.in_contact = mag > 1e-9
+            if tr.in_contact and not was and tr.onset_s is None:
+                tr.onset_s = self.t_s
+            if was and not tr.in_contact:
+                tr.release_s = self.t_s
+            tr.peak_force_N = max(tr.peak_force_N, mag)
+        self.tau_ext_Nm = tau_ext
+
+    def joint_torques_of_force(self, link: int, p_world: np.ndarray, F_world: np.ndarray) -> np.ndarray:
+        """J_p^T F from the joint axes: tau_j = z_j . ((p - o_j) x F) for each joint j moving the point.
+
+        Written from the geometry (not pin's Jacobian) so tests can check it against
+        pin.computeFrameJacobian independently. Uses self.kdata's kinematics.
+        """
+        tau = np.zeros(self.n)
+        j = link
+        while j > 0:
+            oMi = self.kdata.oMi[j]
+            tau[j - 1] = oMi.rotation[:, 2] @ np.cross(p_world - oMi.translation, F_world)
+            j = self.model.parents[j]
+        return tau
+
+    def energy_J(self) -> dict[str, float]:
+        """Link kinetic + potential, rotor kinetic, spring, end-stop and contact/body energies."""
+        q, th, dq, dth = self.q, self.theta, self.dq, self.dtheta
+        ke = pin.computeKineticEnergy(self.model, self.data, q, dq)
+        pe = pin.computePotentialEnergy(self.model, self.data, q)
+        rotor = 0.5 * float(np.sum(self.B * dth ** 2))
+        spring = 0.5 * float(np.sum(self.K * (th - q) ** 2))
+        stop = 0.0
+        if self.end_stops:
+            stop = 0.5 * self.k_stop * float(np.sum(np.maximum(q - self.q_max, 0) ** 2 + np.minimum(q - self.q_min, 0) ** 2))
+        body = 0.0
+        for c, k in self._bodies:
+            body += 0.5 * c.region.mass_kg * self.x[self.npos + k] ** 2 + 0.5 * c.return_stiffness_N_m * self.x[k] ** 2
+        return dict(link_kinetic=ke, potential=pe, rotor_kinetic=rotor, spring=spring, end_stop=stop, body=body,
+                    total=ke + pe + rotor + spring + stop + body)

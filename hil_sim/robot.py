@@ -1,0 +1,252 @@
+"""Robot descriptions: the rigid link chain (a Pinocchio model) plus each joint's drive.
+
+Two sources:
+- a built-in robot file (`hil_sim/robots/NAME.toml`: modified DH, link
+  inertials and drive data per joint, each number with its source there);
+- a user's URDF plus a joint-parameter TOML file with one `[joint.NAME]`
+  table per movable URDF joint (`load_urdf_robot`).
+
+Missing inertias or drive fields are errors that name the joint and field.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import ConfigError
+
+ROBOTS_DIR = Path(__file__).with_name("robots")
+
+# Per-joint drive fields: (name, required?, default)
+DRIVE_FIELDS = {
+    "gear_ratio": (True, None),
+    "rotor_inertia_kgm2": (True, None),
+    "stiffness_Nm_rad": (True, None),
+    "damping_Nms_rad": (True, None),
+    "q_min_rad": (True, None),
+    "q_max_rad": (True, None),
+    "tau_max_Nm": (True, None),
+    "friction_viscous_link_Nms_rad": (False, 0.0),
+    "friction_coulomb_link_Nm": (False, 0.0),
+    "friction_viscous_motor_Nms_rad": (False, 0.0),
+    "friction_coulomb_motor_Nm": (False, 0.0),
+    "motor_encoder_cpr": (False, 16384),
+    "link_encoder_bits": (False, 20),
+    "motor_kt_Nm_A": (False, 0.05),
+    "current_max_A": (False, None),  # default: 1.25 x the current of tau_max
+}
+
+
+@dataclass(frozen=True)
+class JointDrive:
+    """Motor side of one elastic joint (link-side units: theta = rotor angle / N)."""
+
+    name: str
+    gear_ratio: float
+    rotor_inertia_kgm2: float
+    stiffness_Nm_rad: float
+    damping_Nms_rad: float
+    q_min_rad: float
+    q_max_rad: float
+    tau_max_Nm: float
+    friction_viscous_link_Nms_rad: float = 0.0
+    friction_coulomb_link_Nm: float = 0.0
+    friction_viscous_motor_Nms_rad: float = 0.0
+    friction_coulomb_motor_Nm: float = 0.0
+    motor_encoder_cpr: int = 16384
+    link_encoder_bits: int = 20
+    motor_kt_Nm_A: float = 0.05
+    current_max_A: float = 0.0
+
+    @property
+    def B_kgm2(self) -> float:
+        """Reflected rotor inertia N^2 J_rotor."""
+        return self.gear_ratio ** 2 * self.rotor_inertia_kgm2
+
+
+@dataclass
+class Robot:
+    name: str
+    model: pin.Model
+    drives: list[JointDrive]
+    link_frames: list[int] = field(default_factory=list)  # frame id of each moving link's joint frame
+    description: str = ""
+
+    @property
+    def n(self) -> int:
+        return self.model.nv
+
+    def array(self, attr: str) -> np.ndarray:
+        return np.array([getattr(d, attr) for d in self.drives], dtype=float)
+
+    def with_mass_scale(self, factor: float) -> "Robot":
+        """A copy whose link masses (and inertias) are scaled: the firmware's model-error case."""
+        model = self.model.copy()
+        for i in range(1, model.njoints):
+            I = model.inertias[i]
+            model.inertias[i] = pin.Inertia(I.mass * factor, I.lever.copy(), I.inertia * factor)
+        return Robot(self.name + f"*{factor:g}", model, list(self.drives), list(self.link_frames), self.description)
+
+
+def _need(table: dict, key: str, where: str, path: Path):
+    if key not in table:
+        raise ConfigError(path, f"{where}.{key}", None, "a value is required")
+    return table[key]
+
+
+def _num(table: dict, key: str, where: str, path: Path, positive: bool = False, default=None) -> float:
+    if key not in table:
+        if default is None:
+            raise ConfigError(path, f"{where}.{key}", None, "a number is required")
+        return default
+    v = table[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(path, f"{where}.{key}", v, "a finite number")
+    if positive and v <= 0:
+        raise ConfigError(path, f"{where}.{key}", v, "a number > 0")
+    return float(v)
+
+
+def _drive(name: str, table: dict, where: str, path: Path) -> JointDrive:
+    vals = {}
+    for key, (required, default) in DRIVE_FIELDS.items():
+        if key == "current_max_A" and key not in table:
+            continue
+        positive = key in ("gear_ratio", "rotor_inertia_kgm2", "stiffness_Nm_rad", "tau_max_Nm",
+                           "motor_encoder_cpr", "link_encoder_bits", "motor_kt_Nm_A", "current_max_A")
+        if required and key not in table:
+            raise ConfigError(path, f"{where}.{key}", None, f"joint {name!r} needs {key}")
+        v = _num(table, key, where, path, positive=positive, default=default)
+        if key in ("friction_viscous_link_Nms_rad", "friction_coulomb_link_Nm", "friction_viscous_motor_Nms_rad",
+                   "friction_coulomb_motor_Nm", "damping_Nms_rad") and v < 0:
+            raise ConfigError(path, f"{where}.{key}", v, "a number >= 0")
+        vals[key] = v
+    if vals["q_min_rad"] >= vals["q_max_rad"]:
+        raise ConfigError(path, f"{where}.q_max_rad", vals["q_max_rad"], f"a number > q_min_rad ({vals['q_min_rad']})")
+    for key in ("motor_encoder_cpr", "link_encoder_bits"):
+        vals[key] = int(vals[key])
+    if not 8 <= vals["link_encoder_bits"] <= 20:
+        raise ConfigError(path, f"{where}.link_encoder_bits", vals["link_encoder_bits"],
+                          "8..20 (the LINK_COUNTS signal has 20 bits)")
+    if "current_max_A" not in vals:
+        vals["current_max_A"] = 1.25 * vals["tau_max_Nm"] / (vals["gear_ratio"] * vals["motor_kt_Nm_A"])
+    return JointDrive(name=name, **vals)
+
+
+def _dh_placement(alpha: float, a: float, d: float) -> pin.SE3:
+    """Craig's modified DH: RotX(alpha) TransX(a) then (RotZ(q)) TransZ(d); TransZ commutes with RotZ."""
+    R = pin.utils.rotate("x", alpha)
+    return pin.SE3(R, R @ np.array([a, 0.0, d]))
+
+
+def _inertia(link: dict, where: str, path: Path) -> pin.Inertia:
+    m = _num(link, "mass_kg", where, path, positive=True)
+    com = link.get("com_m")
+    I = link.get("inertia_kgm2")
+    if not (isinstance(com, list) and len(com) == 3):
+        raise ConfigError(path, f"{where}.com_m", com, "a list of 3 numbers (m)")
+    if not (isinstance(I, list) and len(I) == 6):
+        raise ConfigError(path, f"{where}.inertia_kgm2", I, "a list of 6 numbers [ixx, ixy, ixz, iyy, iyz, izz]")
+    ixx, ixy, ixz, iyy, iyz, izz = map(float, I)
+    M = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+    if np.any(np.linalg.eigvalsh(M) <= 0):
+        raise ConfigError(path, f"{where}.inertia_kgm2", I, "a positive-definite inertia about the CoM")
+    return pin.Inertia(m, np.array(com, dtype=float), M)
+
+
+def load_robot_file(path: Path) -> Robot:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as e:
+        raise ConfigError(path, "", None, f"a readable robot file ({e.strerror})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(path, "", None, f"valid TOML ({e})") from None
+    joints = data.get("joint")
+    if not isinstance(joints, list) or not 1 <= len(joints) <= 7:
+        raise ConfigError(path, "joint", joints, "1 to 7 [[joint]] tables")
+    model = pin.Model()
+    model.name = str(data.get("name", path.stem))
+    g = data.get("gravity_m_s2", [0.0, 0.0, -9.81])
+    model.gravity.linear = np.array(g, dtype=float)
+    drives, frames = [], []
+    parent = 0
+    for k, jt in enumerate(joints):
+        where = f"joint[{k}]"
+        name = str(jt.get("name", f"joint{k + 1}"))
+        dh = _need(jt, "dh", where, path)
+        place = _dh_placement(_num(dh, "alpha_rad", where + ".dh", path), _num(dh, "a_m", where + ".dh", path),
+                              _num(dh, "d_m", where + ".dh", path))
+        drive = _drive(name, jt, where, path)
+        jid = model.addJoint(parent, pin.JointModelRZ(), place, name,
+                             np.array([drive.tau_max_Nm]), np.array([10.0]),
+                             np.array([drive.q_min_rad]), np.array([drive.q_max_rad]))
+        link = _need(jt, "link", where, path)
+        inertia = _inertia(link, where + ".link", path)
+        model.appendBodyToJoint(jid, inertia, pin.SE3.Identity())
+        frames.append(model.addFrame(pin.Frame(f"link{k + 1}", jid, 0, pin.SE3.Identity(), pin.FrameType.BODY)))
+        drives.append(drive)
+        parent = jid
+    flange = float(data.get("flange_m", 0.0))
+    model.addFrame(pin.Frame("flange", parent, 0, pin.SE3(np.eye(3), np.array([0, 0, flange])), pin.FrameType.OP_FRAME))
+    return Robot(model.name, model, drives, frames, str(data.get("description", "")))
+
+
+def builtin_robots() -> list[str]:
+    return sorted(p.stem for p in ROBOTS_DIR.glob("*.toml"))
+
+
+def load_builtin(name: str) -> Robot:
+    path = ROBOTS_DIR / f"{name}.toml"
+    if not path.exists():
+        raise ConfigError(None, "robot", name, f"one of {', '.join(builtin_robots())}, or a robot file path")
+    return load_robot_file(path)
+
+
+def load_urdf_robot(urdf_path: Path, params_path: Path) -> Robot:
+    """A user's URDF (revolute joints, with inertias) plus a joint-parameter TOML file."""
+    urdf_path, params_path = Path(urdf_path), Path(params_path)
+    if not urdf_path.exists():
+        raise ConfigError(urdf_path, "", None, "an existing URDF file")
+    try:
+        model = pin.buildModelFromUrdf(str(urdf_path))
+    except Exception as e:  # pinocchio raises plain ValueError/RuntimeError with the parser's text
+        raise ConfigError(urdf_path, "", None, f"a URDF Pinocchio can parse ({e})") from None
+    try:
+        params = tomllib.loads(params_path.read_text())
+    except OSError as e:
+        raise ConfigError(params_path, "", None, f"a readable joint-parameter file ({e.strerror})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(params_path, "", None, f"valid TOML ({e})") from None
+    if model.nq != model.nv or not 1 <= model.nv <= 7:
+        raise ConfigError(urdf_path, "", model.nv, "1 to 7 revolute (1-DoF) joints")
+    jtables = params.get("joint", {})
+    drives, frames = [], []
+    for jid in range(1, model.njoints):
+        name = model.names[jid]
+        I = model.inertias[jid]
+        if I.mass <= 0 or np.any(np.linalg.eigvalsh(I.inertia) <= 0):
+            raise ConfigError(urdf_path, f"joint {name}", I.mass,
+                              f"the link moved by joint {name!r} needs an <inertial> with mass > 0 and a positive inertia")
+        if name not in jtables:
+            raise ConfigError(params_path, f"joint.{name}", None,
+                              f"a [joint.{name}] table (joints in the URDF: {', '.join(model.names[1:])})")
+        table = dict(jtables[name])
+        table.setdefault("q_min_rad", float(model.lowerPositionLimit[jid - 1]))
+        table.setdefault("q_max_rad", float(model.upperPositionLimit[jid - 1]))
+        table.setdefault("tau_max_Nm", float(model.effortLimit[jid - 1]))
+        drives.append(_drive(name, table, f"joint.{name}", params_path))
+        frames.append(model.addFrame(pin.Frame(f"link{jid}", jid, 0, pin.SE3.Identity(), pin.FrameType.BODY)))
+    model.addFrame(pin.Frame("flange", model.njoints - 1, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    return Robot(urdf_path.stem, model, drives, frames, f"URDF {urdf_path.name}")
+
+
+def override_drives(robot: Robot, changes: dict[str, float]) -> Robot:
+    """Copy with the same drive field changed on every joint (e.g. damping 0 for energy tests)."""
+    return Robot(robot.name, robot.model, [replace(d, **changes) for d in robot.drives], robot.link_frames,
+                 robot.description)
