@@ -69,6 +69,11 @@ class JointFaults:
     strain_gauge_wire_break: bool = False  # ADC at the upper rail
     driver_fault: bool = False  # gate-driver fault: driver trips
 
+    @property
+    def active(self) -> bool:
+        return (self.motor_encoder_stuck or self.link_encoder_stuck or self.link_encoder_wire_break
+                or bool(self.encoder_glitch_counts) or self.strain_gauge_wire_break or self.driver_fault)
+
 
 @dataclass
 class ModuleState:
@@ -111,6 +116,9 @@ class JointElectronics:
         self.cpr = robot.array("motor_encoder_cpr")
         self.link_bits = np.array([d.link_encoder_bits for d in robot.drives])
         self.link_modulo = (1 << self.link_bits).astype(np.int64)
+        self._link_mod_list = [int(m) for m in self.link_modulo]
+        self._motor_scale = self.N * self.cpr / TWO_PI
+        self._link_scale = self.link_modulo / TWO_PI
         self.K = robot.array("stiffness_Nm_rad")
         self.D = robot.array("damping_Nms_rad")
         self.kt_link = robot.array("motor_kt_Nm_A") * self.N  # link-side Nm per A
@@ -120,24 +128,27 @@ class JointElectronics:
         self.mods = [ModuleState(j + 1, cmd_monitor=E2eMonitor(s.cmd_timeout_cycles)) for j in range(n)]
         self.sens_codecs = [protocol.joint_frame("JOINT_SENSORS", j + 1) for j in range(n)]
         self.aux_codecs = [protocol.joint_frame("JOINT_AUX", j + 1) for j in range(n)]
-        self.cmd_ids = {protocol.joint_frame("JOINT_CMD", j + 1).frame_id: j for j in range(n)}
+        self.cmd_codecs = [protocol.joint_frame("JOINT_CMD", j + 1) for j in range(n)]
+        self.cmd_ids = {c.frame_id: j for j, c in enumerate(self.cmd_codecs)}
         self.fd_codec = protocol.codec("JOINT_CMD_FD")
         self.fd_monitor = E2eMonitor(s.cmd_timeout_cycles)
         self.sync_count = 0
         self.frames_rejected = {r: 0 for r in E2eResult}
 
     # ---- sampling at SYNC
-    def sample_counts(self, q_rad: np.ndarray, theta_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def sample_counts(self, q_rad: np.ndarray, theta_rad: np.ndarray) -> tuple[list[int], list[int]]:
         """Raw (motor, link) counts of the given true angles, with noise and quantization."""
         s = self.s
-        motor_f = theta_rad * self.N * self.cpr / TWO_PI
-        link_f = (q_rad + s.link_offset_rad) * self.link_modulo / TWO_PI
+        motor_f = theta_rad * self._motor_scale
+        link_f = (q_rad + s.link_offset_rad) * self._link_scale
         if s.encoder_noise_counts > 0:
             noise = self.rng.normal(0.0, s.encoder_noise_counts, 2 * self.n)
             motor_f = motor_f + noise[: self.n]
             link_f = link_f + noise[self.n:]
-        motor = (np.rint(motor_f).astype(np.int64) + s.motor_zero_counts) % MOTOR_COUNTS_MODULO
-        link = np.rint(link_f).astype(np.int64) % self.link_modulo
+        zero, mod = s.motor_zero_counts, MOTOR_COUNTS_MODULO
+        # round half to even, like np.rint, in plain ints (cheaper than four numpy calls for <= 7 values)
+        motor = [(round(v) + zero) % mod for v in motor_f.tolist()]
+        link = [round(v) % m for v, m in zip(link_f.tolist(), self._link_mod_list)]
         return motor, link
 
     def strain_gauge_counts(self, tau_true_Nm: np.ndarray) -> np.ndarray:
@@ -159,20 +170,22 @@ class JointElectronics:
             tau_true = self.K * (theta_rad - q_rad) + self.D * (dtheta_rad_s - dq_rad_s)
             sg = self.strain_gauge_counts(tau_true)
         out = []
+        motor_l, link_l = motor, link
         for j, m in enumerate(self.mods):
             f = m.faults
-            mc = int(motor[j])
-            lc = int(link[j])
-            if f.motor_encoder_stuck:
-                mc = m.last_motor_counts
-            if f.link_encoder_stuck:
-                lc = m.last_link_counts
-            if f.encoder_glitch_counts:
-                lc = (lc + f.encoder_glitch_counts) % int(self.link_modulo[j])
-                f.encoder_glitch_counts = 0
-            link_err = f.link_encoder_wire_break
-            if link_err:
-                lc = 0
+            mc, lc = motor_l[j], link_l[j]
+            link_err = False
+            if f.active:
+                if f.motor_encoder_stuck:
+                    mc = m.last_motor_counts
+                if f.link_encoder_stuck:
+                    lc = m.last_link_counts
+                if f.encoder_glitch_counts:
+                    lc = (lc + f.encoder_glitch_counts) % int(self.link_modulo[j])
+                    f.encoder_glitch_counts = 0
+                link_err = f.link_encoder_wire_break
+                if link_err:
+                    lc = 0
             m.last_motor_counts, m.last_link_counts = mc, lc
             data = self.sens_codecs[j].encode({
                 "MOTOR_COUNTS": mc, "LINK_COUNTS": lc, "ENC_MOTOR_ERR": 0, "ENC_LINK_ERR": int(link_err),
@@ -210,9 +223,8 @@ class JointElectronics:
 
     def _on_classic_cmd(self, j: int, msg: can.Message) -> None:
         m = self.mods[j]
-        codec = protocol.joint_frame("JOINT_CMD", j + 1)
         try:
-            v = codec.decode(msg.data)
+            v = self.cmd_codecs[j].decode(msg.data)
         except protocol.CrcError:
             return self._drop(m, E2eResult.CRC)
         except protocol.ProtocolError:

@@ -53,7 +53,7 @@ class FlexibleJointPlant:
     """The arm's physics. `step(dt_s, tau_m_Nm, brake)` advances one control tick."""
 
     def __init__(self, robot: Robot, contacts: list[Contact] | tuple = (), forces: list[ForceProfile] | tuple = (),
-                 substeps: int = 4, gravity: bool = True, end_stops: bool = True,
+                 substeps: int = 2, gravity: bool = True, end_stops: bool = True,
                  stop_stiffness_Nm_rad: float = 2.0e4, stop_damping_Nms_rad: float = 50.0,
                  coulomb_smooth_rad_s: float = 0.01, integrator: str = "rk4"):
         self.robot = robot
@@ -84,7 +84,7 @@ class FlexibleJointPlant:
         self.end_stops = end_stops
         self._stops_near = False
         self._q_mid = 0.5 * (self.q_max + self.q_min)
-        self._q_half = 0.5 * (self.q_max - self.q_min) - 1e-3
+        self._q_half = 0.5 * (self.q_max - self.q_min) - 0.05
         self.k_stop = float(stop_stiffness_Nm_rad)
         self.d_stop = float(stop_damping_Nms_rad)
         # state x = [P, V]: P = (q, theta, one displacement per transient body region), V = its rates
@@ -115,6 +115,28 @@ class FlexibleJointPlant:
         self.tau_ext_Nm = np.zeros(n)  # true external joint torque at the end of the last tick
 
     # ---- setup
+    def stability_margins(self, q_rad: np.ndarray, dt_s: float) -> dict[str, np.ndarray]:
+        """Per joint at configuration q: omega*h of the free-rotor spring mode and the damping rate * h.
+
+        RK4 is stable for omega*h < 2.8 on the imaginary axis and rate*h < 2.78 on the real one; the
+        energy test's accuracy holds for omega*h below about 0.4 (docs/PLANT.md).
+        """
+        M = pin.crba(self.model, self.data, np.asarray(q_rad, float))
+        inv = 1.0 / np.diag(M) + 1.0 / self.B
+        h = dt_s / self.substeps
+        return dict(omega_h=np.sqrt(self.K * inv) * h, damping_h=(self.D + self.fc_link / self.v_smooth) * inv * h)
+
+    def check_integrable(self, q_rad: np.ndarray, dt_s: float) -> None:
+        """Raise ValueError naming the joint when the chosen substeps cannot integrate this robot."""
+        m = self.stability_margins(q_rad, dt_s)
+        for j in range(self.n):
+            if m["omega_h"][j] > 1.0 or m["damping_h"][j] > 2.0:
+                need = int(np.ceil(self.substeps * max(m["omega_h"][j] / 1.0, m["damping_h"][j] / 2.0)))
+                raise ValueError(
+                    f"joint {j + 1}: {self.substeps} substeps per {dt_s * 1e3:g} ms tick cannot integrate its "
+                    f"spring/damping (omega*h = {m['omega_h'][j]:.2f}, damping*h = {m['damping_h'][j]:.2f}); "
+                    f"use substeps >= {need}")
+
     def _attach(self, point: LinkPoint, name: str) -> None:
         if not 1 <= point.link <= self.model.nv:
             raise ValueError(f"{name}: link {point.link} outside 1..{self.model.nv}")
@@ -261,8 +283,9 @@ class FlexibleJointPlant:
         n, npos = self.n, self.npos
         q, dq = self.x[:n], self.x[npos:npos + n]
         if self.end_stops:
-            # a stop can act within this tick if |q - mid| + |q'| dt comes within 1 mrad of the half range
-            self._stops_near = bool((np.abs(q - self._q_mid) + np.abs(dq) * dt_s > self._q_half).any())
+            # a stop can act within this tick if q is within 50 mrad of it: no joint moves 50 mrad in a
+            # tick below 50 rad/s, far beyond any drive's speed
+            self._stops_near = bool((np.abs(q - self._q_mid) > self._q_half).any())
         if not self.contacts:
             self._near = []
             return

@@ -1,0 +1,393 @@
+"""Scenario files (TOML): robot, initial state, obstacles, loads, sensors, host commands, duration, seed.
+
+Every value is checked here, once; a bad file gets a `ConfigError` naming the
+file, the key, the bad value and what is allowed. See hil_sim/scenarios/*.toml
+for commented examples.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from joint_firmware import params as fw_params
+from joint_firmware.protocol import Strategy
+
+from .contacts import BodyRegionContact, ForceProfile, LinkPoint, SphereContact, WallContact
+from .electronics import SensorSettings
+from .errors import ConfigError
+from .iso15066 import REGIONS
+from .robot import Robot, builtin_robots, load_builtin, load_robot_file, load_urdf_robot
+
+SCENARIOS_DIR = Path(__file__).with_name("scenarios")
+COMMANDS = ("enable", "disable", "stop", "move", "strategy", "ack", "reset", "param", "heartbeat")
+TOP_KEYS = {"name", "description", "robot", "urdf", "joint_params", "duration_s", "seed", "dt_s", "substeps",
+            "command_frames", "initial", "sensors", "firmware", "firmware_model", "obstacle", "force", "command",
+            "telemetry"}
+
+
+@dataclass
+class HostCommand:
+    t_s: float
+    cmd: str
+    q_rad: list[float] | None = None
+    duration_s: float = 0.0
+    strategy: int | None = None
+    param: str | None = None
+    value: float | None = None
+
+
+@dataclass
+class Scenario:
+    name: str
+    path: Path | None
+    robot: Robot
+    description: str = ""
+    duration_s: float = 2.0
+    seed: int = 0
+    dt_s: float = 0.001
+    substeps: int = 2
+    command_frames: str = "classic"  # or "fd"
+    q0_rad: np.ndarray | None = None
+    sensors: SensorSettings = field(default_factory=SensorSettings)
+    firmware_params: dict[str, float] = field(default_factory=dict)
+    firmware_mass_scale: float = 1.0
+    obstacles: list = field(default_factory=list)
+    forces: list[ForceProfile] = field(default_factory=list)
+    commands: list[HostCommand] = field(default_factory=list)
+
+
+class _Reader:
+    """Typed access to one TOML table with errors that name file and key."""
+
+    def __init__(self, path, table: dict, prefix: str = ""):
+        self.path, self.t, self.prefix = path, table, prefix
+
+    def key(self, k: str) -> str:
+        return f"{self.prefix}{k}"
+
+    def has(self, k: str) -> bool:
+        return k in self.t
+
+    def unknown(self, allowed: set[str]) -> None:
+        for k in self.t:
+            if k not in allowed:
+                raise ConfigError(self.path, self.key(k), self.t[k], f"one of the keys {', '.join(sorted(allowed))}")
+
+    def num(self, k: str, default=None, lo=-math.inf, hi=math.inf, lo_open=False) -> float:
+        if k not in self.t:
+            if default is None:
+                raise ConfigError(self.path, self.key(k), None, "a number (this key is required)")
+            return default
+        v = self.t[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(self.path, self.key(k), v, "a finite number")
+        if v < lo or v > hi or (lo_open and v <= lo):
+            rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+            raise ConfigError(self.path, self.key(k), v, f"a number in {rng}")
+        return float(v)
+
+    def integer(self, k: str, default=None, lo=-(2 ** 63), hi=2 ** 63) -> int:
+        v = self.t.get(k, default)
+        if v is None:
+            raise ConfigError(self.path, self.key(k), None, "an integer (this key is required)")
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise ConfigError(self.path, self.key(k), v, f"an integer in [{lo}, {hi}]")
+        return v
+
+    def string(self, k: str, default=None, choices=None) -> str:
+        v = self.t.get(k, default)
+        if v is None:
+            raise ConfigError(self.path, self.key(k), None, "a string (this key is required)")
+        if not isinstance(v, str) or (choices is not None and v not in choices):
+            allowed = f"one of {', '.join(map(repr, choices))}" if choices else "a string"
+            raise ConfigError(self.path, self.key(k), v, allowed)
+        return v
+
+    def vector(self, k: str, length: int, default=None) -> np.ndarray:
+        v = self.t.get(k, default)
+        if v is None:
+            raise ConfigError(self.path, self.key(k), None, f"a list of {length} numbers (this key is required)")
+        if (not isinstance(v, list) or len(v) != length
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+            raise ConfigError(self.path, self.key(k), v, f"a list of {length} finite numbers")
+        return np.array(v, dtype=float)
+
+    def boolean(self, k: str, default: bool) -> bool:
+        v = self.t.get(k, default)
+        if not isinstance(v, bool):
+            raise ConfigError(self.path, self.key(k), v, "true or false")
+        return v
+
+    def table(self, k: str) -> dict:
+        v = self.t.get(k, {})
+        if not isinstance(v, dict):
+            raise ConfigError(self.path, self.key(k), v, "a table")
+        return v
+
+    def tables(self, k: str) -> list[dict]:
+        v = self.t.get(k, [])
+        if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
+            raise ConfigError(self.path, self.key(k), v, f"an array of tables ([[{k}]])")
+        return v
+
+
+def _angles(r: _Reader, n: int, base: str, required: bool = False) -> np.ndarray | None:
+    if r.has(f"{base}_rad") and r.has(f"{base}_deg"):
+        raise ConfigError(r.path, r.key(f"{base}_deg"), r.t[f"{base}_deg"], f"either {base}_rad or {base}_deg, not both")
+    if r.has(f"{base}_rad"):
+        return r.vector(f"{base}_rad", n)
+    if r.has(f"{base}_deg"):
+        return np.deg2rad(r.vector(f"{base}_deg", n))
+    if required:
+        raise ConfigError(r.path, r.key(f"{base}_deg"), None, f"{base}_deg or {base}_rad (a list of {n} angles)")
+    return None
+
+
+def _robot(r: _Reader, path: Path | None) -> Robot:
+    base = path.parent if path else Path.cwd()
+    if r.has("urdf"):
+        urdf = base / r.string("urdf")
+        if not r.has("joint_params"):
+            raise ConfigError(path, "joint_params", None, "a joint-parameter TOML file to go with the URDF")
+        return load_urdf_robot(urdf, base / r.string("joint_params"))
+    name = r.string("robot", "lwr7")
+    if name in builtin_robots():
+        return load_builtin(name)
+    candidate = base / name
+    if candidate.suffix == ".toml" and candidate.exists():
+        return load_robot_file(candidate)
+    raise ConfigError(path, "robot", name, f"one of {', '.join(builtin_robots())}, or the path of a robot .toml file")
+
+
+def _link_point(r: _Reader, n: int) -> LinkPoint:
+    return LinkPoint(link=r.integer("link", lo=1, hi=n), offset_m=r.vector("offset_m", 3, [0.0, 0.0, 0.0]))
+
+
+def _place(robot: Robot, point: LinkPoint, q_rad: np.ndarray) -> np.ndarray:
+    """World position of a link point at configuration q (for `place_at_q_*`)."""
+    model = robot.model
+    data = model.createData()
+    pin.forwardKinematics(model, data, q_rad)
+    oMi = data.oMi[point.link]
+    return oMi.act(np.asarray(point.offset_m, float))
+
+
+def _obstacle(r: _Reader, robot: Robot, k: int):
+    n = robot.n
+    kind = r.string("kind", choices=("body_region", "wall", "sphere"))
+    name = r.string("name", f"obstacle{k + 1}")
+    point = _link_point(r, n)
+    common = {"name", "kind", "link", "offset_m", "place_at_q_deg", "place_at_q_rad", "gap_m"}
+    at_q = _angles(r, n, "place_at_q")
+    gap = r.num("gap_m", 0.0, lo=-0.05, hi=1.0)
+
+    def surface():
+        if at_q is not None:
+            if r.has("surface_m"):
+                raise ConfigError(r.path, r.key("surface_m"), r.t["surface_m"], "either surface_m or place_at_q_*, not both")
+            normal = r.vector("normal", 3)
+            if np.linalg.norm(normal) < 1e-9:
+                raise ConfigError(r.path, r.key("normal"), r.t["normal"], "a non-zero vector")
+            return _place(robot, point, at_q) - gap * normal / np.linalg.norm(normal)
+        return r.vector("surface_m", 3)
+
+    if kind == "body_region":
+        r.unknown(common | {"region", "mode", "surface_m", "normal", "damping_ratio", "return_stiffness_N_m",
+                            "robot_mass_kg"})
+        region = r.string("region", choices=tuple(REGIONS))
+        normal = r.vector("normal", 3)
+        if np.linalg.norm(normal) < 1e-9:
+            raise ConfigError(r.path, r.key("normal"), r.t["normal"], "a non-zero vector")
+        return BodyRegionContact(
+            name=name, point=point, region=REGIONS[region], surface_m=surface(), normal=normal,
+            mode=r.string("mode", "transient", choices=("transient", "clamping")),
+            damping_ratio=r.num("damping_ratio", 0.2, lo=0.0, hi=2.0),
+            return_stiffness_N_m=r.num("return_stiffness_N_m", 200.0, lo=0.0, hi=1e5),
+            robot_mass_kg=r.num("robot_mass_kg", 2.0, lo=0.0, hi=1000.0, lo_open=True))
+    if kind == "wall":
+        r.unknown(common | {"surface_m", "normal", "stiffness_N_m", "damping_Ns_m"})
+        normal = r.vector("normal", 3)
+        if np.linalg.norm(normal) < 1e-9:
+            raise ConfigError(r.path, r.key("normal"), r.t["normal"], "a non-zero vector")
+        return WallContact(name=name, point=point, surface_m=surface(), normal=normal,
+                           stiffness_N_m=r.num("stiffness_N_m", 1e5, lo=0.0, hi=1e8, lo_open=True),
+                           damping_Ns_m=r.num("damping_Ns_m", 200.0, lo=0.0, hi=1e6))
+    r.unknown(common | {"center_m", "radius_m", "stiffness_N_m", "damping_Ns_m"})
+    return SphereContact(name=name, point=point, center_m=r.vector("center_m", 3),
+                         radius_m=r.num("radius_m", lo=0.0, hi=10.0, lo_open=True),
+                         stiffness_N_m=r.num("stiffness_N_m", 1e5, lo=0.0, hi=1e8, lo_open=True),
+                         damping_Ns_m=r.num("damping_Ns_m", 200.0, lo=0.0, hi=1e6))
+
+
+def _force(r: _Reader, n: int, k: int) -> ForceProfile:
+    r.unknown({"name", "shape", "start_s", "amplitude", "duration_s", "joint", "link", "offset_m", "direction"})
+    shape = r.string("shape", choices=("step", "ramp", "pulse"))
+    fp = ForceProfile(name=r.string("name", f"force{k + 1}"), shape=shape, start_s=r.num("start_s", lo=0.0),
+                      amplitude=r.num("amplitude"), duration_s=r.num("duration_s", 0.0, lo=0.0))
+    if shape == "pulse" and fp.duration_s <= 0:
+        raise ConfigError(r.path, r.key("duration_s"), r.t.get("duration_s"), "a duration > 0 for a pulse")
+    if r.has("joint") == r.has("link"):
+        raise ConfigError(r.path, r.key("joint"), r.t.get("joint"), "exactly one of joint (a torque) or link (a force)")
+    if r.has("joint"):
+        fp.joint = r.integer("joint", lo=1, hi=n)
+    else:
+        fp.point = _link_point(r, n)
+        d = r.vector("direction", 3, [0.0, 0.0, -1.0])
+        if np.linalg.norm(d) < 1e-9:
+            raise ConfigError(r.path, r.key("direction"), r.t["direction"], "a non-zero vector")
+        fp.direction = d / np.linalg.norm(d)
+    return fp
+
+
+def _command(r: _Reader, robot: Robot) -> HostCommand:
+    n = robot.n
+    cmd = r.string("cmd", choices=COMMANDS)
+    hc = HostCommand(t_s=r.num("t_s", lo=0.0), cmd=cmd)
+    if cmd == "move":
+        r.unknown({"t_s", "cmd", "q_deg", "q_rad", "duration_s"})
+        q = _angles(r, n, "q", required=True)
+        lo, hi = robot.array("q_min_rad"), robot.array("q_max_rad")
+        for j in range(n):
+            if not lo[j] <= q[j] <= hi[j]:
+                raise ConfigError(r.path, r.key("q_deg" if r.has("q_deg") else "q_rad"), r.t.get("q_deg", r.t.get("q_rad")),
+                                  f"joint {j + 1} within [{math.degrees(lo[j]):.2f}, {math.degrees(hi[j]):.2f}] deg")
+        hc.q_rad = [float(x) for x in q]
+        hc.duration_s = r.num("duration_s", 0.0, lo=0.0, hi=600.0)
+    elif cmd == "strategy":
+        r.unknown({"t_s", "cmd", "name"})
+        name = r.string("name", choices=tuple(s.name.lower() for s in Strategy))
+        hc.strategy = int(Strategy[name.upper()])
+    elif cmd == "param":
+        r.unknown({"t_s", "cmd", "name", "value"})
+        pname = r.string("name")
+        if pname not in fw_params.BY_NAME:
+            raise ConfigError(r.path, r.key("name"), pname, "a firmware parameter name (see docs/PARAMETERS.md)")
+        hc.param = pname
+        hc.value = r.num("value")
+    else:
+        r.unknown({"t_s", "cmd"})
+    return hc
+
+
+def parse(text: str, path: Path | None = None, overrides: dict[str, str] | None = None) -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(path, "", None, f"valid TOML ({e})") from None
+    r = _Reader(path, data)
+    r.unknown(TOP_KEYS)
+    robot = _robot(r, path)
+    n = robot.n
+    sc = Scenario(name=r.string("name", path.stem if path else "scenario"), path=path, robot=robot,
+                  description=r.string("description", ""),
+                  duration_s=r.num("duration_s", 2.0, lo=0.0, hi=3600.0, lo_open=True),
+                  seed=r.integer("seed", 0, lo=0, hi=2 ** 32 - 1),
+                  dt_s=r.num("dt_s", 0.001, lo=1e-4, hi=0.01),
+                  substeps=r.integer("substeps", 2, lo=1, hi=64),
+                  command_frames=r.string("command_frames", "classic", choices=("classic", "fd")))
+    if sc.command_frames == "fd" and n != 7:
+        # the FD layout carries exactly 7 joints; fewer joints use the classic frames
+        raise ConfigError(path, "command_frames", "fd", f"'classic' for a {n}-joint arm (JOINT_CMD_FD carries 7)")
+    ini = _Reader(path, r.table("initial"), "initial.")
+    ini.unknown({"q_deg", "q_rad"})
+    q0 = _angles(ini, n, "q")
+    sc.q0_rad = q0 if q0 is not None else np.clip(np.zeros(n), robot.array("q_min_rad"), robot.array("q_max_rad"))
+    sen = _Reader(path, r.table("sensors"), "sensors.")
+    fields = {f.name: f for f in dataclasses.fields(SensorSettings)}
+    sen.unknown(set(fields))
+    kw = {}
+    for k, f in fields.items():
+        if not sen.has(k):
+            continue
+        if f.type in ("bool", bool):
+            kw[k] = sen.boolean(k, f.default)
+        elif f.type in ("int", int):
+            kw[k] = sen.integer(k, lo=0 if k != "motor_zero_counts" else 0, hi=2 ** 24 - 1)
+        else:
+            kw[k] = sen.num(k, lo=-1.0 if k in ("stiffness_cal_error", "link_offset_rad") else 0.0, hi=1e6)
+    sc.sensors = SensorSettings(**kw)
+    fw = _Reader(path, r.table("firmware"), "firmware.")
+    for k, v in fw.t.items():
+        p = fw_params.BY_NAME.get(k)
+        if p is None:
+            raise ConfigError(path, fw.key(k), v, "a firmware parameter name (see docs/PARAMETERS.md)")
+        val = fw.num(k)
+        reason = p.check(val)
+        if reason:
+            raise ConfigError(path, fw.key(k), v, reason.split(": ", 1)[1])
+        sc.firmware_params[k] = val
+    fm = _Reader(path, r.table("firmware_model"), "firmware_model.")
+    fm.unknown({"mass_scale"})
+    sc.firmware_mass_scale = fm.num("mass_scale", 1.0, lo=0.5, hi=2.0)
+    for k, t in enumerate(r.tables("obstacle")):
+        sc.obstacles.append(_obstacle(_Reader(path, t, f"obstacle[{k}]."), robot, k))
+    for k, t in enumerate(r.tables("force")):
+        sc.forces.append(_force(_Reader(path, t, f"force[{k}]."), n, k))
+    names = [o.name for o in sc.obstacles] + [f.name for f in sc.forces]
+    if len(set(names)) != len(names):
+        raise ConfigError(path, "obstacle/force name", names, "unique names")
+    for k, t in enumerate(r.tables("command")):
+        sc.commands.append(_command(_Reader(path, t, f"command[{k}]."), robot))
+    sc.commands.sort(key=lambda c: c.t_s)
+    if overrides:
+        apply_overrides(sc, overrides)
+    return sc
+
+
+def apply_overrides(sc: Scenario, overrides: dict[str, str]) -> None:
+    """--set KEY=VALUE: a top-level scenario number (duration_s, seed, ...) or a firmware parameter."""
+    for key, raw in overrides.items():
+        try:
+            value = float(raw)
+        except ValueError:
+            raise ConfigError("--set", key, raw, "a number") from None
+        if key in ("duration_s", "dt_s"):
+            if not value > 0:
+                raise ConfigError("--set", key, raw, "a number > 0")
+            setattr(sc, key, value)
+        elif key in ("seed", "substeps"):
+            if value != int(value) or value < (0 if key == "seed" else 1):
+                raise ConfigError("--set", key, raw, "a whole number" + (" >= 1" if key == "substeps" else " >= 0"))
+            setattr(sc, key, int(value))
+        elif key == "firmware_model.mass_scale":
+            if not 0.5 <= value <= 2.0:
+                raise ConfigError("--set", key, raw, "a number in [0.5, 2]")
+            sc.firmware_mass_scale = value
+        elif key.startswith("sensors.") and hasattr(sc.sensors, key[8:]):
+            setattr(sc.sensors, key[8:], type(getattr(sc.sensors, key[8:]))(value))
+        elif key in fw_params.BY_NAME:
+            reason = fw_params.BY_NAME[key].check(value)
+            if reason:
+                raise ConfigError("--set", key, raw, reason.split(": ", 1)[1])
+            sc.firmware_params[key] = value
+        else:
+            raise ConfigError("--set", key, raw, "duration_s, seed, dt_s, substeps, firmware_model.mass_scale, "
+                              "sensors.<field> or a firmware parameter name")
+
+
+def load(path_or_name: str | Path, overrides: dict[str, str] | None = None) -> Scenario:
+    """A scenario by file path or by the name of a shipped scenario."""
+    p = Path(path_or_name)
+    if not p.exists():
+        shipped = SCENARIOS_DIR / f"{path_or_name}.toml"
+        if shipped.exists():
+            p = shipped
+        else:
+            raise ConfigError(p, "", None, f"an existing scenario file or one of: {', '.join(shipped_names())}")
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ConfigError(p, "", None, f"a readable file ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(p, "", None, "a UTF-8 TOML text file") from None
+    return parse(text, p, overrides)
+
+
+def shipped_names() -> list[str]:
+    return sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml"))

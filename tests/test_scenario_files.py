@@ -1,0 +1,139 @@
+"""Scenario, robot and URDF files: good ones load, bad ones are refused with file, key, value and what is allowed."""
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from hil_sim import scenario
+from hil_sim.errors import ConfigError
+from hil_sim.robot import load_builtin, load_urdf_robot
+
+
+@pytest.mark.parametrize("name", scenario.shipped_names())
+def test_every_shipped_scenario_loads(name):
+    sc = scenario.load(name)
+    assert sc.duration_s > 0 and sc.commands, name
+    assert sc.commands[0].cmd == "enable"
+
+
+def _bad(text: str, tmp_path, match: str):
+    p = tmp_path / "bad.toml"
+    p.write_text(textwrap.dedent(text))
+    with pytest.raises(ConfigError, match=match) as e:
+        scenario.load(p)
+    assert str(p) in str(e.value)  # the message names the file
+    return e.value
+
+
+@pytest.mark.parametrize("text, match", [
+    ('duration_s = "long"', r"duration_s = 'long': expected a finite number"),
+    ("duration_s = -1", r"duration_s = -1: expected a number in \(0, 3600\]"),
+    ('robot = "puma"', r"robot = 'puma': expected one of lwr7, sea1"),
+    ("[initial]\nq_deg = [0, 0]", r"initial.q_deg = \[0, 0\]: expected a list of 7 finite numbers"),
+    ("colour = 3", r"colour = 3: expected one of the keys"),
+    ("[firmware]\ndebounce_samples = 99", r"firmware.debounce_samples = 99: expected 99 outside the allowed range \[1, 50\]"),
+    ("[firmware]\nno_such = 1", r"firmware.no_such = 1: expected a firmware parameter name"),
+    ('[[command]]\nt_s = 0.1\ncmd = "jump"', r"command\[0\].cmd = 'jump': expected one of 'enable'"),
+    ('[[command]]\nt_s = 0.1\ncmd = "move"\nq_deg = [0, 0, 0, 0, 0, 90, 0]',
+     r"command\[0\].q_deg = .*expected joint 4 within \[-176.00, -4.00\] deg"),
+    ('[[obstacle]]\nkind = "body_region"\nregion = "elbowz"\nlink = 4\nsurface_m = [0,0,0]\nnormal = [1,0,0]',
+     r"obstacle\[0\].region = 'elbowz': expected one of 'skull'"),
+    ('[[obstacle]]\nkind = "wall"\nlink = 9\nsurface_m = [0,0,0]\nnormal = [1,0,0]',
+     r"obstacle\[0\].link = 9: expected an integer in \[1, 7\]"),
+    ('[[force]]\nshape = "pulse"\nstart_s = 0.1\namplitude = 5\njoint = 2', r"force\[0\].duration_s.*a duration > 0"),
+    ("seed = 1.5", r"seed = 1.5: expected an integer"),
+    ("this is = not toml = at all", r"expected valid TOML"),
+])
+def test_a_bad_scenario_is_refused_with_key_value_and_what_is_allowed(tmp_path, text, match):
+    _bad(text, tmp_path, match)
+
+
+def test_a_missing_scenario_names_the_shipped_ones(tmp_path):
+    with pytest.raises(ConfigError, match="expected an existing scenario file or one of: chest_impact"):
+        scenario.load(tmp_path / "nope.toml")
+
+
+def test_set_overrides_reach_the_scenario_and_are_checked():
+    sc = scenario.load("hand_impact", {"duration_s": "1.5", "collision_nominal_Nm_j4": "7"})
+    assert sc.duration_s == 1.5 and sc.firmware_params["collision_nominal_Nm_j4"] == 7.0
+    with pytest.raises(ConfigError, match=r"--set: k_obs_1_s_j1 = '9000': expected 9000 outside the allowed range"):
+        scenario.load("hand_impact", {"k_obs_1_s_j1": "9000"})
+    with pytest.raises(ConfigError, match="expected duration_s, seed"):
+        scenario.load("hand_impact", {"colour": "1"})
+
+
+def test_place_at_q_puts_the_body_surface_where_the_link_point_is_at_that_pose():
+    import pinocchio as pin
+    sc = scenario.load("hand_impact")
+    hand = sc.obstacles[0]
+    m = sc.robot.model
+    d = m.createData()
+    pin.forwardKinematics(m, d, np.deg2rad([30, -45, 0, -135, 0, 90, 45]))
+    np.testing.assert_allclose(hand.surface_m, d.oMi[7].act(np.array([0, 0, 0.1])), atol=1e-12)
+
+
+URDF_NO_INERTIA = """<?xml version="1.0"?>
+<robot name="two">
+  <link name="base"/>
+  <link name="l1"><inertial><mass value="1.0"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial></link>
+  <link name="l2"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/>
+    <limit lower="-2" upper="2" effort="50" velocity="2"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="0 0 0.3"/><axis xyz="0 1 0"/>
+    <limit lower="-2" upper="2" effort="50" velocity="2"/></joint>
+</robot>
+"""
+
+PARAMS = """
+[joint.j1]
+gear_ratio = 100
+rotor_inertia_kgm2 = 1e-5
+stiffness_Nm_rad = 5000
+damping_Nms_rad = 2
+[joint.j2]
+gear_ratio = 100
+rotor_inertia_kgm2 = 1e-5
+stiffness_Nm_rad = 5000
+damping_Nms_rad = 2
+"""
+
+
+def test_a_urdf_link_without_inertia_is_named(tmp_path):
+    (tmp_path / "r.urdf").write_text(URDF_NO_INERTIA)
+    (tmp_path / "p.toml").write_text(PARAMS)
+    with pytest.raises(ConfigError, match=r"joint j2.*the link moved by joint 'j2' needs an <inertial>"):
+        load_urdf_robot(tmp_path / "r.urdf", tmp_path / "p.toml")
+
+
+def test_a_parameter_file_missing_a_joint_or_a_field_is_named(tmp_path):
+    urdf = URDF_NO_INERTIA.replace('<link name="l2"/>', '<link name="l2"><inertial><mass value="0.5"/>'
+                                   '<inertia ixx="0.002" ixy="0" ixz="0" iyy="0.002" iyz="0" izz="0.002"/></inertial></link>')
+    (tmp_path / "r.urdf").write_text(urdf)
+    (tmp_path / "p.toml").write_text(PARAMS.split("[joint.j2]")[0])
+    with pytest.raises(ConfigError, match=r"joint.j2: expected a \[joint.j2\] table \(joints in the URDF: j1, j2\)"):
+        load_urdf_robot(tmp_path / "r.urdf", tmp_path / "p.toml")
+    (tmp_path / "p.toml").write_text(PARAMS.replace("stiffness_Nm_rad = 5000\ndamping_Nms_rad = 2\n[joint.j2]", "[joint.j2]"))
+    with pytest.raises(ConfigError, match=r"joint.j1.stiffness_Nm_rad: expected joint 'j1' needs stiffness_Nm_rad"):
+        load_urdf_robot(tmp_path / "r.urdf", tmp_path / "p.toml")
+    (tmp_path / "p.toml").write_text(PARAMS)
+    robot = load_urdf_robot(tmp_path / "r.urdf", tmp_path / "p.toml")
+    assert robot.n == 2 and robot.drives[1].stiffness_Nm_rad == 5000 and robot.drives[0].tau_max_Nm == 50
+
+
+def test_a_scenario_can_bring_its_own_urdf(tmp_path):
+    urdf = URDF_NO_INERTIA.replace('<link name="l2"/>', '<link name="l2"><inertial><mass value="0.5"/>'
+                                   '<inertia ixx="0.002" ixy="0" ixz="0" iyy="0.002" iyz="0" izz="0.002"/></inertial></link>')
+    (tmp_path / "r.urdf").write_text(urdf)
+    (tmp_path / "p.toml").write_text(PARAMS)
+    (tmp_path / "s.toml").write_text('urdf = "r.urdf"\njoint_params = "p.toml"\n[[command]]\nt_s = 0\ncmd = "enable"\n')
+    sc = scenario.load(tmp_path / "s.toml")
+    assert sc.robot.n == 2 and sc.robot.name == "r"
+
+
+def test_builtin_robot_numbers_are_what_the_data_file_says():
+    r = load_builtin("lwr7")
+    assert r.n == 7 and r.drives[0].gear_ratio == 160 and r.drives[6].gear_ratio == 100
+    assert r.model.inertias[1].mass == pytest.approx(4.970684)
+    assert all(1e3 <= d.stiffness_Nm_rad <= 1e4 * 1.5 for d in r.drives)
