@@ -19,7 +19,7 @@ import numpy as np
 
 from hil_sim.electronics import JointElectronics
 from hil_sim.plant import FlexibleJointPlant
-from hil_sim.robot import load_builtin
+from arm_description import load_builtin
 from joint_firmware import protocol
 from joint_firmware.e2e import AliveCounterTx
 

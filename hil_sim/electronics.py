@@ -29,7 +29,7 @@ import numpy as np
 from joint_firmware import protocol
 from joint_firmware.e2e import AliveCounterTx, E2eMonitor, E2eResult
 
-from .robot import Robot
+from arm_description import Robot
 
 MOTOR_COUNTS_MODULO = 1 << 24
 TWO_PI = 2.0 * math.pi

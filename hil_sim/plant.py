@@ -27,7 +27,7 @@ import numpy as np
 import pinocchio as pin
 
 from .contacts import BodyRegionContact, Contact, ForceProfile, LinkPoint, SphereContact
-from .robot import Robot
+from arm_description import Robot
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 

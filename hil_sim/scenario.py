@@ -22,7 +22,7 @@ from .contacts import BodyRegionContact, ForceProfile, LinkPoint, SphereContact,
 from .electronics import SensorSettings
 from .errors import ConfigError
 from .iso15066 import REGIONS
-from .robot import Robot, builtin_robots, load_builtin, load_robot_file, load_urdf_robot
+from arm_description import Robot, builtin_robots, load_builtin, load_robot_file, load_urdf_robot
 
 SCENARIOS_DIR = Path(__file__).with_name("scenarios")
 COMMANDS = ("enable", "disable", "stop", "move", "strategy", "ack", "reset", "param", "heartbeat")

@@ -12,7 +12,7 @@ from hil_sim.contacts import BodyRegionContact, LinkPoint, WallContact
 from hil_sim.electronics import JointElectronics, SensorSettings
 from hil_sim.iso15066 import REGIONS
 from hil_sim.plant import FlexibleJointPlant
-from hil_sim.robot import load_builtin, override_drives
+from arm_description import load_builtin, override_drives
 from joint_firmware import protocol
 
 LOSSLESS = dict(damping_Nms_rad=0.0, friction_viscous_link_Nms_rad=0.0, friction_coulomb_link_Nm=0.0,

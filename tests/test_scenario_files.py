@@ -8,7 +8,7 @@ import pytest
 
 from hil_sim import scenario
 from hil_sim.errors import ConfigError
-from hil_sim.robot import load_builtin, load_urdf_robot
+from arm_description import load_builtin, load_urdf_robot
 
 
 @pytest.mark.parametrize("name", scenario.shipped_names())

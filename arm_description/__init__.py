@@ -1,4 +1,6 @@
-"""Robot descriptions: the rigid link chain (a Pinocchio model) plus each joint's drive.
+"""Arm descriptions shared by the plant and the firmware (as franka_description is by a robot's
+controller and its simulator): the rigid link chain as a Pinocchio model plus each joint's drive data.
+Neither participant's internals live here, only data and its loader.
 
 Two sources:
 - a built-in robot file (`hil_sim/robots/NAME.toml`: modified DH, link
@@ -18,9 +20,21 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .errors import ConfigError
+
 
 ROBOTS_DIR = Path(__file__).with_name("robots")
+
+
+class ConfigError(ValueError):
+    """A bad scenario, robot or joint-parameter file (or value in it): names where, what, and what is allowed."""
+
+    def __init__(self, path: Path | str | None, key: str, value, allowed: str) -> None:
+        self.path, self.key, self.value, self.allowed = path, key, value, allowed
+        where = f"{path}" if path else "configuration"
+        if key:
+            where += f": {key}"
+        got = "" if value is None else f" = {value!r}"
+        super().__init__(f"{where}{got}: expected {allowed}")
 
 # Per-joint drive fields: (name, required?, default)
 DRIVE_FIELDS = {
