@@ -32,6 +32,13 @@ from arm_description import Robot
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
+def cross3(a, b) -> np.ndarray:
+    """a x b for 3-vectors (numpy's generic np.cross costs ~25 us a call; this ~1 us)."""
+    a0, a1, a2 = a.tolist() if hasattr(a, "tolist") else a
+    b0, b1, b2 = b.tolist() if hasattr(b, "tolist") else b
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
+
+
 @dataclass
 class ContactTruth:
     """Ground truth of one contact or scripted force after a tick."""
@@ -109,6 +116,7 @@ class FlexibleJointPlant:
         for _ in range(self.model.njoints):
             self._fext.append(pin.Force.Zero())
         self._near: list = []
+        self._pending = None
         self.truth = {c.name: ContactTruth(c.name, c.point.link) for c in self.contacts}
         for f in self.forces:
             self.truth[f.name] = ContactTruth(f.name, f.point.link if f.point else f.joint)
@@ -258,7 +266,7 @@ class FlexibleJointPlant:
                 R = oMi.rotation
                 f_local = R.T @ F
                 r_local = R.T @ (p - oMi.translation)
-                fext[jid] = fext[jid] + pin.Force(f_local, np.cross(r_local, f_local))
+                fext[jid] = fext[jid] + pin.Force(f_local, cross3(r_local, f_local))
             a_link = pin.aba(self.model, self.data, q, dq, tau_link, fext)
         else:
             a_link = pin.aba(self.model, self.data, q, dq, tau_link)
@@ -303,22 +311,31 @@ class FlexibleJointPlant:
                 near.append(c)
         self._near = near
 
-    def step(self, dt_s: float, tau_m_Nm: np.ndarray | None = None, brake: np.ndarray | None = None) -> None:
-        """Advance one control tick of dt_s with the motor torques held (zero-order hold)."""
+    def step(self, dt_s: float, tau_m_Nm: np.ndarray | None = None, brake: np.ndarray | None = None,
+             delay_s: float = 0.0) -> None:
+        """Advance one control tick of dt_s; the motor torques are held (zero-order hold).
+
+        New torques and brake states take effect `delay_s` into the tick (rounded up to a substep
+        boundary): the bus and driver latency between the sensor sample and the command's effect.
+        """
         n, npos = self.n, self.npos
-        if tau_m_Nm is not None:
-            self.tau_m_Nm = np.asarray(tau_m_Nm, float)
-            self._b[n:] = self.tau_m_Nm
-        if brake is not None:
-            free = 1.0 - np.asarray(brake, float)
-            self.x[npos + n:npos + 2 * n] *= free  # an engaging brake stops the rotor
-            self.free = free
-            self._invB_free = free / self.B
+        self._pending = None
+        if tau_m_Nm is not None or brake is not None:
+            if delay_s > 0.0:
+                self._pending = (tau_m_Nm, brake, delay_s)
+            else:
+                self._apply_inputs(tau_m_Nm, brake)
         self._prepare_tick(dt_s)
         h = dt_s / self.substeps
         x, t, f = self.x, self.t_s, self._xdot
+        t_start = t
         if self.integrator == "rk4":
             for _ in range(self.substeps):
+                if self._pending is not None and t - t_start >= self._pending[2] - 1e-12:
+                    self.x = x
+                    self._apply_inputs(*self._pending[:2])
+                    x = self.x
+                    self._pending = None
                 k1 = f(t, x)
                 k2 = f(t + 0.5 * h, x + (0.5 * h) * k1)
                 k3 = f(t + 0.5 * h, x + (0.5 * h) * k2)
@@ -329,13 +346,32 @@ class FlexibleJointPlant:
             # semi-implicit (symplectic) Euler, first order: kept as the cheap reference
             # that the RK4 choice is measured against (docs/PLANT.md)
             for _ in range(self.substeps):
+                if self._pending is not None and t - t_start >= self._pending[2] - 1e-12:
+                    self.x = x
+                    self._apply_inputs(*self._pending[:2])
+                    x = self.x
+                    self._pending = None
                 d = f(t, x)
                 v = x[npos:] + h * d[npos:]
                 x = np.concatenate((x[:npos] + h * v, v))
                 t += h
         self.x = x
+        if self._pending is not None:  # a delay of a whole tick or more: effective from the next tick
+            self._apply_inputs(*self._pending[:2])
+            self._pending = None
         self.t_s = self.t_s + dt_s
         self._update_truth()
+
+    def _apply_inputs(self, tau_m_Nm, brake) -> None:
+        n, npos = self.n, self.npos
+        if tau_m_Nm is not None:
+            self.tau_m_Nm = np.asarray(tau_m_Nm, float)
+            self._b[n:] = self.tau_m_Nm
+        if brake is not None:
+            free = 1.0 - np.asarray(brake, float)
+            self.x[npos + n:npos + 2 * n] *= free  # an engaging brake stops the rotor
+            self.free = free
+            self._invB_free = free / self.B
 
     # ---- ground truth
     def _update_truth(self) -> None:
@@ -377,7 +413,7 @@ class FlexibleJointPlant:
         j = link
         while j > 0:
             oMi = self.kdata.oMi[j]
-            tau[j - 1] = oMi.rotation[:, 2] @ np.cross(p_world - oMi.translation, F_world)
+            tau[j - 1] = oMi.rotation[:, 2] @ cross3(p_world - oMi.translation, F_world)
             j = self.model.parents[j]
         return tau
 

@@ -1,0 +1,691 @@
+"""The firmware core: `Firmware(config).step(rx_frames, tick) -> tx_frames`.
+
+Pure and deterministic: everything it knows arrives as frames, everything it
+does leaves as frames; no clock (time is tick * dt_s), no I/O, no randomness.
+State is allocated at configuration. `sync(tick)` builds the SYNC frame that
+opens cycle `tick` (the runtime or loop sends it at the cycle start; the joint
+modules answer with their sensor frames, which then reach `step`).
+
+One tick (DESIGN.md, "Firmware pipeline"):
+ 1. receive: decode and E2E-check every frame (bad ones are counted, never raised)
+ 2. fault checks first: timeouts, E2E, encoder jumps and errors, deflection,
+    strain gauge vs double encoder, driver faults, host heartbeat
+ 3. host requests (commands, parameters), answered with their sequence number
+ 4. sensing: unwrap, angles, tau_J; Kalman velocities; momentum observer
+ 5. detection (contact/collision, isolation) and the state machine
+ 6. control for the state: trajectory + motor PD with gravity compensation,
+    or the reflex strategy; torque and rate limits
+ 7. encode commands, responses and (at its period) telemetry
+"""
+from __future__ import annotations
+
+import math
+
+import can
+import numpy as np
+import pinocchio as pin
+
+from . import params as P
+from . import protocol
+from .config import FirmwareConfig
+from .detection import Detection, Detector, contact_force_estimate
+from .e2e import AliveCounterTx, E2eMonitor, E2eResult
+from .estimator import VelocityEstimator
+from .observer import MomentumObserver
+from .protocol import Command, FaultCode, ParamOp, State, Status, Strategy
+from .sensing import EncoderSensing
+from .statemachine import ENABLED_STATES, Context, Event, StateMachine
+from .trajectory import PointToPoint
+
+DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX, DETAIL_BAD_LENGTH = 1, 2, 3, 4
+E2E_FAULT = {E2eResult.CRC: FaultCode.E2E_CRC, E2eResult.COUNTER_REPEATED: FaultCode.E2E_COUNTER,
+             E2eResult.COUNTER_SKIPPED: FaultCode.E2E_COUNTER, E2eResult.LENGTH: FaultCode.E2E_LENGTH}
+SG_PLAUSIBILITY_SAMPLES = 3  # consecutive aux samples of disagreement before the fault (one glitch is noise)
+_FD_TAU = tuple(f"TAU_CMD_{j}" for j in range(1, 8))
+_FD_ENABLE = tuple(f"ENABLE_{j}" for j in range(1, 8))
+_FD_BRAKE = tuple(f"BRAKE_{j}" for j in range(1, 8))
+
+
+def _clamp(x: np.ndarray, hi: float) -> np.ndarray:
+    """Clamp into [-hi, hi] (np.clip's Python-level overhead is several us a call)."""
+    return np.minimum(np.maximum(x, -hi), hi)
+
+
+class Firmware:
+    def __init__(self, config: FirmwareConfig):
+        self.cfg = cfg = config
+        n = self.n = cfg.n
+        self.dt = cfg.dt_s
+        self.pv = cfg.values()  # parameter values by name (the parameter table's, plus overrides)
+        self._pj_cache: dict[str, np.ndarray] = {}
+        self.model = cfg.model
+        self.data = cfg.model.createData()
+        self.sensing = EncoderSensing(cfg)
+        lsb_link = np.array([2 * math.pi / (1 << j.link_bits) for j in cfg.joints])
+        lsb_motor = 2 * math.pi / (cfg.array("gear_ratio") * cfg.array("motor_cpr"))
+        self.estimator = VelocityEstimator(cfg.dt_s, np.concatenate([lsb_link, lsb_motor]),
+                                           cfg.encoder_noise_counts, cfg.kalman_jerk_psd)
+        self.observer = MomentumObserver(cfg.model, self._pj("k_obs_1_s"), cfg.dt_s)
+        self.detector = Detector(n)
+        self.traj = PointToPoint(n)
+        self.sm = StateMachine()
+        self.K = cfg.array("stiffness_Nm_rad")
+        self.sg_gain = cfg.array("sg_gain_counts_per_Nm")
+        self.sg_offset = cfg.array("sg_offset_counts")
+        self.q_min, self.q_max = cfg.array("q_min_rad"), cfg.array("q_max_rad")
+        # codecs, looked up once
+        self.sens_codecs = [protocol.joint_frame("JOINT_SENSORS", j + 1) for j in range(n)]
+        self.aux_codecs = [protocol.joint_frame("JOINT_AUX", j + 1) for j in range(n)]
+        self.sens_codec = {c.frame_id: j for j, c in enumerate(self.sens_codecs)}
+        self.aux_codec = {c.frame_id: j for j, c in enumerate(self.aux_codecs)}
+        self.cmd_codecs = [protocol.joint_frame("JOINT_CMD", j + 1) for j in range(n)]
+        self.fd_codec = protocol.codec("JOINT_CMD_FD")
+        self.telem_state = protocol.codec("TELEM_STATE")
+        self.telem_joint = [protocol.joint_frame("TELEM_JOINT", j + 1) for j in range(n)]
+        self.sync_codec = protocol.codec("SYNC")
+        self.host_req = protocol.codec("HOST_REQ")
+        self.host_resp = protocol.codec("HOST_RESP")
+        self.param_req = protocol.codec("PARAM_REQ")
+        self.param_resp = protocol.codec("PARAM_RESP")
+        self.cmd_alive = [AliveCounterTx() for _ in range(n)]
+        self.fd_alive = AliveCounterTx()
+        limit = int(self.pv["e2e_error_limit"])
+        self.sens_mon = [E2eMonitor(limit) for _ in range(n)]
+        self.aux_mon = [E2eMonitor(limit) for _ in range(n)]
+        # per-tick inputs
+        self.motor_raw = [0] * n
+        self.link_raw = [0] * n
+        self.flags = [dict() for _ in range(n)]
+        self.fresh = [False] * n
+        self.missing = [0] * n
+        self.ever_seen = [False] * n
+        self.sg_adc = [None] * n
+        self.sg_fresh = [False] * n
+        self.sg_bad = [0] * n
+        self.host_queue: list[can.Message] = []
+        # estimates
+        self.q = np.zeros(n)
+        self.theta = np.zeros(n)
+        self.dq = np.zeros(n)
+        self.dtheta = np.zeros(n)
+        self.tau_J = np.zeros(n)
+        self.r = np.zeros(n)
+        self.sensors_valid = False
+        # control
+        self.q_ref = np.zeros(n)
+        self.dq_ref = np.zeros(n)
+        self.accelerating = False
+        self.pending_target = None
+        self.tau_cmd = np.zeros(n)
+        self.brake_release_pending = False
+        self.hold_q = np.zeros(n)
+        self.brake_in_hold = False
+        self.reaction_start_tick = 0
+        self.quiet_since_tick = None
+        # detection and faults
+        self.det = Detection(0, 0, 0, 0)
+        self.contact_flag = False
+        self.collision_latched_mask = 0
+        self.collision_joint = 0
+        self.isolated_link = 0
+        self.force_estimate_N = np.zeros(3)
+        self.fault_code = FaultCode.NONE
+        self.fault_joint = 0
+        self.last_heartbeat_tick = 0
+        self.tick = 0
+        self.strategy = int(self.pv["reflex_strategy"])
+        self.counters = {"frames_rx": 0, "frames_foreign": 0, "frames_bad": 0, "host_malformed": 0,
+                         "host_requests": 0}
+        self.events: list[tuple[int, str, int, int]] = []  # (tick, kind, joint, isolated_link) for reports
+
+    # ---- helpers
+    def _pj(self, base: str) -> np.ndarray:
+        """Per-joint parameter values as an array, cached until a parameter write."""
+        a = self._pj_cache.get(base)
+        if a is None:
+            a = self._pj_cache[base] = np.array(P.per_joint(self.pv, base, self.n))
+        return a
+
+    def _ctx(self) -> Context:
+        return Context(strategy=self.strategy, auto_recovery=bool(self.pv["auto_recovery"]),
+                       fault_active=self._fault_condition() is not None)
+
+    def _fire(self, ev: Event) -> bool:
+        before = self.sm.state
+        changed = self.sm.fire(ev, self._ctx(), self.tick)
+        if changed:
+            self._on_enter(before, self.sm.state)
+        return changed
+
+    @property
+    def state(self) -> State:
+        return self.sm.state
+
+    def t_s(self) -> float:
+        return self.tick * self.dt
+
+    def _msg(self, codec, data: bytes) -> can.Message:
+        return can.Message(timestamp=self.tick * self.dt, arbitration_id=codec.frame_id, is_extended_id=False,
+                           data=data, is_fd=codec.is_fd, bitrate_switch=codec.is_fd)
+
+    # ---- SYNC
+    def sync(self, tick: int) -> can.Message:
+        """The SYNC frame opening cycle `tick`."""
+        data = self.sync_codec.encode({"SYNC_TICK": tick & 0xFFFF, "PROTOCOL_VERSION": protocol.PROTOCOL_VERSION})
+        return can.Message(timestamp=tick * self.dt, arbitration_id=self.sync_codec.frame_id, is_extended_id=False,
+                           data=data)
+
+    # ---- 1. receive
+    def _receive(self, msg: can.Message) -> None:
+        self.counters["frames_rx"] += 1
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.counters["frames_foreign"] += 1
+            return
+        fid = msg.arbitration_id
+        j = self.sens_codec.get(fid)
+        if j is not None:
+            return self._rx_sensor(j, msg)
+        j = self.aux_codec.get(fid)
+        if j is not None:
+            return self._rx_aux(j, msg)
+        if fid == self.host_req.frame_id or fid == self.param_req.frame_id:
+            self.host_queue.append(msg)
+            return
+        self.counters["frames_foreign"] += 1  # SYNC echoes, our own frames on a shared bus, other nodes
+
+    def _rx_sensor(self, j: int, msg: can.Message) -> None:
+        mon = self.sens_mon[j]
+        try:
+            v = self.sens_codecs[j].decode(msg.data)
+        except protocol.CrcError:
+            self.counters["frames_bad"] += 1
+            mon.report(E2eResult.CRC)
+            return
+        except protocol.ProtocolError:
+            self.counters["frames_bad"] += 1
+            mon.report(E2eResult.LENGTH)
+            return
+        if mon.accept_counter(v["ALIVE"]) is not E2eResult.OK:
+            self.counters["frames_bad"] += 1
+            return
+        self.motor_raw[j] = v["MOTOR_COUNTS"]
+        self.link_raw[j] = v["LINK_COUNTS"]
+        self.flags[j] = v
+        self.fresh[j] = True
+
+    def _rx_aux(self, j: int, msg: can.Message) -> None:
+        mon = self.aux_mon[j]
+        try:
+            v = self.aux_codecs[j].decode(msg.data)
+        except protocol.CrcError:
+            self.counters["frames_bad"] += 1
+            mon.report(E2eResult.CRC)
+            return
+        except protocol.ProtocolError:
+            self.counters["frames_bad"] += 1
+            mon.report(E2eResult.LENGTH)
+            return
+        if mon.accept_counter(v["ALIVE"]) is not E2eResult.OK:
+            self.counters["frames_bad"] += 1
+            return
+        self.sg_adc[j] = v["STRAIN_ADC"]
+        self.sg_fresh[j] = True
+        if v["FLT_OVERTEMP"] or v["FLT_GATE_DRIVER"] or v["FLT_OVERCURRENT"]:
+            self.flags[j] = dict(self.flags[j], DRIVER_FAULT=1)
+
+    # ---- 2. fault checks
+    def _fault_condition(self) -> tuple[FaultCode, int] | None:
+        """The first fault condition present now, as (code, joint); None when all is well."""
+        pv = self.pv
+        timeout = int(pv["sensor_timeout_cycles"])
+        started = self.sm.state is not State.INIT or any(self.ever_seen)
+        for j in range(self.n):
+            if self.sens_mon[j].tripped:
+                return E2E_FAULT.get(self.sens_mon[j].last_error, FaultCode.E2E_CRC), j + 1
+            if self.aux_mon[j].tripped:
+                return E2E_FAULT.get(self.aux_mon[j].last_error, FaultCode.E2E_CRC), j + 1
+            if started and self.missing[j] >= timeout:
+                return FaultCode.SENSOR_TIMEOUT, j + 1
+            f = self.flags[j]
+            if f.get("ENC_MOTOR_ERR") or f.get("ENC_LINK_ERR"):
+                return FaultCode.ENCODER_ERROR, j + 1
+            if f.get("DRIVER_FAULT"):
+                return FaultCode.DRIVER_FAULT, j + 1
+        return None
+
+    def _check_faults(self, q_meas: np.ndarray | None, theta_meas: np.ndarray | None) -> tuple[FaultCode, int] | None:
+        cond = self._fault_condition()
+        if cond:
+            return cond
+        pv = self.pv
+        if q_meas is not None and self.sensors_valid:
+            # jump against the prediction, so fast but smooth motion is not a jump
+            pred_q = self.q + self.dq * self.dt
+            pred_th = self.theta + self.dtheta * self.dt
+            jump = pv["encoder_jump_rad"]
+            for j in range(self.n):
+                if self.fresh[j] and (abs(q_meas[j] - pred_q[j]) > jump or abs(theta_meas[j] - pred_th[j]) > jump):
+                    return FaultCode.ENCODER_JUMP, j + 1
+        if q_meas is not None:
+            defl = np.abs(theta_meas - q_meas)
+            j = int(np.argmax(defl))
+            if defl[j] > pv["deflection_limit_rad"]:
+                return FaultCode.DEFLECTION_LIMIT, j + 1
+        if pv["strain_gauge_check"] and self.sensors_valid and any(self.sg_fresh):
+            for j in range(self.n):
+                if not self.sg_fresh[j] or self.sg_gain[j] <= 0:
+                    continue
+                adc = self.sg_adc[j]
+                if adc <= 0 or adc >= 65535:
+                    return FaultCode.TORQUE_PLAUSIBILITY, j + 1  # an ADC at a rail is a broken wire
+                tau_sg = (adc - self.sg_offset[j]) / self.sg_gain[j]
+                if abs(tau_sg - self.tau_J[j]) > pv["torque_plausibility_Nm"]:
+                    self.sg_bad[j] += 1
+                    if self.sg_bad[j] >= SG_PLAUSIBILITY_SAMPLES:
+                        return FaultCode.TORQUE_PLAUSIBILITY, j + 1
+                else:
+                    self.sg_bad[j] = 0
+        hb = pv["heartbeat_timeout_ms"]
+        if hb > 0 and self.sm.state in ENABLED_STATES and (self.tick - self.last_heartbeat_tick) * self.dt * 1e3 > hb:
+            return FaultCode.HEARTBEAT_TIMEOUT, 0
+        return None
+
+    def _enter_fault(self, code: FaultCode, joint: int) -> None:
+        if self.sm.state is State.FAULT:
+            return
+        self.fault_code, self.fault_joint = code, joint
+        self.events.append((self.tick, f"fault:{code.name}", joint, 0))
+        self._fire(Event.FAULT)
+
+    # ---- state entry actions
+    def _on_enter(self, old: State, new: State) -> None:
+        self.events.append((self.tick, f"state:{new.name}", 0, 0))
+        if new is State.OPERATIONAL and old in (State.DISABLED, State.HOLD):
+            self.q_ref = self.q.copy() if old is State.DISABLED else self.q.copy()
+            self.traj.stop_at(self.q_ref)
+            self.pending_target = None
+            if old is State.DISABLED or self.brake_in_hold:
+                # build the holding torque with the brake still engaged, then release it
+                self.tau_cmd = np.zeros(self.n)
+                self.brake_release_pending = True
+            if old is State.HOLD:
+                self.collision_latched_mask = 0
+                self.collision_joint = 0
+                self.detector.reset()
+                self.observer.reset(self.q, self.dq)
+            self.brake_in_hold = False
+        elif new is State.REACTION:
+            self.reaction_start_tick = self.tick
+            self.q_ref = self.q.copy()
+            self.traj.stop_at(self.q_ref)
+        elif new is State.HOLD:
+            self.hold_q = self.q.copy()
+            self.q_ref = self.hold_q.copy()
+            self.brake_in_hold = self.strategy == Strategy.STOP
+            self.quiet_since_tick = None
+        elif new is State.DISABLED or new is State.FAULT:
+            self.traj.stop_at(self.q)
+            self.tau_cmd = np.zeros(self.n)
+        elif new is State.INIT:
+            self._restart_sensing()
+
+    def _restart_sensing(self) -> None:
+        self.sensing.reset()
+        self.sensors_valid = False
+        for mon in self.sens_mon + self.aux_mon:
+            mon.reset()
+        self.missing = [0] * self.n
+        self.ever_seen = [False] * self.n
+        self.sg_bad = [0] * self.n
+        self.flags = [dict() for _ in range(self.n)]
+        self.observer.initialized = False
+        self.detector.reset()
+        self.collision_latched_mask = 0
+        self.collision_joint = 0
+        self.fault_code, self.fault_joint = FaultCode.NONE, 0
+
+    # ---- the tick
+    def step(self, rx_frames, tick: int) -> list[can.Message]:
+        self.tick = tick
+        n = self.n
+        self.fresh = [False] * n
+        self.sg_fresh = [False] * n
+        for msg in rx_frames:
+            self._receive(msg)
+        for j in range(n):
+            if self.fresh[j]:
+                self.missing[j] = 0
+                self.ever_seen[j] = True
+            else:
+                self.missing[j] += 1
+                if not self.ever_seen[j] and self.sm.state is State.INIT:
+                    self.missing[j] = 0  # nothing to miss before the first frame
+        q_meas = theta_meas = None
+        if all(self.ever_seen):
+            motor_acc = np.array([self.sensing.unwrap(j, self.motor_raw[j]) if self.fresh[j] else self.sensing.acc[j]
+                                  for j in range(n)], dtype=float)
+            theta_meas, q_meas = self.sensing.angles(motor_acc, np.array(self.link_raw, dtype=float))
+        # 2. fault checks first
+        fault = self._check_faults(q_meas, theta_meas)
+        if fault:
+            self._enter_fault(*fault)
+        tx: list[can.Message] = []
+        # 3. host requests
+        for msg in self.host_queue:
+            tx.append(self._host(msg))
+        self.host_queue.clear()
+        # 4. sensing, estimation, observer
+        if q_meas is not None:
+            self._sense(q_meas, theta_meas)
+        # 5. detection and state machine
+        if self.sensors_valid:
+            self._detect()
+        if self.sm.state is State.INIT and self.sensors_valid and self._fault_condition() is None:
+            self._fire(Event.SENSORS_READY)
+        self._timers()
+        # 6./7. control and commands
+        tx.extend(self._control())
+        if tick % int(self.pv["telemetry_period_ticks"]) == 0:
+            tx.extend(self._telemetry())
+        return tx
+
+    def _sense(self, q_meas: np.ndarray, theta_meas: np.ndarray) -> None:
+        z = np.concatenate([q_meas, theta_meas])
+        if not self.sensors_valid:
+            self.estimator.reset(z)
+            self.sensors_valid = True
+        else:
+            # a joint without a fresh frame this tick: predict only (zero innovation)
+            if not all(self.fresh):
+                pred = (self.estimator.F @ self.estimator.x)[0]
+                for j in range(self.n):
+                    if not self.fresh[j]:
+                        z[j], z[self.n + j] = pred[j], pred[self.n + j]
+            self.estimator.step(z)
+        x = self.estimator.x
+        n = self.n
+        self.q, self.theta = x[0, :n].copy(), x[0, n:].copy()
+        self.dq, self.dtheta = x[1, :n].copy(), x[1, n:].copy()
+        # torque from the measured (not filtered) angles: the double-encoder measurement itself
+        self.q_meas, self.theta_meas = q_meas, theta_meas
+        self.tau_J = self.sensing.torque_Nm(theta_meas, q_meas)
+        self.r = self.observer.step(q_meas, self.dq, self.tau_J)
+
+    def _thresholds(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.accelerating:
+            return self._pj("contact_accel_Nm"), self._pj("collision_accel_Nm")
+        return self._pj("contact_nominal_Nm"), self._pj("collision_nominal_Nm")
+
+    def _detect(self) -> None:
+        c_thr, x_thr = self._thresholds()
+        det = self.detector.step(self.r, c_thr, x_thr, int(self.pv["debounce_samples"]),
+                                 self.pv["isolation_fraction"])
+        self.det = det
+        if det.isolated_link:
+            self.isolated_link = det.isolated_link
+        st = self.sm.state
+        if det.collision_mask and st in (State.OPERATIONAL, State.CONTACT) and not self.collision_latched_mask:
+            self.collision_latched_mask = det.collision_mask
+            self.collision_joint = det.first_collision_joint
+            self.force_estimate_N = contact_force_estimate(self.model, self.data, self.q, self.r,
+                                                           max(det.isolated_link, 1))
+            self.events.append((self.tick, "collision", det.first_collision_joint, det.isolated_link))
+            self._fire(Event.COLLISION)
+        if det.contact_mask and not self.contact_flag:
+            self.contact_flag = True
+            j = int(np.argmax(np.abs(self.r) / c_thr)) + 1
+            self.events.append((self.tick, "contact", j, det.isolated_link))
+            self._fire(Event.CONTACT_ON)
+        elif not det.contact_mask and self.contact_flag:
+            self.contact_flag = False
+            self._fire(Event.CONTACT_OFF)
+
+    def _timers(self) -> None:
+        st = self.sm.state
+        if st is State.REACTION and (self.tick - self.reaction_start_tick) * self.dt >= self.pv["reaction_time_s"]:
+            self._fire(Event.REACTION_DONE)
+        elif st is State.HOLD and self.pv["auto_recovery"]:
+            quiet = not self.det.contact_mask
+            if quiet and self.quiet_since_tick is None:
+                self.quiet_since_tick = self.tick
+            elif not quiet:
+                self.quiet_since_tick = None
+            if self.quiet_since_tick is not None and \
+                    (self.tick - self.quiet_since_tick) * self.dt >= self.pv["auto_recovery_delay_s"]:
+                self._fire(Event.AUTO_RECOVER)
+
+    # ---- 6. control
+    def _gravity(self, q: np.ndarray) -> np.ndarray:
+        return pin.computeGeneralizedGravity(self.model, self.data, q)
+
+    def _pd(self, q_ref: np.ndarray, dq_ref: np.ndarray) -> np.ndarray:
+        """Motor-side PD with gravity compensation: theta_ref = q_ref + K^-1 g(q_ref)."""
+        g = self._gravity(q_ref)
+        theta_ref = q_ref + g / self.K
+        return g + self._pj("kp_Nm_rad") * (theta_ref - self.theta) + self._pj("kd_Nms_rad") * (dq_ref - self.dtheta)
+
+    def _control(self) -> list[can.Message]:
+        st = self.sm.state
+        n = self.n
+        enable, brake = False, True
+        target = np.zeros(n)
+        self.accelerating = False
+        if self.sensors_valid and st in ENABLED_STATES:
+            enable, brake = True, False
+            if st in (State.OPERATIONAL, State.CONTACT):
+                q_ref, dq_ref, _, acc = self.traj.sample(self.dt)
+                self.q_ref, self.dq_ref, self.accelerating = q_ref, dq_ref, acc
+                target = self._pd(q_ref, dq_ref)
+            elif st is State.REACTION:
+                target = self._reaction()
+            elif st is State.HOLD:
+                target = self._pd(self.hold_q, np.zeros(n))
+                brake = self.brake_in_hold
+        if enable and not brake:
+            tau_max = self._pj("tau_max_Nm")
+            target = np.minimum(np.maximum(target, -tau_max), tau_max)
+            if st is State.REACTION:
+                tau = target  # a reflex must act at once: only the torque limit applies
+            else:
+                step_max = self._pj("dtau_max_Nm_s") * self.dt
+                tau = self.tau_cmd + np.minimum(np.maximum(target - self.tau_cmd, -step_max), step_max)
+            if self.brake_release_pending:
+                # keep the brake while the rate-limited torque builds up to the holding torque
+                brake = True
+                if np.max(np.abs(target - tau)) < 0.5:
+                    self.brake_release_pending = False
+        else:
+            tau = np.zeros(n)
+        self.tau_cmd = tau
+        return self._encode_commands(tau, enable, brake)
+
+    def _reaction(self) -> np.ndarray:
+        s = self.strategy
+        n = self.n
+        if s == Strategy.STOP:
+            return self._pd(self.q_ref, np.zeros(n))
+        if s == Strategy.ZERO_G:
+            return self._gravity(self.q).copy()
+        if s == Strategy.REFLEX:
+            return self._gravity(self.q) + self.pv["k_reflex"] * self.r
+        if s == Strategy.ADMITTANCE:
+            self.q_ref = np.minimum(np.maximum(self.q_ref + self.pv["k_admittance_rad_Nms"] * self.r * self.dt,
+                                               self.q_min), self.q_max)
+            return self._pd(self.q_ref, self.pv["k_admittance_rad_Nms"] * self.r)
+        return self._pd(self.q_ref, np.zeros(n))  # NONE never reacts; kept total for safety
+
+    def _encode_commands(self, tau: np.ndarray, enable: bool, brake: bool) -> list[can.Message]:
+        en, br = int(enable), int(brake)
+        tau_l = _clamp(tau.round(2), 327.67).tolist()
+        if self.cfg.command_frames == "fd":
+            v = dict(zip(_FD_TAU, tau_l))
+            v.update(dict.fromkeys(_FD_ENABLE, en))
+            v.update(dict.fromkeys(_FD_BRAKE, br))
+            v["ALIVE"] = self.fd_alive.next()
+            return [self._msg(self.fd_codec, self.fd_codec.encode(v))]
+        return [self._msg(c, c.encode({"TAU_CMD": tau_l[j], "ENABLE": en, "BRAKE": br,
+                                       "ALIVE": self.cmd_alive[j].next()}))
+                for j, c in enumerate(self.cmd_codecs)]
+
+    # ---- 7. telemetry
+    def _telemetry(self) -> list[can.Message]:
+        det = self.det
+        out = [self._msg(self.telem_state, self.telem_state.encode({
+            "STATE": int(self.sm.state), "FAULT_CODE": int(self.fault_code), "FAULT_JOINT": self.fault_joint,
+            "COLLISION_JOINT": self.collision_joint, "CONTACT_MASK": det.contact_mask,
+            "PHASE_ACCEL": int(self.accelerating), "COLLISION_MASK": self.collision_latched_mask,
+            "STRATEGY": self.strategy, "ISOLATED_LINK": self.isolated_link if det.contact_mask or
+            self.collision_latched_mask else 0, "TICK": self.tick & 0xFFFF}))]
+        r = _clamp(self.r.round(2), 327.67).tolist()
+        tj = _clamp(self.tau_J.round(2), 327.67).tolist()
+        q = _clamp(self.q.round(4), 3.2767).tolist()
+        dq = _clamp(self.dq.round(3), 32.767).tolist()
+        for j, c in enumerate(self.telem_joint):
+            out.append(self._msg(c, c.encode({"RESIDUAL": r[j], "TAU_J": tj[j], "Q": q[j], "DQ": dq[j]})))
+        return out
+
+    # ---- 3. host service
+    def _host(self, msg: can.Message) -> can.Message:
+        self.counters["host_requests"] += 1
+        data = bytes(msg.data)
+        is_param = msg.arbitration_id == self.param_req.frame_id
+        codec = self.param_req if is_param else self.host_req
+        try:
+            v = codec.decode(data)
+        except protocol.ProtocolError:
+            self.counters["host_malformed"] += 1
+            seq = data[1] if len(data) > 1 else 0
+            first = data[0] if data else 0
+            if is_param:
+                return self._param_response(first & 0x0F, seq, 0, Status.BAD_ARGUMENT, float(DETAIL_BAD_LENGTH))
+            return self._response(first, seq, Status.BAD_ARGUMENT, DETAIL_BAD_LENGTH, 0.0)
+        if is_param:
+            return self._param(v)
+        return self._command(v)
+
+    def _response(self, cmd: int, seq: int, status: Status, detail: int = 0, value: float = 0.0) -> can.Message:
+        return self._msg(self.host_resp, self.host_resp.encode(
+            {"CMD_ID": cmd, "SEQ": seq, "STATUS": int(status), "DETAIL": detail, "VALUE": float(value)}))
+
+    def _param_response(self, op: int, seq: int, index: int, status: Status, value: float = 0.0) -> can.Message:
+        return self._msg(self.param_resp, self.param_resp.encode(
+            {"OP": op, "STATUS": int(status), "SEQ": seq, "INDEX": index, "VALUE": float(value)}))
+
+    def _command(self, v: dict) -> can.Message:
+        cmd, seq, arg_u, arg_f = v["CMD_ID"], v["SEQ"], v["ARG_U16"], v["ARG_F32"]
+        st = self.sm.state
+        ok = lambda value=0.0: self._response(cmd, seq, Status.OK, 0, value)  # noqa: E731
+        not_allowed = lambda: self._response(cmd, seq, Status.NOT_ALLOWED, int(st), 0.0)  # noqa: E731
+        if cmd == Command.HEARTBEAT:
+            self.last_heartbeat_tick = self.tick
+            return ok()
+        if cmd == Command.GET_STATE:
+            return ok(float(int(st)))
+        if cmd == Command.ENABLE:
+            if st in (State.OPERATIONAL, State.CONTACT):
+                return ok()
+            if st is State.DISABLED and self.sensors_valid:
+                self.last_heartbeat_tick = self.tick
+                self._fire(Event.ENABLE)
+                return ok()
+            return not_allowed()
+        if cmd == Command.DISABLE:
+            if st in ENABLED_STATES:
+                self._fire(Event.DISABLE)
+                return ok()
+            return ok() if st is State.DISABLED else not_allowed()
+        if cmd == Command.STOP:
+            if st in (State.OPERATIONAL, State.CONTACT):
+                self.traj.stop_at(self.q_ref)
+                return ok()
+            return not_allowed()
+        if cmd == Command.SET_TARGET:
+            if not 1 <= arg_u <= self.n:
+                return self._response(cmd, seq, Status.BAD_ARGUMENT, DETAIL_BAD_INDEX, float(self.n))
+            j = arg_u - 1
+            if not math.isfinite(arg_f) or arg_f < self.q_min[j]:
+                return self._response(cmd, seq, Status.BAD_ARGUMENT, DETAIL_BELOW_MIN, float(self.q_min[j]))
+            if arg_f > self.q_max[j]:
+                return self._response(cmd, seq, Status.BAD_ARGUMENT, DETAIL_ABOVE_MAX, float(self.q_max[j]))
+            if self.pending_target is None:
+                self.pending_target = self.q_ref.copy() if st in ENABLED_STATES else self.q.copy()
+            self.pending_target[j] = arg_f
+            return ok(arg_f)
+        if cmd == Command.MOVE:
+            if st not in (State.OPERATIONAL, State.CONTACT):
+                return not_allowed()
+            if self.traj.active:
+                return self._response(cmd, seq, Status.BUSY, int(st), float(self.traj.T - self.traj.t))
+            target = self.pending_target if self.pending_target is not None else self.q_ref
+            vmax, amax = self._pj("v_max_rad_s"), self._pj("a_max_rad_s2")
+            t_min = PointToPoint.min_duration_s(self.q_ref, target, vmax, amax)
+            if not math.isfinite(arg_f) or arg_f < 0 or (0 < arg_f < t_min):
+                return self._response(cmd, seq, Status.BAD_ARGUMENT, DETAIL_BELOW_MIN, t_min)
+            if arg_f > 600:
+                return self._response(cmd, seq, Status.BAD_ARGUMENT, DETAIL_ABOVE_MAX, 600.0)
+            T = self.traj.start(self.q_ref, target, vmax, amax, arg_f)
+            self.pending_target = None
+            return ok(T)
+        if cmd == Command.SET_STRATEGY:
+            if st is State.REACTION:
+                return self._response(cmd, seq, Status.BUSY, int(st), float(self.strategy))
+            if arg_u > max(Strategy):
+                return self._response(cmd, seq, Status.BAD_ARGUMENT, DETAIL_ABOVE_MAX, float(max(Strategy)))
+            self.strategy = arg_u
+            self.pv["reflex_strategy"] = float(arg_u)
+            return ok(float(arg_u))
+        if cmd == Command.ACK:
+            if st is State.REACTION:
+                return self._response(cmd, seq, Status.BUSY, int(st), 0.0)
+            if st is State.HOLD:
+                self._fire(Event.ACK)
+                return ok()
+            return not_allowed()
+        if cmd == Command.RESET_FAULT:
+            if st is not State.FAULT:
+                return not_allowed()
+            if not self._fire(Event.RESET):
+                return self._response(cmd, seq, Status.NOT_ALLOWED, int(st), float(int(self.fault_code)))
+            return ok()
+        return self._response(cmd, seq, Status.UNKNOWN_COMMAND, 0, 0.0)
+
+    def _param(self, v: dict) -> can.Message:
+        op, seq, index, value = v["OP"], v["SEQ"], v["INDEX"], v["VALUE"]
+        p = P.BY_INDEX.get(index)
+        if p is None or p.joint > self.n:
+            return self._param_response(op, seq, index, Status.UNKNOWN_COMMAND, 0.0)
+        if op == ParamOp.READ:
+            return self._param_response(op, seq, index, Status.OK, self.pv[p.name])
+        if op == ParamOp.READ_MIN:
+            return self._param_response(op, seq, index, Status.OK, p.minimum)
+        if op == ParamOp.READ_MAX:
+            return self._param_response(op, seq, index, Status.OK, p.maximum)
+        if op == ParamOp.READ_DEFAULT:
+            return self._param_response(op, seq, index, Status.OK, p.default)
+        if op != ParamOp.WRITE:
+            return self._param_response(op, seq, index, Status.UNKNOWN_COMMAND, 0.0)
+        if p.write is P.Write.READ_ONLY:
+            return self._param_response(op, seq, index, Status.NOT_ALLOWED, self.pv[p.name])
+        if p.write is P.Write.NOT_OPERATIONAL and self.sm.state in ENABLED_STATES:
+            return self._param_response(op, seq, index, Status.NOT_ALLOWED, float(int(self.sm.state)))
+        if not math.isfinite(value) or value < p.minimum:
+            return self._param_response(op, seq, index, Status.BAD_ARGUMENT, p.minimum)
+        if value > p.maximum:
+            return self._param_response(op, seq, index, Status.BAD_ARGUMENT, p.maximum)
+        if p.kind is not P.Kind.FLOAT and value != int(value):
+            return self._param_response(op, seq, index, Status.BAD_ARGUMENT, float(round(value)))
+        if p.name == "reflex_strategy" and self.sm.state is State.REACTION:
+            return self._param_response(op, seq, index, Status.BUSY, self.pv[p.name])
+        self.pv[p.name] = float(value)
+        self._param_changed(p.name)
+        return self._param_response(op, seq, index, Status.OK, float(value))
+
+    def _param_changed(self, name: str) -> None:
+        self._pj_cache.clear()
+        if name.startswith("k_obs_1_s"):
+            self.observer.k = self._pj("k_obs_1_s")
+        elif name == "reflex_strategy":
+            self.strategy = int(self.pv[name])
+        elif name == "e2e_error_limit":
+            for mon in self.sens_mon + self.aux_mon:
+                mon.limit = int(self.pv[name])

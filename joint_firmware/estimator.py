@@ -1,0 +1,78 @@
+"""Velocity and acceleration estimates from encoder positions: a Kalman filter in steady state.
+
+Per measured angle (q and theta of every joint) a constant-acceleration model
+[angle, rate, acceleration] driven by white jerk, measured in angle only. The
+filter is built with filterpy at configuration and run until its covariance
+converges; at run time only the fixed gain is applied (the steady-state form an
+MCU would run):  x = F x;  x += K_ss (z - x[0]).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter
+
+
+def steady_state_gain(dt_s: float, jerk_psd: float, meas_var: float, iterations: int = 20000) -> np.ndarray:
+    """Steady-state Kalman gain (3,) of the constant-acceleration model, via filterpy."""
+    kf = KalmanFilter(dim_x=3, dim_z=1)
+    kf.F = np.array([[1.0, dt_s, 0.5 * dt_s ** 2], [0.0, 1.0, dt_s], [0.0, 0.0, 1.0]])
+    kf.H = np.array([[1.0, 0.0, 0.0]])
+    kf.Q = Q_discrete_white_noise(dim=3, dt=dt_s, var=jerk_psd * dt_s)  # var per step from the PSD
+    kf.R = np.array([[meas_var]])
+    kf.P = np.eye(3) * 1.0
+    prev = None
+    for _ in range(iterations):
+        kf.predict()
+        kf.update(np.array([0.0]))
+        k = kf.K[:, 0].copy()
+        if prev is not None and np.allclose(k, prev, rtol=1e-12, atol=0.0):
+            break
+        prev = k
+    return kf.K[:, 0].copy()
+
+
+class VelocityEstimator:
+    """Steady-state Kalman filters for m angles at once (state array of shape (3, m))."""
+
+    def __init__(self, dt_s: float, lsb_rad: np.ndarray, noise_counts: float, jerk_psd: float):
+        self.dt = dt_s
+        self.F = np.array([[1.0, dt_s, 0.5 * dt_s ** 2], [0.0, 1.0, dt_s], [0.0, 0.0, 1.0]])
+        lsb = np.asarray(lsb_rad, float)
+        # quantization (LSB^2/12) plus the expected encoder noise, per angle
+        var = lsb ** 2 * (1.0 / 12.0 + noise_counts ** 2)
+        gains = {}
+        cols = []
+        for v in var:
+            key = float(v)
+            if key not in gains:
+                gains[key] = steady_state_gain(dt_s, jerk_psd, key)
+            cols.append(gains[key])
+        self.K = np.array(cols).T  # (3, m)
+        self.x = np.zeros((3, len(var)))
+
+    def reset(self, angles: np.ndarray) -> None:
+        self.x[:] = 0.0
+        self.x[0] = angles
+
+    def step(self, z: np.ndarray) -> np.ndarray:
+        """One tick: predict and correct with measured angles z (m,). Returns the state (3, m)."""
+        x = self.F @ self.x
+        x += self.K * (z - x[0])
+        self.x = x
+        return x
+
+    @staticmethod
+    def bandwidth_hz(dt_s: float, k: np.ndarray) -> float:
+        """-3 dB bandwidth of the position loop, from the steady-state gain (for the docs)."""
+        f = np.logspace(-1, math.log10(0.5 / dt_s), 2000)
+        F = np.array([[1.0, dt_s, 0.5 * dt_s ** 2], [0.0, 1.0, dt_s], [0.0, 0.0, 1.0]])
+        A = F - np.outer(k, [1.0, 0.0, 0.0]) @ F
+        for fi in f:
+            zi = np.exp(1j * 2 * math.pi * fi * dt_s)
+            h = np.array([1.0, 0.0, 0.0]) @ np.linalg.solve(zi * np.eye(3) - A, k * zi)
+            if abs(h) < 1 / math.sqrt(2):
+                return float(fi)
+        return float(f[-1])
