@@ -71,7 +71,7 @@ def test_place_at_q_puts_the_body_surface_where_the_link_point_is_at_that_pose()
     m = sc.robot.model
     d = m.createData()
     pin.forwardKinematics(m, d, np.deg2rad([30, -45, 0, -135, 0, 90, 45]))
-    np.testing.assert_allclose(hand.surface_m, d.oMi[7].act(np.array([0, 0, 0.1])), atol=1e-12)
+    np.testing.assert_allclose(hand.surface_m, d.oMi[7].act(hand.point.offset_m), atol=1e-12)
 
 
 URDF_NO_INERTIA = """<?xml version="1.0"?>
