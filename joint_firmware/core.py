@@ -311,6 +311,7 @@ class Firmware:
             if old is State.HOLD:
                 self.collision_latched_mask = 0
                 self.collision_joint = 0
+                self.isolated_link = 0
                 self.detector.reset()
                 self.observer.reset(self.q, self.dq)
             self.brake_in_hold = False
@@ -421,20 +422,27 @@ class Firmware:
         det = self.detector.step(self.r, c_thr, x_thr, int(self.pv["debounce_samples"]),
                                  self.pv["isolation_fraction"])
         self.det = det
-        if det.isolated_link:
-            self.isolated_link = det.isolated_link
         st = self.sm.state
+        # isolation: every joint that becomes significant proves the contact is on that link or beyond,
+        # so the bound only tightens during an episode (cleared when the contact ends or is acknowledged).
+        # It is frozen once a reaction moves the arm: residuals of a reflex motion are no evidence.
+        if det.isolated_link > self.isolated_link and st in (State.OPERATIONAL, State.CONTACT):
+            if self.isolated_link:
+                self.events.append((self.tick, "isolation", det.isolated_link, det.isolated_link))
+            self.isolated_link = det.isolated_link
+        elif not det.contact_mask and not self.collision_latched_mask and st is not State.REACTION:
+            self.isolated_link = 0
         if det.collision_mask and st in (State.OPERATIONAL, State.CONTACT) and not self.collision_latched_mask:
             self.collision_latched_mask = det.collision_mask
             self.collision_joint = det.first_collision_joint
             self.force_estimate_N = contact_force_estimate(self.model, self.data, self.q, self.r,
                                                            max(det.isolated_link, 1))
-            self.events.append((self.tick, "collision", det.first_collision_joint, det.isolated_link))
+            self.events.append((self.tick, "collision", det.first_collision_joint, self.isolated_link))
             self._fire(Event.COLLISION)
         if det.contact_mask and not self.contact_flag:
             self.contact_flag = True
             j = int(np.argmax(np.abs(self.r) / c_thr)) + 1
-            self.events.append((self.tick, "contact", j, det.isolated_link))
+            self.events.append((self.tick, "contact", j, self.isolated_link))
             self._fire(Event.CONTACT_ON)
         elif not det.contact_mask and self.contact_flag:
             self.contact_flag = False
@@ -534,8 +542,7 @@ class Firmware:
             "STATE": int(self.sm.state), "FAULT_CODE": int(self.fault_code), "FAULT_JOINT": self.fault_joint,
             "COLLISION_JOINT": self.collision_joint, "CONTACT_MASK": det.contact_mask,
             "PHASE_ACCEL": int(self.accelerating), "COLLISION_MASK": self.collision_latched_mask,
-            "STRATEGY": self.strategy, "ISOLATED_LINK": self.isolated_link if det.contact_mask or
-            self.collision_latched_mask else 0, "TICK": self.tick & 0xFFFF}))]
+            "STRATEGY": self.strategy, "ISOLATED_LINK": self.isolated_link, "TICK": self.tick & 0xFFFF}))]
         r = _clamp(self.r.round(2), 327.67).tolist()
         tj = _clamp(self.tau_J.round(2), 327.67).tolist()
         q = _clamp(self.q.round(4), 3.2767).tolist()

@@ -125,8 +125,9 @@ _p("sensor_timeout_cycles", 0x0220, "cycles", 3, 1, 100, NO,
    "Consecutive cycles without a valid sensor frame of a joint before SENSOR_TIMEOUT.", Kind.INT)
 _p("e2e_error_limit", 0x0221, "frames", 3, 1, 100, NO,
    "Consecutive E2E-bad frames (CRC, counter, length) of a joint before an E2E fault.", Kind.INT)
-_p("deflection_limit_rad", 0x0222, "rad", 0.05, 0.001, 0.5, NO,
-   "Largest plausible spring deflection |theta - q| before DEFLECTION_LIMIT.")
+_p("deflection_limit_rad", 0x0222, "rad", 0.02, 0.001, 0.5, NO,
+   "Largest plausible spring deflection |theta - q| before DEFLECTION_LIMIT (default: about 2x the "
+   "deflection at full torque of the stiffest joints).")
 _p("encoder_jump_rad", 0x0223, "rad", 0.02, 0.0005, 1.0, NO,
    "Largest plausible change of a measured angle in one tick before ENCODER_JUMP.")
 _p("torque_plausibility_Nm", 0x0224, "Nm", 15.0, 0.5, 200.0, NO,

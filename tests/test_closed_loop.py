@@ -1,0 +1,90 @@
+"""Firmware against the plant through the lockstep loop: free motion, model error, isolation, a collision."""
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from arm_description import override_drives
+from hil_sim import scenario
+from hil_sim.contacts import ForceProfile, LinkPoint
+from hil_sim.loop import Loop
+from joint_firmware import params as P
+from joint_firmware.protocol import State
+
+NOMINAL = np.array(P.per_joint(P.defaults(), "collision_nominal_Nm", 7))
+ACCEL = np.array(P.per_joint(P.defaults(), "collision_accel_Nm", 7))
+
+
+def _worst_ratio(sc) -> tuple[np.ndarray, Loop]:
+    loop = Loop(sc)
+    worst = np.zeros(7)
+
+    def on(lp):
+        nonlocal worst
+        if lp.t_s > 0.1:
+            worst = np.maximum(worst, np.abs(lp.fw.r) / (ACCEL if lp.fw.accelerating else NOMINAL))
+    loop.run(on_tick=on)
+    return worst, loop
+
+
+@pytest.mark.xfail(strict=True, reason="measured 8.7 % (no link friction) to 12.8 % (with it) of the collision "
+                   "threshold on joint 2, 2026-12-14: velocity-estimate error times K_O M; see docs/FIRMWARE.md")
+def test_free_motion_with_an_exact_model_and_noise_free_sensors_keeps_r_below_5_percent():
+    sc = scenario.load("free_motion", {"sensors.encoder_noise_counts": "0"})
+    sc.robot = override_drives(sc.robot, dict(friction_viscous_link_Nms_rad=0.0, friction_coulomb_link_Nm=0.0))
+    worst, _ = _worst_ratio(sc)
+    assert np.all(worst < 0.05), worst
+
+
+def test_free_motion_with_5_percent_mass_error_stays_below_the_thresholds_at_default_settings():
+    worst, loop = _worst_ratio(scenario.load("model_error"))
+    assert np.all(worst < 1.0), worst
+    assert not any(kind in ("contact", "collision") for _, kind, _, _ in loop.fw.events)
+    assert np.max(worst) > 0.05  # the model error is really there
+
+
+@pytest.mark.parametrize("link", range(1, 8))
+def test_isolation_names_the_link_in_contact(link):
+    # GIVEN the arm holding still and a force ramping up on one link, pointing where it turns that link's joint
+    sc = scenario.load("free_motion", {"duration_s": "0.9"})
+    sc.commands = [c for c in sc.commands if c.cmd == "enable"]
+    sc.robot = override_drives(sc.robot, dict(friction_coulomb_link_Nm=0.0))
+    q = sc.q0_rad
+    model = sc.robot.model.copy()
+    offset = np.array([0.1, 0.1, 0.1])  # a point with a real lever about its own joint (tool-sized)
+    point = LinkPoint(link, offset)
+    frame = model.addFrame(pin.Frame("probe", link, 0, pin.SE3(np.eye(3), offset), pin.FrameType.OP_FRAME))
+    Jt = pin.computeFrameJacobian(model, model.createData(), q, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3].T
+    # the force that loads its own joint at 1.5x that joint's threshold while loading the proximal joints as
+    # little as the geometry allows (least squares on their threshold-scaled torques)
+    A, b = Jt[: link - 1] / NOMINAL[: link - 1, None], Jt[link - 1]
+    G = A.T @ A + 1e-9 * np.eye(3)
+    F = np.linalg.solve(G, b)
+    F *= 1.5 * NOMINAL[link - 1] / (b @ F)
+    sc.forces = [ForceProfile("push", "ramp", start_s=0.5, amplitude=float(np.linalg.norm(F)), duration_s=0.2,
+                              point=point, direction=F / np.linalg.norm(F))]
+    loop = Loop(sc)
+    loop.run()
+    detections = [(kind, joint, iso) for _, kind, joint, iso in loop.fw.events if kind in ("contact", "collision")]
+    assert any(kind == "collision" for kind, _, _ in detections), f"must be detected: {detections}"
+    # THEN isolation names exactly that link: no joint beyond it can carry a residual, and its own joint
+    # becomes significant while the force lasts (a proximal joint with a longer lever may trip first,
+    # when the bound is still lower; it only tightens)
+    bounds = [iso for _, kind, _, iso in loop.fw.events if kind in ("contact", "collision", "isolation")]
+    assert max(bounds) == link, loop.fw.events
+    assert all(iso <= link for iso in bounds)
+
+
+def test_the_default_scenario_detects_the_hand_and_reacts():
+    loop = Loop(scenario.load("hand_impact"))
+    loop.run()
+    truth = loop.plant.truth["hand"]
+    collisions = [(t, j, iso) for t, kind, j, iso in loop.fw.events if kind == "collision"]
+    assert truth.onset_s is not None and collisions
+    delay_ms = (collisions[0][0] * loop.dt - truth.onset_s) * 1e3
+    assert 0 < delay_ms < 20
+    assert collisions[0][2] <= truth.link  # isolation is a lower bound on the link in contact
+    states = [s.name for _, s in loop.fw.sm.history]
+    assert states[:5] == ["INIT", "DISABLED", "OPERATIONAL", "CONTACT", "REACTION"]
+    assert states[-2:] == ["HOLD", "OPERATIONAL"]  # held, then acknowledged by the host

@@ -1,0 +1,392 @@
+"""Firmware core: faults, host service, reaction laws, telemetry, robustness against any frame."""
+from __future__ import annotations
+
+import math
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from host_tools import builders
+from joint_firmware import protocol
+from joint_firmware.protocol import Command, FaultCode, ParamOp, State, Status, Strategy
+from rig import READY_Q, Rig
+
+
+def test_the_firmware_comes_up_disabled_and_enables_on_command():
+    rig = Rig()
+    rig.tick()
+    rig.tick()
+    assert rig.fw.state is State.DISABLED
+    tau, en, br = rig.commands()
+    assert en == [0] * 7 and br == [1] * 7 and np.all(tau == 0)
+    rig.send(builders.enable(5))
+    rig.tick()
+    assert rig.fw.state is State.OPERATIONAL
+    resp = rig.response()
+    assert resp["SEQ"] == 5 and resp["CMD_ID"] == Command.ENABLE and resp["STATUS"] == Status.OK
+
+
+def test_holding_torque_builds_with_the_brake_on_then_the_brake_releases():
+    rig = Rig()
+    rig.to_operational()
+    g = rig.gravity(rig.q)
+    brakes = []
+    for _ in range(200):
+        rig.tick()
+        tau, en, br = rig.commands()
+        brakes.append(br[1])
+    assert brakes[0] == 1 and brakes[-1] == 0
+    np.testing.assert_allclose(tau, g, atol=0.05)  # PD + gravity compensation at rest is g(q)
+
+
+def test_the_residual_reports_a_static_external_torque():
+    rig = Rig()
+    rig.run(3)
+    ext = np.array([0.0, 0.0, 0.0, 4.0, 0.0, 0.0, 0.0])  # below the contact threshold of joint 4 (4.5 Nm)
+    rig.set_pose(READY_Q, tau_ext=ext)
+    rig.run(200)
+    np.testing.assert_allclose(rig.fw.r, ext, atol=0.05)
+
+
+# ---- faults: each class gives its code and joint, a safe state, and stays until reset
+
+def _operational_rig(**kw) -> Rig:
+    rig = Rig(**kw)
+    rig.to_operational()
+    rig.run(150)  # brake released, holding
+    return rig
+
+
+def _expect_fault(rig: Rig, code: FaultCode, joint: int) -> None:
+    assert rig.fw.state is State.FAULT, rig.fw.state
+    assert rig.fw.fault_code is code and rig.fw.fault_joint == joint
+    tau, en, br = rig.commands()
+    assert en == [0] * rig.n and br == [1] * rig.n and np.all(tau == 0)  # stop and brake
+    telem = []
+    for _ in range(int(rig.fw.pv["telemetry_period_ticks"])):
+        rig.tick()
+        telem += Rig.decoded(rig.last_tx, "TELEM_STATE")
+    assert telem and telem[-1]["STATE"] == State.FAULT
+    assert (telem[-1]["FAULT_CODE"], telem[-1]["FAULT_JOINT"]) == (code, joint)  # reported to the host
+    rig.run(20)
+    assert rig.fw.state is State.FAULT  # kept until a reset
+
+
+def _frames_without(rig: Rig, joint: int):
+    return [m for m in rig.sensor_frames() if m.arbitration_id != 0x110 + joint]
+
+
+def test_a_sensor_timeout_faults_with_the_joint_after_n_missed_cycles():
+    rig = _operational_rig()
+    n = int(rig.fw.pv["sensor_timeout_cycles"])
+    for k in range(n):
+        assert rig.fw.state is State.OPERATIONAL, k
+        rig.tick(frames=_frames_without(rig, 3))
+    _expect_fault(rig, FaultCode.SENSOR_TIMEOUT, 3)
+
+
+def _mutate(rig: Rig, joint: int, fn):
+    out = []
+    for m in rig.sensor_frames():
+        if m.arbitration_id == 0x110 + joint:
+            m = can.Message(arbitration_id=m.arbitration_id, data=fn(bytearray(m.data)), is_extended_id=False)
+        out.append(m)
+    return out
+
+
+def test_bad_crc_frames_fault_as_e2e_crc_after_the_limit():
+    rig = _operational_rig()
+    for _ in range(int(rig.fw.pv["e2e_error_limit"])):
+        rig.tick(frames=_mutate(rig, 2, lambda d: d[:7] + bytes([d[7] ^ 0x5A])))
+    _expect_fault(rig, FaultCode.E2E_CRC, 2)
+    assert rig.fw.counters["frames_bad"] >= 3
+
+
+def test_a_repeated_alive_counter_faults_as_e2e_counter():
+    rig = _operational_rig()
+    frames = rig.sensor_frames()
+    stale = [m for m in frames if m.arbitration_id == 0x115]
+    rig.tick(frames=frames)
+    for _ in range(int(rig.fw.pv["e2e_error_limit"])):
+        rig.tick(frames=[m for m in rig.sensor_frames() if m.arbitration_id != 0x115] + stale)
+    _expect_fault(rig, FaultCode.E2E_COUNTER, 5)
+
+
+def test_a_wrong_length_faults_as_e2e_length():
+    rig = _operational_rig()
+    for _ in range(int(rig.fw.pv["e2e_error_limit"])):
+        rig.tick(frames=_mutate(rig, 7, lambda d: d[:6]))
+    _expect_fault(rig, FaultCode.E2E_LENGTH, 7)
+
+
+def test_an_encoder_jump_faults():
+    rig = _operational_rig()
+    q = rig.q.copy()
+    q[3] += 0.05  # 50 mrad in one tick, beyond encoder_jump_rad = 20 mrad
+    rig.q = q
+    rig.theta = rig.theta + np.eye(7)[3] * 0.05
+    rig.tick()
+    _expect_fault(rig, FaultCode.ENCODER_JUMP, 4)
+
+
+def test_a_deflection_beyond_the_springs_range_faults():
+    # the strain gauge would saturate first on a stiff joint (and report a rail); check deflection alone
+    rig = _operational_rig(params={"strain_gauge_check": 0})
+    for k in range(40):  # drift the rotor slowly (no jump) until |theta - q| > 0.02 rad
+        rig.theta = rig.theta + np.eye(7)[1] * 0.0015
+        rig.tick()
+        if rig.fw.state is State.FAULT:
+            break
+    _expect_fault(rig, FaultCode.DEFLECTION_LIMIT, 2)
+
+
+def test_strain_gauge_disagreement_and_a_broken_wire_fault_as_torque_plausibility():
+    rig = _operational_rig()
+    true_counts = rig.elec.strain_gauge_counts
+    drift = np.eye(7)[1] * 20.0  # joint 2's bridge offset drifted by 20 Nm (limit: 15 Nm)
+    rig.elec.strain_gauge_counts = lambda tau: true_counts(tau + drift)
+    for _ in range(60):
+        rig.tick()
+        if rig.fw.state is State.FAULT:
+            break
+    _expect_fault(rig, FaultCode.TORQUE_PLAUSIBILITY, 2)
+
+    rig = _operational_rig()
+    rig.elec.mods[5].faults.strain_gauge_wire_break = True
+    rig.run(12)
+    _expect_fault(rig, FaultCode.TORQUE_PLAUSIBILITY, 6)
+
+
+def test_a_driver_fault_and_an_encoder_error_fault():
+    rig = _operational_rig()
+    rig.elec.mods[0].faults.driver_fault = True
+    rig.run(3)
+    _expect_fault(rig, FaultCode.DRIVER_FAULT, 1)
+    rig = _operational_rig()
+    rig.elec.mods[6].faults.link_encoder_wire_break = True
+    rig.run(2)
+    _expect_fault(rig, FaultCode.ENCODER_ERROR, 7)
+
+
+def test_a_missing_host_heartbeat_faults_when_enabled():
+    rig = Rig(params={"heartbeat_timeout_ms": 50})
+    rig.to_operational()
+    for _ in range(40):
+        rig.send(builders.heartbeat(1))
+        rig.tick()
+    assert rig.fw.state is State.OPERATIONAL
+    rig.run(52)
+    _expect_fault(rig, FaultCode.HEARTBEAT_TIMEOUT, 0)
+
+
+def test_reset_recovers_only_when_the_cause_is_gone():
+    rig = _operational_rig()
+    rig.elec.mods[0].faults.driver_fault = True
+    rig.run(3)
+    assert rig.fw.state is State.FAULT
+    rig.send(builders.reset_fault(9))
+    rig.tick()
+    assert rig.response()["STATUS"] == Status.NOT_ALLOWED and rig.fw.state is State.FAULT
+    rig.elec.mods[0].faults.driver_fault = False
+    rig.elec.mods[0].flt_gate = False
+    rig.send(builders.reset_fault(10))
+    rig.tick()
+    assert rig.response()["STATUS"] == Status.OK
+    rig.run(3)
+    assert rig.fw.state is State.DISABLED and rig.fw.fault_code is FaultCode.NONE
+
+
+# ---- host service
+
+def test_commands_answer_with_their_sequence_number_and_status():
+    rig = Rig()
+    rig.run(3)
+    rig.send(builders.ack(17))
+    rig.tick()
+    r = rig.response()
+    assert (r["SEQ"], r["CMD_ID"], r["STATUS"], r["DETAIL"]) == (17, Command.ACK, Status.NOT_ALLOWED, State.DISABLED)
+    rig.send(builders.command(0xEE, 18))
+    rig.tick()
+    assert rig.response()["STATUS"] == Status.UNKNOWN_COMMAND and rig.response()["SEQ"] == 18
+    rig.send(builders.command(Command.SET_TARGET, 19, 4, 1.0))  # joint 4's range is [-3.0718, -0.0698]
+    rig.tick()
+    r = rig.response()
+    assert r["STATUS"] == Status.BAD_ARGUMENT and r["DETAIL"] == 2 and r["VALUE"] == pytest.approx(-0.0698, abs=1e-6)
+    rig.send(builders.command(Command.SET_TARGET, 20, 9, 0.0))
+    rig.tick()
+    assert rig.response()["STATUS"] == Status.BAD_ARGUMENT and rig.response()["DETAIL"] == 3
+    rig.send(builders.command(Command.SET_STRATEGY, 21, 9))
+    rig.tick()
+    assert rig.response()["STATUS"] == Status.BAD_ARGUMENT and rig.response()["VALUE"] == 4
+
+
+def test_a_safety_parameter_cannot_be_written_while_operational():
+    rig = Rig()
+    rig.run(3)
+    rig.send(builders.param_write(1, "collision_nominal_Nm_j4", 7.5))
+    rig.tick()
+    assert rig.response(name="PARAM_RESP")["STATUS"] == Status.OK
+    assert rig.fw.pv["collision_nominal_Nm_j4"] == 7.5
+    rig.to_operational()
+    rig.send(builders.param_write(2, "collision_nominal_Nm_j4", 20.0))
+    rig.tick()
+    r = rig.response(name="PARAM_RESP")
+    assert r["STATUS"] == Status.NOT_ALLOWED and r["VALUE"] == State.OPERATIONAL
+    assert rig.fw.pv["collision_nominal_Nm_j4"] == 7.5
+    # a non-safety parameter may change at any time
+    rig.send(builders.param_write(3, "telemetry_period_ticks", 5))
+    rig.tick()
+    assert rig.response(name="PARAM_RESP")["STATUS"] == Status.OK
+
+
+def test_parameter_reads_and_out_of_range_writes_report_the_allowed_range():
+    rig = Rig()
+    rig.run(3)
+    p = protocol.codec("PARAM_REQ")
+    raw = lambda op, idx, val: can.Message(arbitration_id=p.frame_id, is_extended_id=False,  # noqa: E731
+                                           data=p.encode({"OP": op, "SEQ": 4, "INDEX": idx, "VALUE": val}))
+    rig.send(raw(ParamOp.WRITE, 0x0200, 99.0))
+    rig.tick()
+    r = rig.response(name="PARAM_RESP")
+    assert r["STATUS"] == Status.BAD_ARGUMENT and r["VALUE"] == 50.0
+    for op, expected in ((ParamOp.READ_MIN, 1.0), (ParamOp.READ_MAX, 50.0), (ParamOp.READ, 3.0),
+                         (ParamOp.READ_DEFAULT, 3.0)):
+        rig.send(raw(op, 0x0200, 0.0))
+        rig.tick()
+        assert rig.response(name="PARAM_RESP")["VALUE"] == expected
+    rig.send(raw(ParamOp.READ, 0x7777, 0.0))
+    rig.tick()
+    assert rig.response(name="PARAM_RESP")["STATUS"] == Status.UNKNOWN_COMMAND
+
+
+def test_a_malformed_host_frame_is_answered_with_an_error_and_counted():
+    rig = Rig()
+    rig.run(3)
+    rig.send(can.Message(arbitration_id=0x601, data=bytes([1, 33, 0]), is_extended_id=False))
+    rig.tick()
+    r = rig.response()
+    assert r["STATUS"] == Status.BAD_ARGUMENT and r["SEQ"] == 33 and r["DETAIL"] == 4
+    assert rig.fw.counters["host_malformed"] == 1
+    assert rig.fw.state is State.DISABLED
+
+
+def test_move_runs_a_synchronised_trajectory_and_refuses_an_infeasible_duration():
+    rig = _operational_rig()
+    target = READY_Q + np.deg2rad([20, 10, 0, 0, 0, 0, 0])
+    for j, q in enumerate(target):
+        rig.send(builders.set_target(j, j + 1, q))
+    rig.send(builders.move(8, 0.05))
+    rig.tick()
+    (r,) = [v for v in Rig.decoded(rig.last_tx, "HOST_RESP") if v["SEQ"] == 8]
+    assert r["STATUS"] == Status.BAD_ARGUMENT and r["VALUE"] > 0.05  # the minimum feasible duration
+    rig.send(builders.move(9, 0.0))
+    rig.tick()
+    (r,) = Rig.decoded(rig.last_tx, "HOST_RESP")
+    T = r["VALUE"]
+    assert r["STATUS"] == Status.OK and T > 0
+    # peak velocity within the limit: joint 1 moves 20 deg, v_max 1.0875 rad/s, a_max 4 rad/s^2
+    vmax = 0.0
+    for _ in range(int(T / 0.001) + 5):
+        rig.tick()
+        vmax = max(vmax, abs(rig.fw.dq_ref[0]))
+    assert vmax <= 1.0875 + 1e-9
+    np.testing.assert_allclose(rig.fw.q_ref, target, atol=1e-12)
+
+
+# ---- reaction laws
+
+def _collide(strategy: Strategy, params: dict | None = None) -> Rig:
+    rig = Rig(params=dict(params or {}, reflex_strategy=int(strategy)))
+    rig.to_operational()
+    rig.run(150)
+    ext = np.array([0, 0, 0, 15.0, 0, 0, 0])  # above joint 4's collision threshold (9 Nm at constant velocity)
+    rig.set_pose(READY_Q, tau_ext=ext)
+    for _ in range(100):
+        rig.tick()
+        if rig.fw.state is State.REACTION:
+            break
+    return rig
+
+
+def test_reflex_torque_is_gravity_plus_K_R_r():
+    rig = _collide(Strategy.REFLEX)
+    assert rig.fw.state is State.REACTION and rig.fw.collision_joint == 4
+    rig.tick()
+    tau, en, br = rig.commands()
+    expected = rig.gravity(rig.fw.q) + rig.fw.pv["k_reflex"] * rig.fw.r
+    np.testing.assert_allclose(tau, expected, atol=0.006)  # 0.01 Nm command resolution
+    assert br == [0] * 7
+
+
+def test_zero_g_commands_gravity_compensation_only():
+    rig = _collide(Strategy.ZERO_G)
+    rig.tick()
+    tau, _, _ = rig.commands()
+    np.testing.assert_allclose(tau, rig.gravity(rig.fw.q), atol=0.006)
+
+
+def test_stop_holds_position_then_brakes_and_waits_for_acknowledge():
+    rig = _collide(Strategy.STOP)
+    q_hold = rig.fw.q_ref.copy()
+    rig.tick()
+    np.testing.assert_allclose(rig.fw.q_ref, q_hold)
+    rig.run(int(rig.fw.pv["reaction_time_s"] / 0.001) + 2)
+    assert rig.fw.state is State.HOLD
+    _, en, br = rig.commands()
+    assert br == [1] * 7  # braked
+    rig.send(builders.ack(3))
+    rig.tick()
+    assert rig.fw.state is State.OPERATIONAL
+
+
+def test_admittance_moves_the_reference_along_the_residual():
+    rig = _collide(Strategy.ADMITTANCE)
+    before = rig.fw.q_ref.copy()
+    rig.tick()
+    step = rig.fw.q_ref - before
+    np.testing.assert_allclose(step, rig.fw.pv["k_admittance_rad_Nms"] * rig.fw.r * 0.001, atol=1e-12)
+    assert step[3] > 0  # joint 4 yields in the direction of the external torque
+
+
+def test_strategy_none_reports_the_collision_but_keeps_going():
+    rig = _collide(Strategy.NONE)
+    assert rig.fw.state in (State.OPERATIONAL, State.CONTACT)
+    assert rig.fw.collision_latched_mask & (1 << 3)
+
+
+def test_ack_during_the_reaction_is_busy_and_auto_recovery_clears_a_latched_collision():
+    rig = _collide(Strategy.REFLEX)
+    rig.send(builders.ack(4))
+    rig.tick()
+    assert rig.response()["STATUS"] == Status.BUSY
+    rig = _collide(Strategy.STOP, {"auto_recovery": 1, "auto_recovery_delay_s": 0.2})
+    rig.set_pose(READY_Q)  # the obstacle is gone
+    rig.run(int(0.3 / 0.001) + 5)
+    assert rig.fw.state is State.HOLD
+    rig.run(int(0.25 / 0.001) + 40)
+    assert rig.fw.state is State.OPERATIONAL
+
+
+def test_telemetry_comes_at_the_rate_the_parameter_sets():
+    rig = Rig(params={"telemetry_period_ticks": 4})
+    counts = 0
+    for _ in range(40):
+        rig.tick()
+        counts += len(Rig.decoded(rig.last_tx, "TELEM_STATE"))
+    assert counts == 10
+    rig.tick()
+    assert len([m for m in rig.last_tx if 0x311 <= m.arbitration_id <= 0x317]) in (0, 7)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 0x7FF), st.binary(max_size=8), st.booleans()), max_size=12))
+def test_no_frame_ever_crashes_the_firmware(frames):
+    rig = _FUZZ_RIG
+    msgs = [can.Message(arbitration_id=i, data=d, is_extended_id=False, is_remote_frame=rtr) for i, d, rtr in frames]
+    rig.tick(extra=msgs)  # must not raise, whatever arrives
+    assert rig.fw.state in State
+
+
+_FUZZ_RIG = Rig()
