@@ -1,0 +1,140 @@
+"""Runtime adapter: binds the pure firmware core to a python-can bus and a monotonic clock.
+
+This is the only firmware module that reads a clock or touches a bus. Each
+cycle k, on an absolute schedule t_k = t_0 + k dt (no drift accumulates):
+  send SYNC(k) -> collect frames until t_k + sensor_deadline -> step(rx, k)
+  -> send its frames -> sleep until t_{k+1}.
+Frames that arrive after the deadline count for the next cycle. On stop
+(SIGINT/SIGTERM or `stop()`), it sends one last set of disabled, braked
+commands before closing the bus.
+
+    python -m joint_firmware -i virtual -c hil --robot lwr7
+    python -m joint_firmware -i socketcan -c vcan0 --fd
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+
+import can
+import numpy as np
+
+from . import protocol
+from .config import FirmwareConfig
+from .core import Firmware
+
+
+class Runtime:
+    def __init__(self, firmware: Firmware, bus: can.BusABC, sensor_deadline_s: float | None = None):
+        self.fw = firmware
+        self.bus = bus
+        self.dt = firmware.dt
+        self.deadline = 0.6 * self.dt if sensor_deadline_s is None else sensor_deadline_s
+        self._stop = threading.Event()
+        self.k = 0
+        self.late_ticks = 0
+        self.max_lateness_s = 0.0
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            pass  # a full queue or a bus-off: the frame is lost, as on a real bus; E2E on the far side sees it
+
+    def run(self, ticks: int | None = None) -> None:
+        t0 = time.monotonic()
+        pending: list[can.Message] = []
+        while not self._stop.is_set() and (ticks is None or self.k < ticks):
+            t_k = t0 + self.k * self.dt
+            now = time.monotonic()
+            if now < t_k:
+                time.sleep(t_k - now)
+            else:
+                lateness = now - t_k
+                self.max_lateness_s = max(self.max_lateness_s, lateness)
+                if lateness > 0.5 * self.dt:
+                    self.late_ticks += 1
+            self._send(self.fw.sync(self.k))
+            rx, pending = pending, []
+            until = t_k + self.deadline
+            while True:
+                remaining = until - time.monotonic()
+                if remaining <= 0:
+                    break
+                msg = self.bus.recv(timeout=remaining)
+                if msg is not None:
+                    rx.append(msg)
+            for msg in self.fw.step(rx, self.k):
+                self._send(msg)
+            self.k += 1
+        self._shutdown()
+
+    def _shutdown(self) -> None:
+        # leave the joints disabled and braked whatever state the core was in
+        n = self.fw.n
+        for msg in self.fw._encode_commands(np.zeros(n), enable=False, brake=True):
+            self._send(msg)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m joint_firmware",
+                                 description="Run the firmware core on a python-can bus against real or emulated "
+                                             "joint electronics.")
+    ap.add_argument("-i", "--interface", default=None, help="python-can interface (virtual, socketcan, remote, ...)")
+    ap.add_argument("-c", "--channel", default=None, help="python-can channel (e.g. vcan0, or ws://127.0.0.1:54701/)")
+    ap.add_argument("-b", "--bitrate", type=int, default=None)
+    ap.add_argument("--fd", action="store_true", help="CAN FD: one JOINT_CMD_FD frame for all 7 joints")
+    ap.add_argument("--robot", default="lwr7", help="built-in arm description (lwr7, sea1) or a robot .toml file")
+    ap.add_argument("--rate-hz", type=float, default=1000.0)
+    ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--set", action="append", default=[], metavar="PARAM=VALUE", help="firmware parameter override")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from arm_description import ConfigError, builtin_robots, load_builtin, load_robot_file
+    try:
+        robot = load_builtin(args.robot) if args.robot in builtin_robots() else load_robot_file(args.robot)
+        overrides = {}
+        for item in args.set:
+            key, sep, value = item.partition("=")
+            if not sep:
+                raise ConfigError("--set", item, None, "PARAM=VALUE")
+            overrides[key] = float(value)
+        cfg = FirmwareConfig.from_description(robot, dt_s=1.0 / args.rate_hz,
+                                              command_frames="fd" if args.fd else "classic", param_values=overrides)
+        if cfg.command_frames == "fd" and cfg.n != 7:
+            raise ConfigError("--fd", args.robot, None, "a 7-joint arm (JOINT_CMD_FD carries 7 joints)")
+        fw = Firmware(cfg)
+    except (ConfigError, ValueError, KeyError) as e:
+        print(f"joint_firmware: {e}", file=sys.stderr)
+        return 2
+    kw = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("bitrate", args.bitrate))
+          if v is not None}
+    if args.fd:
+        kw["fd"] = True
+    try:
+        bus = can.Bus(**kw)
+    except Exception as e:  # python-can raises many kinds (CanInterfaceNotImplementedError, OSError, ...)
+        print(f"joint_firmware: cannot open the bus {kw or '(python-can defaults)'}: {e}", file=sys.stderr)
+        return 3
+    rt = Runtime(fw, bus)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: rt.stop())
+    ticks = None if args.duration is None else int(args.duration * args.rate_hz)
+    print(f"joint_firmware: {cfg.n} joints at {args.rate_hz:g} Hz on {kw or 'python-can defaults'}; "
+          f"protocol v{protocol.PROTOCOL_VERSION}", file=sys.stderr)
+    try:
+        rt.run(ticks)
+    finally:
+        bus.shutdown()
+    print(f"joint_firmware: stopped after {rt.k} ticks, {rt.late_ticks} late (max lateness "
+          f"{rt.max_lateness_s * 1e6:.0f} us)", file=sys.stderr)
+    return 0
