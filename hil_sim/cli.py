@@ -1,27 +1,234 @@
-"""`hil-sim`: the plant-side loop runner (run, serve, scenarios)."""
+"""`hil-sim`: run (lockstep, deterministic), serve (wall clock, shared bus), scenarios."""
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
+from pathlib import Path
+
+from .errors import ConfigError
+
+EXIT_OK, EXIT_USAGE, EXIT_CONFIG, EXIT_IO = 0, 2, 3, 4
+
+
+def _overrides(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError("--set", item, None, "KEY=VALUE (a scenario number or a firmware parameter)")
+        out[key.strip()] = value.strip()
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hil-sim", description="Virtual CAN HIL loop: firmware core + elastic-joint arm plant.")
+    ap = argparse.ArgumentParser(prog="hil-sim", description="Virtual CAN HIL loop: joint firmware core and an "
+                                 "elastic-joint arm plant exchanging real CAN frames.")
     sub = ap.add_subparsers(dest="verb", metavar="VERB")
-    sub.add_parser("run", help="lockstep, deterministic run of a scenario")
-    sub.add_parser("serve", help="wall-clock loop on a bus shared with other processes")
+    r = sub.add_parser("run", help="lockstep, deterministic, as fast as possible; prints a summary, writes MCAP")
+    r.add_argument("scenario", nargs="?", default="hand_impact", help="scenario file or shipped name "
+                   "(default: hand_impact; see `hil-sim scenarios`)")
+    r.add_argument("--seed", type=int, default=None)
+    r.add_argument("--duration", type=float, default=None, metavar="S")
+    r.add_argument("--out", default="run.mcap", metavar="FILE.mcap", help="MCAP recording (default run.mcap); "
+                   "'' for none")
+    r.add_argument("--log", default=None, metavar="FILE", help="raw frames via python-can's writers (.log, .asc, "
+                   ".blf, .csv, .trc)")
+    r.add_argument("--plot", default=None, metavar="FILE.png", help="residuals vs thresholds, state, contact force")
+    r.add_argument("--json", action="store_true", help="print the summary as JSON")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario number (duration_s, seed, ...) or a firmware parameter")
+    s = sub.add_parser("serve", help="the loop paced to the wall clock, its bus open to other processes")
+    s.add_argument("scenario", nargs="?", default="hand_impact")
+    s.add_argument("--host", default="127.0.0.1", help="address the python-can-remote server binds "
+                   "(default 127.0.0.1; other interfaces only when named here)")
+    s.add_argument("--port", type=int, default=54701)
+    s.add_argument("-i", "--interface", default=None, help="share this python-can interface instead of serving "
+                   "python-can-remote (e.g. socketcan)")
+    s.add_argument("-c", "--channel", default=None, help="channel for -i (e.g. vcan0)")
+    s.add_argument("--rate-hz", type=float, default=None, help="control rate (default: the scenario's)")
+    s.add_argument("--realtime-factor", type=float, default=1.0, help="simulated seconds per wall second")
+    s.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds "
+                   "(default: run until SIGINT/SIGTERM)")
+    s.add_argument("--out", default=None, metavar="FILE.mcap")
+    s.add_argument("--no-script", action="store_true", help="ignore the scenario's host commands (an external "
+                   "host such as jointctl drives the loop)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    s.add_argument("--json", action="store_true", help="print the tick statistics as JSON at the end")
     sub.add_parser("scenarios", help="list the shipped scenarios")
     return ap
 
 
+def _print_summary(res, sc, console) -> None:
+    from rich.table import Table
+    t = Table(title=f"hil-sim run: {res.scenario} (seed {res.seed}, {res.duration_s:g} s, {res.ticks} ticks)",
+              show_header=True)
+    t.add_column("item")
+    t.add_column("value")
+    for c in res.contacts:
+        name = f"contact '{c.name}'" + (f" ({c.region})" if c.region else "")
+        if c.onset_s is None:
+            t.add_row(name, f"no contact (link {c.link})")
+            continue
+        t.add_row(name, f"link {c.link}, onset {c.onset_s:.4f} s, release "
+                  f"{'-' if c.release_s is None else f'{c.release_s:.4f} s'}")
+        if c.limit_transient_N is not None:
+            lim_t = f"{c.limit_transient_N:g} N" + ("" if c.transient_allowed else " (no transient contact allowed)")
+            ok_t = "OK" if c.peak_force_N <= c.limit_transient_N else "EXCEEDED"
+            ok_q = "OK" if c.quasi_static_force_N <= c.limit_quasi_static_N else "EXCEEDED"
+            t.add_row("  transient force", f"{c.peak_force_N:.1f} N vs ISO/TS 15066 {lim_t}: {ok_t}")
+            t.add_row("  quasi-static force", f"{c.quasi_static_force_N:.1f} N vs {c.limit_quasi_static_N:g} N: {ok_q}")
+        else:
+            t.add_row("  peak force", f"{c.peak_force_N:.1f} N")
+    if not res.detections:
+        t.add_row("detection", "none")
+    for d in res.detections[:6]:
+        t.add_row(f"{d['kind']} detected", f"{d['t_s']:.4f} s, joint {d['joint']}, isolated: link >= "
+                  f"{d['isolated_link']}")
+    delay = res.detection_delay_ms
+    t.add_row("detection delay", "-" if delay is None else f"{delay:.1f} ms (first collision - first onset)")
+    true_links = sorted({c.link for c in res.contacts if c.onset_s is not None})
+    iso = [d["isolated_link"] for d in res.detections if d["kind"] == "collision"]
+    if iso and true_links:
+        t.add_row("isolation", f"link >= {max(iso)}; true link {', '.join(map(str, true_links))}")
+    t.add_row("reflex states", " -> ".join(f"{s}@{ts:.3f}" for ts, s in res.reflex) or "-")
+    t.add_row("faults", ", ".join(f"{f['code']} j{f['joint']}@{f['t_s']:.3f}" for f in res.faults) or "none")
+    t.add_row("frames", f"{res.frames} ({res.frames / res.duration_s:.0f}/s), nominal bus load "
+              f"{100 * res.bus_load:.1f} % ("
+              f"{'joint frames on CAN FD 1/5 Mbit/s, SYNC, host and telemetry classic' if sc.command_frames == 'fd' else 'classic CAN 1 Mbit/s'}"
+              f"; no stuff bits)")
+    console.print(t)
+
+
+def _plot(res, sc, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from joint_firmware import params as P
+    n = sc.robot.n
+    pv = P.defaults(n)
+    pv.update(sc.firmware_params)
+    fig, axes = plt.subplots(n + 2, 1, figsize=(9, 1.6 * (n + 2)), sharex=True)
+    t = np.array(res.series["t_r"])
+    r = np.array(res.series["r"]) if res.series["r"] else np.zeros((0, n))
+    acc = np.array(res.series["accel"], dtype=bool)
+    for j in range(n):
+        ax = axes[j]
+        if len(t):
+            ax.plot(t, np.abs(r[:, j]), lw=0.8, label="|r|")
+            for kind, color in (("contact", "tab:orange"), ("collision", "tab:red")):
+                lo = np.where(acc, pv[f"{kind}_accel_Nm_j{j + 1}"], pv[f"{kind}_nominal_Nm_j{j + 1}"])
+                ax.step(t, lo, where="post", color=color, lw=0.7, label=kind)
+        ax.set_ylabel(f"j{j + 1} Nm")
+    axes[0].legend(loc="upper right", fontsize=7, ncol=3)
+    ax = axes[n]
+    if res.series["t_state"]:
+        ax.step(res.series["t_state"], res.series["state"], where="post")
+    ax.set_yticks(list(protocol_states().keys()))
+    ax.set_yticklabels(list(protocol_states().values()), fontsize=6)
+    ax.set_ylabel("state")
+    ax = axes[n + 1]
+    for c in res.contacts:
+        ax.plot(res.series["t_f"], res.series["force"][c.name], lw=0.8, label=f"{c.name} force")
+        if c.limit_quasi_static_N is not None:
+            ax.axhline(c.limit_quasi_static_N, color="tab:orange", lw=0.7, ls="--", label="ISO quasi-static")
+            ax.axhline(c.limit_transient_N, color="tab:red", lw=0.7, ls="--", label="ISO transient")
+    ax.set_ylabel("N")
+    ax.set_xlabel("t (s)")
+    if res.contacts:
+        ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def protocol_states() -> dict[int, str]:
+    from joint_firmware import protocol
+    return protocol.choices("TELEM_STATE", "STATE")
+
+
+def cmd_run(args) -> int:
+    from rich.console import Console
+    from . import scenario as scn
+    from .run import run_scenario
+    console = Console(stderr=args.json)
+    over = _overrides(args.set)
+    if args.seed is not None:
+        over["seed"] = str(args.seed)
+    if args.duration is not None:
+        over["duration_s"] = str(args.duration)
+    sc = scn.load(args.scenario, over)
+    out = Path(args.out) if args.out else None
+    log = Path(args.log) if args.log else None
+    for p, allowed in ((out, (".mcap",)), (log, (".log", ".asc", ".blf", ".csv", ".trc", ".db", ".mf4")),
+                       (Path(args.plot) if args.plot else None, (".png", ".pdf", ".svg"))):
+        if p is not None and p.suffix.lower() not in allowed:
+            raise ConfigError(str(p), "", None, f"a file ending in {', '.join(allowed)}")
+    progress = None
+    show_bar = sys.stderr.isatty() and not args.json and sc.duration_s > 1.0
+    started = time.perf_counter()
+    if show_bar:
+        from rich.progress import Progress
+        with Progress(console=Console(stderr=True), transient=True) as bar:
+            task = bar.add_task(f"{sc.name}", total=int(sc.duration_s / sc.dt_s))
+            res = run_scenario(sc, out, log, lambda k, n: bar.update(task, completed=k))
+    else:
+        res = run_scenario(sc, out, log, progress)
+    wall = time.perf_counter() - started
+    if args.plot:
+        _plot(res, sc, Path(args.plot))
+    if args.json:
+        doc = res.to_json()
+        doc["wall_s"] = round(wall, 3)
+        print(json.dumps(doc, indent=2))
+    else:
+        _print_summary(res, sc, console)
+        extra = f", recording {out}" if out else ""
+        extra += f", log {log}" if log else ""
+        extra += f", plot {args.plot}" if args.plot else ""
+        console.print(f"{sc.duration_s:g} s simulated in {wall:.2f} s wall ({sc.duration_s / wall:.1f}x real "
+                      f"time){extra}")
+    return EXIT_OK
+
+
+def cmd_scenarios(args) -> int:
+    from . import scenario as scn
+    for name in scn.shipped_names():
+        try:
+            sc = scn.load(name)
+            print(f"{name:<14} {sc.robot.name:<6} {sc.duration_s:>5g} s  {sc.description}")
+        except ConfigError as e:
+            print(f"{name:<14} (broken: {e})")
+    return EXIT_OK
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
-    args, _rest = ap.parse_known_args(argv)
+    args = ap.parse_args(argv)
     if args.verb is None:
         ap.print_help()
-        return 2
-    print(f"hil-sim {args.verb}: not implemented yet", file=sys.stderr)
-    return 2
+        return EXIT_USAGE
+    try:
+        if args.verb == "run":
+            return cmd_run(args)
+        if args.verb == "serve":
+            from .serve import cmd_serve
+            return cmd_serve(args)
+        return cmd_scenarios(args)
+    except ConfigError as e:
+        print(f"hil-sim: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    except ValueError as e:  # e.g. a robot the chosen substeps cannot integrate
+        print(f"hil-sim: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    except OSError as e:
+        print(f"hil-sim: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        return EXIT_IO
+    except KeyboardInterrupt:
+        print("hil-sim: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

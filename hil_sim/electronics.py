@@ -16,7 +16,8 @@ Per joint module, seeded and deterministic:
   goes to its safe state (disabled, brake engaged, FLT_CMD_TIMEOUT).
 
 Frames out are exactly per the DBC (codecs from joint_firmware.protocol, which
-is the firmware's published interface, not its internals).
+is the firmware's published interface, not its internals). On a CAN FD bus the
+modules send the same 8-byte layouts as FD frames with bit-rate switch.
 """
 from __future__ import annotations
 
@@ -171,6 +172,7 @@ class JointElectronics:
             sg = self.strain_gauge_counts(tau_true)
         out = []
         motor_l, link_l = motor, link
+        fd = self.use_fd  # on an FD bus the modules send FD frames with bit-rate switch (same 8-byte layout)
         for j, m in enumerate(self.mods):
             f = m.faults
             mc, lc = motor_l[j], link_l[j]
@@ -192,7 +194,7 @@ class JointElectronics:
                 "DRIVER_ENABLED": int(m.enabled), "BRAKE_ENGAGED": int(m.brake),
                 "DRIVER_FAULT": int(m.latched_fault), "ALIVE": m.sensors_tx.next()})
             out.append(can.Message(timestamp=t_s, arbitration_id=self.sens_codecs[j].frame_id,
-                                   is_extended_id=False, data=data))
+                                   is_extended_id=False, data=data, is_fd=fd, bitrate_switch=fd))
             if send_aux:
                 adc = 65535 if f.strain_gauge_wire_break else int(sg[j])
                 data = self.aux_codecs[j].encode({
@@ -202,7 +204,7 @@ class JointElectronics:
                     "FLT_UNDERVOLTAGE": 0, "FLT_CMD_TIMEOUT": int(m.flt_cmd_timeout),
                     "FLT_GATE_DRIVER": int(m.flt_gate), "ALIVE": m.aux_tx.next()})
                 out.append(can.Message(timestamp=t_s, arbitration_id=self.aux_codecs[j].frame_id,
-                                       is_extended_id=False, data=data))
+                                       is_extended_id=False, data=data, is_fd=fd, bitrate_switch=fd))
         return out
 
     # ---- commands in

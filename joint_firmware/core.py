@@ -33,6 +33,8 @@ from .e2e import AliveCounterTx, E2eMonitor, E2eResult
 from .estimator import VelocityEstimator
 from .observer import MomentumObserver
 from .protocol import Command, FaultCode, ParamOp, State, Status, Strategy
+
+EventKind = protocol._enum("EventKind", "TELEM_EVENT", "EVENT")
 from .sensing import EncoderSensing
 from .statemachine import ENABLED_STATES, Context, Event, StateMachine
 from .trajectory import PointToPoint
@@ -136,7 +138,9 @@ class Firmware:
         self.strategy = int(self.pv["reflex_strategy"])
         self.counters = {"frames_rx": 0, "frames_foreign": 0, "frames_bad": 0, "host_malformed": 0,
                          "host_requests": 0}
-        self.events: list[tuple[int, str, int, int]] = []  # (tick, kind, joint, isolated_link) for reports
+        self.events: list[tuple[int, str, int, int]] = []  # (tick, kind, joint, isolated_link), also sent
+        self.telem_event = protocol.codec("TELEM_EVENT")
+        self.event_tx: list[can.Message] = []
 
     # ---- helpers
     def _pj(self, base: str) -> np.ndarray:
@@ -156,6 +160,16 @@ class Firmware:
         if changed:
             self._on_enter(before, self.sm.state)
         return changed
+
+    def _event(self, kind: EventKind, joint: int = 0, isolated: int = 0, code: int = 0) -> None:
+        """Record an event and send it as TELEM_EVENT in this tick."""
+        label = {EventKind.STATE_CHANGE: f"state:{self.sm.state.name}", EventKind.FAULT: f"fault:{FaultCode(code).name}",
+                 EventKind.CONTACT: "contact", EventKind.COLLISION: "collision",
+                 EventKind.ISOLATION: "isolation"}[kind]
+        self.events.append((self.tick, label, joint, isolated))
+        self.event_tx.append(self._msg(self.telem_event, self.telem_event.encode({
+            "EVENT": int(kind), "STATE": int(self.sm.state), "CODE": int(code), "JOINT": joint,
+            "ISOLATED_LINK": isolated, "TICK": self.tick & 0xFFFFFFFF})))
 
     @property
     def state(self) -> State:
@@ -294,12 +308,12 @@ class Firmware:
         if self.sm.state is State.FAULT:
             return
         self.fault_code, self.fault_joint = code, joint
-        self.events.append((self.tick, f"fault:{code.name}", joint, 0))
+        self._event(EventKind.FAULT, joint, 0, int(code))
         self._fire(Event.FAULT)
 
     # ---- state entry actions
     def _on_enter(self, old: State, new: State) -> None:
-        self.events.append((self.tick, f"state:{new.name}", 0, 0))
+        self._event(EventKind.STATE_CHANGE)
         if new is State.OPERATIONAL and old in (State.DISABLED, State.HOLD):
             self.q_ref = self.q.copy() if old is State.DISABLED else self.q.copy()
             self.traj.stop_at(self.q_ref)
@@ -386,6 +400,9 @@ class Firmware:
         self._timers()
         # 6./7. control and commands
         tx.extend(self._control())
+        if self.event_tx:
+            tx.extend(self.event_tx)
+            self.event_tx = []
         if tick % int(self.pv["telemetry_period_ticks"]) == 0:
             tx.extend(self._telemetry())
         return tx
@@ -428,7 +445,7 @@ class Firmware:
         # It is frozen once a reaction moves the arm: residuals of a reflex motion are no evidence.
         if det.isolated_link > self.isolated_link and st in (State.OPERATIONAL, State.CONTACT):
             if self.isolated_link:
-                self.events.append((self.tick, "isolation", det.isolated_link, det.isolated_link))
+                self._event(EventKind.ISOLATION, det.isolated_link, det.isolated_link)
             self.isolated_link = det.isolated_link
         elif not det.contact_mask and not self.collision_latched_mask and st is not State.REACTION:
             self.isolated_link = 0
@@ -437,12 +454,12 @@ class Firmware:
             self.collision_joint = det.first_collision_joint
             self.force_estimate_N = contact_force_estimate(self.model, self.data, self.q, self.r,
                                                            max(det.isolated_link, 1))
-            self.events.append((self.tick, "collision", det.first_collision_joint, self.isolated_link))
+            self._event(EventKind.COLLISION, det.first_collision_joint, self.isolated_link)
             self._fire(Event.COLLISION)
         if det.contact_mask and not self.contact_flag:
             self.contact_flag = True
             j = int(np.argmax(np.abs(self.r) / c_thr)) + 1
-            self.events.append((self.tick, "contact", j, self.isolated_link))
+            self._event(EventKind.CONTACT, j, self.isolated_link)
             self._fire(Event.CONTACT_ON)
         elif not det.contact_mask and self.contact_flag:
             self.contact_flag = False

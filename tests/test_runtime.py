@@ -23,7 +23,9 @@ from joint_firmware.runtime import Runtime
 def test_runtime_runs_the_core_against_joint_modules_on_a_virtual_bus():
     channel = f"rt-{time.monotonic_ns()}"
     robot = load_builtin("sea1")
-    fw = Firmware(FirmwareConfig.from_description(robot))
+    # 200 Hz: a 3 ms sensor deadline leaves the module thread time even on a loaded 2-core CI machine
+    # (late frames count as missing, and three misses are a fault: right for firmware, flaky for a test)
+    fw = Firmware(FirmwareConfig.from_description(robot, dt_s=0.005))
     fw_bus = can.Bus(interface="virtual", channel=channel)
     modules_bus = can.Bus(interface="virtual", channel=channel)
     rt = Runtime(fw, fw_bus)

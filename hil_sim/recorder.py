@@ -1,0 +1,227 @@
+"""MCAP recording of a run (Foxglove opens it): raw frames plus decoded JSON-schema topics.
+
+Topics:
+- /can: every raw frame (timestamp, arbitration_id, is_extended_id, is_fd, dlc, data as base64, channel);
+- /joint_states: name, position, velocity, effort per joint (Foxglove's JointStates shape), decoded
+  from the firmware's TELEM_JOINT_j frames;
+- /firmware/residuals: per-joint residual r and the active contact/collision thresholds (from the
+  parameter values, tracked through acknowledged PARAM_REQ writes, and TELEM_STATE's phase bit);
+- /firmware/state: reflex state, fault code and joint, collision joint, isolated link, strategy (TELEM_STATE);
+- /firmware/events: TELEM_EVENT frames as they happen;
+- /sim/truth: the plant's ground truth each tick: true external joint torque, each contact's force
+  vector, magnitude and link;
+- /bus/stats: reserved for the bus timing model.
+
+Everything is decoded from the bus with the DBC codecs: the recorder knows the
+firmware only through its frames. Chunks are small (32 KiB) and the file is
+written unbuffered, so a recorder killed with SIGKILL leaves a file from which
+every completed chunk reads back with a non-seeking reader.
+"""
+from __future__ import annotations
+
+import base64
+import json
+from pathlib import Path
+
+import can
+from mcap.writer import CompressionType, Writer
+
+from joint_firmware import params as P
+from joint_firmware import protocol
+
+LIBRARY = "joint-collision-sim hil_sim.recorder"
+CHUNK_BYTES = 32 * 1024
+
+SCHEMAS = {
+    "/can": {"type": "object", "title": "can.Frame", "properties": {
+        "timestamp": {"type": "number", "description": "s, simulated time"},
+        "arbitration_id": {"type": "integer"}, "is_extended_id": {"type": "boolean"},
+        "is_fd": {"type": "boolean"}, "dlc": {"type": "integer"},
+        "data": {"type": "string", "contentEncoding": "base64"}, "channel": {"type": "string"}}},
+    "/joint_states": {"type": "object", "title": "JointStates", "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+        "name": {"type": "array", "items": {"type": "string"}},
+        "position": {"type": "array", "items": {"type": "number"}, "description": "rad"},
+        "velocity": {"type": "array", "items": {"type": "number"}, "description": "rad/s"},
+        "effort": {"type": "array", "items": {"type": "number"}, "description": "Nm (tau_J)"}}},
+    "/firmware/residuals": {"type": "object", "title": "Residuals", "properties": {
+        "t_s": {"type": "number"}, "r_Nm": {"type": "array", "items": {"type": "number"}},
+        "contact_threshold_Nm": {"type": "array", "items": {"type": "number"}},
+        "collision_threshold_Nm": {"type": "array", "items": {"type": "number"}},
+        "phase": {"type": "string", "enum": ["accelerating", "nominal"]}}},
+    "/firmware/state": {"type": "object", "title": "FirmwareState", "properties": {
+        "t_s": {"type": "number"}, "state": {"type": "string"}, "fault_code": {"type": "string"},
+        "fault_joint": {"type": "integer"}, "collision_joint": {"type": "integer"},
+        "contact_mask": {"type": "integer"}, "collision_mask": {"type": "integer"},
+        "isolated_link": {"type": "integer"}, "strategy": {"type": "string"}}},
+    "/firmware/events": {"type": "object", "title": "FirmwareEvent", "properties": {
+        "t_s": {"type": "number"}, "tick": {"type": "integer"}, "event": {"type": "string"},
+        "state": {"type": "string"}, "code": {"type": "string"}, "joint": {"type": "integer"},
+        "isolated_link": {"type": "integer"}}},
+    "/sim/truth": {"type": "object", "title": "SimTruth", "properties": {
+        "t_s": {"type": "number"}, "tau_ext_Nm": {"type": "array", "items": {"type": "number"}},
+        "contacts": {"type": "array", "items": {"type": "object", "properties": {
+            "name": {"type": "string"}, "link": {"type": "integer"},
+            "force_N": {"type": "array", "items": {"type": "number"}}, "force_mag_N": {"type": "number"},
+            "in_contact": {"type": "boolean"}}}}}},
+    "/bus/stats": {"type": "object", "title": "BusStats", "properties": {"t_s": {"type": "number"}}},
+}
+
+_STATE = protocol.choices("TELEM_STATE", "STATE")
+_FAULT = protocol.choices("TELEM_STATE", "FAULT_CODE")
+_STRATEGY = protocol.choices("TELEM_STATE", "STRATEGY")
+_EVENT = protocol.choices("TELEM_EVENT", "EVENT")
+
+
+class _WriteThrough:
+    """A file object that hands every write straight to the OS. mcap's Writer wraps a raw file in its
+    own BufferedWriter (whose tail a SIGKILL would lose); an object that is not a RawIOBase it uses as is."""
+
+    def __init__(self, path: Path):
+        self._f = open(path, "wb", buffering=0)
+
+    def write(self, data) -> int:
+        view = memoryview(data)
+        while view:
+            n = self._f.write(view)
+            view = view[n:]
+        return len(data)
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def _ns(t_s: float) -> int:
+    return int(round(t_s * 1e9))
+
+
+class McapRecorder:
+    def __init__(self, path: str | Path, n_joints: int, param_values: dict[str, float] | None = None,
+                 chunk_size: int = CHUNK_BYTES):
+        self.path = Path(path)
+        self.n = n_joints
+        self.names = [f"joint{j}" for j in range(1, n_joints + 1)]
+        self.pv = P.defaults(n_joints)
+        self.pv.update(param_values or {})
+        self._file = _WriteThrough(self.path)  # a completed chunk is on disk at once
+        self.w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self.w.start(profile="", library=LIBRARY)
+        self.ch = {}
+        for topic, schema in SCHEMAS.items():
+            sid = self.w.register_schema(name=schema["title"], encoding="jsonschema",
+                                         data=json.dumps(schema, sort_keys=True).encode())
+            self.ch[topic] = self.w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self.seq = {t: 0 for t in SCHEMAS}
+        self.closed = False
+        self._telem: dict[int, dict] = {}
+        self._phase_accel = False
+        self._pending_writes: dict[int, tuple[str, float]] = {}
+        self.ids = {name: protocol.codec(name).frame_id for name in ("TELEM_STATE", "TELEM_EVENT", "PARAM_REQ",
+                                                                     "PARAM_RESP")}
+        self.telem_joint = {protocol.joint_frame("TELEM_JOINT", j).frame_id: j - 1 for j in range(1, n_joints + 1)}
+        self.messages = 0
+
+    def _put(self, topic: str, t_s: float, payload: str) -> None:
+        t = _ns(t_s)
+        self.w.add_message(self.ch[topic], log_time=t, publish_time=t, data=payload.encode(),
+                           sequence=self.seq[topic])
+        self.seq[topic] += 1
+        self.messages += 1
+
+    # ---- the bus tap
+    def frame(self, msg: can.Message, channel: str = "hil") -> None:
+        t = msg.timestamp
+        data = bytes(msg.data)
+        self._put("/can", t, '{"timestamp":%s,"arbitration_id":%d,"is_extended_id":%s,"is_fd":%s,"dlc":%d,'
+                  '"data":"%s","channel":"%s"}' % (repr(float(t)), msg.arbitration_id,
+                                                   "true" if msg.is_extended_id else "false",
+                                                   "true" if msg.is_fd else "false", msg.dlc,
+                                                   base64.b64encode(data).decode(), channel))
+        fid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return
+        try:
+            if fid in self.telem_joint:
+                self._on_telem_joint(t, self.telem_joint[fid], protocol.codec_for_id(fid).decode(data))
+            elif fid == self.ids["TELEM_STATE"]:
+                self._on_telem_state(t, protocol.codec_for_id(fid).decode(data))
+            elif fid == self.ids["TELEM_EVENT"]:
+                self._on_event(t, protocol.codec_for_id(fid).decode(data))
+            elif fid == self.ids["PARAM_REQ"]:
+                v = protocol.codec_for_id(fid).decode(data)
+                if v["OP"] == protocol.ParamOp.WRITE and v["INDEX"] in P.BY_INDEX:
+                    self._pending_writes[v["SEQ"]] = (P.BY_INDEX[v["INDEX"]].name, v["VALUE"])
+            elif fid == self.ids["PARAM_RESP"]:
+                v = protocol.codec_for_id(fid).decode(data)
+                w = self._pending_writes.pop(v["SEQ"], None)
+                if w and v["STATUS"] == protocol.Status.OK and v["OP"] == protocol.ParamOp.WRITE:
+                    self.pv[w[0]] = w[1]
+        except protocol.ProtocolError:
+            pass  # a bad frame is still in /can, raw; it just has no decoded view
+
+    def _on_telem_state(self, t: float, v: dict) -> None:
+        self._phase_accel = bool(v["PHASE_ACCEL"])
+        self._put("/firmware/state", t, json.dumps({
+            "t_s": t, "state": _STATE.get(v["STATE"], str(v["STATE"])),
+            "fault_code": _FAULT.get(v["FAULT_CODE"], str(v["FAULT_CODE"])), "fault_joint": v["FAULT_JOINT"],
+            "collision_joint": v["COLLISION_JOINT"], "contact_mask": v["CONTACT_MASK"],
+            "collision_mask": v["COLLISION_MASK"], "isolated_link": v["ISOLATED_LINK"],
+            "strategy": _STRATEGY.get(v["STRATEGY"], str(v["STRATEGY"]))}))
+
+    def _on_event(self, t: float, v: dict) -> None:
+        self._put("/firmware/events", t, json.dumps({
+            "t_s": t, "tick": v["TICK"], "event": _EVENT.get(v["EVENT"], str(v["EVENT"])),
+            "state": _STATE.get(v["STATE"], str(v["STATE"])), "code": _FAULT.get(v["CODE"], str(v["CODE"])),
+            "joint": v["JOINT"], "isolated_link": v["ISOLATED_LINK"]}))
+
+    def _on_telem_joint(self, t: float, j: int, v: dict) -> None:
+        self._telem[j] = v
+        if len(self._telem) < self.n:
+            return
+        rows = [self._telem[k] for k in range(self.n)]
+        self._telem = {}
+        sec = int(t)
+        self._put("/joint_states", t, json.dumps({
+            "timestamp": {"sec": sec, "nsec": int(round((t - sec) * 1e9))}, "name": self.names,
+            "position": [r["Q"] for r in rows], "velocity": [r["DQ"] for r in rows],
+            "effort": [r["TAU_J"] for r in rows]}))
+        phase = "accel" if self._phase_accel else "nominal"
+        self._put("/firmware/residuals", t, json.dumps({
+            "t_s": t, "r_Nm": [r["RESIDUAL"] for r in rows],
+            "contact_threshold_Nm": P.per_joint(self.pv, f"contact_{phase}_Nm", self.n),
+            "collision_threshold_Nm": P.per_joint(self.pv, f"collision_{phase}_Nm", self.n),
+            "phase": "accelerating" if self._phase_accel else "nominal"}))
+
+    # ---- ground truth from the plant
+    def truth(self, t_s: float, tau_ext_Nm, contacts) -> None:
+        self._put("/sim/truth", t_s, json.dumps({
+            "t_s": t_s, "tau_ext_Nm": [round(float(x), 6) for x in tau_ext_Nm],
+            "contacts": [{"name": c.name, "link": c.link, "force_N": [round(float(x), 6) for x in c.force_N],
+                          "force_mag_N": round(c.force_mag_N, 6), "in_contact": c.in_contact} for c in contacts]}))
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self.w.finish()
+            self._file.close()
+
+
+def read_messages(path: str | Path):
+    """Every complete message of a recording, also of one whose writer was killed (no footer)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader
+    out = []
+    with open(path, "rb") as f:
+        reader = NonSeekingReader(f)
+        try:
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                out.append((channel.topic, message.log_time, message.data))
+        except (McapError, EOFError):  # a truncated tail (no footer, a partial chunk) ends the iteration
+            pass
+    return out

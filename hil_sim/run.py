@@ -1,0 +1,201 @@
+"""`hil-sim run`: one lockstep run of a scenario, its recording and its summary.
+
+The summary is built from what crossed the bus (TELEM_EVENT frames decoded
+with the DBC) and from the plant's ground truth, never from firmware
+internals. ISO/TS 15066 reading of a contact: the transient force is the peak
+within the first 0.5 s after onset; the quasi-static force is the largest force
+still present after that (0 when the contact ended sooner).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from joint_firmware import protocol
+
+from .contacts import BodyRegionContact
+from .loop import Loop, NODE_CONTROLLER
+from .recorder import McapRecorder
+from .scenario import Scenario
+
+TRANSIENT_WINDOW_S = 0.5
+CLASSIC_BITRATE = 1_000_000
+FD_DATA_BITRATE = 5_000_000
+_EVENT = protocol.choices("TELEM_EVENT", "EVENT")
+_STATE = protocol.choices("TELEM_STATE", "STATE")
+_FAULT = protocol.choices("TELEM_STATE", "FAULT_CODE")
+
+
+def nominal_frame_time_s(msg: can.Message) -> float:
+    """Frame duration without stuff bits (the bus timing model brings exact counts).
+
+    Classic 11-bit: 47 overhead bits + 8 per data byte at 1 Mbit/s. FD with bit-rate switch:
+    about 30 arbitration-phase bits at 1 Mbit/s and 8 per byte plus ~30 CRC/control bits at 5 Mbit/s.
+    """
+    n = len(msg.data)
+    if msg.is_fd:
+        return 30 / CLASSIC_BITRATE + (8 * n + 30) / FD_DATA_BITRATE
+    return (47 + 8 * n) / CLASSIC_BITRATE
+
+
+@dataclass
+class ContactReport:
+    name: str
+    link: int
+    region: str | None
+    onset_s: float | None = None
+    release_s: float | None = None
+    peak_force_N: float = 0.0
+    quasi_static_force_N: float = 0.0
+    limit_transient_N: float | None = None
+    limit_quasi_static_N: float | None = None
+    transient_allowed: bool = True
+
+
+@dataclass
+class RunResult:
+    scenario: str
+    seed: int
+    duration_s: float
+    ticks: int = 0
+    frames: int = 0
+    bus_time_s: float = 0.0
+    contacts: list[ContactReport] = field(default_factory=list)
+    detections: list[dict] = field(default_factory=list)
+    reflex: list[list] = field(default_factory=list)
+    faults: list[dict] = field(default_factory=list)
+    series: dict[str, list] = field(default_factory=dict)
+
+    @property
+    def detection_delay_ms(self) -> float | None:
+        onsets = [c.onset_s for c in self.contacts if c.onset_s is not None]
+        collisions = [d["t_s"] for d in self.detections if d["kind"] == "collision"]
+        if not onsets or not collisions:
+            return None
+        return round((min(collisions) - min(onsets)) * 1e3, 3)
+
+    @property
+    def bus_load(self) -> float:
+        return self.bus_time_s / self.duration_s if self.duration_s > 0 else 0.0
+
+    def to_json(self) -> dict:
+        return {
+            "scenario": self.scenario, "seed": self.seed, "duration_s": self.duration_s, "ticks": self.ticks,
+            "frames": self.frames,
+            "contacts": [{"link": c.link, "region": c.region, "onset_s": c.onset_s, "release_s": c.release_s,
+                          "peak_force_N": round(c.peak_force_N, 3),
+                          "quasi_static_force_N": round(c.quasi_static_force_N, 3),
+                          "limit_transient_N": c.limit_transient_N, "limit_quasi_static_N": c.limit_quasi_static_N,
+                          "name": c.name} for c in self.contacts],
+            "detections": self.detections,
+            "detection_delay_ms": self.detection_delay_ms,
+            "reflex": self.reflex,
+            "faults": self.faults,
+            "bus_load": round(self.bus_load, 4),
+        }
+
+
+class RunCollector:
+    """A bus tap that keeps what the summary and the plot need."""
+
+    def __init__(self, sc: Scenario, result: RunResult):
+        self.sc, self.res = sc, result
+        self.ev_id = protocol.codec("TELEM_EVENT").frame_id
+        self.tj = {protocol.joint_frame("TELEM_JOINT", j).frame_id: j - 1 for j in range(1, sc.robot.n + 1)}
+        self.ts_id = protocol.codec("TELEM_STATE").frame_id
+        result.series = {"t_r": [], "r": [], "t_state": [], "state": [], "t_f": [], "force": [], "accel": []}
+        self._row: dict[int, float] = {}
+        self._accel = False
+
+    def __call__(self, msg: can.Message, sender: str) -> None:
+        res = self.res
+        res.frames += 1
+        res.bus_time_s += nominal_frame_time_s(msg)
+        fid = msg.arbitration_id
+        try:
+            if fid == self.ev_id:
+                v = protocol.codec_for_id(fid).decode(msg.data)
+                kind = _EVENT.get(v["EVENT"])
+                t = round(msg.timestamp, 6)
+                if kind in ("CONTACT", "COLLISION"):
+                    res.detections.append({"t_s": t, "kind": kind.lower(), "joint": v["JOINT"],
+                                           "isolated_link": v["ISOLATED_LINK"]})
+                elif kind == "ISOLATION" and res.detections:
+                    res.detections[-1]["isolated_link"] = max(res.detections[-1]["isolated_link"], v["ISOLATED_LINK"])
+                elif kind == "STATE_CHANGE":
+                    res.reflex.append([t, _STATE.get(v["STATE"], str(v["STATE"]))])
+                elif kind == "FAULT":
+                    res.faults.append({"t_s": t, "code": _FAULT.get(v["CODE"], str(v["CODE"])), "joint": v["JOINT"]})
+            elif fid in self.tj:
+                self._row[self.tj[fid]] = protocol.codec_for_id(fid).decode(msg.data)["RESIDUAL"]
+                if len(self._row) == self.sc.robot.n:
+                    res.series["t_r"].append(msg.timestamp)
+                    res.series["r"].append([self._row[j] for j in range(self.sc.robot.n)])
+                    res.series["accel"].append(self._accel)
+                    self._row = {}
+            elif fid == self.ts_id:
+                v = protocol.codec_for_id(fid).decode(msg.data)
+                self._accel = bool(v["PHASE_ACCEL"])
+                res.series["t_state"].append(msg.timestamp)
+                res.series["state"].append(v["STATE"])
+        except protocol.ProtocolError:
+            pass
+
+
+def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
+                 progress=None) -> RunResult:
+    """Run lockstep to the end; write the MCAP (and a python-can log) and return the summary."""
+    loop = Loop(sc)
+    res = RunResult(sc.name, sc.seed, sc.duration_s)
+    loop.bus.add_tap(RunCollector(sc, res))
+    rec = None
+    writer = None
+    try:
+        if out is not None:
+            rec = McapRecorder(out, sc.robot.n, sc.firmware_params)
+            loop.bus.add_tap(lambda m, s: rec.frame(m))
+        if log is not None:
+            writer = can.Logger(str(log))
+            loop.bus.add_tap(lambda m, s: writer.on_message_received(m))
+        ticks = int(math.floor(sc.duration_s / sc.dt_s + 1e-9))
+        truths = list(loop.plant.truth.values())
+        forces = {c.name: [] for c in truths}
+        for k in range(ticks):
+            loop.tick()
+            t = loop.t_s
+            for c in truths:
+                forces[c.name].append(c.force_mag_N)
+            if rec is not None:
+                rec.truth(t, loop.plant.tau_ext_Nm, truths)
+            if progress is not None and k % 100 == 0:
+                progress(k, ticks)
+        res.ticks = ticks
+        res.series["t_f"] = [(k + 1) * sc.dt_s for k in range(ticks)]
+        res.series["force"] = forces
+    finally:
+        if rec is not None:
+            rec.close()
+        if writer is not None:
+            writer.stop()
+    for obs in sc.obstacles + sc.forces:
+        tr = loop.plant.truth[obs.name]
+        region = getattr(obs, "region", None)
+        rep = ContactReport(obs.name, tr.link, region.key if region else None, tr.onset_s, tr.release_s,
+                            tr.peak_force_N)
+        if tr.onset_s is not None:
+            f = np.array(forces[obs.name])
+            t = np.array(res.series["t_f"])
+            late = f[t >= tr.onset_s + TRANSIENT_WINDOW_S]
+            rep.quasi_static_force_N = float(late.max()) if late.size else 0.0
+            early = f[(t >= tr.onset_s) & (t < tr.onset_s + TRANSIENT_WINDOW_S)]
+            rep.peak_force_N = float(early.max()) if early.size else tr.peak_force_N
+        if isinstance(obs, BodyRegionContact):
+            rep.limit_transient_N = region.force_transient_N
+            rep.limit_quasi_static_N = region.force_qs_N
+            rep.transient_allowed = region.transient_allowed
+        res.contacts.append(rep)
+    return res

@@ -1,0 +1,259 @@
+"""`hil-sim serve`: the lockstep loop paced to the wall clock, its bus open to other processes.
+
+Every frame of the loop is mirrored onto a shared python-can bus, and every
+frame another process sends there (jointctl, candump-like loggers, a real
+host) enters the loop as if it came from the host node. The shared bus is:
+- by default, a python-can-remote server on 127.0.0.1:54701 in front of an
+  in-process virtual channel; the server fixes interface and channel, so a
+  client's bus request cannot make it open anything else (python-can-remote's
+  own server would take any key the server did not set from the client);
+- or any python-can interface the user names (`-i socketcan -c vcan0`).
+
+Pacing: an absolute schedule t_k = t_0 + k dt / realtime_factor (no drift);
+coarse sleep until 300 us before the tick, then a short spin. Reported: tick
+work time, lateness of each tick start, and overruns (ticks whose work ended
+after the next tick's start).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from .errors import ConfigError
+from .loop import NODE_HOST, Loop
+from .recorder import McapRecorder
+
+SPIN_S = 300e-6
+log = logging.getLogger("hil_sim.serve")
+
+
+def make_locked_server(host: str, port: int, interface: str, channel: str):
+    """A python-can-remote server whose bus is exactly (interface, channel), whatever a client asks."""
+    from can_remote import server as rs
+    from can_remote.protocol import RemoteProtocolBase
+
+    locked = {"interface": interface, "channel": channel}
+
+    class LockedProtocol(rs.RemoteServerProtocol):
+        def __init__(self, config, websocket):  # noqa: D401 - mirrors the parent, minus the client's config
+            RemoteProtocolBase.__init__(self, websocket)
+            event = self.recv()
+            if not event or event.get("type") != "bus_request":
+                raise rs.RemoteServerError("Client did not send a bus request")
+            asked = event["payload"].get("config", {})
+            ignored = {k: v for k, v in asked.items() if k not in ("bitrate", "data_bitrate", "fd", "receive_own_messages")}
+            if ignored:
+                log.info("ignoring client bus settings %r: this server serves %r only", ignored, locked)
+            self.config = dict(locked)
+            self.bus = can.Bus(**self.config)
+            self.send_bus_response(self.bus.channel_info)
+            self.running = True
+            self._send_tasks = {}
+            self._send_thread = threading.Thread(target=self._send_to_client, daemon=True)
+
+        def _send_to_client(self):
+            # the parent's loop dies with a traceback when a client goes away; end quietly instead
+            try:
+                while self.running:
+                    msg = self.bus.recv(0.5)
+                    if msg is not None:
+                        self.send_msg(msg)
+            except OSError as exc:
+                log.info("client gone: %s", exc)
+            finally:
+                self.running = False
+                self.bus.shutdown()
+
+        def run(self):
+            self._send_thread.start()
+            try:
+                self._receive_from_client()
+            except Exception as exc:  # noqa: BLE001 - a broken client connection, whatever its form
+                log.info("client connection ended: %s", exc)
+            finally:
+                self.running = False
+                if self._send_thread.is_alive():
+                    self._send_thread.join(3)
+
+    class LockedHandler(rs.ClientRequestHandler):
+        def log_message(self, fmt, *args):  # keep the terminal for the loop's own reports
+            log.debug(fmt, *args)
+
+        def start_websocket(self):
+            from can_remote.websocket import WebSocket, get_accept_key
+            self.send_response(101)
+            self.send_header("Upgrade", "WebSocket")
+            self.send_header("Connection", "Upgrade")
+            self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
+            protocols = [p.strip() for p in self.headers.get("Sec-WebSocket-Protocol", "can.json.v1").split(",")]
+            proto = "can.binary+json.v1" if "can.binary+json.v1" in protocols else "can.json.v1"
+            self.send_header("Sec-WebSocket-Protocol", proto)
+            self.end_headers()
+            websocket = WebSocket(None, proto, sock=self.request)
+            try:
+                protocol = LockedProtocol(self.server.config, websocket)
+            except Exception as exc:  # a client that does not speak the protocol: drop it, keep serving
+                log.info("client refused: %s", exc)
+                return
+            self.server.clients.append(protocol)
+            try:
+                protocol.run()
+            finally:
+                self.server.clients.remove(protocol)
+
+    class LockedServer(rs.RemoteServer):
+        def __init__(self):
+            import http.server
+            self.config = dict(locked)
+            self.clients = []
+            http.server.HTTPServer.__init__(self, (host, port), LockedHandler)
+
+        def handle_error(self, request, client_address):
+            log.info("connection from %s ended with an error", client_address)
+
+    return LockedServer()
+
+
+class SharedBus:
+    """The loop's window onto a python-can bus: publish every loop frame, collect outside frames."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.sent = 0
+        self.received = 0
+        self.dropped = 0
+
+    def publish(self, msg: can.Message, sender: str) -> None:
+        if sender == "external":
+            return  # it came from there
+        out = can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id, data=msg.data,
+                          is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch, is_remote_frame=msg.is_remote_frame)
+        try:
+            self.bus.send(out)
+            self.sent += 1
+        except can.CanError:
+            self.dropped += 1
+
+    def poll(self) -> list[can.Message]:
+        out = []
+        while True:
+            m = self.bus.recv(timeout=0.0)
+            if m is None:
+                return out
+            out.append(m)
+            self.received += 1
+
+
+def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float, duration_s: float | None,
+          stop: threading.Event, recorder: McapRecorder | None = None) -> dict:
+    dt_wall = 1.0 / rate_hz / realtime_factor
+    loop.bus.add_tap(shared.publish)
+    if recorder is not None:
+        loop.bus.add_tap(lambda m, s: recorder.frame(m))
+    ticks = None if duration_s is None else int(round(duration_s * rate_hz))
+    lateness, work = [], []
+    overruns = 0
+    t0 = time.monotonic() + 0.01
+    k = 0
+    while not stop.is_set() and (ticks is None or k < ticks):
+        deadline = t0 + k * dt_wall
+        now = time.monotonic()
+        if deadline - now > SPIN_S:
+            time.sleep(deadline - now - SPIN_S)
+        while time.monotonic() < deadline:
+            pass
+        start = time.monotonic()
+        lateness.append(start - deadline)
+        for m in shared.poll():
+            m.timestamp = loop.t_s
+            loop.bus.send("external", m)
+        loop.tick()
+        if recorder is not None:
+            recorder.truth(loop.t_s, loop.plant.tau_ext_Nm, list(loop.plant.truth.values()))
+        end = time.monotonic()
+        work.append(end - start)
+        if end > deadline + dt_wall:
+            overruns += 1
+        k += 1
+    lateness.sort()
+    work.sort()
+    pct = lambda xs, p: xs[min(len(xs) - 1, int(p * len(xs)))] * 1e6 if xs else 0.0  # noqa: E731
+    return {"ticks": k, "simulated_s": round(k / rate_hz, 6), "rate_hz": rate_hz,
+            "realtime_factor": realtime_factor, "overruns": overruns,
+            "lateness_us": {"median": round(pct(lateness, 0.5), 1), "p99": round(pct(lateness, 0.99), 1),
+                            "max": round(lateness[-1] * 1e6, 1) if lateness else 0.0},
+            "tick_work_us": {"median": round(pct(work, 0.5), 1), "p99": round(pct(work, 0.99), 1)},
+            "frames_to_shared_bus": shared.sent, "frames_from_shared_bus": shared.received,
+            "frames_dropped": shared.dropped}
+
+
+def cmd_serve(args) -> int:
+    from . import scenario as scn
+    from .cli import _overrides
+    over = _overrides(args.set)
+    sc = scn.load(args.scenario, over)
+    if args.rate_hz is not None:
+        if not 10.0 <= args.rate_hz <= 10000.0:
+            raise ConfigError("--rate-hz", "", args.rate_hz, "a rate in [10, 10000] Hz")
+        sc.dt_s = 1.0 / args.rate_hz
+    if not 0.01 <= args.realtime_factor <= 100.0:
+        raise ConfigError("--realtime-factor", "", args.realtime_factor, "a factor in [0.01, 100]")
+    if args.no_script:
+        sc.commands = []
+    loop = Loop(sc)
+    server = None
+    if args.interface:
+        kw = {"interface": args.interface}
+        if args.channel:
+            kw["channel"] = args.channel
+        try:
+            bus = can.Bus(**kw)
+        except Exception as e:  # python-can raises interface-specific errors
+            print(f"hil-sim serve: cannot open {kw}: {e}", file=sys.stderr)
+            return 4
+        where = f"python-can interface {args.interface} channel {args.channel}"
+    else:
+        channel = f"hil-sim-{os.getpid()}"
+        try:
+            server = make_locked_server(args.host, args.port, "virtual", channel)
+        except OSError as e:
+            print(f"hil-sim serve: cannot listen on {args.host}:{args.port}: {e.strerror or e}", file=sys.stderr)
+            return 4
+        threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True).start()
+        bus = can.Bus(interface="virtual", channel=channel)
+        where = f"python-can-remote ws://{args.host}:{server.server_port}/ (clients: -i remote -c ws://{args.host}:{server.server_port}/)"
+    shared = SharedBus(bus)
+    recorder = McapRecorder(Path(args.out), sc.robot.n, sc.firmware_params) if args.out else None
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rate = 1.0 / sc.dt_s
+    print(f"hil-sim serve: {sc.name} at {rate:g} Hz x{args.realtime_factor:g} on {where}; "
+          f"{'scripted host commands' if sc.commands else 'no scripted host (external host)'}", file=sys.stderr,
+          flush=True)
+    try:
+        stats = serve(loop, shared, rate, args.realtime_factor, args.duration, stop, recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
+        if server is not None:
+            server.shutdown()
+            server.server_close()
+        bus.shutdown()
+    if args.json:
+        print(json.dumps(stats, indent=2))
+    else:
+        print(f"hil-sim serve: stopped after {stats['ticks']} ticks ({stats['simulated_s']:g} s); lateness median "
+              f"{stats['lateness_us']['median']:.0f} us, p99 {stats['lateness_us']['p99']:.0f} us; tick work median "
+              f"{stats['tick_work_us']['median']:.0f} us, p99 {stats['tick_work_us']['p99']:.0f} us; "
+              f"{stats['overruns']} overruns", file=sys.stderr)
+    return 0

@@ -1,0 +1,235 @@
+"""The HIL loop through the real CLI: hil-sim run and hil-sim serve, MCAP, logs, real python-can clients."""
+from __future__ import annotations
+
+import base64
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+
+from hil_sim.recorder import read_messages
+from joint_firmware import protocol
+
+HIL = [sys.executable, "-m", "hil_sim.cli"]
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+
+
+def hil(*args, timeout=300, cwd=None):
+    return subprocess.run(HIL + list(args), capture_output=True, text=True, timeout=timeout, cwd=cwd, env=ENV)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    p = hil("run", "--duration", "1.2", "--json", "--out", str(d / "a.mcap"), "--log", str(d / "a.asc"),
+            "--plot", str(d / "a.png"), cwd=d)
+    assert p.returncode == 0, p.stderr
+    return d, json.loads(p.stdout)
+
+
+def test_run_json_summary_has_the_stable_keys_and_the_facts_of_the_default_scenario(default_run):
+    _, doc = default_run
+    for key in ("scenario", "seed", "duration_s", "ticks", "frames", "contacts", "detections", "detection_delay_ms",
+                "reflex", "faults"):
+        assert key in doc
+    assert doc["scenario"] == "hand_impact" and doc["ticks"] == 1200 and doc["duration_s"] == 1.2
+    (c,) = doc["contacts"]
+    assert set(c) >= {"link", "region", "onset_s", "release_s", "peak_force_N", "quasi_static_force_N",
+                      "limit_transient_N", "limit_quasi_static_N"}
+    assert c["link"] == 7 and c["region"] == "hand" and c["limit_transient_N"] == 280 and c["limit_quasi_static_N"] == 140
+    assert 0.5 < c["onset_s"] < 1.0 and c["peak_force_N"] > 20
+    kinds = [d["kind"] for d in doc["detections"]]
+    assert "collision" in kinds and all(set(d) == {"t_s", "kind", "joint", "isolated_link"} for d in doc["detections"])
+    assert 0 < doc["detection_delay_ms"] < 20
+    assert [s for _, s in doc["reflex"]][:4] == ["DISABLED", "OPERATIONAL", "CONTACT", "REACTION"]
+    assert doc["faults"] == []
+
+
+def test_run_writes_a_foxglove_readable_mcap_with_raw_and_decoded_topics(default_run):
+    d, doc = default_run
+    msgs = read_messages(d / "a.mcap")
+    topics = {t for t, _, _ in msgs}
+    assert {"/can", "/joint_states", "/firmware/residuals", "/firmware/state", "/firmware/events", "/sim/truth"} <= topics
+    can_msgs = [json.loads(data) for t, _, data in msgs if t == "/can"]
+    assert len(can_msgs) == doc["frames"]
+    sync = next(m for m in can_msgs if m["arbitration_id"] == 0x080)
+    v = protocol.codec("SYNC").decode(base64.b64decode(sync["data"]))
+    assert v["PROTOCOL_VERSION"] == protocol.PROTOCOL_VERSION
+    js = json.loads(next(data for t, _, data in msgs if t == "/joint_states"))
+    assert len(js["name"]) == 7 and len(js["position"]) == 7 and "sec" in js["timestamp"]
+    truth = [json.loads(data) for t, _, data in msgs if t == "/sim/truth"]
+    assert len(truth) == doc["ticks"] and max(c["force_mag_N"] for tr in truth for c in tr["contacts"]) > 20
+    res = json.loads(next(data for t, _, data in msgs if t == "/firmware/residuals"))
+    assert len(res["r_Nm"]) == 7 and res["collision_threshold_Nm"][0] in (10.0, 20.0)
+
+
+def test_run_log_and_plot_files_are_written_and_the_log_decodes_with_the_dbc(default_run):
+    d, doc = default_run
+    assert (d / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    db = cantools.database.load_file(str(protocol.DBC_PATH))
+    frames = list(can.LogReader(str(d / "a.asc")))
+    assert len(frames) == doc["frames"]
+    sensors = [f for f in frames if f.arbitration_id == 0x113]
+    assert sensors and "MOTOR_COUNTS" in db.decode_message(0x113, sensors[0].data)
+
+
+def test_same_scenario_and_seed_give_byte_identical_recordings_and_frames(tmp_path):
+    for name in ("a", "b"):
+        p = hil("run", "sea_impact", "--duration", "0.6", "--json", "--out", str(tmp_path / f"{name}.mcap"),
+                "--log", str(tmp_path / f"{name}.log"), cwd=tmp_path)
+        assert p.returncode == 0, p.stderr
+    assert (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
+    assert (tmp_path / "a.log").read_text() == (tmp_path / "b.log").read_text()
+    p = hil("run", "sea_impact", "--duration", "0.6", "--seed", "99", "--out", str(tmp_path / "c.mcap"), cwd=tmp_path)
+    assert p.returncode == 0
+    assert (tmp_path / "c.mcap").read_bytes() != (tmp_path / "a.mcap").read_bytes()  # the seed reaches the noise
+
+
+def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
+    out = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(HIL + ["run", "hand_impact", "--duration", "60", "--out", str(out)], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and (not out.exists() or out.stat().st_size < 200_000):
+            time.sleep(0.2)
+        assert out.exists() and out.stat().st_size >= 200_000
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    msgs = read_messages(out)
+    assert len(msgs) > 1000
+    assert all(json.loads(data) is not None for _, _, data in msgs)  # every recovered message is complete
+    times = [t for topic, t, _ in msgs if topic == "/sim/truth"]
+    assert times == sorted(times) and len(times) > 100
+
+
+def test_scenarios_lists_the_shipped_ones():
+    p = hil("scenarios")
+    assert p.returncode == 0
+    for name in ("hand_impact", "chest_impact", "clamping", "free_motion", "sea_impact", "model_error"):
+        assert name in p.stdout
+
+
+def test_bad_input_to_run_is_a_clear_message_not_a_traceback(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('duration_s = "long"\n')
+    p = hil("run", str(bad))
+    assert p.returncode == 3 and "duration_s = 'long': expected a finite number" in p.stderr
+    assert "Traceback" not in p.stderr
+    p = hil("run", "no_such_scenario")
+    assert p.returncode == 3 and "one of: chest_impact" in p.stderr
+    p = hil("run", "--set", "debounce_samples=0", "--duration", "0.1", "--out", "")
+    assert p.returncode == 3 and "allowed range [1, 50]" in p.stderr
+    p = hil("run", "--out", str(tmp_path / "x.txt"), "--duration", "0.1")
+    assert p.returncode == 3 and "a file ending in .mcap" in p.stderr
+    p = hil("run", "--out", str(tmp_path / "no" / "dir" / "x.mcap"), "--duration", "0.1")
+    assert p.returncode == 4 and "Traceback" not in p.stderr
+
+
+# ---- serve: a real server process and real clients in other processes
+
+@pytest.fixture
+def server(tmp_path):
+    port = free_port()
+    out = tmp_path / "serve.mcap"
+    proc = subprocess.Popen(HIL + ["serve", "sea_impact", "--port", str(port), "--realtime-factor", "0.5",
+                                   "--duration", "120", "--out", str(out)], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        time.sleep(0.1)
+    else:
+        proc.kill()
+        pytest.fail("hil-sim serve did not start: " + proc.stderr.read())
+    yield port, proc, out
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait(10)
+
+
+CLIENT = """
+import can, sys, time
+bus = can.Bus(interface="remote", channel=sys.argv[1])
+ids = set()
+t0 = time.time()
+while time.time() - t0 < 3.0:
+    m = bus.recv(0.2)
+    if m is not None:
+        ids.add(m.arbitration_id)
+bus.shutdown()
+print(" ".join(hex(i) for i in sorted(ids)))
+"""
+
+
+def test_a_plain_python_can_client_in_another_process_sees_sync_and_sensor_frames(server):
+    port, proc, out = server
+    p = subprocess.run([sys.executable, "-c", CLIENT, f"ws://127.0.0.1:{port}/"], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 0, p.stderr
+    ids = {int(x, 16) for x in p.stdout.split()}
+    assert 0x080 in ids and 0x111 in ids and 0x101 in ids  # SYNC, JOINT_SENSORS_1, JOINT_CMD_1
+    # and serve stops cleanly on SIGTERM, closing its recording
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(30) == 0
+    assert "stopped after" in proc.stderr.read()
+    from mcap.reader import make_reader
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()  # a finished file has its summary
+    assert summary is not None and summary.statistics.message_count > 100
+
+
+def test_python_can_logger_records_frames_from_serve_that_cantools_decodes(server, tmp_path):
+    port, proc, _ = server
+    log = tmp_path / "x.asc"
+    logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "remote", "-c", f"ws://127.0.0.1:{port}/",
+                               "-f", str(log)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(4)
+    logger.send_signal(signal.SIGINT)
+    logger.wait(30)
+    db = cantools.database.load_file(str(protocol.DBC_PATH))
+    frames = list(can.LogReader(str(log)))
+    assert len(frames) > 50
+    decoded = [db.decode_message(f.arbitration_id, f.data) for f in frames if f.arbitration_id == 0x111]
+    assert decoded and all("LINK_COUNTS" in d for d in decoded)
+
+
+def test_the_server_listens_on_loopback_only_and_a_client_cannot_choose_its_interface():
+    from hil_sim.serve import make_locked_server
+    import threading
+    server = make_locked_server("127.0.0.1", 0, "virtual", "locked-test")
+    port = server.server_port
+    assert server.server_address[0] == "127.0.0.1"
+    th = threading.Thread(target=server.serve_forever, daemon=True)
+    th.start()
+    try:
+        inside = can.Bus(interface="virtual", channel="locked-test")
+        # the client asks for socketcan on can0; it gets the served virtual channel, nothing else
+        client = can.Bus(interface="remote", channel=f"ws://127.0.0.1:{port}/", bustype_request="socketcan",
+                         can_interface="socketcan", receive_own_messages=False)
+        time.sleep(0.3)
+        inside.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+        m = client.recv(3.0)
+        assert m is not None and m.arbitration_id == 0x123
+        client.shutdown()
+        inside.shutdown()
+    finally:
+        server.shutdown()
+        server.server_close()
