@@ -46,12 +46,12 @@ def command_frames(n: int, ticks: int, tau: np.ndarray, fd: bool = False) -> lis
     return out
 
 
-def bench(robot_name: str, q0: np.ndarray, ticks: int = 3000, rounds: int = 3, fd: bool = False
-          ) -> tuple[float, float, int]:
+def bench(robot_name: str, q0: np.ndarray, ticks: int = 3000, rounds: int = 3, fd: bool = False,
+          substeps: int = 2) -> tuple[float, float, int]:
     best_median, best_p99 = float("inf"), float("inf")
     for _ in range(rounds):
         robot = load_builtin(robot_name)
-        plant = FlexibleJointPlant(robot)
+        plant = FlexibleJointPlant(robot, substeps=substeps)
         plant.set_state(q0)
         elec = JointElectronics(robot, seed=1)
         frames = command_frames(robot.n, ticks, plant.gravity_Nm(q0), fd)
@@ -83,11 +83,13 @@ def main() -> None:
     print(f"machine: {platform.machine()} python {platform.python_version()}, {len(__import__('os').sched_getaffinity(0))} cores")
     print(f"calibration: one numpy op on a 28-vector = {numpy_op_us():.2f} us")
     print(f"{'robot':<8} {'commands':<10} {'substeps':>8} {'median_us':>10} {'p99_us':>8}")
-    for name, q0, fd in (("sea1", np.array([0.2]), False),
-                         ("lwr7", np.array([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]), False),
-                         ("lwr7", np.array([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]), True)):
-        med, p99, sub = bench(name, q0, fd=fd)
+    q7 = np.array([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8])
+    for name, q0, fd, sub in (("sea1", np.array([0.2]), False, 2), ("lwr7", q7, False, 2), ("lwr7", q7, True, 2),
+                              ("lwr7", q7, True, 1)):
+        med, p99, sub = bench(name, q0, fd=fd, substeps=sub)
         print(f"{name:<8} {'FD 1x20B' if fd else 'classic':<10} {sub:>8} {med:10.1f} {p99:8.1f}")
+    print("accuracy (docs/PLANT.md): 2 substeps are the default; 1 substep keeps the energy test's relaxed start "
+          "at 4.3e-5 drift but halves the resolution of 8 ms contact transients")
     print(f"calibration after: {numpy_op_us():.2f} us")
 
 

@@ -89,6 +89,11 @@ class Firmware:
         self.host_resp = protocol.codec("HOST_RESP")
         self.param_req = protocol.codec("PARAM_REQ")
         self.param_resp = protocol.codec("PARAM_RESP")
+        # one lookup per received frame: ID -> (handler, joint); handler None queues a host request
+        self._dispatch = {c.frame_id: (self._rx_sensor, j) for j, c in enumerate(self.sens_codecs)}
+        self._dispatch.update({c.frame_id: (self._rx_aux, j) for j, c in enumerate(self.aux_codecs)})
+        self._dispatch[self.host_req.frame_id] = (None, 0)
+        self._dispatch[self.param_req.frame_id] = (None, 0)
         self.cmd_alive = [AliveCounterTx() for _ in range(n)]
         self.fd_alive = AliveCounterTx()
         limit = int(self.pv["e2e_error_limit"])
@@ -98,6 +103,8 @@ class Firmware:
         self.motor_raw = [0] * n
         self.link_raw = [0] * n
         self.flags = [dict() for _ in range(n)]
+        self.flag_bad = [False] * n  # encoder error or driver fault flagged by the module
+        self._rejected_since_reset = False
         self.fresh = [False] * n
         self.missing = [0] * n
         self.ever_seen = [False] * n
@@ -192,39 +199,34 @@ class Firmware:
     # ---- 1. receive
     def _receive(self, msg: can.Message) -> None:
         self.counters["frames_rx"] += 1
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            self.counters["frames_foreign"] += 1
+        entry = self._dispatch.get(msg.arbitration_id)
+        if entry is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.counters["frames_foreign"] += 1  # SYNC echoes, our own frames on a shared bus, other nodes
             return
-        fid = msg.arbitration_id
-        j = self.sens_codec.get(fid)
-        if j is not None:
-            return self._rx_sensor(j, msg)
-        j = self.aux_codec.get(fid)
-        if j is not None:
-            return self._rx_aux(j, msg)
-        if fid == self.host_req.frame_id or fid == self.param_req.frame_id:
+        handler, j = entry
+        if handler is None:
             self.host_queue.append(msg)
-            return
-        self.counters["frames_foreign"] += 1  # SYNC echoes, our own frames on a shared bus, other nodes
+        else:
+            handler(j, msg)
 
     def _rx_sensor(self, j: int, msg: can.Message) -> None:
         mon = self.sens_mon[j]
         try:
             v = self.sens_codecs[j].decode(msg.data)
         except protocol.CrcError:
-            self.counters["frames_bad"] += 1
-            mon.report(E2eResult.CRC)
+            self._reject(mon, E2eResult.CRC)
             return
         except protocol.ProtocolError:
-            self.counters["frames_bad"] += 1
-            mon.report(E2eResult.LENGTH)
+            self._reject(mon, E2eResult.LENGTH)
             return
         if mon.accept_counter(v["ALIVE"]) is not E2eResult.OK:
             self.counters["frames_bad"] += 1
+            self._rejected_since_reset = True
             return
         self.motor_raw[j] = v["MOTOR_COUNTS"]
         self.link_raw[j] = v["LINK_COUNTS"]
         self.flags[j] = v
+        self.flag_bad[j] = bool(v["ENC_MOTOR_ERR"] or v["ENC_LINK_ERR"] or v["DRIVER_FAULT"])
         self.fresh[j] = True
 
     def _rx_aux(self, j: int, msg: can.Message) -> None:
@@ -232,26 +234,33 @@ class Firmware:
         try:
             v = self.aux_codecs[j].decode(msg.data)
         except protocol.CrcError:
-            self.counters["frames_bad"] += 1
-            mon.report(E2eResult.CRC)
+            self._reject(mon, E2eResult.CRC)
             return
         except protocol.ProtocolError:
-            self.counters["frames_bad"] += 1
-            mon.report(E2eResult.LENGTH)
+            self._reject(mon, E2eResult.LENGTH)
             return
         if mon.accept_counter(v["ALIVE"]) is not E2eResult.OK:
             self.counters["frames_bad"] += 1
+            self._rejected_since_reset = True
             return
         self.sg_adc[j] = v["STRAIN_ADC"]
         self.sg_fresh[j] = True
         if v["FLT_OVERTEMP"] or v["FLT_GATE_DRIVER"] or v["FLT_OVERCURRENT"]:
             self.flags[j] = dict(self.flags[j], DRIVER_FAULT=1)
+            self.flag_bad[j] = True
+
+    def _reject(self, mon: E2eMonitor, result: E2eResult) -> None:
+        self.counters["frames_bad"] += 1
+        self._rejected_since_reset = True
+        mon.report(result)
 
     # ---- 2. fault checks
     def _fault_condition(self) -> tuple[FaultCode, int] | None:
         """The first fault condition present now, as (code, joint); None when all is well."""
         pv = self.pv
         timeout = int(pv["sensor_timeout_cycles"])
+        if not self._rejected_since_reset and not any(self.flag_bad) and max(self.missing) < timeout:
+            return None  # the every-tick case: no monitor can have tripped, no flag is set, nothing missing
         started = self.sm.state is not State.INIT or any(self.ever_seen)
         for j in range(self.n):
             if self.sens_mon[j].tripped:
@@ -277,9 +286,11 @@ class Firmware:
             pred_q = self.q + self.dq * self.dt
             pred_th = self.theta + self.dtheta * self.dt
             jump = pv["encoder_jump_rad"]
-            for j in range(self.n):
-                if self.fresh[j] and (abs(q_meas[j] - pred_q[j]) > jump or abs(theta_meas[j] - pred_th[j]) > jump):
-                    return FaultCode.ENCODER_JUMP, j + 1
+            big = (np.abs(q_meas - pred_q) > jump) | (np.abs(theta_meas - pred_th) > jump)
+            if big.any():
+                for j in np.nonzero(big)[0]:
+                    if self.fresh[j]:  # a joint without a fresh frame holds its last reading: no jump
+                        return FaultCode.ENCODER_JUMP, int(j) + 1
         if q_meas is not None:
             defl = np.abs(theta_meas - q_meas)
             j = int(np.argmax(defl))
@@ -353,6 +364,8 @@ class Firmware:
         self.ever_seen = [False] * self.n
         self.sg_bad = [0] * self.n
         self.flags = [dict() for _ in range(self.n)]
+        self.flag_bad = [False] * self.n
+        self._rejected_since_reset = False
         self.observer.initialized = False
         self.detector.reset()
         self.collision_latched_mask = 0

@@ -63,6 +63,9 @@ class E2eResult(enum.IntEnum):
     MISSING = 5
 
 
+_OK = E2eResult.OK
+
+
 class AliveCounterTx:
     """Sender side: the next ALIVE value, 0..15, +1 per frame sent."""
 
@@ -104,6 +107,11 @@ class E2eMonitor:
         """Judge a frame whose CRC and length already passed."""
         last = self.last_counter
         self.last_counter = counter
+        if last is not None and (counter - last) % ALIVE_MODULO == 1:
+            # the every-frame case, kept short: it runs for each protected frame of each joint
+            self.counts[_OK] += 1
+            self.consecutive_bad = 0
+            return _OK
         if last is None:
             result = E2eResult.OK
         else:
