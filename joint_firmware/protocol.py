@@ -198,7 +198,25 @@ def _generate(msg) -> tuple[Callable, Callable]:
     lines.append(f"        _bad_set({n!r}, v, _names)")
     lines.append("    try:")
     terms = []
+    runs = _flag_runs(data_sigs)
+    in_run = {i for run in runs for i in run}
+    for r, run in enumerate(runs):
+        # a run of adjacent 1-bit flags: one lookup of the tuple of their values gives the packed bits
+        # (False/True/0.0/1.0 hash like 0/1); anything else misses and takes the checked path per flag
+        xs = ", ".join(f"x{i}" for i in run)
+        lines.append(f"        g{r} = _runbits{len(run)}.get(({xs},))")
+        lines.append(f"        if g{r} is None:")
+        lines.append(f"            g{r} = 0")
+        for k, i in enumerate(run):
+            sig = data_sigs[i]
+            lines.append(f"            if not ({sig.minimum - 1e-6!r} <= x{i} <= {sig.maximum + 1e-6!r}):")
+            lines.append(f"                _bad_range({n!r}, {sig.name!r}, x{i}, {sig.minimum!r}, {sig.maximum!r})")
+            lines.append(f"            g{r} |= round(x{i}) << {k}")
+        start = data_sigs[run[0]].start
+        terms.append(f"(g{r} << {start})" if start else f"g{r}")
     for i, s in enumerate(data_sigs):
+        if i in in_run:
+            continue
         if _is_plain_flag(s):
             # 0/1 (also False/True/0.0/1.0, which hash alike) map straight to their raw bit;
             # anything else misses the table and takes the checked path below
@@ -242,7 +260,17 @@ def _generate(msg) -> tuple[Callable, Callable]:
     if aligned:
         lines.append(f"    a = _unpack(data)")
     out = []
+    dec_runs = _flag_runs(sigs)
+    dec_in_run = {}
+    for r, run in enumerate(dec_runs):
+        start = sigs[run[0]].start
+        lines.append(f"    f{r} = _bittuples{len(run)}[(word >> {start}) & {(1 << len(run)) - 1}]")
+        for k, i in enumerate(run):
+            dec_in_run[i] = f"f{r}[{k}]"
     for i, s in enumerate(sigs):
+        if i in dec_in_run:
+            out.append(f"{s.name!r}: {dec_in_run[i]}")
+            continue
         if s.name in aligned:
             # byte-aligned 8/16/32-bit field: struct already did sign and float
             field = f"a[{aligned[s.name]}]"
@@ -278,6 +306,13 @@ def _generate(msg) -> tuple[Callable, Callable]:
     lines.append("    return {" + ", ".join(out) + "}")
     if not any(s.name not in aligned for s in sigs):
         lines.remove("    word = _from_bytes(data, 'little')")
+    run_lengths = {len(run) for run in runs} | {len(run) for run in dec_runs}
+    fast += "".join(f", _runbits{m}=_runbits{m}" for m in sorted({len(run) for run in runs}))
+    dfast = "".join(f", _bittuples{m}=_bittuples{m}" for m in sorted({len(run) for run in dec_runs}))
+    lines[0] = f"def encode(v, {fast}):"
+    lines = [ln.replace("def decode(data, _from_bytes=_from_bytes, _unpack=_unpack, ",
+                        f"def decode(data, _from_bytes=_from_bytes, _unpack=_unpack{dfast}, ")
+             for ln in lines]
     src = "\n".join(lines)
     ns = {
         "_names": frozenset(names),
@@ -285,6 +320,8 @@ def _generate(msg) -> tuple[Callable, Callable]:
         "_f32_to_bits": _f32_to_bits, "_bits_to_f32": _bits_to_f32, "_lin_int": _lin_int,
         "_table": e2e.CRC8_TABLE, "_table2": _CRC8_TABLE2, "_flag": {0: 0, 1: 1},
         "_from_bytes": int.from_bytes, "_unpack": struct.Struct(fmt).unpack,
+        **{f"_runbits{m}": _RUNBITS[m] for m in run_lengths},
+        **{f"_bittuples{m}": _BITTUPLES[m] for m in run_lengths},
         "_crc_words": struct.Struct(f">{(L - 1) // 2}H{'x' * (L - 1 - 2 * ((L - 1) // 2))}x").unpack,
         "_crc_state": e2e.crc8_update(e2e.CRC8_INIT, e2e.id_prefix(fid)),
         "_crc_bytes": tuple(bytes((c,)) for c in range(256)),
@@ -315,6 +352,27 @@ def _aligned_struct(sigs, length: int) -> tuple[str, dict[str, int]]:
         index[s.name] = len(index)
         byte += s.length // 8
     return fmt, index
+
+
+FLAG_RUN_MIN = 3
+_RUNBITS = {m: {tuple((v >> k) & 1 for k in range(m)): v for v in range(1 << m)} for m in range(FLAG_RUN_MIN, 9)}
+_BITTUPLES = {m: tuple(tuple((v >> k) & 1 for k in range(m)) for v in range(1 << m)) for m in range(FLAG_RUN_MIN, 9)}
+
+
+def _flag_runs(sigs) -> list[list[int]]:
+    """Indices of runs (3 to 8 long) of plain flags on adjacent bits, in bit order."""
+    flags = sorted((s.start, i) for i, s in enumerate(sigs) if _is_plain_flag(s))
+    runs, cur = [], []
+    for start, i in flags:
+        if cur and start == sigs[cur[-1]].start + 1 and len(cur) < 8:
+            cur.append(i)
+        else:
+            if len(cur) >= FLAG_RUN_MIN:
+                runs.append(cur)
+            cur = [i]
+    if len(cur) >= FLAG_RUN_MIN:
+        runs.append(cur)
+    return runs
 
 
 def _is_plain_flag(sig) -> bool:

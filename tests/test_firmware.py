@@ -390,3 +390,39 @@ def test_no_frame_ever_crashes_the_firmware(frames):
 
 
 _FUZZ_RIG = Rig()
+
+
+def test_torque_commands_respect_the_rate_limit_outside_a_reaction():
+    # thresholds out of the way: the pose step below must not turn into a collision (a reaction bypasses
+    # the rate limit on purpose, see test_reflex_torque_is_gravity_plus_K_R_r)
+    high = {f"{k}_Nm_j{j}": 300.0 for k in ("contact_accel", "contact_nominal", "collision_accel",
+                                            "collision_nominal") for j in range(1, 8)}
+    rig = _operational_rig(params=high)
+    step = rig.fw.pv["dtau_max_Nm_s_j1"] * 0.001
+    rig.set_pose(READY_Q + np.eye(7)[0] * 0.01)  # a 10 mrad error on joint 1: the PD asks 6 Nm at once
+    prev, _, _ = rig.commands()
+    deltas = []
+    for _ in range(20):
+        rig.tick()
+        tau, _, _ = rig.commands()
+        deltas.append(np.abs(tau - prev))
+        prev = tau
+    deltas = np.array(deltas)
+    assert np.all(deltas <= step + 0.011)  # + the 0.01 Nm command resolution
+    assert np.sum(deltas[:, 0] >= step - 0.011) >= 3  # the limit was binding for several ticks on joint 1
+    assert rig.fw.state is State.OPERATIONAL
+
+
+def test_the_contact_force_estimate_recovers_a_force_from_its_joint_torques():
+    import pinocchio as pin
+    from joint_firmware.detection import contact_force_estimate
+    rig = Rig()
+    model, data = rig.model, rig.model.createData()
+    q = READY_Q
+    F = np.array([12.0, -30.0, 7.0])
+    offset = np.array([0.0, 0.05, 0.02])
+    for link in (4, 6, 7):  # links with at least three joints before them: J_p^T has full column rank
+        frame = model.addFrame(pin.Frame(f"p{link}", link, 0, pin.SE3(np.eye(3), offset), pin.FrameType.OP_FRAME))
+        J = pin.computeFrameJacobian(model, model.createData(), q, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3]
+        r = J.T @ F
+        np.testing.assert_allclose(contact_force_estimate(model, data, q, r, link, offset), F, atol=1e-9)

@@ -220,3 +220,43 @@ def test_strain_gauge_reads_the_true_joint_torque_and_a_broken_wire_reads_at_the
     frames = elec.on_sync(0.001, q, theta, np.zeros(7), np.zeros(7))
     v = [protocol.codec("JOINT_AUX_3").decode(m.data) for m in frames if m.arbitration_id == 0x123][0]
     assert v["STRAIN_ADC"] == 65535
+
+
+def test_joint_modules_drop_bad_commands_and_fall_back_to_the_brake_after_missed_cycles():
+    import can
+    from joint_firmware.e2e import AliveCounterTx
+    robot = load_builtin("sea1")
+    elec = JointElectronics(robot, SensorSettings(cmd_timeout_cycles=3), seed=0)
+    codec = protocol.codec("JOINT_CMD_1")
+    alive = AliveCounterTx()
+
+    def cmd(tau=5.0, corrupt=False, counter=None):
+        data = bytearray(codec.encode({"TAU_CMD": tau, "ENABLE": 1, "BRAKE": 0,
+                                       "ALIVE": alive.next() if counter is None else counter}))
+        if corrupt:
+            data[0] ^= 0xFF
+        return can.Message(arbitration_id=codec.frame_id, data=bytes(data), is_extended_id=False)
+
+    for _ in range(5):
+        elec.on_frame(cmd())
+        tau, brake = elec.end_cycle(0.001)
+    m = elec.mods[0]
+    assert m.enabled and brake[0] == 0 and tau[0] > 0
+    elec.on_frame(cmd(corrupt=True))  # bad CRC: dropped and counted, the driver keeps the last setpoint
+    elec.end_cycle(0.001)
+    assert m.cmd_dropped == 1 and m.enabled
+    for _ in range(2):  # nothing valid for 3 cycles in a row (the corrupted one was the first)
+        elec.end_cycle(0.001)
+    tau, brake = elec.end_cycle(0.001)
+    assert m.flt_cmd_timeout and not m.enabled and brake[0] == 1
+    # valid commands alone do not clear it: the latched fault needs a fresh enable edge
+    for _ in range(3):
+        elec.on_frame(cmd())
+        tau, brake = elec.end_cycle(0.001)
+    assert m.flt_cmd_timeout and brake[0] == 1
+    off = codec.encode({"TAU_CMD": 0.0, "ENABLE": 0, "BRAKE": 1, "ALIVE": alive.next()})
+    elec.on_frame(can.Message(arbitration_id=codec.frame_id, data=off, is_extended_id=False))
+    elec.end_cycle(0.001)
+    elec.on_frame(cmd())
+    tau, brake = elec.end_cycle(0.001)
+    assert not m.flt_cmd_timeout and m.enabled and brake[0] == 0

@@ -192,3 +192,17 @@ def test_e2e_monitor_rejects_repeated_and_skipped_counters_and_trips_after_the_l
 def test_alive_counter_increments_modulo_16():
     tx = e2e.AliveCounterTx()
     assert [tx.next() for _ in range(18)] == list(range(16)) + [0, 1]
+
+
+def test_flags_given_as_bools_or_floats_encode_like_cantools():
+    # the packed-flag fast path must agree with cantools' rounding for any accepted value
+    c = protocol.codec("JOINT_CMD_FD")
+    m = DB.get_message_by_name("JOINT_CMD_FD")
+    v = {**{f"TAU_CMD_{j}": 0.0 for j in range(1, 8)}, **{f"ENABLE_{j}": [True, 0.7, 1.0, 0, 0.2, False, 1][j - 1]
+                                                         for j in range(1, 8)},
+         **{f"BRAKE_{j}": 1 for j in range(1, 8)}, "ALIVE": 2}
+    data = c.encode(v)
+    assert data == m.encode(dict(v, CRC=data[-1]), strict=True)
+    assert [c.decode(data)[f"ENABLE_{j}"] for j in range(1, 8)] == [1, 1, 1, 0, 0, 0, 1]
+    with pytest.raises(SignalRangeError, match="ENABLE_3: 1.5 outside"):
+        c.encode(dict(v, ENABLE_3=1.5))
