@@ -1,19 +1,461 @@
-"""`jointctl`: host CLI for a running HIL loop or a real controller."""
+"""`jointctl`: host CLI for a running HIL loop or a real controller, on any python-can interface.
+
+Bus options are python-can's (`-i/-c/-b/--fd/--data-bitrate`, `CAN_INTERFACE`,
+`CAN_CHANNEL`, `~/.canrc`); with nothing configured it connects to the default
+`hil-sim serve` (`remote`, ws://127.0.0.1:54701/).
+
+Exit codes: 0 done; 1 rejected by the firmware (its reason printed); 2 usage error
+(also: an argument outside the parameter table's range, refused before sending);
+3 no answer (the interface and channel tried, and how to start hil-sim serve).
+"""
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
+import time
+
+import can
+
+from joint_firmware import params as P
+from joint_firmware import protocol
+from joint_firmware.protocol import Command, ParamOp, State, Status, Strategy
+
+from . import builders
+from .client import HostClient, NoAnswer, is_ok, status_text
+
+EXIT_OK, EXIT_REJECTED, EXIT_USAGE, EXIT_NO_ANSWER = 0, 1, 2, 3
+DEFAULT_REMOTE = "ws://127.0.0.1:54701/"
+STATES = protocol.choices("TELEM_STATE", "STATE")
+FAULTS = protocol.choices("TELEM_STATE", "FAULT_CODE")
+STRATEGIES = protocol.choices("TELEM_STATE", "STRATEGY")
+
+
+class Usage(Exception):
+    pass
+
+
+class Rejected(Exception):
+    pass
+
+
+def bus_config(args) -> dict:
+    given = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("bitrate", args.bitrate),
+                               ("data_bitrate", args.data_bitrate)) if v is not None}
+    if args.fd:
+        given["fd"] = True
+    try:
+        cfg = can.util.load_config(config=given)  # CAN_INTERFACE, CAN_CHANNEL, ~/.canrc fill the rest
+    except can.exceptions.CanInterfaceNotImplementedError:
+        cfg = dict(given, interface="remote")
+        cfg.setdefault("channel", DEFAULT_REMOTE)
+    if cfg.get("interface") == "remote" and not cfg.get("channel"):
+        cfg["channel"] = DEFAULT_REMOTE
+    return cfg
+
+
+def open_bus(cfg: dict) -> can.BusABC:
+    try:
+        return can.Bus(**cfg)
+    except Exception as e:  # python-can raises per-interface errors (OSError, CanInitializationError, ...)
+        raise NoAnswer(f"cannot open {cfg.get('interface')} channel {cfg.get('channel')}: {e}") from None
+
+
+def _reason(resp: dict, what: str) -> str:
+    st = resp["STATUS"]
+    text = f"{what}: {status_text(st)}"
+    if st == Status.NOT_ALLOWED:
+        detail = resp.get("DETAIL", resp.get("VALUE"))
+        state = STATES.get(int(detail), str(detail)) if detail is not None else "?"
+        text += f" in state {state}"
+    elif st == Status.BAD_ARGUMENT:
+        bound = "minimum" if resp.get("DETAIL") == 1 else "maximum" if resp.get("DETAIL") == 2 else "bound"
+        text += f" (the firmware's {bound}: {resp['VALUE']:g})"
+    elif st == Status.BUSY:
+        text += " (a reaction or a motion is in progress)"
+    return text
+
+
+def _command(client: HostClient, build, what: str) -> dict:
+    resp = client.request(build)
+    if not is_ok(resp):
+        raise Rejected(_reason(resp, what))
+    return resp
+
+
+def _param(client: HostClient, name: str) -> dict:
+    p = P.lookup(name)
+    out = {"name": p.name, "index": f"0x{p.index:04X}", "unit": p.unit, "min": p.minimum, "max": p.maximum,
+           "write": p.write.value}
+    resp = client.request(lambda s: builders.param_read(s, p.name), is_param=True)
+    if resp["STATUS"] != Status.OK:
+        raise Rejected(_reason(resp, f"param get {p.name}"))
+    out["value"] = resp["VALUE"]
+    return out
+
+
+def cmd_status(client: HostClient, args) -> dict:
+    resp = _command(client, builders.get_state, "status")
+    tel = client.gather_telemetry(seconds=max(1.0, client.timeout * 2))
+    st = tel.state or {}
+    n = len(tel.joints)
+    phase = "accel" if st.get("PHASE_ACCEL") else "nominal"
+    joints = []
+    for j in range(1, n + 1):
+        v = tel.joints[j]
+        contact = _param(client, f"contact_{phase}_Nm_j{j}")["value"]
+        collision = _param(client, f"collision_{phase}_Nm_j{j}")["value"]
+        joints.append({"joint": j, "q_rad": v["Q"], "dq_rad_s": v["DQ"], "tau_J_Nm": v["TAU_J"],
+                       "residual_Nm": v["RESIDUAL"], "contact_threshold_Nm": contact,
+                       "collision_threshold_Nm": collision,
+                       "level": "collision" if abs(v["RESIDUAL"]) > collision else
+                       "contact" if abs(v["RESIDUAL"]) > contact else "free"})
+    state = STATES.get(int(resp["VALUE"]), str(resp["VALUE"]))
+    return {"state": state, "fault": FAULTS.get(st.get("FAULT_CODE", 0), "?"), "fault_joint": st.get("FAULT_JOINT", 0),
+            "collision_joint": st.get("COLLISION_JOINT", 0), "collision_mask": st.get("COLLISION_MASK", 0),
+            "contact_mask": st.get("CONTACT_MASK", 0), "isolated_link": st.get("ISOLATED_LINK", 0),
+            "strategy": STRATEGIES.get(st.get("STRATEGY", 0), "?"), "phase": phase, "joints": joints}
+
+
+def print_status(doc: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+    con = Console()
+    head = f"state [bold]{doc['state']}[/bold], fault {doc['fault']}"
+    if doc["fault_joint"]:
+        head += f" (joint {doc['fault_joint']})"
+    if doc["collision_joint"]:
+        head += f", [red]collision on joint {doc['collision_joint']}[/red] (isolated link >= {doc['isolated_link']})"
+    con.print(head + f", strategy {doc['strategy']}, thresholds: {doc['phase']}")
+    t = Table()
+    for col in ("joint", "q (deg)", "tau_J (Nm)", "residual (Nm)", "contact / collision (Nm)", ""):
+        t.add_column(col)
+    for j in doc["joints"]:
+        t.add_row(str(j["joint"]), f"{math.degrees(j['q_rad']):8.2f}", f"{j['tau_J_Nm']:8.2f}",
+                  f"{j['residual_Nm']:8.2f}", f"{j['contact_threshold_Nm']:g} / {j['collision_threshold_Nm']:g}",
+                  {"collision": "[red]COLLISION[/red]", "contact": "[yellow]contact[/yellow]"}.get(j["level"], ""))
+    con.print(t)
+
+
+def cmd_move(client: HostClient, args) -> dict:
+    targets = [math.radians(x) for x in args.targets] if args.deg else list(args.targets)
+    duration = args.duration or 0.0
+    if args.speed is not None:
+        if args.speed <= 0:
+            raise Usage("--speed must be > 0 (rad/s, or deg/s with --deg)")
+        tel = client.gather_telemetry(seconds=1.0)
+        if len(tel.joints) < len(targets):
+            raise NoAnswer("no joint telemetry to measure the distance for --speed")
+        speed = math.radians(args.speed) if args.deg else args.speed
+        dist = max(abs(q - tel.joints[j + 1]["Q"]) for j, q in enumerate(targets))
+        duration = dist / speed
+    for j, q in enumerate(targets):
+        _command(client, lambda s, j=j, q=q: builders.set_target(s, j + 1, q), f"move: target of joint {j + 1}")
+    resp = _command(client, lambda s: builders.move(s, duration), "move")
+    return {"duration_s": resp["VALUE"], "targets_rad": targets}
+
+
+def cmd_param(client: HostClient, args) -> dict | list:
+    if args.param_verb == "list":
+        rows = [{"index": f"0x{p.index:04X}", "name": p.name, "unit": p.unit, "default": p.default, "min": p.minimum,
+                 "max": p.maximum, "write": p.write.value, "doc": p.doc} for p in P.TABLE]
+        return rows
+    try:
+        p = P.lookup(args.name)
+    except KeyError:
+        raise Usage(f"unknown parameter {args.name!r} (see `jointctl param list`)") from None
+    if args.param_verb == "get":
+        return _param(client, p.name)
+    try:
+        value = float(args.value)
+    except ValueError:
+        raise Usage(f"{args.value!r} is not a number") from None
+    reason = p.check(value)
+    if reason:
+        raise Usage(f"refused before sending: {reason}")
+    resp = client.request(lambda s: builders.param_write(s, p.name, value), is_param=True)
+    if resp["STATUS"] != Status.OK:
+        raise Rejected(_reason(resp, f"param set {p.name}") + (
+            " (a safety parameter: write it with the arm disabled)" if resp["STATUS"] == Status.NOT_ALLOWED else ""))
+    return {"name": p.name, "value": resp["VALUE"]}
+
+
+def parse_cansend(text: str) -> can.Message:
+    """can-utils' cansend syntax: 123#DEADBEEF, 12345678#00 (extended), 123#R (remote), 123##1AABB (FD, flags)."""
+    ident, sep, rest = text.partition("#")
+    if not sep or not ident or len(ident) not in (3, 8):
+        raise Usage(f"{text!r}: expected <3 or 8 hex digits>#<data>, e.g. 601#0100000000000000")
+    try:
+        fid = int(ident, 16)
+    except ValueError:
+        raise Usage(f"{text!r}: {ident!r} is not hex") from None
+    extended = len(ident) == 8
+    fd = brs = False
+    if rest.startswith("#"):
+        if len(rest) < 2:
+            raise Usage(f"{text!r}: FD frames need a flags digit after ##")
+        flags = int(rest[1], 16)
+        fd, brs, rest = True, bool(flags & 1), rest[2:]
+    if rest.upper().startswith("R") and not fd:
+        return can.Message(arbitration_id=fid, is_extended_id=extended, is_remote_frame=True)
+    hexdata = rest.replace(".", "")
+    if len(hexdata) % 2:
+        raise Usage(f"{text!r}: data must be whole bytes (pairs of hex digits)")
+    try:
+        data = bytes.fromhex(hexdata)
+    except ValueError:
+        raise Usage(f"{text!r}: data is not hex") from None
+    if len(data) > (64 if fd else 8):
+        raise Usage(f"{text!r}: {len(data)} bytes, at most {64 if fd else 8}")
+    if fid > (0x1FFFFFFF if extended else 0x7FF):
+        raise Usage(f"{text!r}: ID out of range for a {'29' if extended else '11'}-bit identifier")
+    return can.Message(arbitration_id=fid, is_extended_id=extended, data=data, is_fd=fd, bitrate_switch=brs)
+
+
+def describe(msg: can.Message) -> str:
+    data = bytes(msg.data).hex(" ").upper()
+    line = f"{msg.arbitration_id:>8X}  [{len(msg.data):2d}]  {data:<24}"
+    c = protocol.CODECS_BY_ID.get(msg.arbitration_id) if not msg.is_extended_id else None
+    if c is None:
+        return line + "  (not in protocol.dbc)"
+    try:
+        v = c.decode(msg.data)
+    except protocol.ProtocolError as e:
+        return line + f"  {c.name}: {e}"
+    sig = ", ".join(f"{k}={c.signal(k).choices.get(x, x) if c.signal(k).choices else round(x, 4)}"
+                    for k, x in v.items() if k not in ("CRC",))
+    return line + f"  {c.name} {sig}"
+
+
+def cmd_dump(bus: can.BusABC, args) -> int:
+    deadline = time.monotonic() + args.duration if args.duration else None
+    n = 0
+    try:
+        while (args.count is None or n < args.count) and (deadline is None or time.monotonic() < deadline):
+            msg = bus.recv(timeout=0.2)
+            if msg is None:
+                continue
+            if args.ids and msg.arbitration_id not in args.ids:
+                continue
+            print(describe(msg), flush=True)
+            n += 1
+    except KeyboardInterrupt:
+        pass
+    return EXIT_OK
+
+
+def cmd_monitor(client: HostClient, args) -> int:
+    from rich.live import Live
+    from rich.table import Table
+    from joint_firmware.e2e import E2eMonitor, E2eResult
+    monitors: dict[int, E2eMonitor] = {}
+    counts: dict[int, int] = {}
+    e2e_errors = {"CRC": 0, "counter": 0, "length": 0}
+    last = time.monotonic()
+    rates: dict[int, float] = {}
+    tel = client.telemetry
+    thresholds = {}
+    deadline = time.monotonic() + args.duration if args.duration else None
+
+    def table() -> Table:
+        st = tel.state or {}
+        t = Table(title=f"{STATES.get(st.get('STATE', -1), '?')}  fault {FAULTS.get(st.get('FAULT_CODE', 0), '?')}"
+                        f"  collision joint {st.get('COLLISION_JOINT', 0)}  E2E errors {e2e_errors}")
+        t.add_column("joint")
+        t.add_column("residual vs collision threshold")
+        t.add_column("Nm")
+        for j, v in sorted(tel.joints.items()):
+            thr = thresholds.get(j, 10.0)
+            frac = min(1.0, abs(v["RESIDUAL"]) / thr) if thr else 0.0
+            bar = "#" * int(round(30 * frac))
+            color = "red" if frac >= 1 else "yellow" if frac > 0.5 else "green"
+            t.add_row(str(j), f"[{color}]{bar:<30}[/{color}]", f"{v['RESIDUAL']:7.2f} / {thr:g}")
+        t.caption = "frames/s: " + ", ".join(f"{k:03X}:{r:.0f}" for k, r in sorted(rates.items())[:14])
+        return t
+
+    try:
+        with Live(table(), refresh_per_second=5) as live:
+            while deadline is None or time.monotonic() < deadline:
+                msg = client.bus.recv(timeout=0.1)
+                if msg is not None:
+                    tel.take(msg)
+                    counts[msg.arbitration_id] = counts.get(msg.arbitration_id, 0) + 1
+                    c = protocol.CODECS_BY_ID.get(msg.arbitration_id)
+                    if c is not None and c.protected:
+                        mon = monitors.setdefault(msg.arbitration_id, E2eMonitor(1 << 30))
+                        try:
+                            v = c.decode(msg.data)
+                            r = mon.accept_counter(v["ALIVE"])
+                            if r is not E2eResult.OK:
+                                e2e_errors["counter"] += 1
+                        except protocol.CrcError:
+                            e2e_errors["CRC"] += 1
+                        except protocol.ProtocolError:
+                            e2e_errors["length"] += 1
+                now = time.monotonic()
+                if now - last >= 0.5:
+                    rates = {k: v / (now - last) for k, v in counts.items()}
+                    counts = {}
+                    last = now
+                    if not thresholds and tel.joints:
+                        for j in tel.joints:
+                            try:
+                                thresholds[j] = _param(client, f"collision_nominal_Nm_j{j}")["value"]
+                            except (NoAnswer, Rejected):
+                                pass
+                    live.update(table())
+    except KeyboardInterrupt:
+        pass
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="jointctl", description="Host CLI for the joint controller: commands, "
+                                 "parameters, status and a live monitor over any python-can interface.")
+    ap.add_argument("-i", "--interface", help="python-can interface (default: CAN_INTERFACE / ~/.canrc, else "
+                    "remote to a local hil-sim serve)")
+    ap.add_argument("-c", "--channel", help=f"python-can channel (default for remote: {DEFAULT_REMOTE})")
+    ap.add_argument("-b", "--bitrate", type=int)
+    ap.add_argument("--fd", action="store_true", help="CAN FD")
+    ap.add_argument("--data-bitrate", type=int)
+    ap.add_argument("--timeout", type=float, default=0.5, help="seconds to wait for each answer (default 0.5)")
+    ap.add_argument("--retries", type=int, default=2, help="resends before giving up (default 2)")
+    ap.add_argument("--json", action="store_true", help="machine-readable output (one-shot commands)")
+    sub = ap.add_subparsers(dest="verb", metavar="COMMAND")
+    sub.add_parser("status", help="state, fault, per-joint q, tau_J, residual against thresholds")
+    for name, hlp in (("enable", "enable the drives"), ("disable", "disable the drives (brakes)"),
+                      ("stop", "stop the current motion"), ("ack", "acknowledge a collision"),
+                      ("reset", "reset a fault")):
+        sub.add_parser(name, help=hlp)
+    m = sub.add_parser("move", help="move to joint targets (point to point)")
+    m.add_argument("targets", nargs="+", type=float, help="one target per joint")
+    unit = m.add_mutually_exclusive_group()
+    unit.add_argument("--deg", action="store_true", help="targets (and --speed) in degrees")
+    unit.add_argument("--rad", action="store_true", help="targets in radians (default)")
+    timing = m.add_mutually_exclusive_group()
+    timing.add_argument("--duration", type=float, help="seconds (default: as fast as the limits allow)")
+    timing.add_argument("--speed", type=float, help="peak speed of the farthest joint (rad/s, or deg/s with --deg)")
+    s = sub.add_parser("strategy", help="choose the reflex strategy")
+    s.add_argument("name", choices=[x.name.lower() for x in Strategy])
+    p = sub.add_parser("param", help="list, get or set firmware parameters")
+    psub = p.add_subparsers(dest="param_verb", metavar="list|get|set", required=True)
+    psub.add_parser("list")
+    g = psub.add_parser("get")
+    g.add_argument("name", help="parameter name or index (0x0130)")
+    st = psub.add_parser("set")
+    st.add_argument("name")
+    st.add_argument("value")
+    mon = sub.add_parser("monitor", help="live table: state, residual bars, frame rates, E2E errors")
+    mon.add_argument("--duration", type=float, default=None)
+    snd = sub.add_parser("send", help="send one frame, can-utils cansend syntax (123#DEADBEEF)")
+    snd.add_argument("frame")
+    d = sub.add_parser("dump", help="print frames decoded with the DBC, like candump with names")
+    d.add_argument("--count", type=int, default=None)
+    d.add_argument("--duration", type=float, default=None)
+    d.add_argument("--ids", type=lambda x: [int(i, 16) for i in x.split(",")], default=None,
+                   help="comma-separated hex IDs to show")
+    return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="jointctl", description="Host CLI: commands, parameters, status, monitor, replay.")
-    ap.add_argument("verb", nargs="?", help="status, enable, disable, move, stop, strategy, ack, reset, param, monitor, send, dump, replay")
-    args, _rest = ap.parse_known_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    json_anywhere = "--json" in argv  # accepted before or after the command, as users type it
+    argv = [a for a in argv if a != "--json"]
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    args.json = args.json or json_anywhere
+    try:
+        return _main(args, ap)
+    except BrokenPipeError:  # output piped into head & co.: stop quietly
+        sys.stderr.close()
+        return EXIT_OK
+
+
+def _main(args, ap) -> int:
     if args.verb is None:
         ap.print_help()
-        return 2
-    print(f"jointctl {args.verb}: not implemented yet", file=sys.stderr)
-    return 2
+        return EXIT_USAGE
+    out = sys.stdout
+    if args.verb == "param" and args.param_verb == "list":
+        rows = cmd_param(None, args)
+        if args.json:
+            print(json.dumps(rows, indent=2))
+        else:
+            for r in rows:
+                print(f"{r['index']} {r['name']:<28} {r['default']:>10g} {r['unit']:<12} [{r['min']:g}, {r['max']:g}]"
+                      f"  {r['write']}")
+        return EXIT_OK
+    cfg = bus_config(args)
+    try:
+        if args.verb == "send":
+            msg = parse_cansend(args.frame)  # check before opening anything
+        if args.verb == "param" and args.param_verb == "set":
+            p = P.lookup(args.name) if args.name in P.BY_NAME or args.name.lower().startswith("0x") else None
+            if p is None:
+                raise Usage(f"unknown parameter {args.name!r} (see `jointctl param list`)")
+            try:
+                reason = p.check(float(args.value))
+            except ValueError:
+                raise Usage(f"{args.value!r} is not a number") from None
+            if reason:
+                raise Usage(f"refused before sending: {reason}")
+        bus = open_bus(cfg)
+    except Usage as e:
+        print(f"jointctl: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except NoAnswer as e:
+        print(f"jointctl: {e}\n  start a simulated controller with: hil-sim serve", file=sys.stderr)
+        return EXIT_NO_ANSWER
+    client = HostClient(bus, args.timeout, args.retries)
+    try:
+        if args.verb == "send":
+            bus.send(msg)
+            return EXIT_OK
+        if args.verb == "dump":
+            return cmd_dump(bus, args)
+        if args.verb == "monitor":
+            return cmd_monitor(client, args)
+        if args.verb == "status":
+            doc = cmd_status(client, args)
+            print(json.dumps(doc, indent=2)) if args.json else print_status(doc)
+            return EXIT_OK
+        if args.verb == "move":
+            doc = cmd_move(client, args)
+        elif args.verb == "param":
+            doc = cmd_param(client, args)
+        elif args.verb == "strategy":
+            value = int(Strategy[args.name.upper()])
+            _command(client, lambda s: builders.set_strategy(s, value), f"strategy {args.name}")
+            doc = {"strategy": args.name}
+        else:
+            build = {"enable": builders.enable, "disable": builders.disable, "stop": builders.stop,
+                     "ack": builders.ack, "reset": builders.reset_fault}[args.verb]
+            _command(client, build, args.verb)
+            doc = {"command": args.verb, "status": "OK"}
+        if args.json:
+            print(json.dumps(doc, indent=2), file=out)
+        else:
+            print(" ".join(f"{k}={v}" for k, v in doc.items()), file=out)
+        return EXIT_OK
+    except Usage as e:
+        print(f"jointctl: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except Rejected as e:
+        print(f"jointctl: rejected by the firmware: {e}", file=sys.stderr)
+        return EXIT_REJECTED
+    except builders.ArgumentError as e:
+        print(f"jointctl: refused before sending: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except NoAnswer:
+        print(f"jointctl: no answer on {cfg.get('interface')} channel {cfg.get('channel')} within "
+              f"{args.timeout:g} s x {args.retries + 1} tries\n  is a controller on that bus? start a simulated "
+              f"one with: hil-sim serve", file=sys.stderr)
+        return EXIT_NO_ANSWER
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        bus.shutdown()
 
 
 if __name__ == "__main__":

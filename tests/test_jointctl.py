@@ -1,0 +1,168 @@
+"""jointctl end to end: against hil-sim serve in a subprocess, on the in-process virtual bus, and alone."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import pytest
+
+from hil_sim import scenario
+from hil_sim.loop import Loop
+from hil_sim.serve import SharedBus, serve
+from host_tools import builders
+from host_tools.cli import main as jointctl_main, parse_cansend
+from joint_firmware import protocol
+
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+JOINTCTL = [sys.executable, "-m", "host_tools.cli"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_builders_pin_their_exact_bytes():
+    assert bytes(builders.enable(7).data) == bytes([1, 7, 0, 0, 0, 0, 0, 0])
+    assert builders.enable(7).arbitration_id == 0x601
+    m = builders.set_target(8, 3, 1.5)
+    assert bytes(m.data) == bytes([4, 8, 3, 0]) + bytes.fromhex("0000c03f")  # float32 1.5, little endian
+    m = builders.param_write(9, "debounce_samples", 5)
+    assert m.arbitration_id == 0x602 and bytes(m.data) == bytes([2, 9, 0x00, 0x02]) + bytes.fromhex("0000a040")
+    assert bytes(builders.move(10, 0.0).data) == bytes([5, 10, 0, 0, 0, 0, 0, 0])
+    with pytest.raises(builders.ArgumentError, match=r"outside the allowed range \[1, 50\]"):
+        builders.param_write(1, "debounce_samples", 99)
+
+
+def test_cansend_syntax():
+    m = parse_cansend("601#0107000000000000")
+    assert m.arbitration_id == 0x601 and bytes(m.data) == bytes([1, 7, 0, 0, 0, 0, 0, 0]) and not m.is_extended_id
+    assert parse_cansend("1ABCDEF0#11.22").is_extended_id and bytes(parse_cansend("1ABCDEF0#11.22").data) == b"\x11\x22"
+    assert parse_cansend("123#R").is_remote_frame
+    fd = parse_cansend("100##1" + "00" * 20)
+    assert fd.is_fd and fd.bitrate_switch and len(fd.data) == 20
+    for bad in ("12#00", "123#0", "800#00", "123#" + "00" * 9, "xyz#00"):
+        with pytest.raises(Exception):
+            parse_cansend(bad)
+
+
+def _run(args, timeout=60):
+    return subprocess.run(JOINTCTL + args, capture_output=True, text=True, timeout=timeout, env=ENV)
+
+
+def _wait_state(bus_args, want, seconds=20.0, runner=None):
+    deadline = time.time() + seconds
+    doc = None
+    while time.time() < deadline:
+        doc = runner(bus_args + ["--json", "status"])
+        if doc and doc["state"] == want:
+            return doc
+        time.sleep(0.3)
+    raise AssertionError(f"state {want} not reached: {doc}")
+
+
+def _subprocess_runner(args):
+    p = _run(args)
+    return json.loads(p.stdout) if p.returncode == 0 else None
+
+
+def _flow(bus_args, run, runner):
+    # GIVEN the 1-DoF pendulum with a forearm at +20 degrees, nothing scripted: jointctl is the host,
+    # and like a real host it waits for the controller to come up (ENABLE in INIT is refused)
+    _wait_state(bus_args, "DISABLED", runner=runner)
+    assert run(bus_args + ["enable"])[0] == 0
+    doc = _wait_state(bus_args, "OPERATIONAL", runner=runner)
+    assert doc["joints"][0]["collision_threshold_Nm"] == 10.0
+    # a safety parameter cannot change while operational: rejected by the firmware, with its status
+    rc, out, err = run(bus_args + ["param", "set", "collision_nominal_Nm_j1", "12"])
+    assert rc == 1 and "NOT_ALLOWED in state OPERATIONAL" in err
+    # a value outside the table's range is refused before anything is sent, naming the range
+    rc, out, err = run(bus_args + ["param", "set", "collision_nominal_Nm_j1", "900"])
+    assert rc == 2 and "allowed range [0.1, 300]" in err
+    # WHEN it moves into the forearm
+    rc, out, err = run(bus_args + ["move", "40", "--deg"])
+    assert rc == 0, err
+    # THEN status shows the collision on joint 1, held until acknowledged
+    doc = _wait_state(bus_args, "HOLD", runner=runner)
+    assert doc["collision_joint"] == 1
+    assert run(bus_args + ["ack"])[0] == 0
+    doc = _wait_state(bus_args, "OPERATIONAL", runner=runner)
+    assert doc["collision_joint"] == 0
+
+
+def test_the_host_flow_against_hil_sim_serve_in_a_subprocess(tmp_path):
+    port = free_port()
+    server = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", "serve", "sea_impact", "--no-script",
+                               "--port", str(port), "--realtime-factor", "0.5", "--duration", "300"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV, cwd=tmp_path)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        bus_args = ["-i", "remote", "-c", f"ws://127.0.0.1:{port}/", "--timeout", "1.0"]
+
+        def run(args):
+            p = _run(args)
+            return p.returncode, p.stdout, p.stderr
+        _flow(bus_args, run, _subprocess_runner)
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(30)
+
+
+def test_the_same_flow_on_the_in_process_virtual_bus(capsys):
+    channel = f"jointctl-{time.monotonic_ns()}"
+    sc = scenario.load("sea_impact")
+    sc.commands = []
+    loop = Loop(sc)
+    shared = SharedBus(can.Bus(interface="virtual", channel=channel))
+    stop = threading.Event()
+    th = threading.Thread(target=serve, args=(loop, shared, 1000.0, 0.5, None, stop), daemon=True)
+    th.start()
+    bus_args = ["-i", "virtual", "-c", channel, "--timeout", "1.0"]
+
+    def run(args):
+        capsys.readouterr()
+        rc = jointctl_main(args)
+        cap = capsys.readouterr()
+        return rc, cap.out, cap.err
+
+    def runner(args):
+        rc, out, _ = run(args)
+        return json.loads(out) if rc == 0 else None
+
+    try:
+        _flow(bus_args, run, runner)
+    finally:
+        stop.set()
+        th.join(10)
+        shared.bus.shutdown()
+
+
+def test_no_firmware_on_the_bus_exits_with_the_no_answer_code_within_its_timeout():
+    t0 = time.monotonic()
+    p = _run(["-i", "virtual", "-c", f"empty-{time.monotonic_ns()}", "--timeout", "0.3", "--retries", "1", "enable"])
+    assert p.returncode == 3
+    assert time.monotonic() - t0 < 30
+    assert "no answer on virtual channel empty-" in p.stderr and "hil-sim serve" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_usage_errors_exit_2_without_touching_the_bus():
+    p = _run(["param", "set", "no_such_param", "1"])
+    assert p.returncode == 2 and "unknown parameter" in p.stderr
+    p = _run(["send", "12#00"])
+    assert p.returncode == 2 and "3 or 8 hex digits" in p.stderr
+    p = _run(["param", "list", "--json"])
+    assert p.returncode == 0 and any(r["name"] == "k_obs_1_s_j1" for r in json.loads(p.stdout))
