@@ -331,11 +331,7 @@ class FlexibleJointPlant:
         t_start = t
         if self.integrator == "rk4":
             for _ in range(self.substeps):
-                if self._pending is not None and t - t_start >= self._pending[2] - 1e-12:
-                    self.x = x
-                    self._apply_inputs(*self._pending[:2])
-                    x = self.x
-                    self._pending = None
+                x = self._switch_inputs_if_due(x, t - t_start)
                 k1 = f(t, x)
                 k2 = f(t + 0.5 * h, x + (0.5 * h) * k1)
                 k3 = f(t + 0.5 * h, x + (0.5 * h) * k2)
@@ -346,11 +342,7 @@ class FlexibleJointPlant:
             # semi-implicit (symplectic) Euler, first order: kept as the cheap reference
             # that the RK4 choice is measured against (docs/PLANT.md)
             for _ in range(self.substeps):
-                if self._pending is not None and t - t_start >= self._pending[2] - 1e-12:
-                    self.x = x
-                    self._apply_inputs(*self._pending[:2])
-                    x = self.x
-                    self._pending = None
+                x = self._switch_inputs_if_due(x, t - t_start)
                 d = f(t, x)
                 v = x[npos:] + h * d[npos:]
                 x = np.concatenate((x[:npos] + h * v, v))
@@ -361,6 +353,15 @@ class FlexibleJointPlant:
             self._pending = None
         self.t_s = self.t_s + dt_s
         self._update_truth()
+
+    def _switch_inputs_if_due(self, x: np.ndarray, elapsed_s: float) -> np.ndarray:
+        """At the first substep boundary at or after the command delay, the new inputs take effect."""
+        if self._pending is not None and elapsed_s >= self._pending[2] - 1e-12:
+            self.x = x
+            self._apply_inputs(*self._pending[:2])
+            self._pending = None
+            return self.x
+        return x
 
     def _apply_inputs(self, tau_m_Nm, brake) -> None:
         n, npos = self.n, self.npos

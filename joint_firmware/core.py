@@ -209,19 +209,25 @@ class Firmware:
         else:
             handler(j, msg)
 
-    def _rx_sensor(self, j: int, msg: can.Message) -> None:
-        mon = self.sens_mon[j]
+    def _checked(self, codec, mon: E2eMonitor, msg: can.Message) -> dict | None:
+        """Decode a protected frame and judge it (length, CRC, alive counter); None when rejected."""
         try:
-            v = self.sens_codecs[j].decode(msg.data)
+            v = codec.decode(msg.data)
         except protocol.CrcError:
             self._reject(mon, E2eResult.CRC)
-            return
+            return None
         except protocol.ProtocolError:
             self._reject(mon, E2eResult.LENGTH)
-            return
-        if mon.accept_counter(v["ALIVE"]) is not E2eResult.OK:
+            return None
+        if mon.accept_counter(v["ALIVE"]) is not E2eResult.OK:  # the monitor has counted it already
             self.counters["frames_bad"] += 1
             self._rejected_since_reset = True
+            return None
+        return v
+
+    def _rx_sensor(self, j: int, msg: can.Message) -> None:
+        v = self._checked(self.sens_codecs[j], self.sens_mon[j], msg)
+        if v is None:
             return
         self.motor_raw[j] = v["MOTOR_COUNTS"]
         self.link_raw[j] = v["LINK_COUNTS"]
@@ -230,18 +236,8 @@ class Firmware:
         self.fresh[j] = True
 
     def _rx_aux(self, j: int, msg: can.Message) -> None:
-        mon = self.aux_mon[j]
-        try:
-            v = self.aux_codecs[j].decode(msg.data)
-        except protocol.CrcError:
-            self._reject(mon, E2eResult.CRC)
-            return
-        except protocol.ProtocolError:
-            self._reject(mon, E2eResult.LENGTH)
-            return
-        if mon.accept_counter(v["ALIVE"]) is not E2eResult.OK:
-            self.counters["frames_bad"] += 1
-            self._rejected_since_reset = True
+        v = self._checked(self.aux_codecs[j], self.aux_mon[j], msg)
+        if v is None:
             return
         self.sg_adc[j] = v["STRAIN_ADC"]
         self.sg_fresh[j] = True

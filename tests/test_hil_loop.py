@@ -14,6 +14,7 @@ from pathlib import Path
 import can
 import cantools
 import pytest
+from netutil import free_port
 
 from hil_sim.recorder import read_messages
 from joint_firmware import protocol
@@ -24,12 +25,6 @@ ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 
 def hil(*args, timeout=300, cwd=None):
     return subprocess.run(HIL + list(args), capture_output=True, text=True, timeout=timeout, cwd=cwd, env=ENV)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

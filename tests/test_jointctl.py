@@ -12,6 +12,7 @@ import time
 
 import can
 import pytest
+from netutil import free_port
 
 from hil_sim import scenario
 from hil_sim.loop import Loop
@@ -22,12 +23,6 @@ from joint_firmware import protocol
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 JOINTCTL = [sys.executable, "-m", "host_tools.cli"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_builders_pin_their_exact_bytes():

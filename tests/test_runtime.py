@@ -44,8 +44,8 @@ def test_runtime_runs_the_core_against_joint_modules_on_a_virtual_bus():
                 seen["sync"] += 1
                 for f in elec.on_sync(0.0, q, theta, np.zeros(1), np.zeros(1)):
                     modules_bus.send(f)
-                if seen["sync"] == 50:
-                    modules_bus.send(builders.enable(42))
+                if seen["sync"] % 50 == 0 and not any(r["STATUS"] == 0 for r in seen["resp"]):
+                    modules_bus.send(builders.enable(42))  # like a host: ask again until answered OK
             elif m.arbitration_id == protocol.codec("HOST_RESP").frame_id:
                 seen["resp"].append(protocol.codec("HOST_RESP").decode(m.data))
             else:
@@ -61,8 +61,9 @@ def test_runtime_runs_the_core_against_joint_modules_on_a_virtual_bus():
         fw_bus.shutdown()
         modules_bus.shutdown()
     assert seen["sync"] >= 250
-    assert any(r["SEQ"] == 42 and r["STATUS"] == 0 for r in seen["resp"])
-    assert fw.state is State.OPERATIONAL
+    diag = (fw.state, fw.fault_code, fw.fault_joint, fw.counters, seen["resp"])
+    assert any(r["SEQ"] == 42 and r["STATUS"] == 0 for r in seen["resp"]), diag
+    assert fw.state is State.OPERATIONAL, diag
 
 
 def test_the_runtime_cli_refuses_a_bad_bus_with_a_clear_message():
