@@ -111,6 +111,21 @@ def test_the_host_flow_against_hil_sim_serve_in_a_subprocess(tmp_path):
             p = _run(args)
             return p.returncode, p.stdout, p.stderr
         _flow(bus_args, run, _subprocess_runner)
+        # the other commands, through the real CLI
+        assert run(bus_args + ["strategy", "zero_g"])[0] == 0
+        assert _subprocess_runner(bus_args + ["--json", "status"])["strategy"] == "ZERO_G"
+        assert run(bus_args + ["stop"])[0] == 0
+        rc, _, err = run(bus_args + ["reset"])
+        assert rc == 1 and "NOT_ALLOWED" in err  # nothing to reset outside FAULT
+        assert run(bus_args + ["disable"])[0] == 0
+        assert _wait_state(bus_args, "DISABLED", runner=_subprocess_runner)["state"] == "DISABLED"
+        rc, out, _ = run(bus_args + ["status"])
+        assert rc == 0 and "state DISABLED" in out and "residual" in out
+        rc, out, _ = run(bus_args + ["dump", "--count", "40"])
+        assert rc == 0 and "JOINT_SENSORS_1 MOTOR_COUNTS=" in out and "SYNC SYNC_TICK=" in out
+        rc, out, _ = run(bus_args + ["monitor", "--duration", "2"])
+        assert rc == 0 and "DISABLED" in out and "frames/s" in out
+        assert run(bus_args + ["send", "601#0901000000000000"])[0] == 0  # a raw HEARTBEAT
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(30)
