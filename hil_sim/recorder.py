@@ -19,13 +19,13 @@ every completed chunk reads back with a non-seeking reader.
 """
 from __future__ import annotations
 
-import base64
 import json
 from pathlib import Path
 
 import can
 from mcap.writer import CompressionType, Writer
 
+from host_tools.mcap_io import CAN_SCHEMA, frame_json
 from joint_firmware import params as P
 from joint_firmware import protocol
 
@@ -33,11 +33,7 @@ LIBRARY = "joint-collision-sim hil_sim.recorder"
 CHUNK_BYTES = 32 * 1024
 
 SCHEMAS = {
-    "/can": {"type": "object", "title": "can.Frame", "properties": {
-        "timestamp": {"type": "number", "description": "s, simulated time"},
-        "arbitration_id": {"type": "integer"}, "is_extended_id": {"type": "boolean"},
-        "is_fd": {"type": "boolean"}, "dlc": {"type": "integer"},
-        "data": {"type": "string", "contentEncoding": "base64"}, "channel": {"type": "string"}}},
+    "/can": CAN_SCHEMA,
     "/joint_states": {"type": "object", "title": "JointStates", "properties": {
         "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
         "name": {"type": "array", "items": {"type": "string"}},
@@ -103,7 +99,7 @@ def _ns(t_s: float) -> int:
 
 class McapRecorder:
     def __init__(self, path: str | Path, n_joints: int, param_values: dict[str, float] | None = None,
-                 chunk_size: int = CHUNK_BYTES):
+                 chunk_size: int = CHUNK_BYTES, metadata: dict[str, str] | None = None):
         self.path = Path(path)
         self.n = n_joints
         self.names = [f"joint{j}" for j in range(1, n_joints + 1)]
@@ -112,6 +108,9 @@ class McapRecorder:
         self._file = _WriteThrough(self.path)  # a completed chunk is on disk at once
         self.w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.w.start(profile="", library=LIBRARY)
+        if metadata:
+            # how to rebuild this run (jointctl replay --offline reads it): before any chunk
+            self.w.add_metadata("hil_sim.run", {k: str(v) for k, v in metadata.items()})
         self.ch = {}
         for topic, schema in SCHEMAS.items():
             sid = self.w.register_schema(name=schema["title"], encoding="jsonschema",
@@ -138,11 +137,7 @@ class McapRecorder:
     def frame(self, msg: can.Message, channel: str = "hil") -> None:
         t = msg.timestamp
         data = bytes(msg.data)
-        self._put("/can", t, '{"timestamp":%s,"arbitration_id":%d,"is_extended_id":%s,"is_fd":%s,"dlc":%d,'
-                  '"data":"%s","channel":"%s"}' % (repr(float(t)), msg.arbitration_id,
-                                                   "true" if msg.is_extended_id else "false",
-                                                   "true" if msg.is_fd else "false", msg.dlc,
-                                                   base64.b64encode(data).decode(), channel))
+        self._put("/can", t, frame_json(msg, channel))
         fid = msg.arbitration_id
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             return

@@ -146,6 +146,13 @@ class RunCollector:
             pass
 
 
+def run_metadata(sc: Scenario) -> dict[str, str]:
+    """What an offline re-run needs to rebuild this run's firmware: the scenario and what was changed."""
+    import json
+    return {"scenario": str(sc.path) if sc.path else sc.name, "scenario_name": sc.name, "seed": str(sc.seed),
+            "overrides": json.dumps(sc.overrides, sort_keys=True), "dt_s": repr(sc.dt_s)}
+
+
 def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
                  progress=None) -> RunResult:
     """Run lockstep to the end; write the MCAP (and a python-can log) and return the summary."""
@@ -156,7 +163,7 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
     writer = None
     try:
         if out is not None:
-            rec = McapRecorder(out, sc.robot.n, sc.firmware_params)
+            rec = McapRecorder(out, sc.robot.n, sc.firmware_params, metadata=run_metadata(sc))
             loop.bus.add_tap(lambda m, s: rec.frame(m))
         if log is not None:
             writer = can.Logger(str(log))

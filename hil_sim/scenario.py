@@ -60,6 +60,7 @@ class Scenario:
     obstacles: list = field(default_factory=list)
     forces: list[ForceProfile] = field(default_factory=list)
     commands: list[HostCommand] = field(default_factory=list)
+    overrides: dict[str, str] = field(default_factory=dict)  # the --set values applied, for the record
 
 
 class _Reader:
@@ -337,6 +338,7 @@ def parse(text: str, path: Path | None = None, overrides: dict[str, str] | None 
     sc.commands.sort(key=lambda c: c.t_s)
     if overrides:
         apply_overrides(sc, overrides)
+        sc.overrides = dict(overrides)
     return sc
 
 

@@ -25,7 +25,7 @@ from joint_firmware.protocol import Command, ParamOp, State, Status, Strategy
 from . import builders
 from .client import HostClient, NoAnswer, is_ok, status_text
 
-EXIT_OK, EXIT_REJECTED, EXIT_USAGE, EXIT_NO_ANSWER = 0, 1, 2, 3
+EXIT_OK, EXIT_REJECTED, EXIT_USAGE, EXIT_NO_ANSWER, EXIT_BAD_LOG = 0, 1, 2, 3, 4
 DEFAULT_REMOTE = "ws://127.0.0.1:54701/"
 STATES = protocol.choices("TELEM_STATE", "STATE")
 FAULTS = protocol.choices("TELEM_STATE", "FAULT_CODE")
@@ -310,6 +310,108 @@ def cmd_monitor(client: HostClient, args) -> int:
     return EXIT_OK
 
 
+def _load_selected(args):
+    from .replay import LogError, Selection, read_log
+    try:
+        got = read_log(args.log)
+    except LogError as e:
+        raise Usage(str(e)) from None
+    frames = got.frames
+    if frames:
+        sel = Selection(args.start, args.stop, args.ids, args.log_channel)
+        t0 = frames[0].timestamp
+        frames = [m for m in frames if sel.keep(m, t0)]
+    return got, frames
+
+
+def cmd_replay_bus(args, cfg) -> int:
+    from .replay import play
+    if args.speed <= 0 or args.loop < 1 or (args.skip_gaps is not None and args.skip_gaps < 0):
+        print("jointctl: --speed must be > 0, --loop >= 1, --skip-gaps >= 0", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        got, frames = _load_selected(args)
+    except Usage as e:
+        print(f"jointctl: {e}", file=sys.stderr)
+        return EXIT_BAD_LOG
+    try:
+        bus = open_bus(cfg)
+    except NoAnswer as e:
+        print(f"jointctl: {e}", file=sys.stderr)
+        return EXIT_NO_ANSWER
+    try:
+        stats = play(bus, frames, args.speed, args.loop, args.skip_gaps, args.fast)
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        bus.shutdown()
+    doc = {"frames_read": len(got.frames), "frames_selected": len(frames), **stats.summary()}
+    if got.error:
+        doc["error"] = got.error
+    print(json.dumps(doc, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in doc.items()))
+    if got.error:
+        print(f"jointctl: {got.error}", file=sys.stderr)
+        return EXIT_BAD_LOG
+    return EXIT_OK
+
+
+def cmd_replay_offline(args) -> int:
+    from hil_sim import scenario as scn
+    from hil_sim.errors import ConfigError
+    from hil_sim.loop import firmware_config
+    from joint_firmware.core import Firmware
+    from .mcap_io import read_metadata
+    from .replay import describe_changes, rerun
+    try:
+        got, frames = _load_selected(args)
+    except Usage as e:
+        print(f"jointctl: {e}", file=sys.stderr)
+        return EXIT_BAD_LOG
+    meta = read_metadata(args.log, "hil_sim.run") if str(args.log).lower().endswith(".mcap") else None
+    overrides = json.loads(meta["overrides"]) if meta and "overrides" in meta else {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            print(f"jointctl: --set {item!r}: expected KEY=VALUE", file=sys.stderr)
+            return EXIT_USAGE
+        overrides[key] = value
+    name = args.scenario or (meta or {}).get("scenario") or "hand_impact"
+    try:
+        sc = scn.load(name, overrides)
+    except ConfigError as e:
+        print(f"jointctl: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    rec = None
+    if args.out:
+        from hil_sim.recorder import McapRecorder
+        rec = McapRecorder(args.out, sc.robot.n, sc.firmware_params)
+    try:
+        report = rerun(frames, lambda: Firmware(firmware_config(sc)), args.log_channel, rec)
+    finally:
+        if rec is not None:
+            rec.close()
+    report["scenario"] = sc.name
+    if got.error:
+        report["error"] = got.error
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"{report['frames_read']} frames read, {report['frames_used']} used, {report['frames_ignored']} "
+              f"ignored; {report['ticks']} ticks re-run with scenario {sc.name}")
+        if report["identical"]:
+            print("outputs identical to the log's controller frames")
+        else:
+            d = report["first_difference"]
+            print(f"first difference at t = {d['t_s']:.4f} s, ID 0x{d['arbitration_id']:03X}: log {d['expected']}, "
+                  f"re-run {d['got']}" + (f" ({d.get('frame')}: {d.get('signals')})" if d.get("frame") else ""))
+        for line in describe_changes(report):
+            print(line)
+    if got.error:
+        print(f"jointctl: {got.error}", file=sys.stderr)
+        return EXIT_BAD_LOG
+    return EXIT_OK if report["identical"] else EXIT_REJECTED
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="jointctl", description="Host CLI for the joint controller: commands, "
                                  "parameters, status and a live monitor over any python-can interface.")
@@ -350,6 +452,26 @@ def build_parser() -> argparse.ArgumentParser:
     mon.add_argument("--duration", type=float, default=None)
     snd = sub.add_parser("send", help="send one frame, can-utils cansend syntax (123#DEADBEEF)")
     snd.add_argument("frame")
+    r = sub.add_parser("replay", help="play a captured log onto the bus, or re-run it offline through a fresh "
+                       "firmware core (--offline)")
+    r.add_argument("log", help="ASC, BLF, candump .log, TRC, CSV, .db, .gz variants, or MCAP")
+    r.add_argument("--speed", type=float, default=1.0, help="playback speed factor (default 1)")
+    r.add_argument("--loop", type=int, default=1, metavar="N", help="play N times")
+    r.add_argument("--skip-gaps", type=float, default=None, metavar="S", help="shorten gaps longer than S s to S")
+    r.add_argument("--start", type=float, default=None, metavar="S", help="log time (s from its first frame) to "
+                   "start at")
+    r.add_argument("--stop", type=float, default=None, metavar="S", help="log time to stop at")
+    r.add_argument("--ids", type=lambda x: {int(i, 16) for i in x.split(",")}, default=None,
+                   help="comma-separated hex IDs to keep")
+    r.add_argument("--channel", dest="log_channel", default=None, help="channel of a multi-channel log to use")
+    r.add_argument("--fast", action="store_true", help="ignore the log's timing: as fast as possible")
+    r.add_argument("--offline", action="store_true", help="drive a fresh firmware core with the log's inputs and "
+                   "compare its outputs with the log's")
+    r.add_argument("--scenario", default=None, help="for --offline: the scenario that configures the firmware "
+                   "(default: the one recorded in an MCAP from hil-sim run, else hand_impact)")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="for --offline: change a "
+                   "firmware parameter or scenario number")
+    r.add_argument("--out", default=None, metavar="FILE.mcap", help="for --offline: record the re-run")
     d = sub.add_parser("dump", help="print frames decoded with the DBC, like candump with names")
     d.add_argument("--count", type=int, default=None)
     d.add_argument("--duration", type=float, default=None)
@@ -386,8 +508,12 @@ def _main(args, ap) -> int:
                 print(f"{r['index']} {r['name']:<28} {r['default']:>10g} {r['unit']:<12} [{r['min']:g}, {r['max']:g}]"
                       f"  {r['write']}")
         return EXIT_OK
+    if args.verb == "replay" and args.offline:
+        return cmd_replay_offline(args)
     cfg = bus_config(args)
     try:
+        if args.verb == "replay":
+            return cmd_replay_bus(args, cfg)
         if args.verb == "send":
             msg = parse_cansend(args.frame)  # check before opening anything
         if args.verb == "param" and args.param_verb == "set":

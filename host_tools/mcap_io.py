@@ -1,0 +1,131 @@
+"""MCAP for python-can: the `/can` topic as a python-can MessageReader and MessageWriter.
+
+Registered through python-can's `can.io.message_reader` / `can.io.message_writer`
+entry points (pyproject.toml), so `python -m can.logger -f x.mcap`,
+`python -m can.player x.mcap` and `python -m can.logconvert x.blf y.mcap` work.
+The `/can` message shape (JSON schema) is defined here once; hil_sim's recorder
+writes the same one.
+
+A file whose writer was killed has no footer: the reader yields every complete
+frame, then raises `McapLogError` naming the file and the byte offset where the
+data ended, so a tool can report both what was read and where it stopped.
+"""
+from __future__ import annotations
+
+import base64
+import json
+from pathlib import Path
+from typing import Any, Iterator
+
+import can
+from can.io.generic import MessageReader, MessageWriter
+
+CAN_TOPIC = "/can"
+CAN_SCHEMA = {"type": "object", "title": "can.Frame", "properties": {
+    "timestamp": {"type": "number", "description": "s"},
+    "arbitration_id": {"type": "integer"}, "is_extended_id": {"type": "boolean"},
+    "is_fd": {"type": "boolean"}, "bitrate_switch": {"type": "boolean"},
+    "is_remote_frame": {"type": "boolean"}, "is_error_frame": {"type": "boolean"},
+    "dlc": {"type": "integer"}, "data": {"type": "string", "contentEncoding": "base64"},
+    "channel": {"type": "string"}}}
+_B = ("false", "true")
+
+
+class McapLogError(ValueError):
+    """A damaged or foreign MCAP: names the file and the byte offset."""
+
+
+def frame_json(msg: can.Message, channel: str | None = None) -> str:
+    """The /can JSON of a frame (hand-formatted: it runs for every frame of a recording)."""
+    ch = channel if channel is not None else (msg.channel if msg.channel is not None else "")
+    return ('{"timestamp":%r,"arbitration_id":%d,"is_extended_id":%s,"is_fd":%s,"bitrate_switch":%s,'
+            '"is_remote_frame":%s,"is_error_frame":%s,"dlc":%d,"data":"%s","channel":%s}' % (
+                float(msg.timestamp), msg.arbitration_id, _B[msg.is_extended_id], _B[msg.is_fd],
+                _B[bool(msg.bitrate_switch)], _B[msg.is_remote_frame], _B[msg.is_error_frame], msg.dlc,
+                base64.b64encode(bytes(msg.data)).decode(), json.dumps(str(ch))))
+
+
+def json_frame(data: bytes) -> can.Message:
+    d = json.loads(data)
+    return can.Message(timestamp=d["timestamp"], arbitration_id=d["arbitration_id"],
+                       is_extended_id=d["is_extended_id"], is_fd=d.get("is_fd", False),
+                       bitrate_switch=d.get("bitrate_switch", d.get("is_fd", False)),
+                       is_remote_frame=d.get("is_remote_frame", False), is_error_frame=d.get("is_error_frame", False),
+                       dlc=d.get("dlc"), data=base64.b64decode(d["data"]), channel=d.get("channel") or None,
+                       check=False)
+
+
+class McapCanWriter(MessageWriter):
+    """python-can writer: every received frame to the /can topic of an MCAP file."""
+
+    def __init__(self, file, **kwargs: Any) -> None:
+        from mcap.writer import CompressionType, Writer
+        self._own = not hasattr(file, "write")
+        self.file = open(file, "wb") if self._own else file
+        self._w = Writer(self.file, chunk_size=32 * 1024, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="joint-collision-sim host_tools.mcap_io")
+        sid = self._w.register_schema(name="can.Frame", encoding="jsonschema",
+                                      data=json.dumps(CAN_SCHEMA, sort_keys=True).encode())
+        self._ch = self._w.register_channel(topic=CAN_TOPIC, message_encoding="json", schema_id=sid)
+        self._seq = 0
+        self._stopped = False
+
+    def on_message_received(self, msg: can.Message) -> None:
+        t = int(round(msg.timestamp * 1e9))
+        self._w.add_message(self._ch, log_time=t, publish_time=t, data=frame_json(msg).encode(), sequence=self._seq)
+        self._seq += 1
+
+    def file_size(self) -> int:
+        return self.file.tell()
+
+    def stop(self) -> None:
+        if not self._stopped:
+            self._stopped = True
+            self._w.finish()
+            if self._own:
+                self.file.close()
+
+
+class McapCanReader(MessageReader):
+    """python-can reader: the frames of the /can topic, in file order."""
+
+    def __init__(self, file, **kwargs: Any) -> None:
+        self.path = Path(file) if not hasattr(file, "read") else Path(getattr(file, "name", "<stream>"))
+        self.file = open(file, "rb") if not hasattr(file, "read") else file
+        head = self.file.read(8)
+        self.file.seek(0)
+        if head != b"\x89MCAP0\r\n":
+            raise McapLogError(f"{self.path}: not an MCAP file (bad magic at byte 0)")
+
+    def __iter__(self) -> Iterator[can.Message]:
+        from mcap.exceptions import McapError
+        from mcap.reader import NonSeekingReader
+        reader = NonSeekingReader(self.file)
+        try:
+            for _schema, channel, message in reader.iter_messages(topics=[CAN_TOPIC], log_time_order=False):
+                yield json_frame(message.data)
+        except (McapError, EOFError) as e:
+            raise McapLogError(f"{self.path}: data ends at byte {self.file.tell()} "
+                               f"({type(e).__name__}: {e or 'truncated record'})") from None
+        except (ValueError, KeyError) as e:
+            raise McapLogError(f"{self.path}: a /can record near byte {self.file.tell()} does not decode: {e}") from None
+
+    def stop(self) -> None:
+        self.file.close()
+
+
+def read_metadata(path: str | Path, name: str) -> dict[str, str] | None:
+    """A metadata record by name from the start of an MCAP file (written before any chunk)."""
+    from mcap.exceptions import McapError
+    from mcap.records import Chunk, Metadata
+    from mcap.stream_reader import StreamReader
+    try:
+        with open(path, "rb") as f:
+            for record in StreamReader(f).records:
+                if isinstance(record, Metadata) and record.name == name:
+                    return dict(record.metadata)
+                if isinstance(record, Chunk):
+                    return None  # our writers put metadata before the first chunk
+    except (McapError, EOFError, OSError):
+        return None
+    return None

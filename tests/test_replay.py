@@ -1,0 +1,215 @@
+"""Replay: MCAP in python-can's own tools, timed playback, offline re-run, foreign traffic, damaged logs."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+from netutil import free_port
+
+from host_tools.cli import main as jointctl_main
+from host_tools.replay import read_log, schedule
+from joint_firmware import protocol
+
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+PY = sys.executable
+
+
+@pytest.fixture(scope="module")
+def run_logs(tmp_path_factory):
+    """A complete sea_impact run (collision at about 0.98 s) as MCAP and BLF, written by hil-sim run."""
+    d = tmp_path_factory.mktemp("logs")
+    p = subprocess.run([PY, "-m", "hil_sim.cli", "run", "sea_impact", "--duration", "1.5", "--json",
+                        "--out", str(d / "run.mcap"), "--log", str(d / "run.blf")], capture_output=True, text=True,
+                       timeout=300, cwd=d, env=ENV)
+    assert p.returncode == 0, p.stderr
+    return d, json.loads(p.stdout)
+
+
+def jctl(*args, timeout=300):
+    return subprocess.run([PY, "-m", "host_tools.cli", *args], capture_output=True, text=True, timeout=timeout,
+                          env=ENV)
+
+
+def test_python_can_reads_and_converts_mcap_through_its_entry_points(run_logs, tmp_path):
+    d, doc = run_logs
+    mcap_frames = list(can.LogReader(str(d / "run.mcap")))
+    blf_frames = list(can.LogReader(str(d / "run.blf")))
+    assert len(mcap_frames) == len(blf_frames) == doc["frames"]
+    p = subprocess.run([PY, "-m", "can.logconvert", str(d / "run.blf"), str(tmp_path / "conv.mcap")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    conv = list(can.LogReader(str(tmp_path / "conv.mcap")))
+    assert [(m.arbitration_id, bytes(m.data), m.is_fd) for m in conv] == \
+           [(m.arbitration_id, bytes(m.data), m.is_fd) for m in blf_frames]
+    assert all(abs(a.timestamp - b.timestamp) < 1e-6 for a, b in zip(conv, blf_frames))
+
+
+def test_python_can_player_plays_an_mcap(run_logs):
+    d, doc = run_logs
+    p = subprocess.run([PY, "-m", "can.player", "-i", "virtual", "-c", "player-test", "--ignore-timestamps", "-v",
+                        str(d / "run.mcap")], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert sum("ID:" in line for line in p.stdout.splitlines()) == doc["frames"]
+
+
+def test_python_can_logger_writes_mcap_from_a_live_bus(tmp_path):
+    port = free_port()
+    server = subprocess.Popen([PY, "-m", "hil_sim.cli", "serve", "sea_impact", "--port", str(port),
+                               "--realtime-factor", "0.5", "--duration", "120"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, env=ENV, cwd=tmp_path)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        out = tmp_path / "live.mcap"
+        logger = subprocess.Popen([PY, "-m", "can.logger", "-i", "remote", "-c", f"ws://127.0.0.1:{port}/",
+                                   "-f", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(4)
+        logger.send_signal(signal.SIGINT)
+        logger.wait(30)
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(30)
+    frames = list(can.LogReader(str(out)))
+    assert len(frames) > 50
+    db = cantools.database.load_file(str(protocol.DBC_PATH))
+    assert any("MOTOR_COUNTS" in db.decode_message(m.arbitration_id, m.data) for m in frames
+               if m.arbitration_id == 0x111)
+
+
+def test_offline_rerun_of_a_hil_sim_log_is_bit_identical(run_logs, tmp_path):
+    d, doc = run_logs
+    out = tmp_path / "rerun.mcap"
+    p = jctl("replay", str(d / "run.mcap"), "--offline", "--json", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout)
+    for key in ("frames_read", "frames_used", "frames_ignored", "ticks", "identical", "first_difference",
+                "detections", "log_detections"):
+        assert key in rep
+    assert rep["identical"] is True and rep["first_difference"] is None
+    assert rep["frames_read"] == doc["frames"] and rep["ticks"] == doc["ticks"] and rep["frames_ignored"] == 0
+    assert rep["detections"] == rep["log_detections"] and any(x["kind"] == "collision" for x in rep["detections"])
+    assert len(list(can.LogReader(str(out)))) == doc["frames"]  # the re-run, recorded
+    # the BLF of the same run, with the scenario named, gives the same verdict
+    p = jctl("replay", str(d / "run.blf"), "--offline", "--scenario", "sea_impact", "--set", "duration_s=1.5")
+    assert p.returncode == 0 and "outputs identical" in p.stdout
+
+
+def test_offline_rerun_with_a_changed_threshold_reports_the_first_difference_and_the_changed_events(run_logs):
+    d, _ = run_logs
+    p = jctl("replay", str(d / "run.mcap"), "--offline", "--set", "collision_nominal_Nm_j1=40",
+             "--set", "collision_accel_Nm_j1=40")
+    assert p.returncode == 1
+    assert "first difference at t = " in p.stdout and "JOINT_CMD_1" in p.stdout
+    assert "in the log: collision at t = " in p.stdout and "the re-run: none" in p.stdout
+    p = jctl("replay", str(d / "run.mcap"), "--offline", "--json", "--set", "collision_nominal_Nm_j1=2",
+             "--set", "contact_nominal_Nm_j1=1")
+    rep = json.loads(p.stdout)
+    assert rep["identical"] is False and rep["first_difference"]["arbitration_id"] in (0x101, 0x301, 0x300)
+    assert rep["detections"][0]["t_s"] < rep["log_detections"][0]["t_s"]  # lower thresholds: detected earlier
+
+
+def test_foreign_traffic_is_ignored_and_counted(run_logs, tmp_path):
+    d, doc = run_logs
+    frames = list(can.LogReader(str(d / "run.blf")))
+    foreign = [
+        can.Message(timestamp=0.5, arbitration_id=0x18FEF100, is_extended_id=True, data=b"\x01\x02"),  # J1939
+        can.Message(timestamp=0.6, is_error_frame=True),
+        can.Message(timestamp=0.7, arbitration_id=0x111, is_remote_frame=True, is_extended_id=False),
+        can.Message(timestamp=0.8, arbitration_id=0x7E0, data=b"\x02\x01\x00", is_extended_id=False),  # OBD
+    ]
+    mixed = sorted(frames + foreign, key=lambda m: m.timestamp)
+    with can.Logger(str(tmp_path / "mixed.asc")) as w:
+        for m in mixed:
+            w.on_message_received(m)
+    p = jctl("replay", str(tmp_path / "mixed.asc"), "--offline", "--json", "--scenario", "sea_impact",
+             "--set", "duration_s=1.5")
+    rep = json.loads(p.stdout)
+    assert p.returncode == 0 and rep["identical"] is True, p.stderr
+    assert rep["frames_ignored"] == len(foreign) and rep["frames_read"] == len(mixed)
+
+
+def test_damaged_unknown_and_missing_logs_get_a_clear_error_and_keep_what_was_read(run_logs, tmp_path):
+    d, doc = run_logs
+    data = (d / "run.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    p = jctl("replay", str(cut), "--offline", "--json")
+    assert p.returncode == 4 and "Traceback" not in p.stderr
+    assert str(cut) in p.stderr and "byte" in p.stderr
+    rep = json.loads(p.stdout)
+    assert 0 < rep["frames_read"] < doc["frames"] and "error" in rep
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not an mcap file at all")
+    p = jctl("replay", str(junk), "--offline")
+    assert p.returncode == 4 and "not an MCAP file" in p.stderr
+    p = jctl("replay", str(tmp_path / "x.xyz"))
+    assert p.returncode == 4 and "no such file" in p.stderr
+    (tmp_path / "x.xyz").write_text("1 2 3\n")
+    p = jctl("replay", str(tmp_path / "x.xyz"))
+    assert p.returncode == 4 and "unknown log format '.xyz'" in p.stderr and ".mcap" in p.stderr
+    blf = (d / "run.blf").read_bytes()
+    (tmp_path / "cut.blf").write_bytes(blf[: len(blf) // 2] + b"\x00garbage\xff" * 10)
+    got = read_log(tmp_path / "cut.blf")
+    assert 0 < len(got.frames) < doc["frames"]
+
+
+def _listen(channel: str, count: int, out: list, ready: threading.Event):
+    bus = can.Bus(interface="virtual", channel=channel)
+    ready.set()
+    deadline = time.time() + 60
+    while len(out) < count and time.time() < deadline:
+        m = bus.recv(0.5)
+        if m is not None:
+            out.append((time.monotonic(), m))
+    bus.shutdown()
+
+
+def test_timed_playback_follows_the_log_schedule_speed_selection_loops_and_gap_skipping(tmp_path):
+    # a log of 200 frames every 5 ms with one 2 s gap in the middle, two channels
+    frames = []
+    for k in range(200):
+        t = k * 0.005 + (2.0 if k >= 100 else 0.0)
+        frames.append(can.Message(timestamp=t, arbitration_id=0x100 + (k % 4), data=bytes([k % 256]),
+                                  is_extended_id=False, channel="1" if k % 2 else "0"))
+    log = tmp_path / "t.asc"
+    with can.Logger(str(log)) as w:
+        for m in frames:
+            w.on_message_received(m)
+    offsets = schedule(list(can.LogReader(str(log))), speed=2.0, skip_gaps_s=0.1)
+    assert offsets[99] == pytest.approx(99 * 0.005 / 2, abs=1e-6)
+    assert offsets[100] - offsets[99] == pytest.approx(0.1 / 2, abs=1e-6)  # the 2 s gap shortened to 0.1 s
+
+    def play(*extra, expect):
+        channel = f"replay-{time.monotonic_ns()}"
+        got, ready = [], threading.Event()
+        th = threading.Thread(target=_listen, args=(channel, expect, got, ready), daemon=True)
+        th.start()
+        ready.wait(5)
+        t0 = time.monotonic()
+        rc = jointctl_main(["-i", "virtual", "-c", channel, "replay", str(log), *extra])
+        th.join(30)
+        return rc, got, time.monotonic() - t0
+
+    rc, got, wall = play("--skip-gaps", "0.1", "--speed", "2", expect=200)
+    assert rc == 0 and len(got) == 200
+    assert [m.data[0] for _, m in got] == [k % 256 for k in range(200)]  # in order, nothing lost
+    assert 0.5 < wall < 2.0  # about (1.0 + 0.1) / 2 s, not the 3 s of the log
+    rc, got, _ = play("--fast", "--ids", "100,101", "--channel", "1", expect=50)
+    assert rc == 0 and {m.arbitration_id for _, m in got} == {0x101} and len(got) == 50
+    # after the gap the frames sit at 2.5 s + k * 5 ms; a window between frame times: k = 101..119
+    rc, got, _ = play("--fast", "--start", "2.5025", "--stop", "2.5975", "--loop", "2", expect=38)
+    assert rc == 0 and len(got) == 2 * 19
