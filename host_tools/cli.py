@@ -398,7 +398,9 @@ def cmd_replay_offline(args) -> int:
     else:
         print(f"{report['frames_read']} frames read, {report['frames_used']} used, {report['frames_ignored']} "
               f"ignored; {report['ticks']} ticks re-run with scenario {sc.name}")
-        if report["identical"]:
+        if report["identical"] is None:
+            print(report["note"])
+        elif report["identical"]:
             print("outputs identical to the log's controller frames")
         else:
             d = report["first_difference"]
@@ -408,6 +410,9 @@ def cmd_replay_offline(args) -> int:
             print(line)
     if got.error:
         print(f"jointctl: {got.error}", file=sys.stderr)
+        return EXIT_BAD_LOG
+    if report["identical"] is None:
+        print(f"jointctl: {args.log}: {report['note']}", file=sys.stderr)
         return EXIT_BAD_LOG
     return EXIT_OK if report["identical"] else EXIT_REJECTED
 

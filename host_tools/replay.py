@@ -271,9 +271,12 @@ def rerun(frames: list[can.Message], make_firmware, channel: str | None = None, 
                                   "note": f"{len(exp)} frames in the log, {len(got)} from the re-run"}
     log_det = _detections_from_frames(f for f in frames if classify(f) == "controller")
     det = _detections_from_frames(got_all)
-    return {"frames_read": read, "frames_used": used, "frames_ignored": ignored, "ticks": len(ticks),
-            "identical": first_diff is None, "first_difference": first_diff, "detections": det,
-            "log_detections": log_det}
+    report = {"frames_read": read, "frames_used": used, "frames_ignored": ignored, "ticks": len(ticks),
+              "identical": first_diff is None if ticks else None, "first_difference": first_diff,
+              "detections": det, "log_detections": log_det}
+    if not ticks:
+        report["note"] = "no SYNC frame of the protocol in the log: nothing to align a re-run on"
+    return report
 
 
 def _diff(a: can.Message, b: can.Message) -> dict:

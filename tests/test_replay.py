@@ -140,6 +140,14 @@ def test_foreign_traffic_is_ignored_and_counted(run_logs, tmp_path):
     rep = json.loads(p.stdout)
     assert p.returncode == 0 and rep["identical"] is True, p.stderr
     assert rep["frames_ignored"] == len(foreign) and rep["frames_read"] == len(mixed)
+    # a log of foreign traffic only: read and counted, but nothing to compare is not "identical"
+    with can.Logger(str(tmp_path / "foreign.asc")) as w:
+        for m in foreign:
+            w.on_message_received(m)
+    p = jctl("replay", str(tmp_path / "foreign.asc"), "--offline", "--json")
+    rep = json.loads(p.stdout)
+    assert p.returncode == 4 and rep["identical"] is None and rep["frames_ignored"] == len(foreign)
+    assert "no SYNC frame" in p.stderr
 
 
 def test_damaged_unknown_and_missing_logs_get_a_clear_error_and_keep_what_was_read(run_logs, tmp_path):
