@@ -256,4 +256,10 @@ def cmd_serve(args) -> int:
               f"{stats['lateness_us']['median']:.0f} us, p99 {stats['lateness_us']['p99']:.0f} us; tick work median "
               f"{stats['tick_work_us']['median']:.0f} us, p99 {stats['tick_work_us']['p99']:.0f} us; "
               f"{stats['overruns']} overruns", file=sys.stderr)
+    if stats["ticks"] and stats["overruns"] > 0.01 * stats["ticks"]:
+        # tick work beyond the period: this machine cannot hold this rate in real time
+        need = stats["tick_work_us"]["median"] * 1e-6 * rate
+        print(f"hil-sim serve: the loop could not keep up ({stats['overruns']} of {stats['ticks']} ticks overran; "
+              f"median work {stats['tick_work_us']['median']:.0f} us per {1e6 / rate:.0f} us tick): try "
+              f"--realtime-factor {max(0.01, round(0.7 / need, 2)):g}", file=sys.stderr)
     return 0
