@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
 import can
-import numpy as np
 
 from host_tools import builders
 from joint_firmware.config import FirmwareConfig

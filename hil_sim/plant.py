@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from .contacts import BodyRegionContact, Contact, ForceProfile, LinkPoint, SphereContact
+from .contacts import Contact, ForceProfile, LinkPoint, SphereContact
 from arm_description import Robot
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -318,7 +318,7 @@ class FlexibleJointPlant:
         New torques and brake states take effect `delay_s` into the tick (rounded up to a substep
         boundary): the bus and driver latency between the sensor sample and the command's effect.
         """
-        n, npos = self.n, self.npos
+        npos = self.npos
         self._pending = None
         if tau_m_Nm is not None or brake is not None:
             if delay_s > 0.0:

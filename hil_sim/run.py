@@ -18,7 +18,7 @@ import numpy as np
 from joint_firmware import protocol
 
 from .contacts import BodyRegionContact
-from .loop import Loop, NODE_CONTROLLER
+from .loop import Loop
 from .recorder import McapRecorder
 from .scenario import Scenario
 

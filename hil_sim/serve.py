@@ -20,7 +20,6 @@ import json
 import logging
 import os
 import signal
-import statistics
 import sys
 import threading
 import time
@@ -29,7 +28,7 @@ from pathlib import Path
 import can
 
 from .errors import ConfigError
-from .loop import NODE_HOST, Loop
+from .loop import Loop
 from .recorder import McapRecorder
 
 SPIN_S = 300e-6

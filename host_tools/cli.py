@@ -20,7 +20,7 @@ import can
 
 from joint_firmware import params as P
 from joint_firmware import protocol
-from joint_firmware.protocol import Command, ParamOp, State, Status, Strategy
+from joint_firmware.protocol import Status, Strategy
 
 from . import builders
 from .client import HostClient, NoAnswer, is_ok, status_text

@@ -258,7 +258,7 @@ def _generate(msg) -> tuple[Callable, Callable]:
         lines.append(f"        _bad_crc({n!r}, {fid}, data[{L - 1}], c)")
     fmt, aligned = _aligned_struct(sigs, L)
     if aligned:
-        lines.append(f"    a = _unpack(data)")
+        lines.append("    a = _unpack(data)")
     out = []
     dec_runs = _flag_runs(sigs)
     dec_in_run = {}

@@ -10,7 +10,6 @@ from hil_sim import scenario
 from hil_sim.contacts import ForceProfile, LinkPoint
 from hil_sim.loop import Loop
 from joint_firmware import params as P
-from joint_firmware.protocol import State
 
 NOMINAL = np.array(P.per_joint(P.defaults(), "collision_nominal_Nm", 7))
 ACCEL = np.array(P.per_joint(P.defaults(), "collision_accel_Nm", 7))

@@ -1,7 +1,6 @@
 """Firmware core: faults, host service, reaction laws, telemetry, robustness against any frame."""
 from __future__ import annotations
 
-import math
 
 import can
 import numpy as np

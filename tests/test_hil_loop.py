@@ -5,16 +5,14 @@ import base64
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import can
 import cantools
 import pytest
-from netutil import free_port
+from netutil import free_port, wait_for_port
 
 from hil_sim.recorder import read_messages
 from joint_firmware import protocol
@@ -145,13 +143,7 @@ def server(tmp_path):
     proc = subprocess.Popen(HIL + ["serve", "sea_impact", "--port", str(port), "--realtime-factor", "0.5",
                                    "--duration", "120", "--out", str(out)], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
-    deadline = time.time() + 60
-    while time.time() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                break
-        time.sleep(0.1)
-    else:
+    if not wait_for_port(port):
         proc.kill()
         pytest.fail("hil-sim serve did not start: " + proc.stderr.read())
     yield port, proc, out

@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -12,14 +11,13 @@ import time
 
 import can
 import pytest
-from netutil import free_port
+from netutil import free_port, wait_for_port
 
 from hil_sim import scenario
 from hil_sim.loop import Loop
 from hil_sim.serve import SharedBus, serve
 from host_tools import builders
 from host_tools.cli import main as jointctl_main, parse_cansend
-from joint_firmware import protocol
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 JOINTCTL = [sys.executable, "-m", "host_tools.cli"]
@@ -99,12 +97,7 @@ def test_the_host_flow_against_hil_sim_serve_in_a_subprocess(tmp_path):
                                "--port", str(port), "--realtime-factor", "0.5", "--duration", "300"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV, cwd=tmp_path)
     try:
-        deadline = time.time() + 60
-        while time.time() < deadline:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)
+        assert wait_for_port(port), "hil-sim serve did not start"
         bus_args = ["-i", "remote", "-c", f"ws://127.0.0.1:{port}/", "--timeout", "1.0"]
 
         def run(args):

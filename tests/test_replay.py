@@ -4,17 +4,15 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import can
 import cantools
 import pytest
-from netutil import free_port
+from netutil import free_port, wait_for_port
 
 from host_tools.cli import main as jointctl_main
 from host_tools.replay import read_log, schedule
@@ -68,12 +66,7 @@ def test_python_can_logger_writes_mcap_from_a_live_bus(tmp_path):
                                "--realtime-factor", "0.5", "--duration", "120"], stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, env=ENV, cwd=tmp_path)
     try:
-        deadline = time.time() + 60
-        while time.time() < deadline:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)
+        assert wait_for_port(port), "hil-sim serve did not start"
         out = tmp_path / "live.mcap"
         logger = subprocess.Popen([PY, "-m", "can.logger", "-i", "remote", "-c", f"ws://127.0.0.1:{port}/",
                                    "-f", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
