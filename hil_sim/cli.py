@@ -22,6 +22,16 @@ def _overrides(items: list[str]) -> dict[str, str]:
     return out
 
 
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} outside 0..65535 (0: any free port)")
+    return port
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hil-sim", description="Virtual CAN HIL loop: joint firmware core and an "
                                  "elastic-joint arm plant exchanging real CAN frames.")
@@ -43,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", nargs="?", default="hand_impact")
     s.add_argument("--host", default="127.0.0.1", help="address the python-can-remote server binds "
                    "(default 127.0.0.1; other interfaces only when named here)")
-    s.add_argument("--port", type=int, default=54701)
+    s.add_argument("--port", type=_port, default=54701, help="TCP port (default 54701; 0: any free port)")
     s.add_argument("-i", "--interface", default=None, help="share this python-can interface instead of serving "
                    "python-can-remote (e.g. socketcan)")
     s.add_argument("-c", "--channel", default=None, help="channel for -i (e.g. vcan0)")

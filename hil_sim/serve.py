@@ -224,8 +224,9 @@ def cmd_serve(args) -> int:
         channel = f"hil-sim-{os.getpid()}"
         try:
             server = make_locked_server(args.host, args.port, "virtual", channel)
-        except OSError as e:
-            print(f"hil-sim serve: cannot listen on {args.host}:{args.port}: {e.strerror or e}", file=sys.stderr)
+        except (OSError, OverflowError) as e:
+            print(f"hil-sim serve: cannot listen on {args.host}:{args.port}: {getattr(e, 'strerror', None) or e}",
+                  file=sys.stderr)
             return 4
         threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True).start()
         bus = can.Bus(interface="virtual", channel=channel)
