@@ -24,6 +24,7 @@ bench: $(VENV)/.installed
 
 docs: $(VENV)/.installed
 	$(PY) -m joint_firmware.params --markdown > docs/PARAMETERS.md
+	$(PY) -m joint_firmware.protocol --markdown > docs/PROTOCOL.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info

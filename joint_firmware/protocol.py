@@ -511,3 +511,48 @@ Strategy = _enum("Strategy", "TELEM_STATE", "STRATEGY")
 Command = _enum("Command", "HOST_REQ", "CMD_ID")
 Status = _enum("Status", "HOST_RESP", "STATUS")
 ParamOp = _enum("ParamOp", "PARAM_REQ", "OP")
+
+
+def markdown() -> str:
+    """docs/PROTOCOL.md, generated from the DBC (per-joint frames shown once per family)."""
+    out = ["# Wire protocol", "",
+           f"Generated from `joint_firmware/protocol.dbc` (protocol version {PROTOCOL_VERSION}) by",
+           "`python -m joint_firmware.protocol --markdown`; a test keeps this file in step with the DBC.",
+           "All signals are little-endian (Intel). Per-joint frames carry the joint number (1..7) in the",
+           "low bits of their ID and are shown once per family.", "",
+           "E2E on protected frames (a CRC signal): ALIVE is a 4-bit counter, +1 per frame sent, modulo 16;",
+           "CRC is the last payload byte, CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF; check 0x4B for",
+           "\"123456789\") over the 11-bit ID as two bytes little-endian followed by every payload byte before",
+           "the CRC. A receiver rejects a bad length, a bad CRC, a repeated or skipped counter.", "",
+           "| ID | frame | bytes | FD | E2E | description |", "|---|---|---|---|---|---|"]
+    families: dict[str, list[FrameCodec]] = {}
+    for c in sorted(CODECS.values(), key=lambda c: c.frame_id):
+        fam = c.name.rsplit("_", 1)[0] if c.name[-1].isdigit() else c.name
+        families.setdefault(fam, []).append(c)
+    for fam, codecs in families.items():
+        c = codecs[0]
+        ident = f"0x{c.frame_id:03X}" if len(codecs) == 1 else f"0x{c.frame_id & ~0xF:03X} + j"
+        name = fam if len(codecs) == 1 else f"{fam}_j"
+        comment = c.comment.split(". ", 1)[-1] if ". " in c.comment else c.comment
+        out.append(f"| {ident} | {name} | {c.length} | {'yes' if c.is_fd else ''} | {'yes' if c.protected else ''} "
+                   f"| {comment} |")
+    for fam, codecs in families.items():
+        c = codecs[0]
+        out += ["", f"## {fam if len(codecs) == 1 else fam + '_j'}", "",
+                "| signal | start bit | bits | signed | scale | offset | min | max | unit | values |",
+                "|---|---|---|---|---|---|---|---|---|---|"]
+        for s in c.signals:
+            kind = "float32" if s.is_float else ("yes" if s.is_signed else "")
+            values = ", ".join(f"{k}={v}" for k, v in sorted(s.choices.items()))
+            out.append(f"| {s.name} | {s.start} | {s.length} | {kind} | {s.scale:g} | {s.offset:g} | "
+                       f"{s.minimum:g} | {s.maximum:g} | {s.unit} | {values} |")
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    import sys as _sys
+    if "--markdown" in _sys.argv:
+        _sys.stdout.write(markdown())
+    else:
+        for _c in sorted(CODECS.values(), key=lambda c: c.frame_id):
+            print(f"0x{_c.frame_id:03X} {_c.name:<16} {_c.length:>2} bytes{' FD' if _c.is_fd else ''}")

@@ -206,3 +206,10 @@ def test_flags_given_as_bools_or_floats_encode_like_cantools():
     assert [c.decode(data)[f"ENABLE_{j}"] for j in range(1, 8)] == [1, 1, 1, 0, 0, 0, 1]
     with pytest.raises(SignalRangeError, match="ENABLE_3: 1.5 outside"):
         c.encode(dict(v, ENABLE_3=1.5))
+
+
+def test_generated_protocol_doc_is_in_step_with_the_dbc():
+    from pathlib import Path
+    doc = Path(__file__).resolve().parents[1] / "docs" / "PROTOCOL.md"
+    assert doc.read_text() == protocol.markdown(), \
+        "regenerate: python -m joint_firmware.protocol --markdown > docs/PROTOCOL.md"
