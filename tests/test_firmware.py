@@ -384,8 +384,10 @@ def test_telemetry_comes_at_the_rate_the_parameter_sets():
 def test_no_frame_ever_crashes_the_firmware(frames):
     rig = _FUZZ_RIG
     msgs = [can.Message(arbitration_id=i, data=d, is_extended_id=False, is_remote_frame=rtr) for i, d, rtr in frames]
-    rig.tick(extra=msgs)  # must not raise, whatever arrives
-    assert rig.fw.state in State
+    rx = rig.sensor_frames() + msgs
+    before = rig.fw.counters["frames_rx"]
+    rig.tick(frames=rx)  # must not raise, whatever arrives
+    assert rig.fw.counters["frames_rx"] - before == len(rx)  # and every frame is accounted for
 
 
 _FUZZ_RIG = Rig()
