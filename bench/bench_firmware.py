@@ -20,15 +20,15 @@ from hil_sim.loop import Loop, firmware_config
 from joint_firmware.core import Firmware
 
 
-def record(name: str, seconds: float) -> tuple[scenario.Scenario, list[list]]:
+def record(name: str, seconds: float) -> tuple[scenario.Scenario, list[tuple[list, list]]]:
     sc = scenario.load(name, {"duration_s": str(seconds)})
     loop = Loop(sc)
-    ticks: list[list] = []
+    ticks: list[tuple[list, list]] = []
     orig = loop.fw.step
 
-    def capture(rx, k):
-        ticks.append(list(rx))
-        return orig(rx, k)
+    def capture(rx, k, late=()):
+        ticks.append((list(rx), list(late)))
+        return orig(rx, k, late)
 
     loop.fw.step = capture
     loop.run()
@@ -40,9 +40,9 @@ def time_ticks(sc, ticks, rounds: int = 3) -> tuple[float, float]:
     for _ in range(rounds):
         fw = Firmware(firmware_config(sc))
         samples = []
-        for k, rx in enumerate(ticks):
+        for k, (rx, late) in enumerate(ticks):
             t0 = time.perf_counter()
-            fw.step(rx, k)
+            fw.step(rx, k, late)
             samples.append(time.perf_counter() - t0)
         samples.sort()
         best_med = min(best_med, statistics.median(samples) * 1e6)

@@ -133,6 +133,9 @@ class JointElectronics:
         self.cmd_ids = {c.frame_id: j for j, c in enumerate(self.cmd_codecs)}
         self.fd_codec = protocol.codec("JOINT_CMD_FD")
         self._fd_cache: tuple = (None, None)
+        self._fd_keys = [(f"TAU_CMD_{j}", f"ENABLE_{j}", f"BRAKE_{j}") for j in range(1, n + 1)]
+        self._kt_link_l, self._i_max_l = self.kt_link.tolist(), self.i_max.tolist()  # floats for the per-joint loop
+        self._alpha_cache = (None, 1.0)  # (dt_s, current-loop factor)
         self.sync_count = 0
         self.frames_rejected = {r: 0 for r in E2eResult}
 
@@ -171,40 +174,37 @@ class JointElectronics:
             tau_true = self.K * (theta_rad - q_rad) + self.D * (dtheta_rad_s - dq_rad_s)
             sg = self.strain_gauge_counts(tau_true)
         out = []
-        motor_l, link_l = motor, link
         fd = self.use_fd  # on an FD bus the modules send FD frames with bit-rate switch (same 8-byte layout)
+        message = protocol.message
         for j, m in enumerate(self.mods):
             f = m.faults
-            mc, lc = motor_l[j], link_l[j]
-            link_err = False
+            mc, lc = motor[j], link[j]
+            link_err = 0
             if f.active:
                 if f.motor_encoder_stuck:
                     mc = m.last_motor_counts
                 if f.link_encoder_stuck:
                     lc = m.last_link_counts
                 if f.encoder_glitch_counts:
-                    lc = (lc + f.encoder_glitch_counts) % int(self.link_modulo[j])
+                    lc = (lc + f.encoder_glitch_counts) % self._link_mod_list[j]
                     f.encoder_glitch_counts = 0
-                link_err = f.link_encoder_wire_break
-                if link_err:
-                    lc = 0
+                if f.link_encoder_wire_break:
+                    link_err, lc = 1, 0
             m.last_motor_counts, m.last_link_counts = mc, lc
-            data = self.sens_codecs[j].encode({
-                "MOTOR_COUNTS": mc, "LINK_COUNTS": lc, "ENC_MOTOR_ERR": 0, "ENC_LINK_ERR": int(link_err),
+            codec = self.sens_codecs[j]
+            out.append(message(codec.frame_id, codec.encode({
+                "MOTOR_COUNTS": mc, "LINK_COUNTS": lc, "ENC_MOTOR_ERR": 0, "ENC_LINK_ERR": link_err,
                 "DRIVER_ENABLED": int(m.enabled), "BRAKE_ENGAGED": int(m.brake),
-                "DRIVER_FAULT": int(m.latched_fault), "ALIVE": m.sensors_tx.next()})
-            out.append(can.Message(timestamp=t_s, arbitration_id=self.sens_codecs[j].frame_id,
-                                   is_extended_id=False, data=data, is_fd=fd, bitrate_switch=fd))
+                "DRIVER_FAULT": int(m.latched_fault), "ALIVE": m.sensors_tx.next()}), t_s, fd))
             if send_aux:
                 adc = 65535 if f.strain_gauge_wire_break else int(sg[j])
-                data = self.aux_codecs[j].encode({
+                codec = self.aux_codecs[j]
+                out.append(message(codec.frame_id, codec.encode({
                     "STRAIN_ADC": adc, "MOTOR_CURRENT": max(-32.768, min(32.767, round(m.current_A, 3))),
                     "TEMPERATURE": max(-40.0, min(87.5, m.temperature_C)),
                     "FLT_OVERCURRENT": int(m.flt_overcurrent), "FLT_OVERTEMP": int(m.flt_overtemp),
                     "FLT_UNDERVOLTAGE": 0, "FLT_CMD_TIMEOUT": int(m.flt_cmd_timeout),
-                    "FLT_GATE_DRIVER": int(m.flt_gate), "ALIVE": m.aux_tx.next()})
-                out.append(can.Message(timestamp=t_s, arbitration_id=self.aux_codecs[j].frame_id,
-                                       is_extended_id=False, data=data, is_fd=fd, bitrate_switch=fd))
+                    "FLT_GATE_DRIVER": int(m.flt_gate), "ALIVE": m.aux_tx.next()}), t_s, fd))
         return out
 
     # ---- commands in
@@ -222,8 +222,7 @@ class JointElectronics:
             if joint is None or joint == j:
                 self._on_classic_cmd(j, msg)
         elif fid == self.fd_codec.frame_id:
-            for jj in (range(self.n) if joint is None else (joint,)):
-                self._on_fd_cmd(jj, msg)
+            self._on_fd_cmd(msg, range(self.n) if joint is None else (joint,))
 
     def _reject(self, monitor: E2eMonitor, result: E2eResult) -> None:
         monitor.report(result)
@@ -251,11 +250,15 @@ class JointElectronics:
         if v is not None:
             self._apply(m, v["TAU_CMD"], bool(v["ENABLE"]), bool(v["BRAKE"]))
 
-    def _on_fd_cmd(self, j: int, msg: can.Message) -> None:
-        m = self.mods[j]
-        v = self._decode(self.fd_codec, m, msg)
-        if v is not None:
-            self._apply(m, v[f"TAU_CMD_{j + 1}"], bool(v[f"ENABLE_{j + 1}"]), bool(v[f"BRAKE_{j + 1}"]))
+    def _on_fd_cmd(self, msg: can.Message, joints) -> None:
+        """One JOINT_CMD_FD frame reaching the given modules: decoded once, judged by each module."""
+        codec = self.fd_codec
+        for j in joints:
+            m = self.mods[j]
+            v = self._decode(codec, m, msg)
+            if v is not None:
+                tau_key, enable_key, brake_key = self._fd_keys[j]
+                self._apply(m, v[tau_key], bool(v[enable_key]), bool(v[brake_key]))
 
     def _apply(self, m: ModuleState, tau_Nm: float, enable: bool, brake: bool) -> None:
         m.valid_cmd_this_cycle = True
@@ -273,30 +276,32 @@ class JointElectronics:
     def end_cycle(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Supervise commands, update current loops and temperatures; return (tau_m_Nm, brake)."""
         s = self.s
-        alpha = 1.0 - math.exp(-dt_s / s.current_lag_s) if s.current_lag_s > 0 else 1.0
-        tau = np.zeros(self.n)
-        brake = np.zeros(self.n)
-        for j, m in enumerate(self.mods):
+        if self._alpha_cache[0] != dt_s:
+            self._alpha_cache = (dt_s, 1.0 - math.exp(-dt_s / s.current_lag_s) if s.current_lag_s > 0 else 1.0)
+        alpha = self._alpha_cache[1]
+        timeout, r_wind, c_th = s.cmd_timeout_cycles, s.winding_resistance_ohm, s.thermal_capacity_J_K
+        r_th, ambient, overtemp = s.thermal_resistance_K_W, s.ambient_C, s.overtemp_C
+        tau, brake = [], []
+        for m, kt, i_max in zip(self.mods, self._kt_link_l, self._i_max_l):
             if m.valid_cmd_this_cycle:
                 m.missed_cycles = 0
             else:
                 m.missed_cycles += 1
-                if m.missed_cycles >= s.cmd_timeout_cycles and m.enabled:
+                if m.missed_cycles >= timeout and m.enabled:
                     m.flt_cmd_timeout = True
             m.valid_cmd_this_cycle = False
             if m.faults.driver_fault:
                 m.flt_gate = True
             if m.latched_fault:
                 m.enabled, m.brake, m.tau_cmd_Nm = False, True, 0.0
-            i_cmd = m.tau_cmd_Nm / self.kt_link[j]
-            if abs(i_cmd) > self.i_max[j]:
-                i_cmd = math.copysign(self.i_max[j], i_cmd)  # the driver saturates at its current limit
-            m.current_A += alpha * (i_cmd - m.current_A)
-            p_loss = s.winding_resistance_ohm * m.current_A ** 2
-            m.temperature_C += dt_s * (p_loss - (m.temperature_C - s.ambient_C) / s.thermal_resistance_K_W) \
-                / s.thermal_capacity_J_K
-            if m.temperature_C >= s.overtemp_C:
+            i_cmd = m.tau_cmd_Nm / kt
+            if abs(i_cmd) > i_max:
+                i_cmd = math.copysign(i_max, i_cmd)  # the driver saturates at its current limit
+            i = m.current_A = m.current_A + alpha * (i_cmd - m.current_A)
+            temp = m.temperature_C
+            temp = m.temperature_C = temp + dt_s * (r_wind * i * i - (temp - ambient) / r_th) / c_th
+            if temp >= overtemp:
                 m.flt_overtemp = True
-            tau[j] = m.current_A * self.kt_link[j]
-            brake[j] = 1.0 if m.brake else 0.0
-        return tau, brake
+            tau.append(i * kt)
+            brake.append(1.0 if m.brake else 0.0)
+        return np.array(tau), np.array(brake)

@@ -89,7 +89,8 @@ class FlexibleJointPlant:
         self.q_min = robot.array("q_min_rad")
         self.q_max = robot.array("q_max_rad")
         self.end_stops = end_stops
-        self._stops_near = False
+        self._q_min_l, self._q_max_l = self.q_min.tolist(), self.q_max.tolist()
+        self._stops_near: list[int] = []  # joints within reach of an end stop this tick
         self._q_mid = 0.5 * (self.q_max + self.q_min)
         self._q_half = 0.5 * (self.q_max - self.q_min) - 0.05
         self.k_stop = float(stop_stiffness_Nm_rad)
@@ -249,7 +250,7 @@ class FlexibleJointPlant:
             y -= self._fc * np.tanh(x[npos:npos + 2 * n] * self._inv_vs)
         tau_link = y[:n]
         if self._stops_near:
-            tau_link = tau_link + self._stop_torque(x[:n], x[npos:npos + n])
+            tau_link = tau_link + self._stop_torque(x[:n], x[npos:npos + n])  # y stays untouched
         if self._joint_forces:
             tau_link = tau_link.copy()
             for fp in self._joint_forces:
@@ -285,11 +286,23 @@ class FlexibleJointPlant:
         return np.concatenate((x[npos:], a_link, y[n:] * self._invB_free, a_body))
 
     def _stop_torque(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        over = q - self.q_max
-        under = q - self.q_min
-        t_hi = np.where(over > 0, -np.maximum(0.0, self.k_stop * over + self.d_stop * dq), 0.0)
-        t_lo = np.where(under < 0, np.maximum(0.0, -self.k_stop * under - self.d_stop * dq), 0.0)
-        return t_hi + t_lo
+        """One-sided spring-damper end stops that never pull, on the joints near a stop this tick.
+
+        Plain floats over those few joints: four numpy where/maximum calls on all joints cost
+        ~12 us per RK4 stage, this ~1 us (the others are inside their range all tick, torque 0).
+        """
+        out = np.zeros(self.n)
+        k, d = self.k_stop, self.d_stop
+        for j in self._stops_near:
+            qj, dqj = float(q[j]), float(dq[j])
+            over = qj - self._q_max_l[j]
+            if over > 0.0:
+                out[j] = -max(0.0, k * over + d * dqj)
+                continue
+            under = qj - self._q_min_l[j]
+            if under < 0.0:
+                out[j] = max(0.0, -k * under - d * dqj)
+        return out
 
     def _prepare_tick(self, dt_s: float) -> None:
         """Decide once per tick which contacts and end stops can act, so far ones cost nothing."""
@@ -298,7 +311,7 @@ class FlexibleJointPlant:
         if self.end_stops:
             # a stop can act within this tick if q is within 50 mrad of it: no joint moves 50 mrad in a
             # tick below 50 rad/s, far beyond any drive's speed
-            self._stops_near = bool((np.abs(q - self._q_mid) > self._q_half).any())
+            self._stops_near = np.flatnonzero(np.abs(q - self._q_mid) > self._q_half).tolist()
         if not self.contacts:
             self._near = []
             return

@@ -189,16 +189,13 @@ class Firmware:
     def _msg(self, codec, data: bytes) -> can.Message:
         # on a CAN FD bus every controller frame goes as FD with bit-rate switch (same layouts): a
         # classic 8-byte frame takes 2.5x the bus time and would push the joints' sensor frames late
-        fd = codec.is_fd or self.fd_bus
-        return can.Message(timestamp=self.tick * self.dt, arbitration_id=codec.frame_id, is_extended_id=False,
-                           data=data, is_fd=fd, bitrate_switch=fd)
+        return protocol.message(codec.frame_id, data, self.tick * self.dt, codec.is_fd or self.fd_bus)
 
     # ---- SYNC
     def sync(self, tick: int) -> can.Message:
         """The SYNC frame opening cycle `tick`."""
         data = self.sync_codec.encode({"SYNC_TICK": tick & 0xFFFF, "PROTOCOL_VERSION": protocol.PROTOCOL_VERSION})
-        return can.Message(timestamp=tick * self.dt, arbitration_id=self.sync_codec.frame_id, is_extended_id=False,
-                           data=data, is_fd=self.fd_bus, bitrate_switch=self.fd_bus)
+        return protocol.message(self.sync_codec.frame_id, data, tick * self.dt, self.fd_bus)
 
     # ---- 1. receive
     def _receive(self, msg: can.Message) -> None:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping
 
+import can
 import cantools
 
 from . import e2e
@@ -486,6 +487,32 @@ def decode_frame(arbitration_id: int, data: bytes | bytearray) -> tuple[FrameCod
     """Decode any protocol frame; raises a ProtocolError subclass on bad input."""
     c = codec_for_id(arbitration_id)
     return c, c.decode(data)
+
+
+_MESSAGE_NEW = can.Message.__new__
+
+
+def message(arbitration_id: int, data: bytes | bytearray, timestamp: float = 0.0, fd: bool = False) -> can.Message:
+    """A received-style standard-ID data frame; with fd, CAN FD with bit-rate switch.
+
+    Equal in every slot to `can.Message(timestamp=..., arbitration_id=..., is_extended_id=False,
+    data=..., is_fd=fd, bitrate_switch=fd)` (tests/test_protocol.py checks each slot, so a python-can
+    that adds one fails there), at 0.6 us against 1.4 us: the loop makes about ten per tick.
+    """
+    m = _MESSAGE_NEW(can.Message)
+    m.timestamp = timestamp
+    m.arbitration_id = arbitration_id
+    m.is_extended_id = False
+    m.is_remote_frame = False
+    m.is_error_frame = False
+    m.channel = None
+    m.is_fd = fd
+    m.is_rx = True
+    m.bitrate_switch = fd
+    m.error_state_indicator = False
+    m.data = bytearray(data)
+    m.dlc = len(m.data)
+    return m
 
 
 def joint_frame(family: str, joint: int) -> FrameCodec:

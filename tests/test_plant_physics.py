@@ -113,6 +113,23 @@ def test_free_rotor_oscillates_at_the_two_mass_frequency():
     assert expected / math.sqrt(d.stiffness_Nm_rad / J) > 1.2  # the two laws are really distinguishable
 
 
+@pytest.mark.parametrize("side", [+1, -1])
+def test_a_rotor_held_beyond_an_end_stop_rests_where_spring_and_stop_balance(side):
+    # GIVEN the 1-DoF joint without gravity or friction (damping D only), its rotor locked 50 mrad past
+    # a joint limit: the spring pulls the link into the stop
+    robot = override_drives(load_builtin("sea1"), NO_FRICTION)
+    plant = FlexibleJointPlant(robot, gravity=False)
+    d = robot.drives[0]
+    limit = d.q_max_rad if side > 0 else d.q_min_rad
+    plant.set_state([limit - side * 0.01], theta_rad=[limit + side * 0.05])
+    for _ in range(1000):
+        plant.step(0.001, np.zeros(1), np.ones(1))
+    # THEN at rest K (theta - q) = k_stop (q - limit): q - limit = 0.05 K / (K + k_stop), on either side
+    K = d.stiffness_Nm_rad
+    assert abs(plant.dq[0]) < 1e-6
+    assert plant.q[0] - limit == pytest.approx(side * 0.05 * K / (K + plant.k_stop), rel=1e-6)
+
+
 def test_a_clamped_body_region_pressed_quasi_statically_pushes_back_with_k_times_penetration():
     # GIVEN the 1-DoF pendulum (no gravity) whose tip touches a clamped chest, and a constant motor torque
     robot = override_drives(load_builtin("sea1"), dict(NO_FRICTION, damping_Nms_rad=5.0))

@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import struct
 
+import can
 import cantools
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -213,3 +214,15 @@ def test_generated_protocol_doc_is_in_step_with_the_dbc():
     doc = Path(__file__).resolve().parents[1] / "docs" / "PROTOCOL.md"
     assert doc.read_text() == protocol.markdown(), \
         "regenerate: python -m joint_firmware.protocol --markdown > docs/PROTOCOL.md"
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_fast_message_equals_python_cans_constructor_in_every_slot(fd):
+    data = bytes(range(8))
+    fast = protocol.message(0x123, data, timestamp=1.25, fd=fd)
+    ref = can.Message(timestamp=1.25, arbitration_id=0x123, is_extended_id=False, data=data, is_fd=fd,
+                      bitrate_switch=fd)
+    for slot in can.Message.__slots__:
+        if slot != "__weakref__":
+            assert getattr(fast, slot) == getattr(ref, slot), slot  # a slot python-can adds fails here
+    assert isinstance(fast.data, bytearray) and fast.equals(ref, timestamp_delta=0.0)
