@@ -22,7 +22,10 @@ every completed chunk reads back with a non-seeking reader.
 from __future__ import annotations
 
 import json
+import multiprocessing
+import signal
 from pathlib import Path
+from types import SimpleNamespace
 
 import can
 from mcap.writer import CompressionType, Writer
@@ -237,3 +240,147 @@ def read_messages(path: str | Path):
         except (McapError, EOFError):  # a truncated tail (no footer, a partial chunk) ends the iteration
             pass
     return out
+
+
+# ---- the same recorder on the second core
+_FRAME, _TRUTH, _STATS, _FAULT_ENTRY = range(4)
+_BATCH_ITEMS = 256  # about 20 ticks of a 7-joint loop per pipe write
+
+
+class RecorderProcess:
+    """McapRecorder in a child process, with the same methods.
+
+    The loop hands over plain tuples; the child formats the JSON, decodes the telemetry and writes the
+    MCAP, which is about a quarter of a recorded lockstep tick (bench/bench_loop.py). The child gets the
+    calls in the order they were made, so the file is byte-identical to the in-process recorder's. The
+    child ignores SIGINT/SIGTERM (the parent closes it); if the parent dies (even by SIGKILL), the pipe
+    ends and the child finishes the file with everything it was handed. Errors (the file cannot be
+    opened, the disk fills) are raised in the parent: at start, or at close().
+    """
+
+    def __init__(self, path: str | Path, n_joints: int, param_values: dict[str, float] | None = None,
+                 chunk_size: int = CHUNK_BYTES, metadata: dict[str, str] | None = None):
+        ctx = multiprocessing.get_context("fork")  # no re-import of the world; callers fork before threads
+        self._conn, child = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(target=_recorder_child, name="hil-sim recorder", daemon=True, args=(
+            child, str(path), n_joints, dict(param_values or {}), chunk_size, metadata))
+        self._proc.start()
+        child.close()
+        self.path = Path(path)
+        self._batch: list[tuple] = []
+        self.closed = False
+        self.messages = 0
+        status = self._recv()
+        if status[0] != "ready":
+            self.closed = True
+            self._proc.join(10)
+            raise status[1]
+
+    def _recv(self):
+        try:
+            return self._conn.recv()
+        except EOFError:
+            return ("error", OSError(f"the recorder process for {self.path} ended unexpectedly "
+                                     f"(exit code {self._proc.exitcode})"))
+
+    def _add(self, item: tuple) -> None:
+        self._batch.append(item)
+        if len(self._batch) >= _BATCH_ITEMS:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._batch:
+            try:
+                self._conn.send(self._batch)
+            except (BrokenPipeError, ConnectionResetError):
+                pass  # the child is gone: close() reports why
+            self._batch = []
+
+    def frame(self, msg: can.Message, channel: str = "hil") -> None:
+        self._add((_FRAME, msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
+                   msg.is_remote_frame, msg.is_error_frame, msg.dlc, bytes(msg.data), channel))
+
+    def truth(self, t_s: float, tau_ext_Nm, contacts) -> None:
+        self._add((_TRUTH, t_s, [float(x) for x in tau_ext_Nm], [
+            (c.name, c.link, [float(x) for x in c.force_N], c.force_mag_N, c.in_contact) for c in contacts]))
+
+    def bus_stats(self, t_s: float, stats: dict) -> None:
+        self._add((_STATS, t_s, stats))
+
+    def injected_fault(self, entry: dict) -> None:
+        self._add((_FAULT_ENTRY, dict(entry)))
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self._flush()
+        try:
+            self._conn.send(None)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        status = self._recv()
+        self._proc.join(30)
+        self._conn.close()
+        if status[0] != "closed":
+            raise status[1]
+        self.messages = status[1]
+
+
+def _apply(rec: McapRecorder, item: tuple) -> None:
+    kind = item[0]
+    if kind == _FRAME:
+        _, t, fid, ext, fd, brs, rtr, err, dlc, data, channel = item
+        rec.frame(can.Message(timestamp=t, arbitration_id=fid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs,
+                              is_remote_frame=rtr, is_error_frame=err, dlc=dlc, data=data), channel)
+    elif kind == _TRUTH:
+        _, t, tau_ext, contacts = item
+        rec.truth(t, tau_ext, [SimpleNamespace(name=name, link=link, force_N=force, force_mag_N=mag, in_contact=on)
+                               for name, link, force, mag, on in contacts])
+    elif kind == _STATS:
+        rec.bus_stats(item[1], item[2])
+    else:
+        rec.injected_fault(item[1])
+
+
+def _recorder_child(conn, path: str, n_joints: int, param_values: dict, chunk_size: int, metadata) -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)  # a Ctrl-C reaches the whole process group: the parent decides
+    try:
+        rec = McapRecorder(path, n_joints, param_values, chunk_size, metadata)
+    except Exception as e:  # noqa: BLE001 (handed to the parent, which raises it)
+        conn.send(("error", _portable(e)))
+        return
+    conn.send(("ready",))
+    error = None
+    while True:
+        try:
+            batch = conn.recv()
+        except EOFError:  # the parent is gone: finish the file with what it handed over
+            break
+        if batch is None:
+            break
+        if error is None:
+            try:
+                for item in batch:
+                    _apply(rec, item)
+            except Exception as e:  # noqa: BLE001 (keep draining the pipe so the parent never blocks)
+                error = e
+    try:
+        rec.close()
+    except Exception as e:  # noqa: BLE001
+        error = error or e
+    try:
+        conn.send(("closed", rec.messages) if error is None else ("error", _portable(error)))
+    except OSError:
+        pass
+
+
+def _portable(e: Exception) -> Exception:
+    """The exception itself when it survives pickling (OSError does, with errno and filename)."""
+    import pickle
+    try:
+        pickle.loads(pickle.dumps(e))
+        return e
+    except Exception:  # noqa: BLE001
+        return RuntimeError(f"{type(e).__name__}: {e}")

@@ -23,7 +23,7 @@ from .canframe import frame_time_s
 from .contacts import BodyRegionContact
 from .faults import FaultInjector
 from .loop import Loop
-from .recorder import McapRecorder
+from .recorder import RecorderProcess
 from .scenario import Scenario
 
 TRANSIENT_WINDOW_S = 0.5
@@ -196,7 +196,7 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
     logged = 0
     try:
         if out is not None:
-            rec = McapRecorder(out, sc.robot.n, sc.firmware_params, metadata=run_metadata(sc))
+            rec = RecorderProcess(out, sc.robot.n, sc.firmware_params, metadata=run_metadata(sc))
             loop.bus.add_tap(lambda m, s: rec.frame(m))
         if log is not None:
             writer = can.Logger(str(log))

@@ -29,7 +29,7 @@ import can
 
 from .errors import ConfigError
 from .loop import Loop
-from .recorder import McapRecorder
+from .recorder import McapRecorder, RecorderProcess
 
 SPIN_S = 300e-6
 log = logging.getLogger("hil_sim.serve")
@@ -155,7 +155,7 @@ class SharedBus:
 
 
 def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float, duration_s: float | None,
-          stop: threading.Event, recorder: McapRecorder | None = None) -> dict:
+          stop: threading.Event, recorder: McapRecorder | RecorderProcess | None = None) -> dict:
     dt_wall = 1.0 / rate_hz / realtime_factor
     loop.bus.add_tap(shared.publish)
     if recorder is not None:
@@ -212,6 +212,16 @@ def cmd_serve(args) -> int:
         sc.commands = []
     loop = Loop(sc)
     server = None
+    # the recorder's process is forked first, before this process has any thread (the server's)
+    recorder = RecorderProcess(Path(args.out), sc.robot.n, sc.firmware_params) if args.out else None
+
+    def give_up(message: str) -> int:
+        print(message, file=sys.stderr)
+        if recorder is not None:
+            recorder.close()
+            Path(args.out).unlink(missing_ok=True)  # nothing was served: leave no empty recording behind
+        return 4
+
     if args.interface:
         kw = {"interface": args.interface}
         if args.channel:
@@ -219,22 +229,19 @@ def cmd_serve(args) -> int:
         try:
             bus = can.Bus(**kw)
         except Exception as e:  # python-can raises interface-specific errors
-            print(f"hil-sim serve: cannot open {kw}: {e}", file=sys.stderr)
-            return 4
+            return give_up(f"hil-sim serve: cannot open {kw}: {e}")
         where = f"python-can interface {args.interface} channel {args.channel}"
     else:
         channel = f"hil-sim-{os.getpid()}"
         try:
             server = make_locked_server(args.host, args.port, "virtual", channel)
         except (OSError, OverflowError) as e:
-            print(f"hil-sim serve: cannot listen on {args.host}:{args.port}: {getattr(e, 'strerror', None) or e}",
-                  file=sys.stderr)
-            return 4
+            return give_up(f"hil-sim serve: cannot listen on {args.host}:{args.port}: "
+                           f"{getattr(e, 'strerror', None) or e}")
         threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True).start()
         bus = can.Bus(interface="virtual", channel=channel)
         where = f"python-can-remote ws://{args.host}:{server.server_port}/ (clients: -i remote -c ws://{args.host}:{server.server_port}/)"
     shared = SharedBus(bus)
-    recorder = McapRecorder(Path(args.out), sc.robot.n, sc.firmware_params) if args.out else None
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -112,6 +112,66 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
     assert times == sorted(times) and len(times) > 100
 
 
+def test_the_recorder_process_writes_the_same_bytes_as_the_in_process_recorder(tmp_path):
+    # GIVEN one faulted, contact-rich run: every call the loop makes on its recorder, logged
+    from hil_sim import run as run_mod
+    from hil_sim.recorder import McapRecorder, RecorderProcess
+    calls = []
+
+    class Spy(RecorderProcess):
+        def frame(self, msg, channel="hil"):
+            calls.append(("frame", can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
+                                               is_extended_id=msg.is_extended_id, is_fd=msg.is_fd,
+                                               bitrate_switch=msg.bitrate_switch, is_error_frame=msg.is_error_frame,
+                                               dlc=msg.dlc, data=bytes(msg.data)), channel))
+            super().frame(msg, channel)
+
+        def truth(self, t_s, tau_ext_Nm, contacts):
+            calls.append(("truth", t_s, list(tau_ext_Nm), [dict(name=c.name, link=c.link, force_N=list(c.force_N),
+                                                                force_mag_N=c.force_mag_N, in_contact=c.in_contact)
+                                                           for c in contacts]))
+            super().truth(t_s, tau_ext_Nm, contacts)
+
+        def bus_stats(self, t_s, stats):
+            calls.append(("bus_stats", t_s, json.loads(json.dumps(stats))))
+            super().bus_stats(t_s, stats)
+
+        def injected_fault(self, entry):
+            calls.append(("injected_fault", dict(entry)))
+            super().injected_fault(entry)
+
+    sc = scenario.load("bus_off_joint", {"duration_s": "0.4"})
+    orig = run_mod.RecorderProcess
+    run_mod.RecorderProcess = Spy
+    try:
+        run_mod.run_scenario(sc, tmp_path / "child.mcap")
+    finally:
+        run_mod.RecorderProcess = orig
+    kinds = {c[0] for c in calls}
+    assert len(calls) > 1000 and kinds == {"frame", "truth", "bus_stats", "injected_fault"}
+    # WHEN the same calls go to the recorder in this process
+    from types import SimpleNamespace
+    rec = McapRecorder(tmp_path / "inproc.mcap", sc.robot.n, sc.firmware_params, metadata=run_mod.run_metadata(sc))
+    for c in calls:
+        if c[0] == "truth":
+            rec.truth(c[1], c[2], [SimpleNamespace(**d) for d in c[3]])
+        else:
+            getattr(rec, c[0])(*c[1:])
+    rec.close()
+    # THEN the two files are the same bytes
+    assert (tmp_path / "child.mcap").read_bytes() == (tmp_path / "inproc.mcap").read_bytes()
+
+
+def test_a_recording_that_cannot_be_opened_fails_at_once_with_the_path_named(tmp_path):
+    from hil_sim.recorder import RecorderProcess
+    with pytest.raises(OSError) as e:
+        RecorderProcess(tmp_path / "no" / "such" / "dir" / "x.mcap", 7)
+    assert e.value.filename and e.value.filename.endswith("x.mcap")
+    p = hil("run", "--duration", "0.2", "--out", str(tmp_path / "missing" / "x.mcap"), cwd=tmp_path)
+    assert p.returncode != 0 and "x.mcap" in p.stderr and "No such file or directory" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
 def test_scenarios_lists_the_shipped_ones():
     p = hil("scenarios")
     assert p.returncode == 0
