@@ -41,7 +41,7 @@ from .scenario import BusSettings, HostCommand, Scenario
 NODE_CONTROLLER, NODE_JOINTS, NODE_HOST = "controller", "joints", "host"
 SYNC_ID = protocol.codec("SYNC").frame_id
 # the SYNC-synchronous frames, judged against the receive window (JOINT_AUX is not time-critical)
-_SENSOR_IDS = frozenset(protocol.joint_frame("JOINT_SENSORS", j).frame_id for j in range(1, protocol.MAX_JOINTS + 1))
+_SENSOR_IDS = protocol.sensor_ids()
 _HOST_RX_IDS = frozenset((protocol.codec("HOST_RESP").frame_id, protocol.codec("PARAM_RESP").frame_id))
 
 

@@ -464,6 +464,11 @@ CODECS, CODECS_BY_ID = _build(DATABASE)
 PROTOCOL_VERSION = 1
 
 
+def sensor_ids() -> frozenset[int]:
+    """IDs of the JOINT_SENSORS_j frames: the ones a receive window can find late."""
+    return frozenset(joint_frame("JOINT_SENSORS", j).frame_id for j in range(1, MAX_JOINTS + 1))
+
+
 def cyclic_ids() -> frozenset[int]:
     """IDs of the frames sent cyclically (GenMsgSendType "Cyclic" in the DBC)."""
     return frozenset(c.frame_id for c in CODECS.values() if c.cyclic)

@@ -2,10 +2,15 @@
 
 This is the only firmware module that reads a clock or touches a bus. Each
 cycle k, on an absolute schedule t_k = t_0 + k dt (no drift accumulates):
-  send SYNC(k) -> collect frames until t_k + sensor_deadline -> step(rx, k)
-  (sensor_deadline: the parameter sensor_deadline_us when set, else 0.6 dt)
-  -> send its frames -> sleep until t_{k+1}.
-Frames that arrive after the deadline count for the next cycle. On stop
+  take what arrived since the last deadline -> send SYNC(k) -> collect frames
+  until t_k + sensor_deadline -> step(rx, k, late) -> send its frames -> sleep
+  until t_{k+1}  (sensor_deadline: the parameter sensor_deadline_us when set,
+  else 0.6 dt).
+A sensor frame that arrives after its cycle's deadline, before the next SYNC,
+is late, as in the lockstep loop: the core E2E-checks it (its alive counter
+stays in step) but does not use its data, so that joint is missing for a
+cycle. Other frames that arrive then (host requests) count for the next
+cycle. On stop
 (SIGINT/SIGTERM or `stop()`), it sends one last set of disabled, braked
 commands before closing the bus.
 
@@ -27,6 +32,8 @@ from . import protocol
 from .config import FirmwareConfig
 from .core import Firmware
 
+_SENSOR_IDS = protocol.sensor_ids()
+
 
 class Runtime:
     def __init__(self, firmware: Firmware, bus: can.BusABC, sensor_deadline_s: float | None = None):
@@ -40,6 +47,7 @@ class Runtime:
         self._stop = threading.Event()
         self.k = 0
         self.late_ticks = 0
+        self.late_frames = 0  # sensor frames that missed their cycle's deadline
         self.max_lateness_s = 0.0
 
     def stop(self) -> None:
@@ -53,7 +61,6 @@ class Runtime:
 
     def run(self, ticks: int | None = None) -> None:
         t0 = time.monotonic()
-        pending: list[can.Message] = []
         while not self._stop.is_set() and (ticks is None or self.k < ticks):
             t_k = t0 + self.k * self.dt
             now = time.monotonic()
@@ -64,20 +71,30 @@ class Runtime:
                 self.max_lateness_s = max(self.max_lateness_s, lateness)
                 if lateness > 0.5 * self.dt:
                     self.late_ticks += 1
-            self._send(self.fw.sync(self.k))
-            rx, pending = pending, []
-            until = t_k + self.deadline
-            while True:
-                remaining = until - time.monotonic()
-                if remaining <= 0:
-                    break
-                msg = self.bus.recv(timeout=remaining)
-                if msg is not None:
-                    rx.append(msg)
-            for msg in self.fw.step(rx, self.k):
-                self._send(msg)
+            self.cycle(self.k, t_k)
             self.k += 1
         self._shutdown()
+
+    def cycle(self, k: int, t_k: float) -> None:
+        """One cycle at wall time t_k (monotonic): SYNC, the receive window, the core's step."""
+        rx, late = [], []
+        while True:  # what came after the last deadline: of the previous cycle, or not bound to one
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                break
+            (late if msg.arbitration_id in _SENSOR_IDS and not msg.is_extended_id else rx).append(msg)
+        self.late_frames += len(late)
+        self._send(self.fw.sync(k))
+        until = t_k + self.deadline
+        while True:
+            remaining = until - time.monotonic()
+            if remaining <= 0:
+                break
+            msg = self.bus.recv(timeout=remaining)
+            if msg is not None:
+                rx.append(msg)
+        for msg in self.fw.step(rx, k, late):
+            self._send(msg)
 
     def _shutdown(self) -> None:
         # leave the joints disabled and braked whatever state the core was in
@@ -140,5 +157,6 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         bus.shutdown()
     print(f"joint_firmware: stopped after {rt.k} ticks, {rt.late_ticks} late (max lateness "
-          f"{rt.max_lateness_s * 1e6:.0f} us)", file=sys.stderr)
+          f"{rt.max_lateness_s * 1e6:.0f} us), {rt.late_frames} sensor frames after their deadline",
+          file=sys.stderr)
     return 0

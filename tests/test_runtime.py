@@ -16,6 +16,7 @@ from host_tools import builders
 from joint_firmware import protocol
 from joint_firmware.config import FirmwareConfig
 from joint_firmware.core import Firmware
+from joint_firmware.e2e import E2eResult
 from joint_firmware.protocol import State
 from joint_firmware.runtime import Runtime
 
@@ -75,3 +76,57 @@ def test_the_runtime_cli_refuses_a_bad_bus_with_a_clear_message():
     p = subprocess.run([sys.executable, "-m", "joint_firmware", "--robot", "sea1", "--fd"], capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 2 and "7-joint arm" in p.stderr
+
+
+def test_a_sensor_frame_after_its_deadline_is_late_in_the_next_cycle_and_a_host_request_is_not():
+    # GIVEN the runtime on a virtual bus and a joint module answering each SYNC in the window
+    channel = f"rt-late-{time.monotonic_ns()}"
+    robot = load_builtin("sea1")
+    fw = Firmware(FirmwareConfig.from_description(robot, dt_s=0.005))
+    fw_bus = can.Bus(interface="virtual", channel=channel)
+    mod_bus = can.Bus(interface="virtual", channel=channel)
+    rt = Runtime(fw, fw_bus)
+    elec = JointElectronics(robot, seed=0)
+    q = np.array([0.3])
+    theta = q + pin.computeGeneralizedGravity(robot.model, robot.model.createData(), q) / robot.array("stiffness_Nm_rad")
+    sync_id = protocol.codec("SYNC").frame_id
+
+    def answer_sync():
+        m = mod_bus.recv(timeout=1.0)
+        while m is not None and m.arbitration_id != sync_id:
+            m = mod_bus.recv(timeout=1.0)
+        assert m is not None
+        return elec.on_sync(0.0, q, theta, np.zeros(1), np.zeros(1))
+
+    try:
+        for k in range(3):  # the frames are on the bus before the window closes (cycle() reads them)
+            t_k = time.monotonic()
+            th = threading.Thread(target=lambda: [mod_bus.send(f) for f in answer_sync()])
+            th.start()
+            rt.cycle(k, t_k + 0.02)  # a 25 ms window: room for the thread even on a loaded machine
+            th.join()
+        assert fw.missing == [0] and fw.counters["frames_late"] == 0
+        # WHEN cycle 3's sensor frame comes after its deadline, together with a host request
+        rt.cycle(3, time.monotonic() - 0.01)  # the window is already over: nothing arrives in it
+        assert fw.missing == [1]
+        for f in answer_sync():
+            mod_bus.send(f)
+        mod_bus.send(builders.enable(7))
+        time.sleep(0.01)
+        t_k = time.monotonic()
+        th = threading.Thread(target=lambda: [mod_bus.send(f) for f in answer_sync()])
+        th.start()
+        rt.cycle(4, t_k + 0.02)
+        th.join()
+        # THEN in cycle 4 the stale frame is late (E2E-checked: no counter error from the fresh one after it),
+        # the fresh one is used, and the host request is answered
+        assert fw.counters["frames_late"] == 1 and rt.late_frames == 1
+        counts = fw.sens_mon[0].counts
+        assert fw.missing == [0] and counts[E2eResult.OK] == 5
+        assert counts[E2eResult.COUNTER_SKIPPED] == counts[E2eResult.COUNTER_REPEATED] == 0
+        resp = [protocol.codec("HOST_RESP").decode(m.data) for m in iter(lambda: mod_bus.recv(timeout=0.2), None)
+                if m.arbitration_id == protocol.codec("HOST_RESP").frame_id]
+        assert [r["SEQ"] for r in resp] == [7]
+    finally:
+        fw_bus.shutdown()
+        mod_bus.shutdown()
