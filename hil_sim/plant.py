@@ -109,6 +109,7 @@ class FlexibleJointPlant:
         self._joint_forces = [f for f in self.forces if f.joint]
         self.integrator = integrator
         self._build_linear()
+        self._build_buffers()
         self.t_s = 0.0
         self.tau_m_Nm = np.zeros(n)
         self.free = np.ones(n)  # 1 where the rotor turns, 0 where the brake locks it
@@ -242,23 +243,55 @@ class FlexibleJointPlant:
         self._fc = np.concatenate([self.fc_link, self.fc_motor])
         self._has_coulomb = bool(np.any(self._fc))
 
-    def _xdot(self, t: float, x: np.ndarray) -> np.ndarray:
-        """x' = [V, accelerations of q, theta and the body displacements]."""
+    def _build_buffers(self) -> None:
+        """Preallocated RK4 stage arrays and their views: a stage writes in place instead of building
+        ~10 temporaries (each small numpy call costs ~0.4 us here, about its whole arithmetic)."""
         n, npos = self.n, self.npos
-        y = self._L @ x + self._b
+        size = 2 * npos
+        self._K = np.empty((4, size))
+        self._K_rows = list(self._K)
+        self._k_parts = [(k[:npos], k[npos:npos + n], k[npos + n:npos + 2 * n], k[npos + 2 * n:]) for k in self._K]
+        self._xs = xs = np.empty(size)  # the state a stage is evaluated at
+        self._xs_parts = (xs[:n], xs[npos:npos + n], xs[npos:npos + 2 * n], xs[npos:])
+        self._y = np.empty(2 * n)
+        self._y_link, self._y_rotor = self._y[:n], self._y[n:]
+        self._coulomb = np.empty(2 * n)
+        self._w = np.empty(4)
+
+    def derivative(self, t: float, x: np.ndarray) -> np.ndarray:
+        """x' = [V, accelerations of q, theta and the body displacements] at (t, x), as a new array."""
+        np.copyto(self._xs, x)
+        self._stage(t, 0)
+        return self._K[0].copy()
+
+    def _stage(self, t: float, i: int) -> None:
+        """x' at (t, self._xs) into stage row i."""
+        n = self.n
+        xs = self._xs
+        q, dq, v, vel = self._xs_parts
+        y = self._y
+        np.dot(self._L, xs, out=y)
+        y += self._b
         if self._has_coulomb:
-            y -= self._fc * np.tanh(x[npos:npos + 2 * n] * self._inv_vs)
-        tau_link = y[:n]
+            c = self._coulomb
+            np.multiply(v, self._inv_vs, out=c)
+            np.tanh(c, out=c)
+            c *= self._fc
+            y -= c
+        tau_link = self._y_link
         if self._stops_near:
-            tau_link = tau_link + self._stop_torque(x[:n], x[npos:npos + n])  # y stays untouched
+            tau_link = tau_link + self._stop_torque(q, dq)
         if self._joint_forces:
             tau_link = tau_link.copy()
             for fp in self._joint_forces:
                 tau_link[fp.joint - 1] += fp.value(t)
-        q, dq = x[:n], x[npos:npos + n]
+        k_pos, k_link, k_rotor, k_body = self._k_parts[i]
+        k_pos[:] = vel
+        np.multiply(self._y_rotor, self._invB_free, out=k_rotor)
         if not (self._near or self._link_forces or self._bodies):
-            return np.concatenate((x[npos:], pin.aba(self.model, self.data, q, dq, tau_link), y[n:] * self._invB_free))
-        forces, body_force = self._contact_forces(t, x) if (self._near or self._link_forces) else ([], {})
+            k_link[:] = pin.aba(self.model, self.data, q, dq, tau_link)
+            return
+        forces, body_force = self._contact_forces(t, xs) if (self._near or self._link_forces) else ([], {})
         if forces:
             fext = self._fext
             for jid in self._fext_set:  # only the links that carried a force last time
@@ -273,17 +306,16 @@ class FlexibleJointPlant:
             for jid, f in per_link.items():
                 fext[jid] = oMi_all[jid].actInv(f)
             self._fext_set = list(per_link)
-            a_link = pin.aba(self.model, self.data, q, dq, tau_link, fext)
+            k_link[:] = pin.aba(self.model, self.data, q, dq, tau_link, fext)
         else:
-            a_link = pin.aba(self.model, self.data, q, dq, tau_link)
-        a_body = np.empty(npos - 2 * n)
+            k_link[:] = pin.aba(self.model, self.data, q, dq, tau_link)
+        npos = self.npos
         for c, k in self._bodies:
             # the region is pushed along -normal by the contact force; a weak, critically damped
             # return spring (the person's posture) brings it back
-            s_m, ds_m = x[k], x[npos + k]
-            a_body[k - 2 * n] = (-body_force.get(c.name, 0.0) - c.return_stiffness_N_m * s_m
+            s_m, ds_m = xs[k], xs[npos + k]
+            k_body[k - 2 * n] = (-body_force.get(c.name, 0.0) - c.return_stiffness_N_m * s_m
                                  - c.return_damping_Ns_m * ds_m) / c.region.mass_kg
-        return np.concatenate((x[npos:], a_link, y[n:] * self._invB_free, a_body))
 
     def _stop_torque(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """One-sided spring-damper end stops that never pull, on the joints near a stop this tick.
@@ -344,24 +376,36 @@ class FlexibleJointPlant:
                 self._apply_inputs(tau_m_Nm, brake)
         self._prepare_tick(dt_s)
         h = dt_s / self.substeps
-        x, t, f = self.x, self.t_s, self._xdot
+        x, t, stage = self.x, self.t_s, self._stage
+        xs, (k1, k2, k3, _) = self._xs, self._K_rows
         t_start = t
         if self.integrator == "rk4":
+            w = self._w
+            w[:] = (h / 6.0, h / 3.0, h / 3.0, h / 6.0)
+            half = 0.5 * h
             for _ in range(self.substeps):
                 x = self._switch_inputs_if_due(x, t - t_start)
-                k1 = f(t, x)
-                k2 = f(t + 0.5 * h, x + (0.5 * h) * k1)
-                k3 = f(t + 0.5 * h, x + (0.5 * h) * k2)
-                k4 = f(t + h, x + h * k3)
-                x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+                np.copyto(xs, x)
+                stage(t, 0)
+                np.multiply(k1, half, out=xs)
+                xs += x
+                stage(t + half, 1)
+                np.multiply(k2, half, out=xs)
+                xs += x
+                stage(t + half, 2)
+                np.multiply(k3, h, out=xs)
+                xs += x
+                stage(t + h, 3)
+                x = x + w @ self._K  # x + h (k1 + 2 k2 + 2 k3 + k4) / 6 in one product
                 t += h
         else:
             # semi-implicit (symplectic) Euler, first order: kept as the cheap reference
             # that the RK4 choice is measured against (docs/PLANT.md)
             for _ in range(self.substeps):
                 x = self._switch_inputs_if_due(x, t - t_start)
-                d = f(t, x)
-                v = x[npos:] + h * d[npos:]
+                np.copyto(xs, x)
+                stage(t, 0)
+                v = x[npos:] + h * k1[npos:]
                 x = np.concatenate((x[:npos] + h * v, v))
                 t += h
         self.x = x

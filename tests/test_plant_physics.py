@@ -178,7 +178,7 @@ def test_contact_torques_equal_J_transpose_F_from_pinocchios_frame_jacobian(link
     assert np.all(plant.tau_ext_Nm[link:] == 0)  # joints beyond the link cannot feel it
     # and the plant applies what it reports: ABA with the contact as an external force equals ABA with J^T F
     x = plant.x.copy()
-    a_contact = plant._xdot(0.0, x)[plant.npos:plant.npos + 7]
+    a_contact = plant.derivative(0.0, x)[plant.npos:plant.npos + 7]
     plant.contacts, plant._near = [], []
     plant.forces = []
     tau_J = robot.array("stiffness_Nm_rad") * (plant.theta - plant.q)
