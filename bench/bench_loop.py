@@ -40,13 +40,16 @@ def main() -> None:
     for name in ("sea_impact", "hand_impact"):
         for record in (False, True):
             print(f"{name:<14} {'mcap' if record else 'none':<10} {rtf(name, record):16.2f}")
-    for sc_name, factor in (("sea_impact", 1.0), ("hand_impact", 1.0), ("hand_impact", 0.25)):
+    for sc_name, factor, low_cpu in (("sea_impact", 1.0, False), ("sea_impact", 1.0, True),
+                                     ("hand_impact", 1.0, False), ("hand_impact", 0.25, False)):
         seconds = args.serve_seconds * factor
         p = subprocess.run([sys.executable, "-m", "hil_sim.cli", "serve", sc_name, "--port", "0", "--json",
-                            "--realtime-factor", str(factor), "--duration", str(seconds)],
+                            "--realtime-factor", str(factor), "--duration", str(seconds)]
+                           + (["--low-cpu"] if low_cpu else []),
                            capture_output=True, text=True, timeout=args.serve_seconds * 3 + 120)
         stats = json.loads(p.stdout)
-        print(f"serve {sc_name} 1 kHz x{factor:g} for {args.serve_seconds:g} s wall: lateness median "
+        mode = "sleeping between ticks (--low-cpu)" if low_cpu else "busy between ticks"
+        print(f"serve {sc_name} 1 kHz x{factor:g} for {args.serve_seconds:g} s wall, {mode}: lateness median "
               f"{stats['lateness_us']['median']:.0f} us, p99 {stats['lateness_us']['p99']:.0f} us, overruns "
               f"{stats['overruns']} of {stats['ticks']}, tick work median {stats['tick_work_us']['median']:.0f} us")
 

@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "host such as jointctl drives the loop)")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     s.add_argument("--json", action="store_true", help="print the tick statistics as JSON at the end")
+    s.add_argument("--low-cpu", action="store_true", help="sleep between ticks instead of keeping the core busy "
+                   "(less CPU, later and slower ticks)")
     sub.add_parser("scenarios", help="list the shipped scenarios")
     return ap
 

@@ -31,7 +31,8 @@ from .errors import ConfigError
 from .loop import Loop
 from .recorder import McapRecorder, RecorderProcess
 
-SPIN_S = 300e-6
+SLEEP_MARGIN_S = 300e-6  # --low-cpu: sleep until this long before a tick, then spin
+YIELD_ABOVE_S = 200e-6  # busy wait: yield the GIL (sleep(0)) until this close to the tick, then pure spin
 log = logging.getLogger("hil_sim.serve")
 
 
@@ -155,7 +156,8 @@ class SharedBus:
 
 
 def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float, duration_s: float | None,
-          stop: threading.Event, recorder: McapRecorder | RecorderProcess | None = None) -> dict:
+          stop: threading.Event, recorder: McapRecorder | RecorderProcess | None = None,
+          low_cpu: bool = False) -> dict:
     dt_wall = 1.0 / rate_hz / realtime_factor
     loop.bus.add_tap(shared.publish)
     if recorder is not None:
@@ -167,11 +169,17 @@ def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float,
     k = 0
     while not stop.is_set() and (ticks is None or k < ticks):
         deadline = t0 + k * dt_wall
-        now = time.monotonic()
-        if deadline - now > SPIN_S:
-            time.sleep(deadline - now - SPIN_S)
-        while time.monotonic() < deadline:
-            pass
+        # Between ticks the core stays busy by default: a core that sleeps goes cold on this kind of VM,
+        # and the next tick's work doubles (sea_impact median 754 -> 414 us, README "Benchmarks"). sleep(0) still
+        # lets the python-can-remote server thread take the GIL; the last 200 us are a pure spin.
+        if low_cpu and deadline - time.monotonic() > SLEEP_MARGIN_S:
+            time.sleep(deadline - time.monotonic() - SLEEP_MARGIN_S)
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                break
+            if remaining > YIELD_ABOVE_S:
+                time.sleep(0)
         start = time.monotonic()
         lateness.append(start - deadline)
         for m in shared.poll():
@@ -188,7 +196,7 @@ def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float,
     lateness.sort()
     work.sort()
     pct = lambda xs, p: xs[min(len(xs) - 1, int(p * len(xs)))] * 1e6 if xs else 0.0  # noqa: E731
-    return {"ticks": k, "simulated_s": round(k / rate_hz, 6), "rate_hz": rate_hz,
+    return {"ticks": k, "simulated_s": round(k / rate_hz, 6), "rate_hz": rate_hz, "low_cpu": low_cpu,
             "realtime_factor": realtime_factor, "overruns": overruns,
             "lateness_us": {"median": round(pct(lateness, 0.5), 1), "p99": round(pct(lateness, 0.99), 1),
                             "max": round(lateness[-1] * 1e6, 1) if lateness else 0.0},
@@ -250,7 +258,7 @@ def cmd_serve(args) -> int:
           f"{'scripted host commands' if sc.commands else 'no scripted host (external host)'}", file=sys.stderr,
           flush=True)
     try:
-        stats = serve(loop, shared, rate, args.realtime_factor, args.duration, stop, recorder)
+        stats = serve(loop, shared, rate, args.realtime_factor, args.duration, stop, recorder, args.low_cpu)
     finally:
         if recorder is not None:
             recorder.close()
