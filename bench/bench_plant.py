@@ -84,12 +84,15 @@ def main() -> None:
     print(f"calibration: one numpy op on a 28-vector = {numpy_op_us():.2f} us")
     print(f"{'robot':<8} {'commands':<10} {'substeps':>8} {'median_us':>10} {'p99_us':>8}")
     q7 = np.array([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8])
-    for name, q0, fd, sub in (("sea1", np.array([0.2]), False, 2), ("lwr7", q7, False, 2), ("lwr7", q7, True, 2),
-                              ("lwr7", q7, True, 1)):
+    for name, q0, fd, sub in (("sea1", np.array([0.2]), False, 2), ("lwr7", q7, False, 2), ("lwr7", q7, True, 2)):
         med, p99, sub = bench(name, q0, fd=fd, substeps=sub)
         print(f"{name:<8} {'FD 1x20B' if fd else 'classic':<10} {sub:>8} {med:10.1f} {p99:8.1f}")
-    print("accuracy (docs/PLANT.md): 2 substeps are the default; 1 substep keeps the energy test's relaxed start "
-          "at 4.3e-5 drift but halves the resolution of 8 ms contact transients")
+    # 2 substeps are the default (docs/PLANT.md); fewer is not an option for this arm, the plant says why
+    try:
+        FlexibleJointPlant(load_builtin("lwr7"), substeps=1).check_integrable(q7, 0.001)
+        print("lwr7 at 1 substep: integrable")
+    except ValueError as e:
+        print(f"lwr7 at 1 substep: refused by check_integrable ({e})")
     print(f"calibration after: {numpy_op_us():.2f} us")
 
 

@@ -103,8 +103,10 @@ def main() -> None:
             rates[name] = len(arr) / (time.monotonic() - t0)
             print(f"fast       {name:<16} {rates[name]:10.0f} frames/s")
         print(f"fast playback ratio jointctl/can.player: {rates['jointctl replay'] / rates['can.player']:.2f}")
+        # as jointctl replay --offline does: a run on the timed bus is re-run at its sensor deadline
+        deadline = Firmware(firmware_config(sc)).pv["sensor_deadline_us"] * 1e-6 if sc.bus.model == "timed" else None
         t0 = time.perf_counter()
-        rep = rerun(frames, lambda: Firmware(firmware_config(sc)))
+        rep = rerun(frames, lambda: Firmware(firmware_config(sc)), deadline_s=deadline)
         dt = time.perf_counter() - t0
         print(f"offline re-run: {rep['frames_read'] / dt:.0f} frames/s ({rep['ticks']} ticks, identical "
               f"{rep['identical']})")

@@ -172,8 +172,10 @@ def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float,
         # Between ticks the core stays busy by default: a core that sleeps goes cold on this kind of VM,
         # and the next tick's work doubles (sea_impact median 754 -> 414 us, README "Benchmarks"). sleep(0) still
         # lets the python-can-remote server thread take the GIL; the last 200 us are a pure spin.
-        if low_cpu and deadline - time.monotonic() > SLEEP_MARGIN_S:
-            time.sleep(deadline - time.monotonic() - SLEEP_MARGIN_S)
+        if low_cpu:
+            ahead = deadline - time.monotonic() - SLEEP_MARGIN_S
+            if ahead > 0.0:
+                time.sleep(ahead)
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0.0:

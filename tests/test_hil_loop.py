@@ -283,3 +283,14 @@ def test_the_server_listens_on_loopback_only_and_a_client_cannot_choose_its_inte
     finally:
         server.shutdown()
         server.server_close()
+
+
+@pytest.mark.parametrize("low_cpu", [False, True])
+def test_serve_paces_every_tick_busy_or_sleeping_between_them(low_cpu):
+    # 0.4 s at a tenth of real time: 400 ticks of 10 ms wall each, room for this machine either way
+    p = hil("serve", "sea_impact", "--port", "0", "--json", "--duration", "0.4", "--realtime-factor", "0.1",
+            *(["--low-cpu"] if low_cpu else []), timeout=120)
+    assert p.returncode == 0, p.stderr
+    stats = json.loads(p.stdout)
+    assert stats["low_cpu"] is low_cpu and stats["ticks"] == 400
+    assert stats["lateness_us"]["median"] < 1000  # the ticks start on schedule (the median; the VM stalls)
