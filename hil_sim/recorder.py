@@ -263,7 +263,7 @@ class RecorderProcess:
         ctx = multiprocessing.get_context("fork")  # no re-import of the world; callers fork before threads
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_recorder_child, name="hil-sim recorder", daemon=True, args=(
-            child, str(path), n_joints, dict(param_values or {}), chunk_size, metadata))
+            child, self._conn, str(path), n_joints, dict(param_values or {}), chunk_size, metadata))
         self._proc.start()
         child.close()
         self.path = Path(path)
@@ -343,7 +343,11 @@ def _apply(rec: McapRecorder, item: tuple) -> None:
         rec.injected_fault(item[1])
 
 
-def _recorder_child(conn, path: str, n_joints: int, param_values: dict, chunk_size: int, metadata) -> None:
+def _recorder_child(conn, parent_end, path: str, n_joints: int, param_values: dict, chunk_size: int,
+                    metadata) -> None:
+    # the forked copy of the parent's end would keep the pipe open: without closing it, the parent's
+    # death would never reach recv() as end-of-file
+    parent_end.close()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)  # a Ctrl-C reaches the whole process group: the parent decides
     try:

@@ -172,6 +172,41 @@ def test_a_recording_that_cannot_be_opened_fails_at_once_with_the_path_named(tmp
     assert "Traceback" not in p.stderr
 
 
+def _processes_with(arg: str) -> list[int]:
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    if arg.encode() in f.read():
+                        pids.append(int(d))
+            except OSError:
+                pass
+    return pids
+
+
+def test_a_run_killed_by_sigterm_leaves_a_finished_recording_and_no_process_behind(tmp_path):
+    from mcap.reader import make_reader
+    out = tmp_path / "terminated.mcap"
+    proc = subprocess.Popen(HIL + ["run", "hand_impact", "--duration", "60", "--out", str(out)], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and (not out.exists() or out.stat().st_size < 200_000):
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGTERM)  # the loop's process dies at once (no handler)
+        proc.wait(10)
+    # THEN the recorder's process sees its pipe end, writes the summary and footer, and exits
+    deadline = time.time() + 30
+    while time.time() < deadline and _processes_with(str(out)):
+        time.sleep(0.2)
+    assert not _processes_with(str(out))
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > 1000
+
+
 def test_scenarios_lists_the_shipped_ones():
     p = hil("scenarios")
     assert p.returncode == 0
