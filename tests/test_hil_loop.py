@@ -93,6 +93,19 @@ def test_same_scenario_and_seed_give_byte_identical_recordings_and_frames(tmp_pa
     assert (tmp_path / "c.mcap").read_bytes() != (tmp_path / "a.mcap").read_bytes()  # the seed reaches the noise
 
 
+def _processes_with(arg: str) -> list[int]:
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    if arg.encode() in f.read():
+                        pids.append(int(d))
+            except OSError:
+                pass
+    return pids
+
+
 def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
     out = tmp_path / "killed.mcap"
     proc = subprocess.Popen(HIL + ["run", "hand_impact", "--duration", "60", "--out", str(out)], cwd=tmp_path,
@@ -105,6 +118,10 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
+    deadline = time.time() + 30  # the recorder's process finishes what it was handed, then exits
+    while time.time() < deadline and _processes_with(str(out)):
+        time.sleep(0.2)
+    assert not _processes_with(str(out))
     msgs = read_messages(out)
     assert len(msgs) > 1000
     assert all(json.loads(data) is not None for _, _, data in msgs)  # every recovered message is complete
@@ -170,19 +187,6 @@ def test_a_recording_that_cannot_be_opened_fails_at_once_with_the_path_named(tmp
     p = hil("run", "--duration", "0.2", "--out", str(tmp_path / "missing" / "x.mcap"), cwd=tmp_path)
     assert p.returncode != 0 and "x.mcap" in p.stderr and "No such file or directory" in p.stderr
     assert "Traceback" not in p.stderr
-
-
-def _processes_with(arg: str) -> list[int]:
-    pids = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                with open(f"/proc/{d}/cmdline", "rb") as f:
-                    if arg.encode() in f.read():
-                        pids.append(int(d))
-            except OSError:
-                pass
-    return pids
 
 
 def test_a_run_killed_by_sigterm_leaves_a_finished_recording_and_no_process_behind(tmp_path):
