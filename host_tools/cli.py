@@ -402,7 +402,7 @@ def cmd_replay_offline(args) -> int:
         print(f"{report['frames_read']} frames read, {report['frames_used']} used, {report['frames_ignored']} "
               f"ignored; {report['ticks']} ticks re-run with scenario {sc.name}")
         if report["identical"] is None:
-            print(report["note"])
+            pass  # nothing to compare: said once, on stderr with the file's name, below
         elif report["identical"]:
             print("outputs identical to the log's controller frames")
         else:

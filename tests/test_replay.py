@@ -141,6 +141,9 @@ def test_foreign_traffic_is_ignored_and_counted(run_logs, tmp_path):
     rep = json.loads(p.stdout)
     assert p.returncode == 4 and rep["identical"] is None and rep["frames_ignored"] == len(foreign)
     assert "no SYNC frame" in p.stderr
+    p = jctl("replay", str(tmp_path / "foreign.asc"), "--offline")
+    assert p.returncode == 4 and (p.stdout + p.stderr).count("no SYNC frame") == 1  # said once, with the file
+    assert "foreign.asc" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_damaged_unknown_and_missing_logs_get_a_clear_error_and_keep_what_was_read(run_logs, tmp_path):
