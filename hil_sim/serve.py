@@ -33,6 +33,7 @@ from .recorder import McapRecorder, RecorderProcess
 
 SLEEP_MARGIN_S = 300e-6  # --low-cpu: sleep until this long before a tick, then spin
 YIELD_ABOVE_S = 200e-6  # busy wait: yield the GIL (sleep(0)) until this close to the tick, then pure spin
+GIL_SWITCH_S = 100e-6  # the interpreter's thread switch interval while serving (see cmd_serve)
 log = logging.getLogger("hil_sim.serve")
 
 
@@ -259,9 +260,14 @@ def cmd_serve(args) -> int:
     print(f"hil-sim serve: {sc.name} at {rate:g} Hz x{args.realtime_factor:g} on {where}; "
           f"{'scripted host commands' if sc.commands else 'no scripted host (external host)'}", file=sys.stderr,
           flush=True)
+    # the loop holds the GIL for a whole tick; at Python's default 5 ms switch interval the server's
+    # thread (frames to and from clients) would wait that long for it
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(GIL_SWITCH_S)
     try:
         stats = serve(loop, shared, rate, args.realtime_factor, args.duration, stop, recorder, args.low_cpu)
     finally:
+        sys.setswitchinterval(switch)
         if recorder is not None:
             recorder.close()
         if server is not None:

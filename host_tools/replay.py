@@ -17,6 +17,7 @@ log holds for that tick are what the fresh core must reproduce.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ from joint_firmware import protocol
 from .mcap_io import McapCanReader, McapLogError
 
 SPIN_S = 300e-6
+GIL_SWITCH_S = 100e-6
 PYTHON_CAN_SUFFIXES = (".asc", ".blf", ".log", ".trc", ".csv", ".db", ".mf4")
 
 
@@ -159,11 +161,24 @@ def play(bus: can.BusABC, frames: list[can.Message], speed: float = 1.0, loops: 
                        is_error_frame=m.is_error_frame, dlc=m.dlc, check=False) for m in frames]
     t_start = time.monotonic() + 0.005
     send = bus.send
+    # the spin below holds the GIL; at Python's default 5 ms switch interval a thread that needs it
+    # (a bus's I/O thread, a receiver in this process) waits that long, so hand it over sooner
+    switch = sys.getswitchinterval()
+    if not as_fast_as_possible:
+        sys.setswitchinterval(GIL_SWITCH_S)
+    try:
+        _play(out, offsets, period, t_start, loops, send, stats, as_fast_as_possible, stop)
+    finally:
+        sys.setswitchinterval(switch)
+    return stats
+
+
+def _play(out, offsets, period, t_start, loops, send, stats, as_fast_as_possible, stop) -> None:
     for loop in range(loops):
         base = t_start + loop * period
         for msg, off in zip(out, offsets):
             if stop is not None and stop.is_set():
-                return stats
+                return
             if not as_fast_as_possible:
                 due = base + off
                 now = time.monotonic()
@@ -177,7 +192,6 @@ def play(bus: can.BusABC, frames: list[can.Message], speed: float = 1.0, loops: 
                 stats.sent += 1
             except can.CanError:
                 stats.send_errors += 1
-    return stats
 
 
 # ---- offline re-run

@@ -208,8 +208,10 @@ def test_timed_playback_follows_the_log_schedule_speed_selection_loops_and_gap_s
         th.join(30)
         return rc, got, time.monotonic() - t0
 
+    switch = sys.getswitchinterval()
     rc, got, wall = play("--skip-gaps", "0.1", "--speed", "2", expect=200)
     assert rc == 0 and len(got) == 200
+    assert sys.getswitchinterval() == switch  # the shorter GIL switch interval lasts only while it plays
     assert [m.data[0] for _, m in got] == [k % 256 for k in range(200)]  # in order, nothing lost
     assert 0.5 < wall < 2.0  # about (1.0 + 0.1) / 2 s, not the 3 s of the log
     rc, got, _ = play("--fast", "--ids", "100,101", "--channel", "1", expect=50)
