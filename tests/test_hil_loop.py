@@ -106,9 +106,10 @@ def _processes_with(arg: str) -> list[int]:
     return pids
 
 
-def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
-    out = tmp_path / "killed.mcap"
-    proc = subprocess.Popen(HIL + ["run", "hand_impact", "--duration", "60", "--out", str(out)], cwd=tmp_path,
+def _recording_run_then(sig: int, out) -> None:
+    """Start a long recorded run, let its recording pass 200 kB, send it `sig`, wait until no process
+    (the loop's or its recorder's) has the file open any more."""
+    proc = subprocess.Popen(HIL + ["run", "hand_impact", "--duration", "60", "--out", str(out)], cwd=out.parent,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
     try:
         deadline = time.time() + 120
@@ -116,12 +117,17 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
             time.sleep(0.2)
         assert out.exists() and out.stat().st_size >= 200_000
     finally:
-        proc.send_signal(signal.SIGKILL)
+        proc.send_signal(sig)
         proc.wait(10)
     deadline = time.time() + 30  # the recorder's process finishes what it was handed, then exits
     while time.time() < deadline and _processes_with(str(out)):
         time.sleep(0.2)
     assert not _processes_with(str(out))
+
+
+def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
+    out = tmp_path / "killed.mcap"
+    _recording_run_then(signal.SIGKILL, out)
     msgs = read_messages(out)
     assert len(msgs) > 1000
     assert all(json.loads(data) is not None for _, _, data in msgs)  # every recovered message is complete
@@ -192,20 +198,8 @@ def test_a_recording_that_cannot_be_opened_fails_at_once_with_the_path_named(tmp
 def test_a_run_killed_by_sigterm_leaves_a_finished_recording_and_no_process_behind(tmp_path):
     from mcap.reader import make_reader
     out = tmp_path / "terminated.mcap"
-    proc = subprocess.Popen(HIL + ["run", "hand_impact", "--duration", "60", "--out", str(out)], cwd=tmp_path,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
-    try:
-        deadline = time.time() + 120
-        while time.time() < deadline and (not out.exists() or out.stat().st_size < 200_000):
-            time.sleep(0.2)
-    finally:
-        proc.send_signal(signal.SIGTERM)  # the loop's process dies at once (no handler)
-        proc.wait(10)
-    # THEN the recorder's process sees its pipe end, writes the summary and footer, and exits
-    deadline = time.time() + 30
-    while time.time() < deadline and _processes_with(str(out)):
-        time.sleep(0.2)
-    assert not _processes_with(str(out))
+    _recording_run_then(signal.SIGTERM, out)  # the loop's process dies at once (no handler)
+    # THEN the recorder's process saw its pipe end, wrote the summary and footer, and exited
     with open(out, "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.message_count > 1000

@@ -21,6 +21,16 @@ from joint_firmware.protocol import State
 from joint_firmware.runtime import Runtime
 
 
+def _runtime_and_module(fw: Firmware, robot, channel: str):
+    """The runtime on one end of a virtual channel, a joint module's bus and electronics on the other,
+    the joint held at 0.3 rad in static equilibrium."""
+    fw_bus = can.Bus(interface="virtual", channel=channel)
+    mod_bus = can.Bus(interface="virtual", channel=channel)
+    q = np.array([0.3])
+    theta = q + pin.computeGeneralizedGravity(robot.model, robot.model.createData(), q) / robot.array("stiffness_Nm_rad")
+    return Runtime(fw, fw_bus), fw_bus, mod_bus, JointElectronics(robot, seed=0), q, theta
+
+
 def test_runtime_runs_the_core_against_joint_modules_on_a_virtual_bus():
     channel = f"rt-{time.monotonic_ns()}"
     robot = load_builtin("sea1")
@@ -28,12 +38,7 @@ def test_runtime_runs_the_core_against_joint_modules_on_a_virtual_bus():
     # (late frames count as missing, and three misses are a fault: right for firmware, flaky for a test
     # whose module emulation shares the GIL with the runtime; 20 cycles = 100 ms of tolerated stall)
     fw = Firmware(FirmwareConfig.from_description(robot, dt_s=0.005, param_values={"sensor_timeout_cycles": 20}))
-    fw_bus = can.Bus(interface="virtual", channel=channel)
-    modules_bus = can.Bus(interface="virtual", channel=channel)
-    rt = Runtime(fw, fw_bus)
-    elec = JointElectronics(robot, seed=0)
-    q = np.array([0.3])
-    theta = q + pin.computeGeneralizedGravity(robot.model, robot.model.createData(), q) / robot.array("stiffness_Nm_rad")
+    rt, fw_bus, modules_bus, elec, q, theta = _runtime_and_module(fw, robot, channel)
     seen = {"sync": 0, "resp": []}
     stop = threading.Event()
 
@@ -83,12 +88,7 @@ def test_a_sensor_frame_after_its_deadline_is_late_in_the_next_cycle_and_a_host_
     channel = f"rt-late-{time.monotonic_ns()}"
     robot = load_builtin("sea1")
     fw = Firmware(FirmwareConfig.from_description(robot, dt_s=0.005))
-    fw_bus = can.Bus(interface="virtual", channel=channel)
-    mod_bus = can.Bus(interface="virtual", channel=channel)
-    rt = Runtime(fw, fw_bus)
-    elec = JointElectronics(robot, seed=0)
-    q = np.array([0.3])
-    theta = q + pin.computeGeneralizedGravity(robot.model, robot.model.createData(), q) / robot.array("stiffness_Nm_rad")
+    rt, fw_bus, mod_bus, elec, q, theta = _runtime_and_module(fw, robot, channel)
     sync_id = protocol.codec("SYNC").frame_id
 
     def answer_sync():
