@@ -11,11 +11,13 @@ forces; the rotor side is diagonal. Friction is viscous plus Coulomb smoothed
 by tanh(v / v_smooth); joint limits are one-sided spring-damper end stops that
 never pull. A locked brake holds the rotor (theta' = 0).
 
-Integration: classic RK4 with `substeps` steps per control tick (default 4 at
-1 kHz, h = 0.25 ms). The highest mode of the default 7-DoF arm (wrist rotor
-against link 7, about 650 rad/s) then has omega*h = 0.16, where RK4's
-amplitude error per step is ~(omega h)^6/144 = 1.2e-7; the energy test
-(tests/test_plant_physics.py) measures the drift this gives over 10 s.
+Integration: classic RK4 with `substeps` steps per control tick (default 2 at
+1 kHz, h = 0.5 ms). The highest mode of the default 7-DoF arm (wrist rotor
+against link 7, about 650 rad/s) then has omega*h = 0.33, where RK4's
+amplitude error per step is ~(omega h)^6/144 = 8e-6; the energy tests
+(tests/test_plant_physics.py, table in docs/PLANT.md) measure the drift this
+gives over 10 s. One substep is refused for that arm by `check_integrable`
+(the Coulomb smoothing slope of joint 7: damping*h = 2.35).
 Transient body regions carry their own state (displacement and speed along
 the contact normal), integrated in the same RK4 step.
 """

@@ -170,9 +170,9 @@ def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float,
     k = 0
     while not stop.is_set() and (ticks is None or k < ticks):
         deadline = t0 + k * dt_wall
-        # Between ticks the core stays busy by default: a core that sleeps goes cold on this kind of VM,
-        # and the next tick's work doubles (sea_impact median 754 -> 414 us, README "Benchmarks"). sleep(0) still
-        # lets the python-can-remote server thread take the GIL; the last 200 us are a pure spin.
+        # Between ticks the core stays busy by default: a core that sleeps goes cold on this kind of VM
+        # and the next tick's work doubles (sea_impact: median 754 against 414 us, README "Benchmarks").
+        # sleep(0) still lets the python-can-remote server thread take the GIL; the last 200 us spin.
         if low_cpu:
             ahead = deadline - time.monotonic() - SLEEP_MARGIN_S
             if ahead > 0.0:
