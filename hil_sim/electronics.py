@@ -135,7 +135,6 @@ class JointElectronics:
         self._fd_cache: tuple = (None, None)
         self._fd_keys = [(f"TAU_CMD_{j}", f"ENABLE_{j}", f"BRAKE_{j}") for j in range(1, n + 1)]
         self._kt_link_l, self._i_max_l = self.kt_link.tolist(), self.i_max.tolist()  # floats for the per-joint loop
-        self._alpha_cache = (None, 1.0)  # (dt_s, current-loop factor)
         self.sync_count = 0
         self.frames_rejected = {r: 0 for r in E2eResult}
 
@@ -276,9 +275,7 @@ class JointElectronics:
     def end_cycle(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Supervise commands, update current loops and temperatures; return (tau_m_Nm, brake)."""
         s = self.s
-        if self._alpha_cache[0] != dt_s:
-            self._alpha_cache = (dt_s, 1.0 - math.exp(-dt_s / s.current_lag_s) if s.current_lag_s > 0 else 1.0)
-        alpha = self._alpha_cache[1]
+        alpha = 1.0 - math.exp(-dt_s / s.current_lag_s) if s.current_lag_s > 0 else 1.0
         timeout, r_wind, c_th = s.cmd_timeout_cycles, s.winding_resistance_ohm, s.thermal_capacity_J_K
         r_th, ambient, overtemp = s.thermal_resistance_K_W, s.ambient_C, s.overtemp_C
         tau, brake = [], []
