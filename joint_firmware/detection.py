@@ -28,40 +28,52 @@ class Detection:
 
 
 class Detector:
+    """Debounced two-level detection per joint. Plain Python over the joints: for 7 values a loop of
+    comparisons costs less than the dozen small numpy calls it replaces (0.4 to 0.7 us each here)."""
+
     def __init__(self, n: int):
         self.n = n
-        self.above_contact = np.zeros(n, dtype=int)
-        self.above_collision = np.zeros(n, dtype=int)
-        self.below_contact = np.zeros(n, dtype=int)
-        self.contact = np.zeros(n, dtype=bool)
-        self.bits = 1 << np.arange(n)
+        self.above_contact = [0] * n  # consecutive samples above the contact threshold
+        self.above_collision = [0] * n
+        self.below_contact = [0] * n
+        self.contact = [False] * n  # the debounced contact level
 
     def reset(self) -> None:
-        self.above_contact[:] = 0
-        self.above_collision[:] = 0
-        self.below_contact[:] = 0
-        self.contact[:] = False
+        n = self.n
+        self.above_contact, self.above_collision, self.below_contact = [0] * n, [0] * n, [0] * n
+        self.contact = [False] * n
 
     def step(self, r: np.ndarray, contact_thr: np.ndarray, collision_thr: np.ndarray, debounce: int,
              isolation_fraction: float) -> Detection:
-        a = np.abs(r)
-        over_c = a > contact_thr
-        over_x = a > collision_thr
-        self.above_contact = (self.above_contact + 1) * over_c
-        self.above_collision = (self.above_collision + 1) * over_x
-        self.below_contact = (self.below_contact + 1) * ~over_c
-        self.contact = (self.contact | (self.above_contact >= debounce)) & (self.below_contact < debounce)
-        contact = self.contact
-        collision = self.above_collision >= debounce
-        cmask = int(self.bits @ contact)
-        xmask = int(self.bits @ collision)
+        a = np.abs(r).tolist()
+        c_thr, x_thr = contact_thr.tolist(), collision_thr.tolist()
+        up_c, up_x, down_c, contact = self.above_contact, self.above_collision, self.below_contact, self.contact
+        cmask = xmask = 0
+        for j in range(self.n):
+            if a[j] > c_thr[j]:
+                up_c[j] += 1
+                down_c[j] = 0
+            else:
+                up_c[j] = 0
+                down_c[j] += 1
+            up_x[j] = up_x[j] + 1 if a[j] > x_thr[j] else 0
+            contact[j] = (contact[j] or up_c[j] >= debounce) and down_c[j] < debounce
+            if contact[j]:
+                cmask |= 1 << j
+            if up_x[j] >= debounce:
+                xmask |= 1 << j
         isolated, first = 0, 0
         if cmask or xmask:
-            significant = np.nonzero(a > isolation_fraction * contact_thr)[0]
-            isolated = int(significant[-1]) + 1 if len(significant) else 0
+            for j in range(self.n - 1, -1, -1):
+                if a[j] > isolation_fraction * c_thr[j]:
+                    isolated = j + 1
+                    break
         if xmask:
-            ratio = np.where(collision, a / collision_thr, 0.0)
-            first = int(np.argmax(ratio)) + 1
+            # the colliding joint with the largest residual/threshold ratio (the first on a tie)
+            best = -1.0
+            for j in range(self.n):
+                if xmask >> j & 1 and a[j] / x_thr[j] > best:
+                    best, first = a[j] / x_thr[j], j + 1
         return Detection(cmask, xmask, isolated, first)
 
 
