@@ -60,7 +60,7 @@ class Firmware:
         self.dt = cfg.dt_s
         self.fd_bus = cfg.command_frames == "fd"
         self.pv = cfg.values()  # parameter values by name (the parameter table's, plus overrides)
-        self._pj_cache: dict[str, np.ndarray] = {}
+        self._pj_cache: dict[str, np.ndarray | list[float]] = {}
         self.model = cfg.model
         self.data = cfg.model.createData()
         self.sensing = EncoderSensing(cfg)
@@ -156,6 +156,14 @@ class Firmware:
         a = self._pj_cache.get(base)
         if a is None:
             a = self._pj_cache[base] = np.array(P.per_joint(self.pv, base, self.n))
+        return a
+
+    def _pj_list(self, base: str) -> list[float]:
+        """The same as a list of floats (for the per-joint loops), cached alike."""
+        key = base + "[]"
+        a = self._pj_cache.get(key)
+        if a is None:
+            a = self._pj_cache[key] = [float(x) for x in P.per_joint(self.pv, base, self.n)]
         return a
 
     def _ctx(self) -> Context:
@@ -278,21 +286,22 @@ class Firmware:
         if cond:
             return cond
         pv = self.pv
-        if q_meas is not None and self.sensors_valid:
-            # jump against the prediction, so fast but smooth motion is not a jump
-            pred_q = self.q + self.dq * self.dt
-            pred_th = self.theta + self.dtheta * self.dt
-            jump = pv["encoder_jump_rad"]
-            big = (np.abs(q_meas - pred_q) > jump) | (np.abs(theta_meas - pred_th) > jump)
-            if big.any():
-                for j in np.nonzero(big)[0]:
-                    if self.fresh[j]:  # a joint without a fresh frame holds its last reading: no jump
-                        return FaultCode.ENCODER_JUMP, int(j) + 1
         if q_meas is not None:
-            defl = np.abs(theta_meas - q_meas)
-            j = int(np.argmax(defl))
-            if defl[j] > pv["deflection_limit_rad"]:
-                return FaultCode.DEFLECTION_LIMIT, j + 1
+            # per joint in plain floats: for 7 values cheaper than the dozen numpy calls it would take
+            qm, thm = q_meas.tolist(), theta_meas.tolist()
+            if self.sensors_valid:
+                # jump against the prediction, so fast but smooth motion is not a jump; a joint without a
+                # fresh frame holds its last reading: no jump
+                jump, dt, fresh = pv["encoder_jump_rad"], self.dt, self.fresh
+                q, dq, th, dth = self.q.tolist(), self.dq.tolist(), self.theta.tolist(), self.dtheta.tolist()
+                for j in range(self.n):
+                    if fresh[j] and (abs(qm[j] - (q[j] + dq[j] * dt)) > jump
+                                     or abs(thm[j] - (th[j] + dth[j] * dt)) > jump):
+                        return FaultCode.ENCODER_JUMP, j + 1
+            defl = [abs(a - b) for a, b in zip(thm, qm)]
+            worst = max(defl)
+            if worst > pv["deflection_limit_rad"]:
+                return FaultCode.DEFLECTION_LIMIT, defl.index(worst) + 1
         if pv["strain_gauge_check"] and self.sensors_valid and any(self.sg_fresh):
             for j in range(self.n):
                 if not self.sg_fresh[j] or self.sg_gain[j] <= 0:
@@ -531,18 +540,23 @@ class Firmware:
                 target = self._pd(self.hold_q, np.zeros(n))
                 brake = self.brake_in_hold
         if enable and not brake:
-            tau_max = self._pj("tau_max_Nm")
-            target = np.minimum(np.maximum(target, -tau_max), tau_max)
+            # torque and torque-rate limits per joint in plain floats (7 values: cheaper than numpy calls)
+            limited = [hi if x > hi else (-hi if x < -hi else x)
+                       for x, hi in zip(target.tolist(), self._pj_list("tau_max_Nm"))]
             if st is State.REACTION:
-                tau = target  # a reflex must act at once: only the torque limit applies
+                tau_l = limited  # a reflex must act at once: only the torque limit applies
             else:
-                step_max = self._pj("dtau_max_Nm_s") * self.dt
-                tau = self.tau_cmd + np.minimum(np.maximum(target - self.tau_cmd, -step_max), step_max)
+                dt = self.dt
+                tau_l = []
+                for x, prev, rate in zip(limited, self.tau_cmd.tolist(), self._pj_list("dtau_max_Nm_s")):
+                    step, d = rate * dt, x - prev
+                    tau_l.append(prev + (step if d > step else (-step if d < -step else d)))
             if self.brake_release_pending:
                 # keep the brake while the rate-limited torque builds up to the holding torque
                 brake = True
-                if np.max(np.abs(target - tau)) < 0.5:
+                if max(abs(x - y) for x, y in zip(limited, tau_l)) < 0.5:
                     self.brake_release_pending = False
+            tau = np.array(tau_l)
         else:
             tau = np.zeros(n)
         self.tau_cmd = tau
