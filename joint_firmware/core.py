@@ -73,6 +73,7 @@ class Firmware:
         self.traj = PointToPoint(n)
         self.sm = StateMachine()
         self.K = cfg.array("stiffness_Nm_rad")
+        self._K_list = self.K.tolist()
         self.sg_gain = cfg.array("sg_gain_counts_per_Nm")
         self.sg_offset = cfg.array("sg_offset_counts")
         self.q_min, self.q_max = cfg.array("q_min_rad"), cfg.array("q_max_rad")
@@ -518,9 +519,11 @@ class Firmware:
 
     def _pd(self, q_ref: np.ndarray, dq_ref: np.ndarray) -> np.ndarray:
         """Motor-side PD with gravity compensation: theta_ref = q_ref + K^-1 g(q_ref)."""
-        g = self._gravity(q_ref)
-        theta_ref = q_ref + g / self.K
-        return g + self._pj("kp_Nm_rad") * (theta_ref - self.theta) + self._pj("kd_Nms_rad") * (dq_ref - self.dtheta)
+        g = self._gravity(q_ref).tolist()
+        # per joint in plain floats, the same operations in the same order as the vector form
+        return np.array([gj + kp * ((qr + gj / k) - th) + kd * (dqr - dth) for gj, qr, k, th, dqr, dth, kp, kd in zip(
+            g, q_ref.tolist(), self._K_list, self.theta.tolist(), dq_ref.tolist(), self.dtheta.tolist(),
+            self._pj_list("kp_Nm_rad"), self._pj_list("kd_Nms_rad"))])
 
     def _control(self) -> list[can.Message]:
         st = self.sm.state
