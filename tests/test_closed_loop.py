@@ -1,6 +1,8 @@
 """Firmware against the plant through the lockstep loop: free motion, model error, isolation, a collision."""
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -10,6 +12,7 @@ from hil_sim import scenario
 from hil_sim.contacts import ForceProfile, LinkPoint
 from hil_sim.loop import Loop
 from joint_firmware import params as P
+from joint_firmware.observer import MomentumObserver
 
 NOMINAL = np.array(P.per_joint(P.defaults(), "collision_nominal_Nm", 7))
 ACCEL = np.array(P.per_joint(P.defaults(), "collision_accel_Nm", 7))
@@ -27,9 +30,43 @@ def _worst_ratio(sc) -> tuple[np.ndarray, Loop]:
     return worst, loop
 
 
-@pytest.mark.xfail(strict=True, reason="measured 8.7 % (no link friction) to 12.8 % (with it) of the collision "
-                   "threshold on joint 2, 2026-12-14: velocity-estimate error times K_O M; see docs/FIRMWARE.md")
-def test_free_motion_with_an_exact_model_and_noise_free_sensors_keeps_r_below_5_percent():
+def test_free_motion_with_an_exact_model_and_ideal_angle_sensors_keeps_r_below_5_percent():
+    # GIVEN the fast point-to-point motions of free_motion driven by the firmware, and beside it the firmware's
+    # own estimator (same steady-state gains) and observer (same model, same K_O) fed the plant's true angles,
+    # sampled each tick: ideal sensors, no noise and no quantization; tau_J from the firmware's sensing
+    sc = scenario.load("free_motion", {"sensors.encoder_noise_counts": "0"})
+    sc.robot = override_drives(sc.robot, dict(friction_viscous_link_Nms_rad=0.0, friction_coulomb_link_Nm=0.0))
+    loop = Loop(sc)
+    fw = loop.fw
+    est = copy.deepcopy(fw.estimator)
+    obs = MomentumObserver(fw.cfg.model, fw.observer.k.copy(), fw.dt)
+    worst = np.zeros(7)
+    moved = np.zeros(7)
+
+    started = False
+
+    def on(lp):
+        nonlocal worst, started
+        q, th = lp.plant.q.copy(), lp.plant.theta.copy()
+        if not started:  # as the firmware does with its first valid reading
+            est.reset(np.concatenate([q, th]))
+            started = True
+            return
+        est.step(np.concatenate([q, th]))
+        r = obs.step(q, est.x[1, :7].copy(), fw.sensing.torque_Nm(th, q))
+        if lp.t_s > 0.1:
+            worst = np.maximum(worst, np.abs(r) / (ACCEL if fw.accelerating else NOMINAL))
+            np.maximum(moved, np.abs(lp.plant.dq), out=moved)
+    loop.run(on_tick=on)
+    # THEN the motion itself leaves |r| below 5 % of the active collision threshold on every joint
+    assert np.all(worst < 0.05), worst
+    assert np.all(moved[:6] > 0.5), moved  # and the motion was fast: every moved joint above 0.5 rad/s
+
+
+@pytest.mark.xfail(strict=True, reason="measured 8.7 % of the collision threshold on joint 2 (2026-12-14, again "
+                   "2026-12-15): the 20-bit link encoder's quantization in the velocity estimate, times K_O M; "
+                   "1.5 % with ideal angles (the test above); see docs/FIRMWARE.md")
+def test_free_motion_with_an_exact_model_and_noise_free_20_bit_encoders_keeps_r_below_5_percent():
     sc = scenario.load("free_motion", {"sensors.encoder_noise_counts": "0"})
     sc.robot = override_drives(sc.robot, dict(friction_viscous_link_Nms_rad=0.0, friction_coulomb_link_Nm=0.0))
     worst, _ = _worst_ratio(sc)
