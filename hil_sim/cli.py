@@ -32,6 +32,16 @@ def _port(text: str) -> int:
     return port
 
 
+def _seconds(text: str) -> float:
+    try:
+        s = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not s > 0.0 or s == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} s: expected a finite duration > 0 s")
+    return s
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hil-sim", description="Virtual CAN HIL loop: joint firmware core and an "
                                  "elastic-joint arm plant exchanging real CAN frames.")
@@ -40,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scenario", nargs="?", default="hand_impact", help="scenario file or shipped name "
                    "(default: hand_impact; see `hil-sim scenarios`)")
     r.add_argument("--seed", type=int, default=None)
-    r.add_argument("--duration", type=float, default=None, metavar="S")
+    r.add_argument("--duration", type=_seconds, default=None, metavar="S")
     r.add_argument("--out", default="run.mcap", metavar="FILE.mcap", help="MCAP recording (default run.mcap); "
                    "'' for none")
     r.add_argument("--log", default=None, metavar="FILE", help="raw frames via python-can's writers (.log, .asc, "
@@ -59,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-c", "--channel", default=None, help="channel for -i (e.g. vcan0)")
     s.add_argument("--rate-hz", type=float, default=None, help="control rate (default: the scenario's)")
     s.add_argument("--realtime-factor", type=float, default=1.0, help="simulated seconds per wall second")
-    s.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds "
+    s.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S simulated seconds "
                    "(default: run until SIGINT/SIGTERM)")
     s.add_argument("--out", default=None, metavar="FILE.mcap")
     s.add_argument("--no-script", action="store_true", help="ignore the scenario's host commands (an external "
