@@ -118,6 +118,17 @@ def cmd_status(client: HostClient, args) -> dict:
             "strategy": STRATEGIES.get(st.get("STRATEGY", 0), "?"), "phase": phase, "joints": joints}
 
 
+def _kv(doc: dict) -> str:
+    """key=value pairs for the terminal; floats to 6 significant digits (--json keeps them whole)."""
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.6g}"
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        return str(v)
+    return " ".join(f"{k}={fmt(v)}" for k, v in doc.items())
+
+
 def print_status(doc: dict) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -129,7 +140,7 @@ def print_status(doc: dict) -> None:
         head += f", [red]collision on joint {doc['collision_joint']}[/red] (isolated link >= {doc['isolated_link']})"
     con.print(head + f", strategy {doc['strategy']}, thresholds: {doc['phase']}")
     t = Table()
-    for col in ("joint", "q (deg)", "tau_J (Nm)", "residual (Nm)", "contact / collision (Nm)", ""):
+    for col in ("joint", "q (deg)", "tau_J (Nm)", "residual (Nm)", "contact / collision (Nm)", "detected"):
         t.add_column(col)
     for j in doc["joints"]:
         t.add_row(str(j["joint"]), f"{math.degrees(j['q_rad']):8.2f}", f"{j['tau_J_Nm']:8.2f}",
@@ -348,7 +359,7 @@ def cmd_replay_bus(args, cfg) -> int:
     doc = {"frames_read": len(got.frames), "frames_selected": len(frames), **stats.summary()}
     if got.error:
         doc["error"] = got.error
-    print(json.dumps(doc, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in doc.items()))
+    print(json.dumps(doc, indent=2) if args.json else _kv(doc))
     if got.error:
         print(f"jointctl: {got.error}", file=sys.stderr)
         return EXIT_BAD_LOG
@@ -570,7 +581,7 @@ def _main(args, ap) -> int:
         if args.json:
             print(json.dumps(doc, indent=2), file=out)
         else:
-            print(" ".join(f"{k}={v}" for k, v in doc.items()), file=out)
+            print(_kv(doc), file=out)
         return EXIT_OK
     except Usage as e:
         print(f"jointctl: {e}", file=sys.stderr)
