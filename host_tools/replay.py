@@ -90,7 +90,26 @@ def read_log(path: str | Path) -> LogRead:
                 reader.stop()
             except Exception:  # a reader that failed half-way may not close cleanly; nothing is lost
                 pass
+    if isinstance(reader, can.BLFReader):
+        return LogRead(frames, _blf_cut(path, reader, frames))
     return LogRead(frames)
+
+
+def _blf_cut(path: Path, reader: can.BLFReader, frames: list[can.Message]) -> str | None:
+    """python-can's BLF reader ends quietly where a file was cut off; its header says how long it was.
+
+    A writer that closed the file wrote its size and object count there; one that never closed it
+    (killed) left the placeholder header of an empty file.
+    """
+    size = path.stat().st_size
+    last = f" (last frame at log time {frames[-1].timestamp:.6f} s)" if frames else ""
+    if reader.object_count == 0 and frames:
+        return (f"{path}: the BLF header was never completed (its writer did not close the file): "
+                f"{len(frames)} frames read{last}; the frames after them may be lost")
+    if size < reader.file_size or len(frames) < reader.object_count:
+        return (f"{path}: cut off: {size} of {reader.file_size} bytes, {len(frames)} of {reader.object_count} "
+                f"frames{last}")
+    return None
 
 
 def _position(reader) -> int | None:
@@ -294,7 +313,10 @@ def rerun(frames: list[can.Message], make_firmware, channel: str | None = None, 
                     first_diff = _diff(a, b)
                     break
             else:
-                if len(exp) != len(got):
+                # the log's last tick may be cut short (a capture stopped, a file cut off): the frames it
+                # has are compared, the ones it lacks are not a difference
+                cut_short = k == len(ticks) - 1 and len(exp) < len(got)
+                if len(exp) != len(got) and not cut_short:
                     longer = exp if len(exp) > len(got) else got
                     extra = longer[min(len(exp), len(got))]  # the first frame only one side has
                     first_diff = {"t_s": round(sync.timestamp, 6), "arbitration_id": extra.arbitration_id,
@@ -357,6 +379,7 @@ def _rerun_timed(frames, make_firmware, channel, out, deadline_s: float) -> dict
         for m in step:
             got.setdefault(m.arbitration_id, []).append(m)
     first_diff = None
+    last_tick_s = syncs[-1][0] * dt if syncs else 0.0
     for fid in sorted(set(expected) | set(got)):
         exp, g = expected.get(fid, []), got.get(fid, [])
         for a, b in zip(exp, g):
@@ -366,6 +389,9 @@ def _rerun_timed(frames, make_firmware, channel, out, deadline_s: float) -> dict
                     first_diff = d
                 break
         else:
+            # frames the re-run made in the log's last tick may be missing from a log cut short there
+            if len(exp) < len(g) and syncs and g[len(exp)].timestamp >= last_tick_s - 1e-12:
+                continue
             if len(exp) != len(g):
                 extra = (exp if len(exp) > len(g) else g)[min(len(exp), len(g))]
                 d = {"t_s": round(extra.timestamp, 6), "arbitration_id": fid,

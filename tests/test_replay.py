@@ -15,7 +15,10 @@ import pytest
 from netutil import free_port, wait_for_port
 
 from host_tools.cli import main as jointctl_main
-from host_tools.replay import read_log, schedule
+from hil_sim import scenario
+from hil_sim.loop import firmware_config
+from host_tools.replay import classify, read_log, rerun, schedule
+from joint_firmware.core import Firmware
 from joint_firmware import protocol
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -169,6 +172,77 @@ def test_damaged_unknown_and_missing_logs_get_a_clear_error_and_keep_what_was_re
     (tmp_path / "cut.blf").write_bytes(blf[: len(blf) // 2] + b"\x00garbage\xff" * 10)
     got = read_log(tmp_path / "cut.blf")
     assert 0 < len(got.frames) < doc["frames"]
+
+
+def _rerun_report(frames, name: str, seconds: float) -> dict:
+    sc = scenario.load(name, {"duration_s": str(seconds)})
+    deadline = None
+    if sc.bus.model == "timed":
+        deadline = Firmware(firmware_config(sc)).pv["sensor_deadline_us"] * 1e-6
+    return rerun(frames, lambda: Firmware(firmware_config(sc)), None, None, deadline)
+
+
+@pytest.mark.parametrize("name, seconds", [("sea_impact", 1.5), ("hand_impact", 0.3)])  # ideal bus, timed bus
+def test_a_log_cut_short_in_its_last_tick_is_compared_as_far_as_it_goes(run_logs, tmp_path, name, seconds):
+    if name == "sea_impact":
+        frames = list(can.LogReader(str(run_logs[0] / "run.mcap")))
+    else:
+        p = subprocess.run([PY, "-m", "hil_sim.cli", "run", name, "--duration", str(seconds), "--out",
+                            str(tmp_path / "t.mcap")], capture_output=True, text=True, timeout=300, env=ENV)
+        assert p.returncode == 0, p.stderr
+        frames = list(can.LogReader(str(tmp_path / "t.mcap")))
+    sync_id = protocol.codec("SYNC").frame_id
+    syncs = [i for i, m in enumerate(frames) if m.arbitration_id == sync_id]
+    assert _rerun_report(frames, name, seconds)["identical"] is True
+    # GIVEN the log cut off one frame after its last SYNC (a capture stopped in the middle of a tick)
+    cut = frames[: syncs[-1] + 2]
+    assert len(cut) < len(frames)
+    # THEN what it has is compared and matches; the frames it lacks are no difference
+    rep = _rerun_report(cut, name, seconds)
+    assert rep["identical"] is True and rep["ticks"] == len(syncs), rep["first_difference"]
+    # BUT a controller frame missing from a tick in the middle is one
+    mid = syncs[len(syncs) // 2]
+    gone = next(i for i in range(mid + 1, len(frames))
+                if classify(frames[i]) == "controller" and frames[i].arbitration_id != sync_id)
+    rep = _rerun_report(frames[:gone] + frames[gone + 1:], name, seconds)
+    assert rep["identical"] is False and abs(rep["first_difference"]["t_s"] - frames[gone].timestamp) < 1e-3
+    # AND a wrong frame in the last tick still is one
+    last = next(i for i in range(syncs[-1] + 1, len(frames))
+                if classify(frames[i]) == "controller" and frames[i].arbitration_id != sync_id)
+    bad = frames[last]
+    changed = can.Message(timestamp=bad.timestamp, arbitration_id=bad.arbitration_id, is_extended_id=False,
+                          is_fd=bad.is_fd, bitrate_switch=bad.bitrate_switch,
+                          data=bytes([bad.data[0] ^ 0xFF]) + bytes(bad.data[1:]))
+    rep = _rerun_report(frames[:last] + [changed] + frames[last + 1:], name, seconds)
+    assert rep["identical"] is False and rep["first_difference"]["arbitration_id"] == bad.arbitration_id
+
+
+def test_a_cut_off_or_unfinished_blf_says_so_with_what_its_header_promised(run_logs, tmp_path):
+    d, doc = run_logs
+    blf = (d / "run.blf").read_bytes()
+    # GIVEN the BLF cut at two thirds of its bytes (python-can's reader ends there without a word)
+    cut = tmp_path / "cut.blf"
+    cut.write_bytes(blf[: 2 * len(blf) // 3])
+    got = read_log(cut)
+    assert 0 < len(got.frames) < doc["frames"]
+    assert got.error and f"cut off: {2 * len(blf) // 3} of {len(blf)} bytes, {len(got.frames)} of " \
+                         f"{doc['frames']} frames" in got.error
+    p = jctl("replay", str(cut), "--offline", "--json", "--scenario", "sea_impact", "--set", "duration_s=1.5")
+    rep = json.loads(p.stdout)
+    assert p.returncode == 4 and "cut off" in p.stderr and "Traceback" not in p.stderr
+    assert rep["identical"] is True and rep["frames_read"] == len(got.frames)  # what it has still re-runs
+    # GIVEN a BLF whose writer never closed it (killed): containers on disk, the header still a placeholder
+    frames = list(can.LogReader(str(d / "run.blf")))
+    w = can.BLFWriter(str(tmp_path / "open.blf"))
+    for m in frames[:500]:
+        w.on_message_received(m)
+    w._flush()  # what its buffer would have written when full
+    w.file.flush()
+    got = read_log(tmp_path / "open.blf")
+    assert len(got.frames) == 500
+    assert got.error and "never completed" in got.error and "500 frames read" in got.error
+    w.stop()
+    assert read_log(tmp_path / "open.blf").error is None  # closed: complete, nothing to say
 
 
 def _listen(channel: str, count: int, out: list, ready: threading.Event):
