@@ -2,9 +2,12 @@
 
 Reading: every format python-can's LogReader reads (ASC, BLF, candump .log, TRC,
 CSV, SQLite .db, .gz variants) plus MCAP through host_tools.mcap_io. A damaged
-file yields the frames before the damage and a `LogError` saying where it
-failed (byte offset for binary formats, the frame count and last log time for
-all).
+file yields the frames before the damage and a note saying where it failed
+(byte offset for binary formats, the frame count and last log time for all).
+Where python-can's readers end quietly, the damage is found here: a BLF shorter
+than its header says, a text log whose last line lost its newline (cut off in
+it: that line is not read), a frame record with fewer data bytes than its DLC
+(dropped).
 
 Timed playback: frame k goes out at t0 + (ts_k - ts_0 - skipped_k) / speed on
 the monotonic clock (absolute schedule, no drift accumulation); coarse sleep,
@@ -16,6 +19,7 @@ log holds for that tick are what the fresh core must reproduce.
 """
 from __future__ import annotations
 
+import io
 import json
 import sys
 import time
@@ -62,8 +66,15 @@ def read_log(path: str | Path) -> LogRead:
     frames: list[can.Message] = []
     reader = None
     try:
+        cut_line = None
         if suffix == ".mcap":
             reader = McapCanReader(path)
+        elif suffix in _TEXT_READERS and not _ends_with_newline(path):
+            # every writer ends its lines: a last line without its newline was cut off in the middle, and
+            # python-can would read a shortened frame from it (a candump line keeps fewer data bytes)
+            raw = path.read_bytes()
+            cut_line = raw[raw.rfind(b"\n") + 1:]
+            reader = _TEXT_READERS[suffix](io.StringIO(raw[: len(raw) - len(cut_line)].decode("utf-8")))
         elif suffix in PYTHON_CAN_SUFFIXES or (suffix.endswith(".gz") and suffix[:-3] in PYTHON_CAN_SUFFIXES):
             reader = can.LogReader(str(path))
         else:
@@ -90,9 +101,40 @@ def read_log(path: str | Path) -> LogRead:
                 reader.stop()
             except Exception:  # a reader that failed half-way may not close cleanly; nothing is lost
                 pass
-    if isinstance(reader, can.BLFReader):
-        return LogRead(frames, _blf_cut(path, reader, frames))
-    return LogRead(frames)
+    problems = [p for p in (_short_frames(path, frames), _blf_cut(path, reader, frames)
+                            if isinstance(reader, can.BLFReader) else None) if p]
+    if cut_line is not None:
+        last = f" (log time {frames[-1].timestamp:.6f} s)" if frames else ""
+        problems.insert(0, f"{path}: the last line is incomplete (the file was cut off in it: "
+                           f"{cut_line[:40]!r}); {len(frames)} frames read up to it{last}")
+    return LogRead(frames, "; ".join(problems) if problems else None)
+
+
+_TEXT_READERS = {".asc": can.ASCReader, ".log": can.CanutilsLogReader, ".trc": can.TRCReader, ".csv": can.CSVReader}
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with path.open("rb") as f:
+        if f.seek(0, 2) == 0:
+            return True  # empty: nothing was cut
+        f.seek(-1, 2)
+        return f.read(1) == b"\n"
+
+
+def _short_frames(path: Path, frames: list[can.Message]) -> str | None:
+    """Drop (in place) data frames with fewer data bytes than their DLC says: a damaged record, not
+    what was on the bus. Classic DLC 9..15 means 8 bytes; python-can gives an FD frame's DLC in bytes."""
+    bad = [i for i, m in enumerate(frames) if not (m.is_remote_frame or m.is_error_frame)
+           and len(m.data) < (m.dlc if m.is_fd else min(m.dlc, 8))]
+    if not bad:
+        return None
+    first = frames[bad[0]]
+    note = (f"{path}: {len(bad)} frame record{'s' if len(bad) > 1 else ''} with fewer data bytes than "
+            f"{'their' if len(bad) > 1 else 'its'} DLC dropped (the first: frame {bad[0] + 1}, log time "
+            f"{first.timestamp:.6f} s, ID 0x{first.arbitration_id:X}, DLC {first.dlc}, {len(first.data)} bytes)")
+    for i in reversed(bad):
+        del frames[i]
+    return note
 
 
 def _blf_cut(path: Path, reader: can.BLFReader, frames: list[can.Message]) -> str | None:

@@ -245,6 +245,49 @@ def test_a_cut_off_or_unfinished_blf_says_so_with_what_its_header_promised(run_l
     assert read_log(tmp_path / "open.blf").error is None  # closed: complete, nothing to say
 
 
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".trc", ".csv"])
+def test_a_text_log_cut_off_in_its_last_line_loses_that_line_not_its_meaning(run_logs, tmp_path, suffix):
+    # GIVEN the run converted to a text format by python-can, then cut off in the middle of a frame's line
+    d, doc = run_logs
+    frames = list(can.LogReader(str(d / "run.blf")))
+    full = tmp_path / f"full{suffix}"
+    with can.Logger(str(full)) as w:
+        for m in frames:
+            w.on_message_received(m)
+    text = full.read_bytes()
+    assert text.endswith(b"\n") and read_log(full).error is None  # complete: nothing to say
+    start = text.find(b"\n", len(text) // 2) + 1  # a line in the middle...
+    end = text.find(b"\n", start)
+    cut = tmp_path / f"cut{suffix}"
+    cut.write_bytes(text[: end - 3])  # ...cut off before its last data digits
+    got = read_log(cut)
+    # THEN the cut line is reported and not read as a frame with fewer data bytes
+    assert got.error and "the last line is incomplete" in got.error, got.error
+    assert 0 < len(got.frames) < doc["frames"]
+    ref = frames[: len(got.frames)]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got.frames] == [(m.arbitration_id, bytes(m.data)) for m in ref]
+    p = jctl("replay", str(cut), "--offline", "--json", "--scenario", "sea_impact", "--set", "duration_s=1.5")
+    assert p.returncode == 4 and json.loads(p.stdout)["identical"] is True and "incomplete" in p.stderr
+
+
+def test_a_frame_record_with_fewer_data_bytes_than_its_dlc_is_dropped_and_reported(tmp_path):
+    # GIVEN a TRC log (python-can's writer) in which one line lost a data byte but kept its DLC of 4
+    frames = [can.Message(timestamp=0.001 * i, arbitration_id=0x101, is_extended_id=False, data=bytes([i, 1, 2, 3]))
+              for i in range(5)]
+    log = tmp_path / "x.trc"
+    with can.Logger(str(log)) as w:
+        for m in frames:
+            w.on_message_received(m)
+    lines = log.read_text().splitlines(keepends=True)
+    k = next(i for i, line in enumerate(lines) if line.rstrip().endswith("02 01 02 03"))
+    lines[k] = lines[k].replace("02 01 02 03", "02 01 02")
+    log.write_text("".join(lines))
+    got = read_log(log)
+    assert [m.data[0] for m in got.frames] == [0, 1, 3, 4]
+    assert "1 frame record with fewer data bytes than its DLC dropped (the first: frame 3, log time 0.002000 s, " \
+           "ID 0x101, DLC 4, 3 bytes)" in got.error
+
+
 def _listen(channel: str, count: int, out: list, ready: threading.Event):
     bus = can.Bus(interface="virtual", channel=channel)
     ready.set()
