@@ -70,18 +70,26 @@ def floor(robot_name: str) -> tuple[dict[str, dict[str, float]], dict[str, float
     data = model.createData()
     n = model.nv
     q, v, tau = np.full(n, 0.3), np.full(n, 0.1), np.zeros(n)
-    x, k = np.ones(4 * n), np.ones(4 * n)
+    x, k, xs = np.ones(4 * n), np.ones(4 * n), np.empty(4 * n)
     aba = best_us(lambda: pin.aba(model, data, q, v, tau))
     crba = best_us(lambda: pin.crba(model, data, q))
     cor = best_us(lambda: pin.computeCoriolisMatrix(model, data, q, v))
     grav = best_us(lambda: pin.computeGeneralizedGravity(model, data, q))
-    vec = best_us(lambda: x + 0.5 * k) / 2  # one small-array numpy operation
+    # the stage state exactly as the plant forms it: two in-place operations, no allocation
+    stage_state = best_us(lambda: (np.multiply(k, 0.5, out=xs), np.add(xs, x, out=xs)))
+    vec = best_us(lambda: x + x)  # one small-array numpy operation: the other benches' calibration
     stages = 4 * fewest_substeps(robot, q)
     frames = frame_costs()
     command = ("1 FD command frame", frames["FD command frame"]) if n == 7 else \
         (f"{n} classic command frame", n * frames["classic command frame"])
-    plant = {"ABA x %d stages" % stages: stages * aba, "stage state, 2 vector ops x %d" % stages: stages * 2 * vec}
-    firmware = {"crba + Coriolis + 2 gravity": crba + cor + 2 * grav, "Kalman update, 2 array ops": 2 * vec}
+    plant = {"ABA x %d stages" % stages: stages * aba, "stage state, 2 vector ops x %d" % stages: stages * stage_state}
+    F, K3, X3 = np.eye(3), np.ones((3, 2 * n)), np.ones((3, 2 * n))
+    z = np.ones(2 * n)
+
+    def kalman():  # the steady-state update as the estimator runs it
+        x3 = F @ X3
+        x3 += K3 * (z - x3[0])
+    firmware = {"crba + Coriolis + 2 gravity": crba + cor + 2 * grav, "Kalman update": best_us(kalman)}
     bus = {f"{n} sensor frame{'s' if n > 1 else ''}": n * frames["sensor frame"], command[0]: command[1],
            "SYNC": frames["SYNC frame"]}
     return {"plant": plant, "firmware": firmware, "frames": bus}, {"numpy op": vec, "aba": aba}
