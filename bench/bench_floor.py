@@ -6,7 +6,7 @@ Every tick of the loop has to make some calls whatever the Python around them do
   `check_integrable` accepts: 2 for the 7-DoF arm, 1 for the 1-DoF joint) and at least two vector
   operations per stage to form the stage's state (x + c k);
 - the firmware: crba, Coriolis matrix and gravity for the observer, gravity again for the PD, and the
-  steady-state Kalman update (two array operations);
+  steady-state Kalman update;
 - the frames: per joint a sensor frame encoded (electronics) and decoded (firmware) through the DBC
   codecs with their CRC, the command frames both ways (one CAN FD frame for the 7-DoF arm as its
   scenarios send, one classic frame for the 1-DoF joint), the SYNC frame, each a can.Message.
