@@ -64,9 +64,10 @@ def read_log(path: str | Path) -> LogRead:
     suffix = _suffix(path)
     allowed = ", ".join(PYTHON_CAN_SUFFIXES + (".mcap",)) + " (and .gz of the text formats)"
     frames: list[can.Message] = []
+    problems: list[str] = []
     reader = None
+    cut_line = None
     try:
-        cut_line = None
         if suffix == ".mcap":
             reader = McapCanReader(path)
         elif suffix in _TEXT_READERS and not _ends_with_newline(path):
@@ -81,10 +82,16 @@ def read_log(path: str | Path) -> LogRead:
             raise LogError(f"{path}: unknown log format {suffix or '(no suffix)'!r}; allowed: {allowed}")
         for msg in reader:
             frames.append(msg)
+        if isinstance(reader, can.BLFReader):  # before any frame is dropped: it counts what the file holds
+            problems.append(_blf_cut(path, reader, frames))
+        if cut_line is not None:
+            last = f" (log time {frames[-1].timestamp:.6f} s)" if frames else ""
+            problems.append(f"{path}: the last line is incomplete (the file was cut off in it: "
+                            f"{cut_line[:40]!r}); {len(frames)} frames read up to it{last}")
     except LogError:
         raise
     except McapLogError as e:
-        return LogRead(frames, f"{e}; {len(frames)} frames read before that")
+        problems.append(f"{e}; {len(frames)} frames read before that")
     except PermissionError as e:
         raise LogError(f"{path}: cannot read ({e.strerror})") from None
     except Exception as e:  # noqa: BLE001 - each python-can parser fails in its own way on a damaged file
@@ -94,19 +101,15 @@ def read_log(path: str | Path) -> LogRead:
         pos = _position(reader)
         if pos is not None:
             where += f", near byte {pos}"
-        return LogRead(frames, f"{path}: cannot parse {where}: {type(e).__name__}: {e}")
+        problems.append(f"{path}: cannot parse {where}: {type(e).__name__}: {e}")
     finally:
         if reader is not None:
             try:
                 reader.stop()
             except Exception:  # a reader that failed half-way may not close cleanly; nothing is lost
                 pass
-    problems = [p for p in (_short_frames(path, frames), _blf_cut(path, reader, frames)
-                            if isinstance(reader, can.BLFReader) else None) if p]
-    if cut_line is not None:
-        last = f" (log time {frames[-1].timestamp:.6f} s)" if frames else ""
-        problems.insert(0, f"{path}: the last line is incomplete (the file was cut off in it: "
-                           f"{cut_line[:40]!r}); {len(frames)} frames read up to it{last}")
+    problems.append(_short_frames(path, frames))
+    problems = [p for p in problems if p]
     return LogRead(frames, "; ".join(problems) if problems else None)
 
 
