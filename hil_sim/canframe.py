@@ -20,6 +20,9 @@ through the 3-bit intermission, from the frame's actual bit stream:
 
 Stuff bits are counted with a table over chunks of up to 8 bits (a 10-state
 machine: last bit value, run length), so a frame costs a few table lookups.
+The header (SOF through DLC, or through FD's res bit) depends on the ID and DLC
+only: its CRC, stuff count and stuffing state are computed once per header and
+continued over the data bytes as they are (no big integer per frame).
 """
 from __future__ import annotations
 
@@ -100,14 +103,31 @@ def stuff_count(value: int, nbits: int, state: int = IDLE_STATE) -> tuple[int, i
 
 def fd_length(n_bytes: int) -> int:
     """The FD payload length a frame of n_bytes occupies (padded up to a valid FD length)."""
-    for length in _FD_LENGTHS:
-        if length >= n_bytes:
-            return length
+    if 0 <= n_bytes <= 64:
+        return _FD_PADDED[n_bytes]
     raise ValueError(f"{n_bytes} data bytes: CAN FD carries at most 64")
 
 
-def _dlc(n_bytes: int) -> int:
-    return _FD_LENGTHS.index(n_bytes) if n_bytes > 8 else n_bytes
+_FD_PADDED = tuple(next(length for length in _FD_LENGTHS if length >= n) for n in range(65))
+_FD_DLC = {length: code for code, length in enumerate(_FD_LENGTHS)}
+
+
+def _crc15_bytes(crc: int, data: bytes) -> int:
+    """Continue a CRC-15 over whole bytes (the per-frame hot path: no big integer is built)."""
+    table = _CRC15_TABLE
+    for b in data:
+        crc = ((crc << 8) & 0x7FFF) ^ table[((crc >> 7) ^ b) & 0xFF]
+    return crc
+
+
+def _stuff_bytes(state: int, data: bytes) -> tuple[int, int]:
+    """Dynamic stuff bits over whole bytes from `state`: (count, state after)."""
+    t8 = _TABLES[8]
+    n = 0
+    for b in data:
+        state, k = t8[state][b]
+        n += k
+    return n, state
 
 
 def frame_bits(msg: can.Message, esi: bool = False) -> tuple[int, int]:
@@ -119,8 +139,24 @@ def frame_bits(msg: can.Message, esi: bool = False) -> tuple[int, int]:
     data = b"" if msg.is_remote_frame else bytes(msg.data)
     n = len(data)
     dlc = (msg.dlc if msg.is_remote_frame else n) & 0xF
-    rtr = 1 if msg.is_remote_frame else 0
-    if msg.is_extended_id:
+    key = (fid, msg.is_extended_id, msg.is_remote_frame, dlc)
+    head = _CLASSIC_HEADS.get(key) or _classic_head(*key)
+    head_bits, crc, s_head, state = head
+    # the header's CRC and stuffing depend on ID and DLC only; the data bytes continue both
+    crc = _crc15_bytes(crc, data)
+    s_data, state = _stuff_bytes(state, data)
+    s_crc, _ = stuff_count(crc, 15, state)
+    return head_bits + 8 * n + 15 + s_head + s_data + s_crc + TAIL_BITS, 0
+
+
+_HEADS_KEPT = 4096  # frame headers remembered per kind (a protocol has tens of IDs)
+_CLASSIC_HEADS: dict[tuple[int, bool, bool, int], tuple[int, int, int, int]] = {}
+
+
+def _classic_head(fid: int, extended: bool, remote: bool, dlc: int) -> tuple[int, int, int, int]:
+    """(bits, CRC-15 after them, stuff bits, stuffing state after) of a classic frame's SOF..DLC."""
+    rtr = 1 if remote else 0
+    if extended:
         # SOF, base ID (11), SRR=1, IDE=1, ID extension (18), RTR, r1, r0, DLC
         head = (((fid >> 18) & 0x7FF) << 27) | (0b11 << 25) | ((fid & 0x3FFFF) << 7) | (rtr << 6) | dlc
         head_bits = 1 + 11 + 2 + 18 + 1 + 2 + 4
@@ -128,17 +164,18 @@ def frame_bits(msg: can.Message, esi: bool = False) -> tuple[int, int]:
         # SOF, ID (11), RTR, IDE=0, r0, DLC
         head = ((fid & 0x7FF) << 7) | (rtr << 6) | dlc
         head_bits = 1 + 11 + 1 + 1 + 1 + 4
-    value = (head << (8 * n)) | int.from_bytes(data, "big") if n else head
-    nbits = head_bits + 8 * n
-    crc = crc15(value, nbits)
-    stuffed, _ = stuff_count((value << 15) | crc, nbits + 15)
-    return nbits + 15 + stuffed + TAIL_BITS, 0
+    s_head, state = stuff_count(head, head_bits)
+    if len(_CLASSIC_HEADS) >= _HEADS_KEPT:  # outside traffic may bring any number of IDs
+        _CLASSIC_HEADS.clear()
+    out = _CLASSIC_HEADS[(fid, extended, remote, dlc)] = (head_bits, crc15(head, head_bits), s_head, state)
+    return out
 
 
-def _fd_bits(fid: int, extended: bool, data: bytes, brs: bool, esi: bool) -> tuple[int, int]:
-    n = fd_length(len(data))
-    if n > len(data):
-        data = data + bytes(n - len(data))  # padding bytes (0x00; the padding value is the sender's choice)
+_FD_ARBITRATION: dict[tuple[int, bool], tuple[int, int, int]] = {}
+
+
+def _fd_arbitration(fid: int, extended: bool) -> tuple[int, int, int]:
+    """(bits, stuff bits, stuffing state after) of an FD frame's SOF..res, which depend on the ID only."""
     if extended:
         # SOF, base ID, SRR=1, IDE=1, ID extension, RRS=0, FDF=1, res=0 (then BRS)
         arb = (((fid >> 18) & 0x7FF) << 23) | (0b11 << 21) | ((fid & 0x3FFFF) << 3) | 0b010
@@ -148,11 +185,29 @@ def _fd_bits(fid: int, extended: bool, data: bytes, brs: bool, esi: bool) -> tup
         arb = ((fid & 0x7FF) << 4) | 0b0010
         arb_bits = 1 + 11 + 4
     s_arb, state = stuff_count(arb, arb_bits)
-    # BRS, ESI, DLC, data: dynamically stuffed, but no stuff bit after the very last bit
-    rest = (int(brs) << 5) | (int(esi) << 4) | _dlc(n)
-    rest = (rest << (8 * n)) | int.from_bytes(data, "big") if n else rest
-    rest_bits = 2 + 4 + 8 * n
-    s_rest, _ = stuff_count(rest >> 1, rest_bits - 1, state)
+    if len(_FD_ARBITRATION) >= _HEADS_KEPT:
+        _FD_ARBITRATION.clear()
+    out = _FD_ARBITRATION[(fid, extended)] = (arb_bits, s_arb, state)
+    return out
+
+
+def _fd_bits(fid: int, extended: bool, data: bytes, brs: bool, esi: bool) -> tuple[int, int]:
+    n = fd_length(len(data))
+    if n > len(data):
+        data = data + bytes(n - len(data))  # padding bytes (0x00; the padding value is the sender's choice)
+    arb = _FD_ARBITRATION.get((fid, extended)) or _fd_arbitration(fid, extended)
+    arb_bits, s_arb, state = arb
+    # BRS, ESI, DLC, data: dynamically stuffed, but no stuff bit after the very last bit, so the
+    # stream counted is all of it but that bit: the 6 header bits, all bytes but the last, its top 7 bits
+    head = (int(brs) << 5) | (int(esi) << 4) | _FD_DLC[n]
+    rest_bits = 6 + 8 * n
+    if n:
+        state, s_rest = _TABLES[6][state][head]
+        k, state = _stuff_bytes(state, data[:-1])
+        state, last = _TABLES[7][state][data[-1] >> 1]
+        s_rest += k + last
+    else:
+        state, s_rest = _TABLES[5][state][head >> 1]
     crc_field = (4 + 17 + 6) if n <= 16 else (4 + 21 + 7)  # stuff count + CRC + fixed stuff bits
     if brs:
         # nominal: SOF..BRS (+ stuff bits before BRS) and ACK..intermission; data: ESI..CRC delimiter
