@@ -190,7 +190,11 @@ class FlexibleJointPlant:
 
     # ---- dynamics
     def _contact_forces(self, t: float, x: np.ndarray):
-        """World forces on the robot at each near contact and scripted link force; body accelerations."""
+        """World forces on the robot at each pressing contact and scripted link force; body accelerations.
+
+        A near contact that does not press makes no entry (its gap is all it costs), so a stage without
+        any pressing contact runs the plain ABA.
+        """
         n, npos = self.n, self.npos
         model, kd = self.model, self.kdata
         q, dq = x[:n], x[npos:npos + n]
@@ -200,7 +204,6 @@ class FlexibleJointPlant:
         for c in self._near:
             fid = c.point.frame_id
             p = pin.updateFramePlacement(model, kd, fid).translation  # returns data.oMf[fid]
-            v = pin.getFrameVelocity(model, kd, fid, LWA).linear
             if isinstance(c, SphereContact):
                 normal = c.normal_at(p)
                 s = ds = 0.0
@@ -209,10 +212,12 @@ class FlexibleJointPlant:
                 k = self.body_index.get(c.name)
                 s, ds = (x[k], x[npos + k]) if k is not None else (0.0, 0.0)
             gap = c.gap_m(p, s)
-            gap_rate = float(v @ normal) - ds
-            f = 0.0
-            if gap < 0.0:
-                f = max(0.0, -c.stiffness_N_m * gap - c.damping_Ns_m * gap_rate)
+            if gap >= 0.0:
+                continue
+            v = pin.getFrameVelocity(model, kd, fid, LWA).linear
+            f = max(0.0, -c.stiffness_N_m * gap - c.damping_Ns_m * (float(v @ normal) - ds))
+            if f <= 0.0:
+                continue  # separating faster than the spring pushes: the damper never pulls
             out.append((c, p, f * normal))
             if c.name in self.body_index:
                 body_force[c.name] = f
