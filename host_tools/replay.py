@@ -5,9 +5,9 @@ CSV, SQLite .db, .gz variants) plus MCAP through host_tools.mcap_io. A damaged
 file yields the frames before the damage and a note saying where it failed
 (byte offset for binary formats, the frame count and last log time for all).
 Where python-can's readers end quietly, the damage is found here: a BLF shorter
-than its header says, a text log whose last line lost its newline (cut off in
-it: that line is not read), a frame record with fewer data bytes than its DLC
-(dropped).
+than its header says, a text log whose last line lost its newline and holds a
+frame (it may be cut off in it: that line is not read), a frame record with
+fewer data bytes than its DLC (dropped).
 
 Timed playback: frame k goes out at t0 + (ts_k - ts_0 - skipped_k) / speed on
 the monotonic clock (absolute schedule, no drift accumulation); coarse sleep,
@@ -84,10 +84,10 @@ def read_log(path: str | Path) -> LogRead:
             frames.append(msg)
         if isinstance(reader, can.BLFReader):  # before any frame is dropped: it counts what the file holds
             problems.append(_blf_cut(path, reader, frames))
-        if cut_line is not None:
+        if cut_line is not None and _line_is_a_frame(path, len(frames)):
             last = f" (log time {frames[-1].timestamp:.6f} s)" if frames else ""
-            problems.append(f"{path}: the last line is incomplete (the file was cut off in it: "
-                            f"{cut_line[:40]!r}); {len(frames)} frames read up to it{last}")
+            problems.append(f"{path}: the last line has no newline, so it may be cut off in the middle of a "
+                            f"frame, and is not read ({cut_line[:40]!r}); {len(frames)} frames read up to it{last}")
     except LogError:
         raise
     except McapLogError as e:
@@ -114,6 +114,16 @@ def read_log(path: str | Path) -> LogRead:
 
 
 _TEXT_READERS = {".asc": can.ASCReader, ".log": can.CanutilsLogReader, ".trc": can.TRCReader, ".csv": can.CSVReader}
+
+
+def _line_is_a_frame(path: Path, frames_before: int) -> bool:
+    """Whether python-can reads a frame from the whole file's last line (or fails on it): a closing
+    line without its newline ("End TriggerBlock") is no damage."""
+    try:
+        with can.LogReader(str(path)) as reader:
+            return sum(1 for _ in reader) > frames_before
+    except Exception:  # noqa: BLE001 - the line is broken in a way python-can's parser refuses
+        return True
 
 
 def _ends_with_newline(path: Path) -> bool:

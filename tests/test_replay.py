@@ -262,12 +262,19 @@ def test_a_text_log_cut_off_in_its_last_line_loses_that_line_not_its_meaning(run
     cut.write_bytes(text[: end - 3])  # ...cut off before its last data digits
     got = read_log(cut)
     # THEN the cut line is reported and not read as a frame with fewer data bytes
-    assert got.error and "the last line is incomplete" in got.error, got.error
+    assert got.error and "the last line has no newline, so it may be cut off" in got.error, got.error
     assert 0 < len(got.frames) < doc["frames"]
     ref = frames[: len(got.frames)]
     assert [(m.arbitration_id, bytes(m.data)) for m in got.frames] == [(m.arbitration_id, bytes(m.data)) for m in ref]
     p = jctl("replay", str(cut), "--offline", "--json", "--scenario", "sea_impact", "--set", "duration_s=1.5")
-    assert p.returncode == 4 and json.loads(p.stdout)["identical"] is True and "incomplete" in p.stderr
+    assert p.returncode == 4 and json.loads(p.stdout)["identical"] is True and "may be cut off" in p.stderr
+    # BUT a complete log whose closing line (not a frame) merely lacks its newline is no damage
+    if suffix == ".asc":
+        assert text.rstrip().endswith(b"End TriggerBlock")
+        closed = tmp_path / f"closed{suffix}"
+        closed.write_bytes(text.rstrip(b"\r\n"))
+        got = read_log(closed)
+        assert got.error is None and len(got.frames) == doc["frames"]
 
 
 def test_a_frame_record_with_fewer_data_bytes_than_its_dlc_is_dropped_and_reported(tmp_path):
