@@ -93,8 +93,9 @@ def _print_summary(res, sc, console) -> None:
         if c.onset_s is None:
             t.add_row(name, f"no contact (link {c.link})")
             continue
-        t.add_row(name, f"link {c.link}, onset {c.onset_s:.4f} s, release "
-                  f"{'-' if c.release_s is None else f'{c.release_s:.4f} s'}")
+        end = (f"in contact at the end ({c.force_at_end_N:.1f} N)" if c.in_contact_at_end else
+               f"release {'-' if c.release_s is None else f'{c.release_s:.4f} s'}")
+        t.add_row(name, f"link {c.link}, onset {c.onset_s:.4f} s, {end}")
         if c.limit_transient_N is not None:
             lim_t = f"{c.limit_transient_N:g} N" + ("" if c.transient_allowed else " (no transient contact allowed)")
             ok_t = "OK" if c.peak_force_N <= c.limit_transient_N else "EXCEEDED"

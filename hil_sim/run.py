@@ -68,12 +68,14 @@ class ContactReport:
     link: int
     region: str | None
     onset_s: float | None = None
-    release_s: float | None = None
+    release_s: float | None = None  # the last release; None while it still touches at the end
     peak_force_N: float = 0.0
     quasi_static_force_N: float = 0.0
     limit_transient_N: float | None = None
     limit_quasi_static_N: float | None = None
     transient_allowed: bool = True
+    in_contact_at_end: bool = False
+    force_at_end_N: float = 0.0
 
 
 @dataclass
@@ -112,7 +114,7 @@ class RunResult:
                           "peak_force_N": round(c.peak_force_N, 3),
                           "quasi_static_force_N": round(c.quasi_static_force_N, 3),
                           "limit_transient_N": c.limit_transient_N, "limit_quasi_static_N": c.limit_quasi_static_N,
-                          "name": c.name} for c in self.contacts],
+                          "in_contact_at_end": c.in_contact_at_end, "name": c.name} for c in self.contacts],
             "detections": self.detections,
             "detection_delay_ms": self.detection_delay_ms,
             "reflex": self.reflex,
@@ -241,8 +243,10 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
     for obs in sc.obstacles + sc.forces:
         tr = loop.plant.truth[obs.name]
         region = getattr(obs, "region", None)
-        rep = ContactReport(obs.name, tr.link, region.key if region else None, tr.onset_s, tr.release_s,
-                            tr.peak_force_N)
+        # a contact that still touches when the run ends was not released, whatever bounces came before
+        rep = ContactReport(obs.name, tr.link, region.key if region else None, tr.onset_s,
+                            None if tr.in_contact else tr.release_s, tr.peak_force_N,
+                            in_contact_at_end=tr.in_contact, force_at_end_N=tr.force_mag_N)
         if tr.onset_s is not None:
             f = np.array(forces[obs.name])
             t = np.array(res.series["t_f"])

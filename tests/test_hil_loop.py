@@ -53,6 +53,25 @@ def test_run_json_summary_has_the_stable_keys_and_the_facts_of_the_default_scena
     assert doc["faults"] == []
 
 
+@pytest.mark.parametrize("seconds", [1.06, 1.2])
+def test_a_contact_reports_its_release_only_when_it_no_longer_touches_at_the_end(tmp_path, seconds):
+    # GIVEN the default run ended between the hand's last release (about 1.054 s) and its return against
+    # the stopped arm (about 1.068 s, then resting there), or after that return
+    from hil_sim.run import run_scenario
+    res = run_scenario(scenario.load("hand_impact", {"duration_s": str(seconds)}), tmp_path / "r.mcap")
+    (c,) = res.to_json()["contacts"]
+    # THEN the summary agrees with the recorded ground truth tick by tick
+    truth = [json.loads(data) for topic, _, data in read_messages(tmp_path / "r.mcap") if topic == "/sim/truth"]
+    touching = [(m["t_s"], m["contacts"][0]["in_contact"]) for m in truth]
+    releases = [t for (_, a), (t, b) in zip(touching, touching[1:]) if a and not b]
+    assert releases and c["in_contact_at_end"] is touching[-1][1]
+    if touching[-1][1]:
+        assert c["release_s"] is None  # still touching: not released, whatever bounces came before
+    else:
+        assert abs(c["release_s"] - releases[-1]) < 1e-9
+    assert c["in_contact_at_end"] is (seconds == 1.2)
+
+
 def test_run_writes_a_foxglove_readable_mcap_with_raw_and_decoded_topics(default_run):
     d, doc = default_run
     msgs = read_messages(d / "a.mcap")
