@@ -36,6 +36,10 @@ class Usage(Exception):
     pass
 
 
+class EmptySelection(Usage):
+    """--start/--stop/--ids/--channel leave nothing of a log that has frames."""
+
+
 class Rejected(Exception):
     pass
 
@@ -332,16 +336,40 @@ def _load_selected(args):
         sel = Selection(args.start, args.stop, args.ids, args.log_channel)
         t0 = frames[0].timestamp
         frames = [m for m in frames if sel.keep(m, t0)]
+        if not frames:
+            raise EmptySelection(_nothing_selected(args, got.frames))
     return got, frames
+
+
+def _nothing_selected(args, frames) -> str:
+    """What the log holds against what the selection asked for."""
+    span = frames[-1].timestamp - frames[0].timestamp
+    channels = sorted({str(m.channel) for m in frames})
+    asked = [f"{flag} {value}" for flag, value in (("--start", args.start), ("--stop", args.stop),
+                                                   ("--channel", args.log_channel)) if value is not None]
+    if args.ids is not None:
+        asked.append("--ids " + ",".join(f"{i:X}" for i in sorted(args.ids)))
+    ids = sorted({m.arbitration_id for m in frames})
+    shown = ",".join(f"{i:X}" for i in ids[:12]) + (",..." if len(ids) > 12 else "")
+    return (f"{args.log}: {' '.join(asked)} selects none of its {len(frames)} frames (log time 0 to {span:.6f} s, "
+            f"channels {', '.join(channels)}, IDs {shown})")
 
 
 def cmd_replay_bus(args, cfg) -> int:
     from .replay import play
-    if args.speed <= 0 or args.loop < 1 or (args.skip_gaps is not None and args.skip_gaps < 0):
-        print("jointctl: --speed must be > 0, --loop >= 1, --skip-gaps >= 0", file=sys.stderr)
+    bad = [f"{flag} {value:g}: expected {rule}" for flag, value, ok, rule in (
+        ("--speed", args.speed, args.speed > 0, "a factor > 0"),
+        ("--loop", args.loop, args.loop >= 1, "a count >= 1"),
+        ("--skip-gaps", args.skip_gaps, args.skip_gaps is None or args.skip_gaps >= 0, "seconds >= 0"))
+        if not ok]
+    if bad:
+        print(f"jointctl: {'; '.join(bad)}", file=sys.stderr)
         return EXIT_USAGE
     try:
         got, frames = _load_selected(args)
+    except EmptySelection as e:
+        print(f"jointctl: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except Usage as e:
         print(f"jointctl: {e}", file=sys.stderr)
         return EXIT_BAD_LOG
@@ -375,6 +403,9 @@ def cmd_replay_offline(args) -> int:
     from .replay import describe_changes, rerun
     try:
         got, frames = _load_selected(args)
+    except EmptySelection as e:
+        print(f"jointctl: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except Usage as e:
         print(f"jointctl: {e}", file=sys.stderr)
         return EXIT_BAD_LOG
@@ -431,17 +462,36 @@ def cmd_replay_offline(args) -> int:
     return EXIT_OK if report["identical"] else EXIT_REJECTED
 
 
+def _hex_ids(text: str) -> list[int]:
+    try:
+        ids = [int(x, 16) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated hex IDs, e.g. 111,112 or "
+                                         f"0x111,0x112") from None
+    if any(not 0 <= i <= 0x1FFFFFFF for i in ids):
+        raise argparse.ArgumentTypeError(f"{text!r}: a CAN ID is 0 to 1FFFFFFF")
+    return ids
+
+
+def _bus_options(ap: argparse.ArgumentParser, defaults: bool = True) -> None:
+    """The options that pick and tune the bus; without defaults, for the ones typed after the command."""
+    d = (lambda v: v) if defaults else (lambda v: argparse.SUPPRESS)
+    ap.add_argument("-i", "--interface", default=d(None), help="python-can interface (default: CAN_INTERFACE / "
+                    "~/.canrc, else remote to a local hil-sim serve)")
+    ap.add_argument("-c", "--channel", default=d(None), help=f"python-can channel (default for remote: "
+                    f"{DEFAULT_REMOTE}; after `replay`, --channel is the log's channel, -c still the bus's)")
+    ap.add_argument("-b", "--bitrate", type=int, default=d(None))
+    ap.add_argument("--fd", action="store_true", default=d(False), help="CAN FD")
+    ap.add_argument("--data-bitrate", type=int, default=d(None))
+    ap.add_argument("--timeout", type=float, default=d(0.5), help="seconds to wait for each answer (default 0.5)")
+    ap.add_argument("--retries", type=int, default=d(2), help="resends before giving up (default 2)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="jointctl", description="Host CLI for the joint controller: commands, "
-                                 "parameters, status and a live monitor over any python-can interface.")
-    ap.add_argument("-i", "--interface", help="python-can interface (default: CAN_INTERFACE / ~/.canrc, else "
-                    "remote to a local hil-sim serve)")
-    ap.add_argument("-c", "--channel", help=f"python-can channel (default for remote: {DEFAULT_REMOTE})")
-    ap.add_argument("-b", "--bitrate", type=int)
-    ap.add_argument("--fd", action="store_true", help="CAN FD")
-    ap.add_argument("--data-bitrate", type=int)
-    ap.add_argument("--timeout", type=float, default=0.5, help="seconds to wait for each answer (default 0.5)")
-    ap.add_argument("--retries", type=int, default=2, help="resends before giving up (default 2)")
+                                 "parameters, status and a live monitor over any python-can interface. The bus "
+                                 "options may come before or after the command.")
+    _bus_options(ap)
     ap.add_argument("--json", action="store_true", help="machine-readable output (one-shot commands)")
     sub = ap.add_subparsers(dest="verb", metavar="COMMAND")
     sub.add_parser("status", help="state, fault, per-joint q, tau_J, residual against thresholds")
@@ -480,7 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--start", type=float, default=None, metavar="S", help="log time (s from its first frame) to "
                    "start at")
     r.add_argument("--stop", type=float, default=None, metavar="S", help="log time to stop at")
-    r.add_argument("--ids", type=lambda x: {int(i, 16) for i in x.split(",")}, default=None,
+    r.add_argument("--ids", type=lambda x: set(_hex_ids(x)), default=None,
                    help="comma-separated hex IDs to keep")
     r.add_argument("--channel", dest="log_channel", default=None, help="channel of a multi-channel log to use")
     r.add_argument("--fast", action="store_true", help="ignore the log's timing: as fast as possible")
@@ -494,7 +544,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("dump", help="print frames decoded with the DBC, like candump with names")
     d.add_argument("--count", type=int, default=None)
     d.add_argument("--duration", type=float, default=None)
-    d.add_argument("--ids", type=lambda x: [int(i, 16) for i in x.split(",")], default=None,
+    d.add_argument("--ids", type=_hex_ids, default=None,
                    help="comma-separated hex IDs to show")
     return ap
 
@@ -504,7 +554,14 @@ def main(argv: list[str] | None = None) -> int:
     json_anywhere = "--json" in argv  # accepted before or after the command, as users type it
     argv = [a for a in argv if a != "--json"]
     ap = build_parser()
-    args = ap.parse_args(argv)
+    args, rest = ap.parse_known_args(argv)
+    if rest:  # bus options typed after the command (`jointctl replay x.blf -i socketcan -c vcan0`)
+        late = argparse.ArgumentParser(prog="jointctl", add_help=False)
+        _bus_options(late, defaults=False)
+        more, unknown = late.parse_known_args(rest)
+        if unknown:
+            ap.error(f"unrecognized arguments: {' '.join(unknown)}")
+        vars(args).update(vars(more))
     args.json = args.json or json_anywhere
     try:
         return _main(args, ap)

@@ -295,6 +295,26 @@ def test_a_frame_record_with_fewer_data_bytes_than_its_dlc_is_dropped_and_report
            "ID 0x101, DLC 4, 3 bytes)" in got.error
 
 
+def test_replay_options_are_checked_and_an_empty_selection_says_what_the_log_holds(run_logs):
+    d, doc = run_logs
+    blf = str(d / "run.blf")
+    p = jctl("replay", blf, "-i", "virtual", "-c", "opt-test", "--speed", "0", "--loop", "0")
+    assert p.returncode == 2 and "--speed 0: expected a factor > 0; --loop 0: expected a count >= 1" in p.stderr
+    p = jctl("replay", blf, "--ids", "0xZZ")
+    assert p.returncode == 2 and "'0xZZ': expected comma-separated hex IDs" in p.stderr
+    p = jctl("replay", blf, "-i", "virtual", "-c", "opt-test", "--start", "100")
+    assert p.returncode == 2 and f"--start 100.0 selects none of its {doc['frames']} frames (log time 0 to 1.4" \
+        in p.stderr
+    p = jctl("replay", blf, "--offline", "--ids", "7FF")
+    assert p.returncode == 2 and "--ids 7FF selects none" in p.stderr and "IDs 80,101,111" in p.stderr
+    assert "Traceback" not in p.stderr
+    # the bus options may follow the command, as in python-can's own tools
+    p = jctl("replay", blf, "-i", "virtual", "-c", "opt-test", "--fast", "--stop", "0.01", "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["frames_selected"] > 0, p.stderr
+    p = jctl("replay", blf, "-i", "virtual", "--bogus", "3")
+    assert p.returncode == 2 and "unrecognized arguments: --bogus 3" in p.stderr
+
+
 def _listen(channel: str, count: int, out: list, ready: threading.Event):
     bus = can.Bus(interface="virtual", channel=channel)
     ready.set()
