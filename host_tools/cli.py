@@ -260,6 +260,107 @@ def cmd_dump(bus: can.BusABC, args) -> int:
     return EXIT_OK
 
 
+RECORD_SUFFIXES = (".mcap", ".asc", ".blf", ".log", ".csv", ".trc", ".db", ".mf4")
+JOINT_COUNT_WINDOW_S = 0.5  # how long `record` listens for one telemetry set before it opens an MCAP
+
+
+def check_record_target(path: str) -> None:
+    """Refuse, before the bus is opened, a file that cannot be written as a recording."""
+    from pathlib import Path
+    out = Path(path)
+    if out.suffix.lower() not in RECORD_SUFFIXES:
+        raise Usage(f"{path}: expected a file ending in {', '.join(RECORD_SUFFIXES)} (MCAP with decoded topics, "
+                    f"or a python-can format)")
+    if not out.parent.is_dir():
+        raise Usage(f"{path}: no directory {out.parent}")
+
+
+def _count_joints(bus: can.BusABC, seconds: float) -> tuple[int | None, list[can.Message]]:
+    """Joints of the controller on the bus, from one telemetry set (a TELEM_STATE, its TELEM_JOINT_j, the
+    next TELEM_STATE), listening passively; the frames heard meanwhile, to be recorded first."""
+    state_id = protocol.codec("TELEM_STATE").frame_id
+    joint_ids = {protocol.joint_frame("TELEM_JOINT", j).frame_id: j for j in range(1, protocol.MAX_JOINTS + 1)}
+    heard: list[can.Message] = []
+    seen: set[int] | None = None
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        msg = bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+        if msg is None:
+            break
+        heard.append(msg)
+        if msg.is_extended_id:
+            continue
+        if msg.arbitration_id == state_id:
+            if seen:
+                return max(seen), heard
+            seen = set()
+        elif seen is not None and msg.arbitration_id in joint_ids:
+            seen.add(joint_ids[msg.arbitration_id])
+    return (max(seen) if seen else None), heard
+
+
+def cmd_record(bus: can.BusABC, args) -> int:
+    """Every frame of the bus into FILE until Ctrl-C, SIGTERM, --duration or --count.
+
+    MCAP gets the raw /can topic plus the decoded /joint_states, /firmware/residuals, /firmware/state and
+    /firmware/events (hil-sim's recorder, small chunks written through: a killed recorder leaves every
+    completed chunk readable); the thresholds in /firmware/residuals are the parameter table's and every
+    write seen on the bus: the recorder only listens. Other suffixes go through python-can's writers.
+    """
+    import signal
+    stop = []
+    old = signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    t_start = time.monotonic()
+    deadline = t_start + args.duration if args.duration else None
+    n = 0
+    joints = None
+    try:
+        if args.out.lower().endswith(".mcap"):
+            from hil_sim.recorder import McapRecorder
+            joints, first = (args.joints, []) if args.joints else _count_joints(bus, JOINT_COUNT_WINDOW_S)
+            if joints is None:
+                joints = protocol.MAX_JOINTS
+                print(f"jointctl record: no telemetry in the first {JOINT_COUNT_WINDOW_S:g} s: decoded topics set up "
+                      f"for {joints} joints (--joints N to choose)", file=sys.stderr)
+            sink = McapRecorder(args.out, joints, metadata={"recorded_by": "jointctl record",
+                                                            "interface": str(bus.channel_info)})
+            write, close = (lambda m: sink.frame(m, str(m.channel) if m.channel is not None else "bus")), sink.close
+        else:
+            first = []
+            sink = can.Logger(args.out)
+            write, close = sink.on_message_received, sink.stop
+    except OSError as e:
+        signal.signal(signal.SIGTERM, old)
+        print(f"jointctl: {args.out}: cannot write ({e.strerror or e})", file=sys.stderr)
+        return EXIT_BAD_LOG
+    try:
+        pending = iter(first)
+        while not stop and (args.count is None or n < args.count) and (deadline is None or time.monotonic() < deadline):
+            msg = next(pending, None)  # the frames heard while counting joints come first
+            if msg is None:
+                msg = bus.recv(timeout=0.2)  # (not `or`: a can.Message of no data bytes is falsy)
+            if msg is None or (args.ids and msg.arbitration_id not in args.ids):
+                continue
+            write(msg)
+            n += 1
+    except KeyboardInterrupt:
+        pass
+    except OSError as e:  # the disk filled up, the file went away: what was written stays readable
+        print(f"jointctl: {args.out}: writing stopped after {n} frames ({e.strerror or e})", file=sys.stderr)
+        close()
+        return EXIT_BAD_LOG
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    close()
+    doc = {"file": args.out, "frames": n, "seconds": round(time.monotonic() - t_start, 3), "joints": joints}
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        print(f"jointctl record: {n} frames in {doc['seconds']:.1f} s to {args.out}"
+              + (f" (decoded topics for {joints} joint{'s' if joints > 1 else ''})" if joints else ""), file=sys.stderr)
+    return EXIT_OK
+
+
 def cmd_monitor(client: HostClient, args) -> int:
     from rich.live import Live
     from rich.table import Table
@@ -541,6 +642,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="for --offline: change a "
                    "firmware parameter or scenario number")
     r.add_argument("--out", default=None, metavar="FILE.mcap", help="for --offline: record the re-run")
+    rec = sub.add_parser("record", help="record the bus to MCAP (raw frames plus decoded telemetry topics) or a "
+                         "python-can format, until Ctrl-C/SIGTERM, --duration or --count")
+    rec.add_argument("out", metavar="FILE", help="FILE.mcap, or .asc, .blf, .log (candump -L), .csv, .trc, .db, .mf4")
+    rec.add_argument("--duration", type=float, default=None, metavar="S")
+    rec.add_argument("--count", type=int, default=None, metavar="N")
+    rec.add_argument("--ids", type=lambda x: set(_hex_ids(x)), default=None, help="comma-separated hex IDs to keep")
+    rec.add_argument("--joints", type=int, default=None, metavar="N", help="MCAP: joints of the decoded topics "
+                     "(default: counted from the controller's telemetry)")
     d = sub.add_parser("dump", help="print frames decoded with the DBC, like candump with names")
     d.add_argument("--count", type=int, default=None)
     d.add_argument("--duration", type=float, default=None)
@@ -592,6 +701,10 @@ def _main(args, ap) -> int:
             return cmd_replay_bus(args, cfg)
         if args.verb == "send":
             msg = parse_cansend(args.frame)  # check before opening anything
+        if args.verb == "record":
+            check_record_target(args.out)
+            if args.joints is not None and not 1 <= args.joints <= protocol.MAX_JOINTS:
+                raise Usage(f"--joints {args.joints}: expected 1 to {protocol.MAX_JOINTS}")
         if args.verb == "param" and args.param_verb == "set":
             p = P.lookup(args.name) if args.name in P.BY_NAME or args.name.lower().startswith("0x") else None
             if p is None:
@@ -616,6 +729,8 @@ def _main(args, ap) -> int:
             return EXIT_OK
         if args.verb == "dump":
             return cmd_dump(bus, args)
+        if args.verb == "record":
+            return cmd_record(bus, args)
         if args.verb == "monitor":
             return cmd_monitor(client, args)
         if args.verb == "status":

@@ -8,8 +8,10 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import can
+import cantools
 import pytest
 from netutil import free_port, wait_for_port
 
@@ -20,6 +22,7 @@ from host_tools import builders
 from host_tools.cli import main as jointctl_main, parse_cansend
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+ROOT = Path(__file__).resolve().parents[1]
 JOINTCTL = [sys.executable, "-m", "host_tools.cli"]
 
 
@@ -119,9 +122,45 @@ def test_the_host_flow_against_hil_sim_serve_in_a_subprocess(tmp_path):
         rc, out, _ = run(bus_args + ["monitor", "--duration", "2"])
         assert rc == 0 and "DISABLED" in out and "frames/s" in out
         assert run(bus_args + ["send", "601#0901000000000000"])[0] == 0  # a raw HEARTBEAT
+        _record_checks(bus_args, tmp_path)
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(30)
+
+
+def _record_checks(bus_args, tmp_path):
+    """jointctl record against the running serve: MCAP with decoded topics, a python-can format, SIGTERM."""
+    from hil_sim.recorder import read_messages
+    # WHEN it records 1.5 s to MCAP, the joint count taken from the controller's own telemetry
+    p = _run(bus_args + ["record", str(tmp_path / "live.mcap"), "--duration", "1.5", "--json"])
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert doc["joints"] == 1 and doc["frames"] > 500
+    msgs = read_messages(tmp_path / "live.mcap")
+    topics = [t for t, _, _ in msgs]
+    assert topics.count("/can") == doc["frames"]
+    states = [json.loads(d) for t, _, d in msgs if t == "/joint_states"]
+    assert len(states) > 10 and states[0]["name"] == ["joint1"] and len(states[0]["position"]) == 1
+    assert {json.loads(d)["state"] for t, _, d in msgs if t == "/firmware/state"} == {"DISABLED"}
+    assert len(list(can.LogReader(str(tmp_path / "live.mcap")))) == doc["frames"]  # python-can reads it too
+    # AND to candump's log format through python-can's writer: frames that cantools decodes with the DBC
+    p = _run(bus_args + ["record", str(tmp_path / "live.log"), "--duration", "0.5", "--ids", "80,111"])
+    assert p.returncode == 0, p.stderr
+    db = cantools.database.load_file(str(ROOT / "joint_firmware" / "protocol.dbc"))
+    frames = list(can.LogReader(str(tmp_path / "live.log")))
+    assert frames and {m.arbitration_id for m in frames} == {0x80, 0x111}
+    assert all("SYNC_TICK" in db.decode_message(m.arbitration_id, m.data) for m in frames if m.arbitration_id == 0x80)
+    # AND until SIGTERM: a clean stop, the file complete (its summary section written)
+    proc = subprocess.Popen(JOINTCTL + bus_args + ["record", str(tmp_path / "until.mcap")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=ENV)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0 and "frames in" in err, err
+    from mcap.reader import make_reader
+    with open(tmp_path / "until.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > 100
 
 
 def test_the_same_flow_on_the_in_process_virtual_bus(capsys):
@@ -167,5 +206,10 @@ def test_usage_errors_exit_2_without_touching_the_bus():
     assert p.returncode == 2 and "unknown parameter" in p.stderr
     p = _run(["send", "12#00"])
     assert p.returncode == 2 and "3 or 8 hex digits" in p.stderr
+    for args, says in ((["record", "x.txt"], "expected a file ending in .mcap, .asc"),
+                       (["record", "/no/such/dir/x.mcap"], "no directory /no/such/dir"),
+                       (["record", "x.mcap", "--joints", "9"], "--joints 9: expected 1 to 7")):
+        p = _run(args)
+        assert p.returncode == 2 and says in p.stderr and "Traceback" not in p.stderr, p.stderr
     p = _run(["param", "list", "--json"])
     assert p.returncode == 0 and any(r["name"] == "k_obs_1_s_j1" for r in json.loads(p.stdout))
