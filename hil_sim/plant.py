@@ -34,13 +34,6 @@ from arm_description import Robot
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
-def cross3(a, b) -> np.ndarray:
-    """a x b for 3-vectors (numpy's generic np.cross costs ~25 us a call; this ~1 us)."""
-    a0, a1, a2 = a.tolist() if hasattr(a, "tolist") else a
-    b0, b1, b2 = b.tolist() if hasattr(b, "tolist") else b
-    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
-
-
 @dataclass
 class ContactTruth:
     """Ground truth of one contact or scripted force after a tick."""
@@ -107,6 +100,7 @@ class FlexibleJointPlant:
         self.npos = k
         self.x = np.zeros(2 * k)
         self._bodies = [(c, self.body_index[c.name]) for c in self.contacts if c.name in self.body_index]
+        self._refresh_body_consts()
         self._link_forces = [f for f in self.forces if f.point is not None]
         self._joint_forces = [f for f in self.forces if f.joint]
         self.integrator = integrator
@@ -123,6 +117,7 @@ class FlexibleJointPlant:
         self._fext_set: list[int] = []  # links whose entry in _fext is not zero
         self._parents = [int(i) for i in self.model.parents]
         self._near: list = []
+        self._near_consts: list = []  # per near contact: (contact, frame id, plane or None, k, d, body index)
         self._pending = None
         self.truth = {c.name: ContactTruth(c.name, c.point.link) for c in self.contacts}
         for f in self.forces:
@@ -190,10 +185,13 @@ class FlexibleJointPlant:
 
     # ---- dynamics
     def _contact_forces(self, t: float, x: np.ndarray):
-        """World forces on the robot at each pressing contact and scripted link force; body accelerations.
+        """World forces on the robot at each pressing contact and scripted link force; body forces.
 
-        A near contact that does not press makes no entry (its gap is all it costs), so a stage without
-        any pressing contact runs the plain ABA.
+        Entries are (contact, p, F, spatial force about the world origin): p the world point (array),
+        F the world force (3 floats). A near contact that does not press makes no entry (its gap is all
+        it costs), so a stage without any pressing contact runs the plain ABA. Plane contacts work in
+        plain floats on the constants `_prepare_tick` took for this tick (a 3-vector numpy operation
+        costs more than its arithmetic).
         """
         n, npos = self.n, self.npos
         model, kd = self.model, self.kdata
@@ -201,31 +199,36 @@ class FlexibleJointPlant:
         pin.forwardKinematics(model, kd, q, dq)
         out = []
         body_force: dict[str, float] = {}
-        for c in self._near:
-            fid = c.point.frame_id
+        for c, fid, plane, k_c, d_c, kb in self._near_consts:
             p = pin.updateFramePlacement(model, kd, fid).translation  # returns data.oMf[fid]
-            if isinstance(c, SphereContact):
-                normal = c.normal_at(p)
-                s = ds = 0.0
+            px, py, pz = p.tolist()
+            if plane is None:  # a sphere: its normal depends on where the point is
+                nx, ny, nz = c.normal_at(p).tolist()
+                gap, ds = c.gap_m(p), 0.0
             else:
-                normal = c.normal
-                k = self.body_index.get(c.name)
-                s, ds = (x[k], x[npos + k]) if k is not None else (0.0, 0.0)
-            gap = c.gap_m(p, s)
+                sx, sy, sz, nx, ny, nz = plane
+                s, ds = (float(x[kb]), float(x[npos + kb])) if kb is not None else (0.0, 0.0)
+                gap = (px - sx) * nx + (py - sy) * ny + (pz - sz) * nz - s
             if gap >= 0.0:
                 continue
-            v = pin.getFrameVelocity(model, kd, fid, LWA).linear
-            f = max(0.0, -c.stiffness_N_m * gap - c.damping_Ns_m * (float(v @ normal) - ds))
+            vx, vy, vz = pin.getFrameVelocity(model, kd, fid, LWA).linear.tolist()
+            f = -k_c * gap - d_c * (vx * nx + vy * ny + vz * nz - ds)
             if f <= 0.0:
                 continue  # separating faster than the spring pushes: the damper never pulls
-            out.append((c, p, f * normal))
-            if c.name in self.body_index:
+            out.append(self._entry(c, p, (f * nx, f * ny, f * nz)))
+            if kb is not None:
                 body_force[c.name] = f
-        for fp in self.forces:
-            if fp.point is not None:
-                p = pin.updateFramePlacement(model, kd, fp.point.frame_id).translation
-                out.append((fp, p, fp.value(t) * fp.direction))
+        for fp in self._link_forces:
+            p = pin.updateFramePlacement(model, kd, fp.point.frame_id).translation
+            out.append(self._entry(fp, p, tuple((fp.value(t) * fp.direction).tolist())))
         return out, body_force
+
+    @staticmethod
+    def _entry(c, p: np.ndarray, F: tuple[float, float, float]) -> tuple:
+        px, py, pz = p.tolist()
+        fx, fy, fz = F
+        # the force at p as a spatial force about the world origin: (F, p x F)
+        return c, p, F, pin.Force(np.array((fx, fy, fz, py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx)))
 
     def _build_linear(self) -> None:
         """The affine part of the joint torques as one matrix product.
@@ -304,25 +307,28 @@ class FlexibleJointPlant:
             for jid in self._fext_set:  # only the links that carried a force last time
                 fext[jid] = self._zero_force
             per_link: dict[int, pin.Force] = {}
-            for c, p, F in forces:
-                # the force at p as a spatial force about the world origin, moved into the joint frame
+            for c, _, _, f in forces:
                 jid = c.point.link
-                f = pin.Force(F, cross3(p, F))
                 per_link[jid] = per_link[jid] + f if jid in per_link else f
             oMi_all = self.kdata.oMi
             for jid, f in per_link.items():
-                fext[jid] = oMi_all[jid].actInv(f)
+                fext[jid] = oMi_all[jid].actInv(f)  # moved into the joint frame
             self._fext_set = list(per_link)
             k_link[:] = pin.aba(self.model, self.data, q, dq, tau_link, fext)
         else:
             k_link[:] = pin.aba(self.model, self.data, q, dq, tau_link)
         npos = self.npos
-        for c, k in self._bodies:
+        for name, k, k_ret, d_ret, mass in self._body_consts:
             # the region is pushed along -normal by the contact force; a weak, critically damped
             # return spring (the person's posture) brings it back
-            s_m, ds_m = xs[k], xs[npos + k]
-            k_body[k - 2 * n] = (-body_force.get(c.name, 0.0) - c.return_stiffness_N_m * s_m
-                                 - c.return_damping_Ns_m * ds_m) / c.region.mass_kg
+            s_m, ds_m = float(xs[k]), float(xs[npos + k])
+            k_body[k - 2 * n] = (-body_force.get(name, 0.0) - k_ret * s_m - d_ret * ds_m) / mass
+
+    def _refresh_body_consts(self) -> None:
+        """The body regions' constants for the coming stages (a property such as the critical damping
+        costs a square root per call); taken again each tick, so a changed setting is seen."""
+        self._body_consts = [(c.name, k, c.return_stiffness_N_m, c.return_damping_Ns_m, c.region.mass_kg)
+                             for c, k in self._bodies]
 
     def _stop_torque(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """One-sided spring-damper end stops that never pull, on the joints near a stop this tick.
@@ -351,8 +357,9 @@ class FlexibleJointPlant:
             # a stop can act within this tick if q is within 50 mrad of it: no joint moves 50 mrad in a
             # tick below 50 rad/s, far beyond any drive's speed
             self._stops_near = np.flatnonzero(np.abs(q - self._q_mid) > self._q_half).tolist()
+        self._refresh_body_consts()
         if not self.contacts:
-            self._near = []
+            self._near, self._near_consts = [], []
             return
         pin.forwardKinematics(self.model, self.kdata, q, dq)
         near = []
@@ -366,6 +373,10 @@ class FlexibleJointPlant:
             if c.gap_m(p, s) < margin:
                 near.append(c)
         self._near = near
+        self._near_consts = [
+            (c, c.point.frame_id, None if isinstance(c, SphereContact) else
+             (*c.surface_m.tolist(), *c.normal.tolist()), c.stiffness_N_m, c.damping_Ns_m, self.body_index.get(c.name))
+            for c in near]
 
     def step(self, dt_s: float, tau_m_Nm: np.ndarray | None = None, brake: np.ndarray | None = None,
              delay_s: float = 0.0) -> None:
@@ -449,7 +460,7 @@ class FlexibleJointPlant:
         forces = []
         if self._near or self._link_forces:
             forces, _ = self._contact_forces(self.t_s, self.x)
-        active = {id(c): (p, F) for c, p, F in forces}
+        active = {id(c): (p, np.array(F)) for c, p, F, _ in forces}
         for c in self.contacts + self.forces:
             tr = self.truth[c.name]
             if c in self.forces and c.joint:
