@@ -322,8 +322,7 @@ def cmd_record(bus: can.BusABC, args) -> int:
                 joints = protocol.MAX_JOINTS
                 print(f"jointctl record: no telemetry in the first {JOINT_COUNT_WINDOW_S:g} s: decoded topics set up "
                       f"for {joints} joints (--joints N to choose)", file=sys.stderr)
-            sink = McapRecorder(args.out, joints, metadata={"recorded_by": "jointctl record",
-                                                            "interface": str(bus.channel_info)})
+            sink = McapRecorder(args.out, joints)  # no "hil_sim.run" metadata: no run to rebuild offline
             write, close = (lambda m: sink.frame(m, str(m.channel) if m.channel is not None else "bus")), sink.close
         else:
             first = []
