@@ -25,6 +25,7 @@ bench: $(VENV)/.installed
 docs: $(VENV)/.installed
 	$(PY) -m joint_firmware.params --markdown > docs/PARAMETERS.md
 	$(PY) -m joint_firmware.protocol --markdown > docs/PROTOCOL.md
+	$(PY) -m joint_firmware.faults --markdown > docs/FAULTS.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info

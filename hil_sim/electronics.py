@@ -7,13 +7,18 @@ Per joint module, seeded and deterministic:
 - Gaussian encoder noise (sigma in counts) before quantization;
 - strain-gauge channel: bridge + amplifier gain/offset into a 16-bit ADC, with
   thermal gain drift; a broken wire reads at a rail (0 or 65535);
-- motor driver: torque constant, current limit, first-order current-loop lag,
-  brake engaged whenever the driver is not enabled, fault flags (overcurrent,
-  overtemperature, command timeout) latched until a fresh enable edge;
+- motor driver: torque constant, current limit, first-order current-loop lag
+  that starts when the command acts (its arrival plus the node's latency), brake
+  engaged whenever the driver is not enabled or the command asks for it (an
+  enabled driver drives against an engaged brake: the controller builds the
+  holding torque before it releases the brake), fault flags (overcurrent,
+  overtemperature, command timeout, gate driver) latched until a FAULT_RESET
+  rising edge in a command frame finds their cause gone (CiA 402's fault reset);
 - E2E on the command path: JOINT_CMD_j (classic) or JOINT_CMD_FD frames that fail
-  length, CRC or the alive-counter check are dropped and counted; after
-  `cmd_timeout_cycles` consecutive cycles without a valid command the driver
-  goes to its safe state (disabled, brake engaged, FLT_CMD_TIMEOUT).
+  length, CRC or the alive-counter check (a step of up to `cmd_max_delta`
+  counts is accepted: frames were lost, this one is good) are dropped and
+  counted; after `cmd_timeout_cycles` consecutive cycles without a valid command
+  the driver goes to its safe state (disabled, brake engaged, FLT_CMD_TIMEOUT).
 
 Frames out are exactly per the DBC (codecs from joint_firmware.protocol, which
 is the firmware's published interface, not its internals). On a CAN FD bus the
@@ -32,8 +37,10 @@ from joint_firmware.e2e import AliveCounterTx, E2eMonitor, E2eResult
 
 from arm_description import Robot
 
-MOTOR_COUNTS_MODULO = 1 << 24
+MOTOR_COUNTS_MODULO = protocol.MOTOR_COUNTS_MODULO
 TWO_PI = 2.0 * math.pi
+_CURRENT_RANGE = protocol.signal_range("JOINT_AUX_1", "MOTOR_CURRENT")
+_TEMPERATURE_RANGE = protocol.signal_range("JOINT_AUX_1", "TEMPERATURE")
 
 
 @dataclass
@@ -49,6 +56,7 @@ class SensorSettings:
     aux_period_ticks: int = 10
     current_lag_s: float = 0.0003  # current-loop time constant
     cmd_timeout_cycles: int = 3
+    cmd_max_delta: int = 3  # largest alive-counter step a module accepts (AUTOSAR MaxDeltaCounter)
     winding_resistance_ohm: float = 0.5
     thermal_resistance_K_W: float = 2.0
     thermal_capacity_J_K: float = 60.0
@@ -85,6 +93,7 @@ class ModuleState:
     enabled: bool = False
     brake: bool = True
     enable_request_prev: bool = False
+    fault_reset_prev: bool = False
     valid_cmd_this_cycle: bool = False
     missed_cycles: int = 0
     tau_cmd_Nm: float = 0.0
@@ -126,14 +135,15 @@ class JointElectronics:
         self.i_max = robot.array("current_max_A")
         self.tau_max = robot.array("tau_max_Nm")
         self.sg_gain = np.array([s.sg_gain_counts_per_Nm(t) for t in self.tau_max])
-        self.mods = [ModuleState(j + 1, cmd_monitor=E2eMonitor(s.cmd_timeout_cycles)) for j in range(n)]
+        self.mods = [ModuleState(j + 1, cmd_monitor=E2eMonitor(s.cmd_timeout_cycles, s.cmd_max_delta))
+                     for j in range(n)]
         self.sens_codecs = [protocol.joint_frame("JOINT_SENSORS", j + 1) for j in range(n)]
         self.aux_codecs = [protocol.joint_frame("JOINT_AUX", j + 1) for j in range(n)]
         self.cmd_codecs = [protocol.joint_frame("JOINT_CMD", j + 1) for j in range(n)]
         self.cmd_ids = {c.frame_id: j for j, c in enumerate(self.cmd_codecs)}
         self.fd_codec = protocol.codec("JOINT_CMD_FD")
         self._fd_cache: tuple = (None, None)
-        self._fd_keys = [(f"TAU_CMD_{j}", f"ENABLE_{j}", f"BRAKE_{j}") for j in range(1, n + 1)]
+        self._fd_keys = [(f"TAU_CMD_{j}", f"ENABLE_{j}", f"BRAKE_{j}", f"FAULT_RESET_{j}") for j in range(1, n + 1)]
         self._kt_link_l, self._i_max_l = self.kt_link.tolist(), self.i_max.tolist()  # floats for the per-joint loop
         self.sync_count = 0
         self.frames_rejected = {r: 0 for r in E2eResult}
@@ -199,8 +209,9 @@ class JointElectronics:
                 adc = 65535 if f.strain_gauge_wire_break else int(sg[j])
                 codec = self.aux_codecs[j]
                 out.append(message(codec.frame_id, codec.encode({
-                    "STRAIN_ADC": adc, "MOTOR_CURRENT": max(-32.768, min(32.767, round(m.current_A, 3))),
-                    "TEMPERATURE": max(-40.0, min(87.5, m.temperature_C)),
+                    "STRAIN_ADC": adc,
+                    "MOTOR_CURRENT": max(_CURRENT_RANGE[0], min(_CURRENT_RANGE[1], round(m.current_A, 3))),
+                    "TEMPERATURE": max(_TEMPERATURE_RANGE[0], min(_TEMPERATURE_RANGE[1], m.temperature_C)),
                     "FLT_OVERCURRENT": int(m.flt_overcurrent), "FLT_OVERTEMP": int(m.flt_overtemp),
                     "FLT_UNDERVOLTAGE": 0, "FLT_CMD_TIMEOUT": int(m.flt_cmd_timeout),
                     "FLT_GATE_DRIVER": int(m.flt_gate), "ALIVE": m.aux_tx.next()}), t_s, fd))
@@ -237,7 +248,7 @@ class JointElectronics:
             return None
         if codec is self.fd_codec:
             self._fd_cache = (msg, v)  # the same FD frame reaches all seven modules: decode it once
-        if m.cmd_monitor.accept_counter(int(v["ALIVE"])) is not E2eResult.OK:
+        if not m.cmd_monitor.accept_counter(int(v["ALIVE"])).accepted:
             m.cmd_dropped += 1
             self.frames_rejected[m.cmd_monitor.last_error] += 1
             return None
@@ -247,7 +258,7 @@ class JointElectronics:
         m = self.mods[j]
         v = self._decode(self.cmd_codecs[j], m, msg)
         if v is not None:
-            self._apply(m, v["TAU_CMD"], bool(v["ENABLE"]), bool(v["BRAKE"]))
+            self._apply(m, v["TAU_CMD"], bool(v["ENABLE"]), bool(v["BRAKE"]), bool(v["FAULT_RESET"]))
 
     def _on_fd_cmd(self, msg: can.Message, joints) -> None:
         """One JOINT_CMD_FD frame reaching the given modules: decoded once, judged by each module."""
@@ -256,26 +267,45 @@ class JointElectronics:
             m = self.mods[j]
             v = self._decode(codec, m, msg)
             if v is not None:
-                tau_key, enable_key, brake_key = self._fd_keys[j]
-                self._apply(m, v[tau_key], bool(v[enable_key]), bool(v[brake_key]))
+                tau_key, enable_key, brake_key, reset_key = self._fd_keys[j]
+                self._apply(m, v[tau_key], bool(v[enable_key]), bool(v[brake_key]), bool(v[reset_key]))
 
-    def _apply(self, m: ModuleState, tau_Nm: float, enable: bool, brake: bool) -> None:
+    def _apply(self, m: ModuleState, tau_Nm: float, enable: bool, brake: bool, fault_reset: bool = False) -> None:
         m.valid_cmd_this_cycle = True
-        rising = enable and not m.enable_request_prev
         m.enable_request_prev = enable
-        if m.latched_fault and rising and not m.faults.driver_fault:
-            # a fresh enable edge clears latched faults whose cause is gone
-            m.flt_overcurrent = m.flt_cmd_timeout = m.flt_gate = False
+        rising = fault_reset and not m.fault_reset_prev
+        m.fault_reset_prev = fault_reset
+        if m.latched_fault and rising:
+            # a fault-reset edge clears the latched faults whose cause is gone (the command that carries it
+            # proves commands arrive again; a gate driver still faulty or a winding still hot stays latched)
+            if not m.faults.driver_fault:
+                m.flt_gate = False
+            m.flt_overcurrent = m.flt_cmd_timeout = False
             m.flt_overtemp = m.temperature_C >= self.s.overtemp_C - 10.0
+            m.missed_cycles = 0
         m.enabled = enable and not m.latched_fault
         m.brake = brake or not m.enabled
-        m.tau_cmd_Nm = tau_Nm if m.enabled and not m.brake else 0.0
+        # an enabled driver applies its torque also against an engaged brake (the holding torque is built
+        # before the brake opens); the brake itself holds the rotor in the plant
+        m.tau_cmd_Nm = tau_Nm if m.enabled else 0.0
 
     # ---- end of a cycle: command supervision and the driver's output
-    def end_cycle(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Supervise commands, update current loops and temperatures; return (tau_m_Nm, brake)."""
+    def end_cycle(self, dt_s: float, act_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Supervise commands, update current loops and temperatures; return (tau_m_Nm, brake).
+
+        act_s: when in this cycle the new command acts (its arrival plus the node's latency, as the plant
+        applies it). The current loop's first-order lag starts there: the torque returned is the mean
+        motor torque over [act_s, dt_s], which the plant applies from act_s on, and the current carried
+        into the next cycle is the one reached at dt_s."""
         s = self.s
-        alpha = 1.0 - math.exp(-dt_s / s.current_lag_s) if s.current_lag_s > 0 else 1.0
+        span = dt_s - act_s
+        if span <= 0.0:  # the command acts from the next cycle on: its lag is that cycle's
+            span = dt_s
+        if s.current_lag_s > 0:
+            alpha = 1.0 - math.exp(-span / s.current_lag_s)  # reached by the end of the cycle
+            mean_frac = 1.0 - s.current_lag_s / span * alpha  # mean over the span, as a fraction of the step
+        else:
+            alpha = mean_frac = 1.0
         timeout, r_wind, c_th = s.cmd_timeout_cycles, s.winding_resistance_ohm, s.thermal_capacity_J_K
         r_th, ambient, overtemp = s.thermal_resistance_K_W, s.ambient_C, s.overtemp_C
         tau, brake = [], []
@@ -294,11 +324,13 @@ class JointElectronics:
             i_cmd = m.tau_cmd_Nm / kt
             if abs(i_cmd) > i_max:
                 i_cmd = math.copysign(i_max, i_cmd)  # the driver saturates at its current limit
-            i = m.current_A = m.current_A + alpha * (i_cmd - m.current_A)
+            i0 = m.current_A
+            i_mean = i0 + mean_frac * (i_cmd - i0)
+            i = m.current_A = i0 + alpha * (i_cmd - i0)
             temp = m.temperature_C
             temp = m.temperature_C = temp + dt_s * (r_wind * i * i - (temp - ambient) / r_th) / c_th
             if temp >= overtemp:
                 m.flt_overtemp = True
-            tau.append(i * kt)
+            tau.append(i_mean * kt)
             brake.append(1.0 if m.brake else 0.0)
         return np.array(tau), np.array(brake)

@@ -146,13 +146,16 @@ class ScriptedHost:
 
 
 def firmware_config(sc: Scenario) -> FirmwareConfig:
-    values = dict(sc.firmware_params)
-    default_us = fw_params.BY_NAME["sensor_deadline_us"].default
-    if "sensor_deadline_us" not in values and default_us >= 0.6 * sc.dt_s * 1e6:
-        # the table's default is for 1 kHz; a faster cycle without a setting gets 60 % of its period
-        values["sensor_deadline_us"] = int(0.6 * sc.dt_s * 1e6)
+    """The firmware's configuration for a scenario (the deadline's default for the cycle: FirmwareConfig)."""
+    deadline = sc.firmware_params.get("sensor_deadline_us")
+    limit = fw_params.sensor_deadline_max_us(sc.dt_s)
+    if deadline is not None and deadline > limit:
+        where = ("--set", "sensor_deadline_us") if "sensor_deadline_us" in sc.overrides else (
+            sc.path, "firmware.sensor_deadline_us")
+        raise ConfigError(*where, deadline, f"a deadline below the cycle time: at most {limit:g} us "
+                                            f"({fw_params.DEADLINE_CYCLE_FRACTION:g} of the {sc.dt_s * 1e6:g} us cycle)")
     return FirmwareConfig.from_description(sc.robot, sc.sensors, sc.firmware_mass_scale, sc.dt_s,
-                                           sc.command_frames, values)
+                                           sc.command_frames, dict(sc.firmware_params))
 
 
 def make_bus(sc: Scenario, n_joints: int) -> Bus:
@@ -192,12 +195,6 @@ class Loop:
         # ideal bus: sample-to-effect latency of about half a cycle (bus, compute, driver), on a substep
         self.command_delay_s = 0.5 * sc.dt_s if command_delay_s is None else command_delay_s
         if self.timed:
-            deadline_s = self.fw.pv["sensor_deadline_us"] * 1e-6
-            if deadline_s >= sc.dt_s:
-                where = ("--set", "sensor_deadline_us") if "sensor_deadline_us" in sc.overrides else (
-                    sc.path, "firmware.sensor_deadline_us")
-                raise ConfigError(*where, self.fw.pv["sensor_deadline_us"],
-                                  f"a deadline below the cycle time ({sc.dt_s * 1e6:g} us)")
             self.cfg = {j: sc.bus.node(joint_node(j)) for j in range(1, n + 1)}
             self.ctrl_cfg: NodeConfig = sc.bus.node(NODE_CONTROLLER)
             self._sender = {protocol.joint_frame(f, j).frame_id: joint_node(j)
@@ -276,7 +273,7 @@ class Loop:
         bus.run_until(t0 + dt)
         delay = self._joints_rx(t0)
         self.host_rx.extend(m for m in bus.receive(NODE_HOST) if m.arbitration_id in _HOST_RX_IDS)
-        tau, brake = self.elec.end_cycle(dt)
+        tau, brake = self.elec.end_cycle(dt, self.plant.effective_delay_s(dt, delay))
         self.plant.step(dt, tau, brake, delay_s=delay)
         self.k += 1
 

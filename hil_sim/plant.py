@@ -23,6 +23,8 @@ the contact normal), integrated in the same RK4 step.
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -432,6 +434,14 @@ class FlexibleJointPlant:
             self._pending = None
         self.t_s = self.t_s + dt_s
         self._update_truth()
+
+    def effective_delay_s(self, dt_s: float, delay_s: float) -> float:
+        """When into a tick of dt_s inputs given with delay_s take effect: the first substep boundary at or
+        after it (dt_s: the next tick)."""
+        if delay_s <= 0.0:
+            return 0.0
+        h = dt_s / self.substeps
+        return min(dt_s, math.ceil(delay_s / h - 1e-12 / h) * h)
 
     def _switch_inputs_if_due(self, x: np.ndarray, elapsed_s: float) -> np.ndarray:
         """At the first substep boundary at or after the command delay, the new inputs take effect."""

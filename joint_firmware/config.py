@@ -41,6 +41,7 @@ class FirmwareConfig:
     # against 33-48 % at 1e5; no visible lag along the 4 rad/s^2 trajectories down to 1e2.
     kalman_jerk_psd: float = 1.0e3
     encoder_noise_counts: float = 0.3  # expected encoder noise (sigma), for the estimator's R
+    aux_stream: bool = True  # the joint modules send JOINT_AUX (every aux_period_ticks): supervise it
 
     @property
     def n(self) -> int:
@@ -48,12 +49,17 @@ class FirmwareConfig:
 
     def values(self) -> dict[str, float]:
         v = P.defaults(self.n)
+        v["sensor_deadline_us"] = P.sensor_deadline_default_us(self.dt_s)
         for k, x in self.param_values.items():
             p = P.BY_NAME[k]
             reason = p.check(x)
             if reason:
                 raise ValueError(reason)
             v[k] = float(x)
+        limit = P.sensor_deadline_max_us(self.dt_s)
+        if v["sensor_deadline_us"] > limit:
+            raise ValueError(f"sensor_deadline_us: {v['sensor_deadline_us']:g} us does not fit a {self.dt_s * 1e6:g} us "
+                             f"cycle; allowed up to {limit:g} us ({P.DEADLINE_CYCLE_FRACTION:g} of the cycle)")
         return v
 
     @staticmethod
@@ -75,8 +81,12 @@ class FirmwareConfig:
                 link_offset_rad=float(getattr(sensors, "link_offset_rad", 0.0)) if sensors else 0.0,
                 sg_gain_counts_per_Nm=sg_gain))
         noise = float(getattr(sensors, "encoder_noise_counts", 0.3)) if sensors else 0.3
+        values = dict(param_values or {})
+        aux = int(getattr(sensors, "aux_period_ticks", 10)) if sensors else 10
+        if aux > 0:
+            values.setdefault("aux_period_ticks", aux)  # the modules' own period (read-only to the host)
         return FirmwareConfig(model=model_robot.model, joints=joints, dt_s=dt_s, command_frames=command_frames,
-                              param_values=dict(param_values or {}), encoder_noise_counts=noise)
+                              param_values=values, encoder_noise_counts=noise, aux_stream=aux > 0)
 
     def array(self, attr: str) -> np.ndarray:
         return np.array([getattr(j, attr) for j in self.joints], dtype=float)

@@ -28,8 +28,9 @@ import pinocchio as pin
 from . import params as P
 from . import protocol
 from .config import FirmwareConfig
-from .detection import Detection, Detector, contact_force_estimate
+from .detection import Detection, Detector
 from .e2e import AliveCounterTx, E2eMonitor, E2eResult
+from .faults import ENCODER_QUIET_TICKS, SG_PLAUSIBILITY_SAMPLES
 from .estimator import VelocityEstimator
 from .observer import MomentumObserver
 from .protocol import Command, FaultCode, ParamOp, State, Status, Strategy
@@ -40,17 +41,19 @@ from .statemachine import ENABLED_STATES, Context, Event, StateMachine
 from .trajectory import PointToPoint
 
 DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX, DETAIL_BAD_LENGTH = 1, 2, 3, 4
+MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
+AUX_SLACK_TICKS = 2  # a JOINT_AUX frame may come this many ticks after its period before it is missing
 E2E_FAULT = {E2eResult.CRC: FaultCode.E2E_CRC, E2eResult.COUNTER_REPEATED: FaultCode.E2E_COUNTER,
-             E2eResult.COUNTER_SKIPPED: FaultCode.E2E_COUNTER, E2eResult.LENGTH: FaultCode.E2E_LENGTH}
-SG_PLAUSIBILITY_SAMPLES = 3  # consecutive aux samples of disagreement before the fault (one glitch is noise)
+             E2eResult.COUNTER_SKIPPED: FaultCode.E2E_COUNTER, E2eResult.LENGTH: FaultCode.E2E_LENGTH,
+             E2eResult.MISSING: FaultCode.AUX_TIMEOUT}
 _FD_TAU = tuple(f"TAU_CMD_{j}" for j in range(1, 8))
 _FD_ENABLE = tuple(f"ENABLE_{j}" for j in range(1, 8))
 _FD_BRAKE = tuple(f"BRAKE_{j}" for j in range(1, 8))
-
-
-def _clamp(x: np.ndarray, hi: float) -> np.ndarray:
-    """Clamp into [-hi, hi] (np.clip's Python-level overhead is several us a call)."""
-    return np.minimum(np.maximum(x, -hi), hi)
+_FD_RESET = tuple(f"FAULT_RESET_{j}" for j in range(1, 8))
+# what the wire can carry, from the DBC: outgoing values are saturated to these and counted, never raised
+_TAU_RANGE = protocol.signal_range("JOINT_CMD_1", "TAU_CMD")
+_TELEM_RANGE = {s: protocol.signal_range("TELEM_JOINT_1", s) for s in ("RESIDUAL", "TAU_J", "Q", "DQ")}
+_TELEM_DIGITS = {"RESIDUAL": 2, "TAU_J": 2, "Q": 4, "DQ": 3}  # the signals' resolutions (0.01, 0.01, 0.0002, 0.001)
 
 
 class Firmware:
@@ -98,21 +101,28 @@ class Firmware:
         self._dispatch[self.param_req.frame_id] = (None, 0)
         self.cmd_alive = [AliveCounterTx() for _ in range(n)]
         self.fd_alive = AliveCounterTx()
-        limit = int(self.pv["e2e_error_limit"])
-        self.sens_mon = [E2eMonitor(limit) for _ in range(n)]
-        self.aux_mon = [E2eMonitor(limit) for _ in range(n)]
+        limit, delta = int(self.pv["e2e_error_limit"]), int(self.pv["e2e_max_delta_counter"])
+        self.sens_mon = [E2eMonitor(limit, delta) for _ in range(n)]
+        self.aux_mon = [E2eMonitor(limit, delta) for _ in range(n)]
         # per-tick inputs
         self.motor_raw = [0] * n
         self.link_raw = [0] * n
-        self.flags = [dict() for _ in range(n)]
-        self.flag_bad = [False] * n  # encoder error or driver fault flagged by the module
+        self.enc_err = [False] * n  # ENC_MOTOR_ERR or ENC_LINK_ERR in the joint's latest sensor frame
+        self.drv_fault = [False] * n  # the module reports a latched driver fault (sensor or aux frame)
+        self.flag_bad = [False] * n  # either of the two
         self._rejected_since_reset = False
         self.fresh = [False] * n
         self.missing = [0] * n
         self.ever_seen = [False] * n
+        self.stale = [False] * n  # no valid sensor frame this tick: the joint's estimate is predicted or held
         self.sg_adc = [None] * n
         self.sg_fresh = [False] * n
         self.sg_bad = [0] * n
+        self.aux_age = [0] * n  # ticks since the joint's last JOINT_AUX frame (its stream is supervised)
+        self.last_jump_tick = [None] * n  # the tick of the joint's latest encoder jump
+        self.causes: list[tuple[FaultCode, int]] = []  # every fault cause present this tick (code, joint)
+        self.module_reset = False  # send FAULT_RESET to the modules in this tick's commands
+        self.pending_reset = None  # (seq, last tick) of a RESET_FAULT waiting for the modules to clear
         self.host_queue: list[can.Message] = []
         # estimates
         self.q = np.zeros(n)
@@ -139,14 +149,13 @@ class Firmware:
         self.collision_latched_mask = 0
         self.collision_joint = 0
         self.isolated_link = 0
-        self.force_estimate_N = np.zeros(3)
         self.fault_code = FaultCode.NONE
         self.fault_joint = 0
         self.last_heartbeat_tick = 0
         self.tick = 0
         self.strategy = int(self.pv["reflex_strategy"])
         self.counters = {"frames_rx": 0, "frames_foreign": 0, "frames_bad": 0, "host_malformed": 0,
-                         "host_requests": 0, "frames_late": 0}
+                         "host_requests": 0, "frames_late": 0, "values_saturated": 0}
         self.events: list[tuple[int, str, int, int]] = []  # (tick, kind, joint, isolated_link), also sent
         self.telem_event = protocol.codec("TELEM_EVENT")
         self.event_tx: list[can.Message] = []
@@ -169,7 +178,12 @@ class Firmware:
 
     def _ctx(self) -> Context:
         return Context(strategy=self.strategy, auto_recovery=bool(self.pv["auto_recovery"]),
-                       fault_active=self._fault_condition() is not None)
+                       fault_active=bool(self.causes))
+
+    @property
+    def frames_lost(self) -> int:
+        """Sensor and aux frames whose loss an alive-counter step showed (accepted gaps up to the max delta)."""
+        return sum(m.lost for m in self.sens_mon) + sum(m.lost for m in self.aux_mon)
 
     def _fire(self, ev: Event) -> bool:
         before = self.sm.state
@@ -229,7 +243,7 @@ class Firmware:
         except protocol.ProtocolError:
             self._reject(mon, E2eResult.LENGTH)
             return None
-        if mon.accept_counter(v["ALIVE"]) is not E2eResult.OK:  # the monitor has counted it already
+        if not mon.accept_counter(v["ALIVE"]).accepted:  # the monitor has counted it already
             self.counters["frames_bad"] += 1
             self._rejected_since_reset = True
             return None
@@ -241,19 +255,21 @@ class Firmware:
             return
         self.motor_raw[j] = v["MOTOR_COUNTS"]
         self.link_raw[j] = v["LINK_COUNTS"]
-        self.flags[j] = v
-        self.flag_bad[j] = bool(v["ENC_MOTOR_ERR"] or v["ENC_LINK_ERR"] or v["DRIVER_FAULT"])
+        # the sensor frame is the module's latest word on its latched faults (the aux frame's detail bits
+        # come at a tenth of the rate)
+        enc, drv = bool(v["ENC_MOTOR_ERR"] or v["ENC_LINK_ERR"]), bool(v["DRIVER_FAULT"])
+        self.enc_err[j], self.drv_fault[j], self.flag_bad[j] = enc, drv, enc or drv
         self.fresh[j] = True
 
     def _rx_aux(self, j: int, msg: can.Message) -> None:
+        self.aux_age[j] = 0  # the stream is alive (a bad frame is the monitor's business)
         v = self._checked(self.aux_codecs[j], self.aux_mon[j], msg)
         if v is None:
             return
         self.sg_adc[j] = v["STRAIN_ADC"]
         self.sg_fresh[j] = True
-        if v["FLT_OVERTEMP"] or v["FLT_GATE_DRIVER"] or v["FLT_OVERCURRENT"]:
-            self.flags[j] = dict(self.flags[j], DRIVER_FAULT=1)
-            self.flag_bad[j] = True
+        if v["FLT_OVERTEMP"] or v["FLT_GATE_DRIVER"] or v["FLT_OVERCURRENT"] or v["FLT_CMD_TIMEOUT"]:
+            self.drv_fault[j] = self.flag_bad[j] = True
 
     def _reject(self, mon: E2eMonitor, result: E2eResult) -> None:
         self.counters["frames_bad"] += 1
@@ -261,32 +277,40 @@ class Firmware:
         mon.report(result)
 
     # ---- 2. fault checks
-    def _fault_condition(self) -> tuple[FaultCode, int] | None:
-        """The first fault condition present now, as (code, joint); None when all is well."""
-        pv = self.pv
-        timeout = int(pv["sensor_timeout_cycles"])
-        if not self._rejected_since_reset and not any(self.flag_bad) and max(self.missing) < timeout:
-            return None  # the every-tick case: no monitor can have tripped, no flag is set, nothing missing
-        started = self.sm.state is not State.INIT or any(self.ever_seen)
-        for j in range(self.n):
-            if self.sens_mon[j].tripped:
-                return E2E_FAULT.get(self.sens_mon[j].last_error, FaultCode.E2E_CRC), j + 1
-            if self.aux_mon[j].tripped:
-                return E2E_FAULT.get(self.aux_mon[j].last_error, FaultCode.E2E_CRC), j + 1
-            if started and self.missing[j] >= timeout:
-                return FaultCode.SENSOR_TIMEOUT, j + 1
-            f = self.flags[j]
-            if f.get("ENC_MOTOR_ERR") or f.get("ENC_LINK_ERR"):
-                return FaultCode.ENCODER_ERROR, j + 1
-            if f.get("DRIVER_FAULT"):
-                return FaultCode.DRIVER_FAULT, j + 1
-        return None
+    def _check_faults(self, q_meas: np.ndarray | None, theta_meas: np.ndarray | None
+                      ) -> tuple[tuple[FaultCode, int] | None, list[tuple[FaultCode, int]]]:
+        """Every fault check of this tick (joint_firmware/faults.py has the table).
 
-    def _check_faults(self, q_meas: np.ndarray | None, theta_meas: np.ndarray | None) -> tuple[FaultCode, int] | None:
-        cond = self._fault_condition()
-        if cond:
-            return cond
+        Returns (the first condition that raises a fault now, every fault cause present now). A cause
+        can outlast the condition that raised it (E2E streams that are still bad, a strain gauge that
+        still disagrees, an encoder that jumped within the last ENCODER_QUIET_TICKS) and RESET is
+        refused while any cause remains; each check runs every tick, in FAULT too, so the causes are
+        known when a RESET arrives."""
         pv = self.pv
+        n = self.n
+        raised: tuple[FaultCode, int] | None = None
+        causes: list[tuple[FaultCode, int]] = []
+        timeout = int(pv["sensor_timeout_cycles"])
+        started = self.sm.state is not State.INIT or any(self.ever_seen)
+        if self._rejected_since_reset or any(self.flag_bad) or (started and max(self.missing) > 0) \
+                or (self.cfg.aux_stream and max(self.aux_age) > int(pv["aux_period_ticks"])):
+            for j in range(n):
+                for mon in (self.sens_mon[j], self.aux_mon[j]):
+                    if mon.consecutive_bad:
+                        code = E2E_FAULT.get(mon.last_error, FaultCode.E2E_CRC)
+                        causes.append((code, j + 1))
+                        if mon.tripped and raised is None:
+                            raised = code, j + 1
+                if started and self.missing[j] > 0:
+                    causes.append((FaultCode.SENSOR_TIMEOUT, j + 1))
+                    if self.missing[j] >= timeout and raised is None:
+                        raised = FaultCode.SENSOR_TIMEOUT, j + 1
+                if self.enc_err[j]:
+                    causes.append((FaultCode.ENCODER_ERROR, j + 1))
+                    raised = raised or (FaultCode.ENCODER_ERROR, j + 1)
+                if self.drv_fault[j]:
+                    causes.append((FaultCode.DRIVER_FAULT, j + 1))
+                    raised = raised or (FaultCode.DRIVER_FAULT, j + 1)
         if q_meas is not None:
             # per joint in plain floats: for 7 values cheaper than the dozen numpy calls it would take
             qm, thm = q_meas.tolist(), theta_meas.tolist()
@@ -295,32 +319,38 @@ class Firmware:
                 # fresh frame holds its last reading: no jump
                 jump, dt, fresh = pv["encoder_jump_rad"], self.dt, self.fresh
                 q, dq, th, dth = self.q.tolist(), self.dq.tolist(), self.theta.tolist(), self.dtheta.tolist()
-                for j in range(self.n):
+                for j in range(n):
                     if fresh[j] and (abs(qm[j] - (q[j] + dq[j] * dt)) > jump
                                      or abs(thm[j] - (th[j] + dth[j] * dt)) > jump):
-                        return FaultCode.ENCODER_JUMP, j + 1
-            defl = [abs(a - b) for a, b in zip(thm, qm)]
-            worst = max(defl)
-            if worst > pv["deflection_limit_rad"]:
-                return FaultCode.DEFLECTION_LIMIT, defl.index(worst) + 1
-        if pv["strain_gauge_check"] and self.sensors_valid and any(self.sg_fresh):
-            for j in range(self.n):
-                if not self.sg_fresh[j] or self.sg_gain[j] <= 0:
+                        self.last_jump_tick[j] = self.tick
+                        raised = raised or (FaultCode.ENCODER_JUMP, j + 1)
+            for j in range(n):
+                last = self.last_jump_tick[j]
+                if last is not None and self.tick - last < ENCODER_QUIET_TICKS:
+                    causes.append((FaultCode.ENCODER_JUMP, j + 1))
+            limit = pv["deflection_limit_rad"]
+            for j in range(n):
+                if abs(thm[j] - qm[j]) > limit:
+                    causes.append((FaultCode.DEFLECTION_LIMIT, j + 1))
+                    raised = raised or (FaultCode.DEFLECTION_LIMIT, j + 1)
+        if pv["strain_gauge_check"]:
+            for j in range(n):
+                if self.sg_gain[j] <= 0 or self.sg_adc[j] is None:
                     continue
                 adc = self.sg_adc[j]
-                if adc <= 0 or adc >= 65535:
-                    return FaultCode.TORQUE_PLAUSIBILITY, j + 1  # an ADC at a rail is a broken wire
-                tau_sg = (adc - self.sg_offset[j]) / self.sg_gain[j]
-                if abs(tau_sg - self.tau_J[j]) > pv["torque_plausibility_Nm"]:
-                    self.sg_bad[j] += 1
-                    if self.sg_bad[j] >= SG_PLAUSIBILITY_SAMPLES:
-                        return FaultCode.TORQUE_PLAUSIBILITY, j + 1
-                else:
-                    self.sg_bad[j] = 0
+                rail = adc <= 0 or adc >= 65535  # an ADC at a rail is a broken wire
+                if self.sg_fresh[j] and self.sensors_valid and not rail:
+                    tau_sg = (adc - self.sg_offset[j]) / self.sg_gain[j]
+                    self.sg_bad[j] = self.sg_bad[j] + 1 if abs(tau_sg - self.tau_J[j]) > pv["torque_plausibility_Nm"] else 0
+                if rail or self.sg_bad[j]:
+                    causes.append((FaultCode.TORQUE_PLAUSIBILITY, j + 1))
+                    if rail or self.sg_bad[j] >= SG_PLAUSIBILITY_SAMPLES:
+                        raised = raised or (FaultCode.TORQUE_PLAUSIBILITY, j + 1)
         hb = pv["heartbeat_timeout_ms"]
         if hb > 0 and self.sm.state in ENABLED_STATES and (self.tick - self.last_heartbeat_tick) * self.dt * 1e3 > hb:
-            return FaultCode.HEARTBEAT_TIMEOUT, 0
-        return None
+            causes.append((FaultCode.HEARTBEAT_TIMEOUT, 0))
+            raised = raised or (FaultCode.HEARTBEAT_TIMEOUT, 0)
+        return raised, causes
 
     def _enter_fault(self, code: FaultCode, joint: int) -> None:
         if self.sm.state is State.FAULT:
@@ -332,8 +362,10 @@ class Firmware:
     # ---- state entry actions
     def _on_enter(self, old: State, new: State) -> None:
         self._event(EventKind.STATE_CHANGE)
+        if new not in (State.OPERATIONAL, State.CONTACT):
+            self.pending_target = None  # targets belong to a MOVE of the operational arm
         if new is State.OPERATIONAL and old in (State.DISABLED, State.HOLD):
-            self.q_ref = self.q.copy() if old is State.DISABLED else self.q.copy()
+            self.q_ref = self.q.copy()
             self.traj.stop_at(self.q_ref)
             self.pending_target = None
             if old is State.DISABLED or self.brake_in_hold:
@@ -341,9 +373,7 @@ class Firmware:
                 self.tau_cmd = np.zeros(self.n)
                 self.brake_release_pending = True
             if old is State.HOLD:
-                self.collision_latched_mask = 0
-                self.collision_joint = 0
-                self.isolated_link = 0
+                self._clear_collision()
                 self.detector.reset()
                 self.observer.reset(self.q, self.dq)
             self.brake_in_hold = False
@@ -359,6 +389,10 @@ class Firmware:
         elif new is State.DISABLED or new is State.FAULT:
             self.traj.stop_at(self.q)
             self.tau_cmd = np.zeros(self.n)
+            if new is State.DISABLED:
+                # disabling ends the collision episode: the next enable starts armed (a latch kept across
+                # DISABLE -> ENABLE would disarm every later reaction)
+                self._clear_collision()
         elif new is State.INIT:
             self._restart_sensing()
 
@@ -369,15 +403,24 @@ class Firmware:
             mon.reset()
         self.missing = [0] * self.n
         self.ever_seen = [False] * self.n
+        self.stale = [False] * self.n
         self.sg_bad = [0] * self.n
-        self.flags = [dict() for _ in range(self.n)]
+        self.sg_adc = [None] * self.n
+        self.aux_age = [0] * self.n
+        self.last_jump_tick = [None] * self.n
+        self.enc_err = [False] * self.n
+        self.drv_fault = [False] * self.n
         self.flag_bad = [False] * self.n
         self._rejected_since_reset = False
         self.observer.initialized = False
         self.detector.reset()
+        self._clear_collision()
+        self.fault_code, self.fault_joint = FaultCode.NONE, 0
+
+    def _clear_collision(self) -> None:
         self.collision_latched_mask = 0
         self.collision_joint = 0
-        self.fault_code, self.fault_joint = FaultCode.NONE, 0
+        self.isolated_link = 0
 
     # ---- the tick
     def step(self, rx_frames, tick: int, late_frames=()) -> list[can.Message]:
@@ -406,19 +449,27 @@ class Firmware:
                 if not anyone and self.sm.state is State.INIT:
                     # nothing to miss before the bus is up; once any module talks, a silent one is missing
                     self.missing[j] = 0
+        self.stale = [not f for f in self.fresh]
+        if self.cfg.aux_stream and all(self.ever_seen):
+            self._supervise_aux()
         q_meas = theta_meas = None
         if all(self.ever_seen):
             motor_acc = np.array([self.sensing.unwrap(j, self.motor_raw[j]) if self.fresh[j] else self.sensing.acc[j]
                                   for j in range(n)], dtype=float)
             theta_meas, q_meas = self.sensing.angles(motor_acc, np.array(self.link_raw, dtype=float))
         # 2. fault checks first
-        fault = self._check_faults(q_meas, theta_meas)
+        self.module_reset = False
+        fault, self.causes = self._check_faults(q_meas, theta_meas)
         if fault:
             self._enter_fault(*fault)
         tx: list[can.Message] = []
+        if self.pending_reset is not None:
+            tx.extend(self._resolve_reset())
         # 3. host requests
         for msg in self.host_queue:
-            tx.append(self._host(msg))
+            resp = self._host(msg)
+            if resp is not None:
+                tx.append(resp)
         self.host_queue.clear()
         # 4. sensing, estimation, observer
         if q_meas is not None:
@@ -429,7 +480,7 @@ class Firmware:
         if (self.sensors_valid and self.sm.state is not State.FAULT
                 and max(self.missing) < self.pv["sensor_timeout_cycles"]):
             self._detect()
-        if self.sm.state is State.INIT and self.sensors_valid and self._fault_condition() is None:
+        if self.sm.state is State.INIT and self.sensors_valid and not self.causes:
             self._fire(Event.SENSORS_READY)
         self._timers()
         # 6./7. control and commands
@@ -441,21 +492,60 @@ class Firmware:
             tx.extend(self._telemetry())
         return tx
 
+    def _resolve_reset(self) -> list[can.Message]:
+        """The answer to a RESET_FAULT that waits for the modules (see _command): OK once no cause is left,
+        NOT_ALLOWED with the remaining cause's code when one appears or the modules do not clear in time."""
+        seq, last_tick = self.pending_reset
+        if self.sm.state is not State.FAULT:
+            self.pending_reset = None
+            return []
+        others = [c for c in self.causes if c[0] is not FaultCode.DRIVER_FAULT]
+        if not self.causes:
+            self.pending_reset = None
+            self._fire(Event.RESET)
+            return [self._response(Command.RESET_FAULT, seq, Status.OK, 0, 0.0)]
+        if others or self.tick >= last_tick:
+            self.pending_reset = None
+            code = (others or self.causes)[0][0]
+            return [self._response(Command.RESET_FAULT, seq, Status.NOT_ALLOWED, int(State.FAULT), float(int(code)))]
+        return []
+
+    def _supervise_aux(self) -> None:
+        """A JOINT_AUX stream that falls silent is a missing frame each period it owes (one E2E outcome
+        per expected frame), so e2e_error_limit silent periods trip AUX_TIMEOUT: strain-gauge, current
+        and temperature supervision never stop quietly."""
+        period = int(self.pv["aux_period_ticks"])
+        for j in range(self.n):
+            self.aux_age[j] += 1
+            if self.aux_age[j] > period + AUX_SLACK_TICKS:
+                self.aux_mon[j].report(E2eResult.MISSING)
+                self._rejected_since_reset = True
+                self.aux_age[j] -= period
+
     def _sense(self, q_meas: np.ndarray, theta_meas: np.ndarray) -> None:
         z = np.concatenate([q_meas, theta_meas])
+        n = self.n
+        held = []
         if not self.sensors_valid:
             self.estimator.reset(z)
             self.sensors_valid = True
         else:
-            # a joint without a fresh frame this tick: predict only (zero innovation)
+            # a joint without a fresh frame: its first missed cycle is predicted (zero innovation: one tick
+            # of the constant-acceleration model); from the second on it holds its last good reading at
+            # rest, so a joint that stays silent is never extrapolated (STALE in its telemetry either way)
             if not all(self.fresh):
                 pred = (self.estimator.F @ self.estimator.x)[0]
-                for j in range(self.n):
+                for j in range(n):
                     if not self.fresh[j]:
-                        z[j], z[self.n + j] = pred[j], pred[self.n + j]
+                        if self.missing[j] <= 1:
+                            z[j], z[n + j] = pred[j], pred[n + j]
+                        else:
+                            held.append(j)
             self.estimator.step(z)
+            for j in held:
+                for col in (j, n + j):
+                    self.estimator.x[:, col] = (z[col], 0.0, 0.0)
         x = self.estimator.x
-        n = self.n
         self.q, self.theta = x[0, :n].copy(), x[0, n:].copy()
         self.dq, self.dtheta = x[1, :n].copy(), x[1, n:].copy()
         # torque from the measured (not filtered) angles: the double-encoder measurement itself
@@ -481,14 +571,16 @@ class Firmware:
             if self.isolated_link:
                 self._event(EventKind.ISOLATION, det.isolated_link, det.isolated_link)
             self.isolated_link = det.isolated_link
-        elif not det.contact_mask and not self.collision_latched_mask and st is not State.REACTION:
-            self.isolated_link = 0
-        if det.collision_mask and st in (State.OPERATIONAL, State.CONTACT) and not self.collision_latched_mask:
-            self.collision_latched_mask = det.collision_mask
-            self.collision_joint = det.first_collision_joint
-            self.force_estimate_N = contact_force_estimate(self.model, self.data, self.q, self.r,
-                                                           max(det.isolated_link, 1))
-            self._event(EventKind.COLLISION, det.first_collision_joint, self.isolated_link)
+        elif not det.contact_mask and not det.collision_mask and st in (State.OPERATIONAL, State.CONTACT):
+            # the episode is over without a reaction (strategy NONE, or a contact that never collided): the
+            # latch and the isolation go, so the next collision is reported, and reacted to, again
+            self._clear_collision()
+        if det.collision_mask and st in (State.OPERATIONAL, State.CONTACT):
+            if not self.collision_latched_mask:
+                self.collision_latched_mask = det.collision_mask
+                self.collision_joint = det.first_collision_joint
+                self._event(EventKind.COLLISION, det.first_collision_joint, self.isolated_link)
+            # every tick the collision lasts: a strategy chosen while it lasts (NONE -> REFLEX) still reacts
             self._fire(Event.COLLISION)
         if det.contact_mask and not self.contact_flag:
             self.contact_flag = True
@@ -581,15 +673,20 @@ class Firmware:
         return self._pd(self.q_ref, np.zeros(n))  # NONE never reacts; kept total for safety
 
     def _encode_commands(self, tau: np.ndarray, enable: bool, brake: bool) -> list[can.Message]:
-        en, br = int(enable), int(brake)
-        tau_l = _clamp(tau.round(2), 327.67).tolist()
+        en, br, rs = int(enable), int(brake), int(self.module_reset)
+        tau_l, clipped = protocol.saturate(tau.round(2).tolist(), *_TAU_RANGE)
+        if clipped:
+            self.counters["values_saturated"] += 1
+            if any(x != x for x in tau.tolist()):
+                tau_l, enable, en = [0.0] * self.n, False, 0  # a torque that is not a number drives nothing
         if self.cfg.command_frames == "fd":
             v = dict(zip(_FD_TAU, tau_l))
             v.update(dict.fromkeys(_FD_ENABLE, en))
             v.update(dict.fromkeys(_FD_BRAKE, br))
+            v.update(dict.fromkeys(_FD_RESET, rs))
             v["ALIVE"] = self.fd_alive.next()
             return [self._msg(self.fd_codec, self.fd_codec.encode(v))]
-        return [self._msg(c, c.encode({"TAU_CMD": tau_l[j], "ENABLE": en, "BRAKE": br,
+        return [self._msg(c, c.encode({"TAU_CMD": tau_l[j], "ENABLE": en, "BRAKE": br, "FAULT_RESET": rs,
                                        "ALIVE": self.cmd_alive[j].next()}))
                 for j, c in enumerate(self.cmd_codecs)]
 
@@ -601,16 +698,21 @@ class Firmware:
             "COLLISION_JOINT": self.collision_joint, "CONTACT_MASK": det.contact_mask,
             "PHASE_ACCEL": int(self.accelerating), "COLLISION_MASK": self.collision_latched_mask,
             "STRATEGY": self.strategy, "ISOLATED_LINK": self.isolated_link, "TICK": self.tick & 0xFFFF}))]
-        r = _clamp(self.r.round(2), 327.67).tolist()
-        tj = _clamp(self.tau_J.round(2), 327.67).tolist()
-        q = _clamp(self.q.round(4), 3.2767).tolist()
-        dq = _clamp(self.dq.round(3), 32.767).tolist()
+        cols = {}
+        for name, arr in (("RESIDUAL", self.r), ("TAU_J", self.tau_J), ("Q", self.q), ("DQ", self.dq)):
+            cols[name], clipped = protocol.saturate(arr.round(_TELEM_DIGITS[name]).tolist(), *_TELEM_RANGE[name])
+            if clipped:
+                self.counters["values_saturated"] += 1
+        r, tj, q, dq = cols["RESIDUAL"], cols["TAU_J"], cols["Q"], cols["DQ"]
         for j, c in enumerate(self.telem_joint):
-            out.append(self._msg(c, c.encode({"RESIDUAL": r[j], "TAU_J": tj[j], "Q": q[j], "DQ": dq[j]})))
+            out.append(self._msg(c, c.encode({"RESIDUAL": r[j], "TAU_J": tj[j], "Q": q[j], "DQ": dq[j],
+                                              "STALE": int(self.stale[j])})))
         return out
 
     # ---- 3. host service
-    def _host(self, msg: can.Message) -> can.Message:
+    def _host(self, msg: can.Message) -> can.Message | None:
+        """The answer to one host request; None when it comes in a later tick (a RESET that waits for the
+        modules to clear their latched faults)."""
         self.counters["host_requests"] += 1
         data = bytes(msg.data)
         is_param = msg.arbitration_id == self.param_req.frame_id
@@ -662,9 +764,12 @@ class Firmware:
         if cmd == Command.STOP:
             if st in (State.OPERATIONAL, State.CONTACT):
                 self.traj.stop_at(self.q_ref)
+                self.pending_target = None
                 return ok()
             return not_allowed()
         if cmd == Command.SET_TARGET:
+            if st not in (State.OPERATIONAL, State.CONTACT):
+                return not_allowed()  # a target belongs to the next MOVE of the operational arm
             if not 1 <= arg_u <= self.n:
                 return self._response(cmd, seq, Status.BAD_ARGUMENT, DETAIL_BAD_INDEX, float(self.n))
             j = arg_u - 1
@@ -673,15 +778,19 @@ class Firmware:
             if arg_f > self.q_max[j]:
                 return self._response(cmd, seq, Status.BAD_ARGUMENT, DETAIL_ABOVE_MAX, float(self.q_max[j]))
             if self.pending_target is None:
-                self.pending_target = self.q_ref.copy() if st in ENABLED_STATES else self.q.copy()
+                self.pending_target = self.q_ref.copy()
             self.pending_target[j] = arg_f
             return ok(arg_f)
         if cmd == Command.MOVE:
+            # the targets set since the last MOVE are this MOVE's, whatever its answer: a refused MOVE
+            # leaves none behind for a later one
+            target, self.pending_target = self.pending_target, None
             if st not in (State.OPERATIONAL, State.CONTACT):
                 return not_allowed()
             if self.traj.active:
                 return self._response(cmd, seq, Status.BUSY, int(st), float(self.traj.T - self.traj.t))
-            target = self.pending_target if self.pending_target is not None else self.q_ref
+            if target is None:
+                target = self.q_ref
             vmax, amax = self._pj("v_max_rad_s"), self._pj("a_max_rad_s2")
             t_min = PointToPoint.min_duration_s(self.q_ref, target, vmax, amax)
             if not math.isfinite(arg_f) or arg_f < 0 or (0 < arg_f < t_min):
@@ -689,7 +798,6 @@ class Firmware:
             if arg_f > 600:
                 return self._response(cmd, seq, Status.BAD_ARGUMENT, DETAIL_ABOVE_MAX, 600.0)
             T = self.traj.start(self.q_ref, target, vmax, amax, arg_f)
-            self.pending_target = None
             return ok(T)
         if cmd == Command.SET_STRATEGY:
             if st is State.REACTION:
@@ -709,8 +817,18 @@ class Firmware:
         if cmd == Command.RESET_FAULT:
             if st is not State.FAULT:
                 return not_allowed()
-            if not self._fire(Event.RESET):
-                return self._response(cmd, seq, Status.NOT_ALLOWED, int(st), float(int(self.fault_code)))
+            if self.pending_reset is not None:
+                return self._response(cmd, seq, Status.BUSY, int(st), float(int(FaultCode.DRIVER_FAULT)))
+            others = [c for c in self.causes if c[0] is not FaultCode.DRIVER_FAULT]
+            if others:  # a cause the firmware sees is still there: VALUE names its code
+                return self._response(cmd, seq, Status.NOT_ALLOWED, int(st), float(int(others[0][0])))
+            if self.causes:
+                # only latched module faults: ask the modules to clear them (FAULT_RESET edge in this tick's
+                # commands) and answer when their frames say whether they did
+                self.module_reset = True
+                self.pending_reset = (seq, self.tick + int(self.pv["aux_period_ticks"]) + MODULE_RESET_SLACK_TICKS)
+                return None
+            self._fire(Event.RESET)
             return ok()
         return self._response(cmd, seq, Status.UNKNOWN_COMMAND, 0, 0.0)
 
@@ -741,6 +859,8 @@ class Firmware:
             return self._param_response(op, seq, index, Status.BAD_ARGUMENT, float(round(value)))
         if p.name == "reflex_strategy" and self.sm.state is State.REACTION:
             return self._param_response(op, seq, index, Status.BUSY, self.pv[p.name])
+        if p.name == "sensor_deadline_us" and value > P.sensor_deadline_max_us(self.dt):
+            return self._param_response(op, seq, index, Status.BAD_ARGUMENT, P.sensor_deadline_max_us(self.dt))
         self.pv[p.name] = float(value)
         self._param_changed(p.name)
         return self._param_response(op, seq, index, Status.OK, float(value))
@@ -754,3 +874,6 @@ class Firmware:
         elif name == "e2e_error_limit":
             for mon in self.sens_mon + self.aux_mon:
                 mon.limit = int(self.pv[name])
+        elif name == "e2e_max_delta_counter":
+            for mon in self.sens_mon + self.aux_mon:
+                mon.max_delta = int(self.pv[name])

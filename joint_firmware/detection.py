@@ -2,10 +2,12 @@
 
 Two levels per joint (Franka's convention): |r_j| above the lower threshold is
 contact, above the upper one collision; the thresholds differ for the
-accelerating and constant-velocity phases of the commanded motion; a level
-is set after `debounce` consecutive samples above it and cleared after
-`debounce` consecutive samples below it (so a residual hovering at the
-threshold does not chatter).
+accelerating and constant-velocity phases of the commanded motion. Each level
+is set after `debounce` consecutive samples above its threshold. The contact
+level clears after `debounce` consecutive samples below (a residual hovering
+at the threshold does not chatter); the collision level clears on the first
+sample below, since the firmware latches a collision itself (until the episode
+ends, a reaction's HOLD is acknowledged, or the arm is disabled).
 Isolation: the highest joint whose residual is significant bounds the link in
 contact (a force on link i cannot load joints beyond i).
 Identification: the residual is the external joint torque estimate; with an

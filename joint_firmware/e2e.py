@@ -1,7 +1,11 @@
 """End-to-end protection of safety-relevant frames (sensor, aux, command).
 
 Rules (protocol version 1):
-- ALIVE is a 4-bit counter, +1 per frame sent, modulo 16.
+- ALIVE is a 4-bit counter, +1 per frame sent, modulo 16. The receiver accepts
+  a counter that advanced by 1 to `max_delta` (AUTOSAR E2E's MaxDeltaCounter:
+  "OK, some lost"): the frame's data is used and the frames in between are
+  counted as lost. A repeated counter, or one beyond `max_delta`, is rejected
+  (the next frame is judged against it: the receiver resynchronises).
 - CRC is the last payload byte: CRC-8/SAE-J1850 (poly 0x1D, init 0xFF,
   xorout 0xFF, not reflected; check value 0x4B over b"123456789"), computed
   over the 11-bit CAN ID as two bytes little-endian followed by every payload
@@ -58,9 +62,14 @@ class E2eResult(enum.IntEnum):
     OK = 0
     CRC = 1
     COUNTER_REPEATED = 2
-    COUNTER_SKIPPED = 3
+    COUNTER_SKIPPED = 3  # the counter jumped by more than max_delta
     LENGTH = 4
-    MISSING = 5
+    MISSING = 5  # no frame when one was due (reported by the owner, e.g. a JOINT_AUX period without one)
+    OK_SOME_LOST = 6  # accepted: the counter advanced by 2..max_delta, the frames in between were lost
+
+    @property
+    def accepted(self) -> bool:
+        return self is E2eResult.OK or self is E2eResult.OK_SOME_LOST
 
 
 _OK = E2eResult.OK
@@ -86,15 +95,22 @@ class E2eMonitor:
     Each cycle the owner reports exactly one outcome: a frame's counter via
     `accept_counter`, or a rejected/missing frame via `report`. After
     `limit` consecutive bad or missing cycles `tripped` becomes True; it stays
-    True until `reset()`. The first frame after construction or reset
-    synchronises the counter without judging it.
+    True until `reset()` (the latch: whether its cause is still there is
+    `consecutive_bad > 0`, the last outcome was bad). The first frame after
+    construction or reset synchronises the counter without judging it.
+    `max_delta` (1 to 15) is the largest counter step accepted; `lost` counts
+    the frames such steps skipped.
     """
 
-    __slots__ = ("limit", "last_counter", "consecutive_bad", "tripped", "counts", "last_error")
+    __slots__ = ("limit", "max_delta", "last_counter", "consecutive_bad", "tripped", "counts", "last_error", "lost")
 
-    def __init__(self, limit: int) -> None:
+    def __init__(self, limit: int, max_delta: int = 1) -> None:
         self.limit = int(limit)
+        if not 1 <= int(max_delta) < ALIVE_MODULO:
+            raise ValueError(f"max_delta {max_delta}: allowed 1 to {ALIVE_MODULO - 1}")
+        self.max_delta = int(max_delta)
         self.counts = {r: 0 for r in E2eResult}
+        self.lost = 0
         self.reset()
 
     def reset(self) -> None:
@@ -116,13 +132,18 @@ class E2eMonitor:
             result = E2eResult.OK
         else:
             delta = (counter - last) % ALIVE_MODULO
-            result = (E2eResult.OK if delta == 1 else
-                      E2eResult.COUNTER_REPEATED if delta == 0 else E2eResult.COUNTER_SKIPPED)
+            if delta == 0:
+                result = E2eResult.COUNTER_REPEATED
+            elif delta <= self.max_delta:
+                result = E2eResult.OK_SOME_LOST
+                self.lost += delta - 1
+            else:
+                result = E2eResult.COUNTER_SKIPPED
         return self.report(result)
 
     def report(self, result: E2eResult) -> E2eResult:
         self.counts[result] += 1
-        if result is E2eResult.OK:
+        if result.accepted:
             self.consecutive_bad = 0
         else:
             self.consecutive_bad += 1

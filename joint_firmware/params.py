@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import enum
+import math
 import sys
 from dataclasses import dataclass
 
@@ -125,6 +126,10 @@ _p("sensor_timeout_cycles", 0x0220, "cycles", 3, 1, 100, NO,
    "Consecutive cycles without a valid sensor frame of a joint before SENSOR_TIMEOUT.", Kind.INT)
 _p("e2e_error_limit", 0x0221, "frames", 3, 1, 100, NO,
    "Consecutive E2E-bad frames (CRC, counter, length) of a joint before an E2E fault.", Kind.INT)
+_p("e2e_max_delta_counter", 0x0228, "", 3, 1, 15, NO,
+   "Largest alive-counter step accepted (AUTOSAR MaxDeltaCounter): a step of 2 to this many means frames were "
+   "lost but this one is good and used; 1 accepts only consecutive counters. The default tolerates as many "
+   "lost frames as sensor_timeout_cycles does.", Kind.INT)
 _p("deflection_limit_rad", 0x0222, "rad", 0.02, 0.001, 0.5, NO,
    "Largest plausible spring deflection |theta - q| before DEFLECTION_LIMIT (default: about 2x the "
    "deflection at full torque of the stiffest joints).")
@@ -138,8 +143,8 @@ _p("heartbeat_timeout_ms", 0x0226, "ms", 0, 0, 10000, NO,
    "Host heartbeat timeout while enabled; 0 disables the check.", Kind.INT)
 _p("sensor_deadline_us", 0x0227, "us", 600, 50, 100000, NO,
    "Sensor frames count for a cycle only if received between its SYNC and this time after the cycle "
-   "start (the receive window); a later one is late and counts as missing. Must be below the cycle time "
-   "(the default is for 1 kHz; hil-sim uses 60 % of a shorter cycle unless this is set).",
+   "start (the receive window); a later one is late and counts as missing. At most 90 % of the cycle, "
+   "checked on every write (the default is for 1 kHz; a shorter cycle gets 60 % of its period unless set).",
    Kind.INT)
 
 # --- control (safety: not while operational)
@@ -164,6 +169,20 @@ TABLE: tuple[Param, ...] = tuple(sorted(_TABLE, key=lambda p: p.index))
 BY_NAME: dict[str, Param] = {p.name: p for p in TABLE}
 BY_INDEX: dict[int, Param] = {p.index: p for p in TABLE}
 assert len(BY_NAME) == len(TABLE) and len(BY_INDEX) == len(TABLE), "duplicate parameter name or index"
+
+
+DEADLINE_CYCLE_FRACTION = 0.9  # the step and its commands need the rest of the cycle (100 us of compute at 1 kHz)
+
+
+def sensor_deadline_max_us(dt_s: float) -> float:
+    """The latest receive-window deadline a cycle of dt_s allows, in whole us."""
+    return float(math.floor(DEADLINE_CYCLE_FRACTION * dt_s * 1e6 + 1e-9))
+
+
+def sensor_deadline_default_us(dt_s: float) -> float:
+    """The table's default where the cycle allows it, else 60 % of the cycle."""
+    d = BY_NAME["sensor_deadline_us"].default
+    return d if d <= 0.6 * dt_s * 1e6 else float(int(0.6 * dt_s * 1e6))
 
 
 def lookup(key: str | int) -> Param:

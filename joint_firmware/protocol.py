@@ -461,7 +461,7 @@ def _build(db) -> tuple[dict[str, FrameCodec], dict[int, FrameCodec]]:
 
 DATABASE = load_database()
 CODECS, CODECS_BY_ID = _build(DATABASE)
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
 
 def sensor_ids() -> frozenset[int]:
@@ -550,6 +550,33 @@ Strategy = _enum("Strategy", "TELEM_STATE", "STRATEGY")
 Command = _enum("Command", "HOST_REQ", "CMD_ID")
 Status = _enum("Status", "HOST_RESP", "STATUS")
 ParamOp = _enum("ParamOp", "PARAM_REQ", "OP")
+
+
+# Widths and ranges the code needs, read from the DBC (never typed a second time).
+MOTOR_COUNTS_MODULO = 1 << codec("JOINT_SENSORS_1").signal("MOTOR_COUNTS").length  # the rotor counter wraps here
+
+
+def signal_range(frame: str, signal: str) -> tuple[float, float]:
+    """(minimum, maximum) of a signal's physical value, as the DBC declares it."""
+    s = codec(frame).signal(signal)
+    return float(s.minimum), float(s.maximum)
+
+
+def saturate(values, lo: float, hi: float) -> tuple[list[float], bool]:
+    """Values clipped into [lo, hi] (NaN becomes 0.0), and whether any had to be changed.
+
+    For outgoing data the firmware computed: a value the wire cannot carry is sent at its bound and
+    flagged, never raised (an encoder that raises would stop the controller's tick)."""
+    out, clipped = [], False
+    for x in values:
+        if x != x:
+            x, clipped = 0.0, True
+        elif x > hi:
+            x, clipped = hi, True
+        elif x < lo:
+            x, clipped = lo, True
+        out.append(x)
+    return out, clipped
 
 
 def markdown() -> str:

@@ -4,8 +4,13 @@ This is the only firmware module that reads a clock or touches a bus. Each
 cycle k, on an absolute schedule t_k = t_0 + k dt (no drift accumulates):
   take what arrived since the last deadline -> send SYNC(k) -> collect frames
   until t_k + sensor_deadline -> step(rx, k, late) -> send its frames -> sleep
-  until t_{k+1}  (sensor_deadline: the parameter sensor_deadline_us when set,
-  else 0.6 dt).
+  until t_{k+1}  (sensor_deadline: the firmware's parameter sensor_deadline_us,
+  read each cycle; the core refuses a value the cycle cannot hold).
+A cycle that starts more than one period late (the process was descheduled, a
+stall) does not run the missed cycles back to back with empty receive windows:
+the schedule skips to the current cycle and counts the skipped ones
+(`missed_cycles`), as a controller with a watchdog-driven scheduler does; the
+joint modules saw no SYNC in between, so no frame of theirs was lost.
 A sensor frame that arrives after its cycle's deadline, before the next SYNC,
 is late, as in the lockstep loop: the core E2E-checks it (its alive counter
 stays in step) but does not use its data, so that joint is missing for a
@@ -40,12 +45,11 @@ class Runtime:
         self.fw = firmware
         self.bus = bus
         self.dt = firmware.dt
-        if sensor_deadline_s is None and "sensor_deadline_us" in firmware.cfg.param_values:
-            sensor_deadline_s = firmware.pv["sensor_deadline_us"] * 1e-6
-        # without a setting: 60 % of the cycle, room for joints that answer from another process
-        self.deadline = 0.6 * self.dt if sensor_deadline_s is None else min(sensor_deadline_s, 0.95 * self.dt)
+        self._fixed_deadline_s = sensor_deadline_s  # None: the firmware's parameter, each cycle
         self._stop = threading.Event()
         self.k = 0
+        self.cycles_run = 0
+        self.missed_cycles = 0  # cycles skipped after a stall
         self.late_ticks = 0
         self.late_frames = 0  # sensor frames that missed their cycle's deadline
         self.max_lateness_s = 0.0
@@ -59,21 +63,41 @@ class Runtime:
         except can.CanError:
             pass  # a full queue or a bus-off: the frame is lost, as on a real bus; E2E on the far side sees it
 
+    @property
+    def deadline(self) -> float:
+        """The receive window's length after the cycle start, s."""
+        if self._fixed_deadline_s is not None:
+            return self._fixed_deadline_s
+        return self.fw.pv["sensor_deadline_us"] * 1e-6
+
     def run(self, ticks: int | None = None) -> None:
+        """Cycles until stop() or `ticks` cycles of the schedule have passed; the joints are left disabled
+        and braked however it ends (an exception in a cycle included)."""
         t0 = time.monotonic()
-        while not self._stop.is_set() and (ticks is None or self.k < ticks):
-            t_k = t0 + self.k * self.dt
-            now = time.monotonic()
-            if now < t_k:
-                time.sleep(t_k - now)
-            else:
-                lateness = now - t_k
-                self.max_lateness_s = max(self.max_lateness_s, lateness)
-                if lateness > 0.5 * self.dt:
-                    self.late_ticks += 1
-            self.cycle(self.k, t_k)
-            self.k += 1
-        self._shutdown()
+        try:
+            while not self._stop.is_set() and (ticks is None or self.k < ticks):
+                t_k = t0 + self.k * self.dt
+                now = time.monotonic()
+                if now < t_k:
+                    time.sleep(t_k - now)
+                else:
+                    behind = int((now - t_k) / self.dt)
+                    if behind >= 1:
+                        # a stall: skip to the cycle the clock is in, count what was skipped
+                        self.missed_cycles += behind
+                        self.k += behind
+                        t_k += behind * self.dt
+                        if ticks is not None and self.k >= ticks:
+                            break
+                    lateness = now - t_k
+                    self.max_lateness_s = max(self.max_lateness_s, lateness)
+                    if lateness > 0.5 * self.dt:
+                        self.late_ticks += 1
+                self.cycle(self.k, t_k)
+                self.cycles_run += 1
+                self.k += 1
+        finally:
+            self._shutdown()
 
     def cycle(self, k: int, t_k: float) -> None:
         """One cycle at wall time t_k (monotonic): SYNC, the receive window, the core's step."""
@@ -156,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
         rt.run(ticks)
     finally:
         bus.shutdown()
-    print(f"joint_firmware: stopped after {rt.k} ticks, {rt.late_ticks} late (max lateness "
+    print(f"joint_firmware: stopped after {rt.k} ticks, {rt.cycles_run} run, {rt.missed_cycles} skipped after "
+          f"stalls, {rt.late_ticks} late (max lateness "
           f"{rt.max_lateness_s * 1e6:.0f} us), {rt.late_frames} sensor frames after their deadline",
           file=sys.stderr)
     return 0

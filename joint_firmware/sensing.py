@@ -12,9 +12,9 @@ import math
 import numpy as np
 
 from .config import FirmwareConfig
+from .protocol import MOTOR_COUNTS_MODULO as MOTOR_MOD
 
-MOTOR_MOD = 1 << 24
-MOTOR_HALF = 1 << 23
+MOTOR_HALF = MOTOR_MOD >> 1
 
 
 class EncoderSensing:

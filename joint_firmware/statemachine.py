@@ -132,11 +132,6 @@ class StateMachine:
         self.state = State.INIT
         self.history: list[tuple[int, State]] = [(0, State.INIT)]
 
-    def can(self, event: Event, ctx: Context) -> bool:
-        """Would `event` change or confirm the state? (A transition whose guard holds.)"""
-        tr = TRANSITIONS.get((self.state, event))
-        return tr is not None and (tr.guard is None or tr.guard(ctx))
-
     def fire(self, event: Event, ctx: Context, tick: int = 0) -> bool:
         """Apply `event`; True when the state changed."""
         tr = TRANSITIONS.get((self.state, event))

@@ -8,7 +8,7 @@ Dv = max d_k / v_max,k and Da = max d_k / a_max,k, which gives the minimum
 duration in closed form:
     T_min = Dv + Da / Dv   if Dv^2 >= Da  (the speed limit is reached)
           = 2 sqrt(Da)     otherwise      (triangular profile)
-For T >= T_min, ta is the smallest root of ta (T - ta) = Da (the shortest
+For T >= T_min, ta is the smaller root of ta (T - ta) = Da (the shortest
 accelerating phase, the longest constant-velocity one). `accelerating` tells the
 detector which thresholds apply.
 """
@@ -51,7 +51,9 @@ class PointToPoint:
             self.active, self.T, self.ta = False, 0.0, 0.0
             return 0.0
         self.T = T
-        self.ta = 0.5 * (T - math.sqrt(max(T * T - 4.0 * Da, 0.0)))
+        # the smaller root of ta^2 - T ta + Da = 0 in the form that does not cancel: 0.5 (T - sqrt(.))
+        # loses every digit when Da << T^2 (a 1e-12 rad move over 600 s gave ta = 0 and a division by it)
+        self.ta = 2.0 * Da / (T + math.sqrt(max(T * T - 4.0 * Da, 0.0)))
         self.active = True
         return T
 

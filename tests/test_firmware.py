@@ -181,21 +181,40 @@ def test_a_missing_host_heartbeat_faults_when_enabled():
     _expect_fault(rig, FaultCode.HEARTBEAT_TIMEOUT, 0)
 
 
+def _answer(rig: Rig, seq: int, ticks: int = 30) -> dict:
+    """Tick until the HOST_RESP with this sequence number comes (a RESET may wait for the modules)."""
+    for _ in range(ticks):
+        rig.tick()
+        for v in Rig.decoded(rig.last_tx, "HOST_RESP"):
+            if v["SEQ"] == seq:
+                return v
+    raise AssertionError(f"no answer to request {seq} in {ticks} ticks")
+
+
 def test_reset_recovers_only_when_the_cause_is_gone():
+    # GIVEN a gate-driver fault latched in module 1
     rig = _operational_rig()
     rig.elec.mods[0].faults.driver_fault = True
     rig.run(3)
     assert rig.fw.state is State.FAULT
+    # WHEN the host resets while the gate driver is still faulty THEN it is refused, naming the cause
     rig.send(builders.reset_fault(9))
-    rig.tick()
-    assert rig.response()["STATUS"] == Status.NOT_ALLOWED and rig.fw.state is State.FAULT
+    r = _answer(rig, 9)
+    assert r["STATUS"] == Status.NOT_ALLOWED and r["VALUE"] == FaultCode.DRIVER_FAULT and rig.fw.state is State.FAULT
+    assert rig.elec.mods[0].flt_gate  # the module kept its latch: its cause is there
+    # WHEN the gate driver is healthy again (nothing else touched: the module's latch is still set)
     rig.elec.mods[0].faults.driver_fault = False
-    rig.elec.mods[0].flt_gate = False
+    rig.run(5)
+    assert rig.elec.mods[0].flt_gate
     rig.send(builders.reset_fault(10))
-    rig.tick()
-    assert rig.response()["STATUS"] == Status.OK
+    # THEN the firmware's FAULT_RESET edge clears the module's latch and the RESET is answered OK
+    assert _answer(rig, 10)["STATUS"] == Status.OK
+    assert not rig.elec.mods[0].latched_fault
     rig.run(3)
     assert rig.fw.state is State.DISABLED and rig.fw.fault_code is FaultCode.NONE
+    rig.send(builders.enable(11))
+    rig.run(150)
+    assert rig.fw.state is State.OPERATIONAL and rig.elec.mods[0].enabled
 
 
 # ---- host service
@@ -210,6 +229,11 @@ def test_commands_answer_with_their_sequence_number_and_status():
     rig.send(builders.command(0xEE, 18))
     rig.tick()
     assert rig.response()["STATUS"] == Status.UNKNOWN_COMMAND and rig.response()["SEQ"] == 18
+    rig.send(builders.command(Command.SET_TARGET, 22, 1, 0.1))  # a target belongs to a MOVE of the enabled arm
+    rig.tick()
+    assert (rig.response()["STATUS"], rig.response()["DETAIL"]) == (Status.NOT_ALLOWED, State.DISABLED)
+    rig.send(builders.enable(23))
+    rig.run(2)
     rig.send(builders.command(Command.SET_TARGET, 19, 4, 1.0))  # joint 4's range is [-3.0718, -0.0698]
     rig.tick()
     r = rig.response()
@@ -281,9 +305,11 @@ def test_move_runs_a_synchronised_trajectory_and_refuses_an_infeasible_duration(
     rig.tick()
     (r,) = [v for v in Rig.decoded(rig.last_tx, "HOST_RESP") if v["SEQ"] == 8]
     assert r["STATUS"] == Status.BAD_ARGUMENT and r["VALUE"] > 0.05  # the minimum feasible duration
+    for j, q in enumerate(target):  # the refused MOVE took its targets with it: set them again
+        rig.send(builders.set_target(20 + j, j + 1, q))
     rig.send(builders.move(9, 0.0))
     rig.tick()
-    (r,) = Rig.decoded(rig.last_tx, "HOST_RESP")
+    (r,) = [v for v in Rig.decoded(rig.last_tx, "HOST_RESP") if v["SEQ"] == 9]
     T = r["VALUE"]
     assert r["STATUS"] == Status.OK and T > 0
     # peak velocity within the limit: joint 1 moves 20 deg, v_max 1.0875 rad/s, a_max 4 rad/s^2

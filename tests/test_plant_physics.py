@@ -248,7 +248,7 @@ def test_joint_modules_drop_bad_commands_and_fall_back_to_the_brake_after_missed
     alive = AliveCounterTx()
 
     def cmd(tau=5.0, corrupt=False, counter=None):
-        data = bytearray(codec.encode({"TAU_CMD": tau, "ENABLE": 1, "BRAKE": 0,
+        data = bytearray(codec.encode({"TAU_CMD": tau, "ENABLE": 1, "BRAKE": 0, "FAULT_RESET": 0,
                                        "ALIVE": alive.next() if counter is None else counter}))
         if corrupt:
             data[0] ^= 0xFF
@@ -266,14 +266,21 @@ def test_joint_modules_drop_bad_commands_and_fall_back_to_the_brake_after_missed
         elec.end_cycle(0.001)
     tau, brake = elec.end_cycle(0.001)
     assert m.flt_cmd_timeout and not m.enabled and brake[0] == 1
-    # valid commands alone do not clear it: the latched fault needs a fresh enable edge
+    # valid commands alone do not clear it, nor does a fresh enable edge: the latch needs a fault reset
     for _ in range(3):
         elec.on_frame(cmd())
         tau, brake = elec.end_cycle(0.001)
     assert m.flt_cmd_timeout and brake[0] == 1
-    off = codec.encode({"TAU_CMD": 0.0, "ENABLE": 0, "BRAKE": 1, "ALIVE": alive.next()})
+    off = codec.encode({"TAU_CMD": 0.0, "ENABLE": 0, "BRAKE": 1, "FAULT_RESET": 0, "ALIVE": alive.next()})
     elec.on_frame(can.Message(arbitration_id=codec.frame_id, data=off, is_extended_id=False))
     elec.end_cycle(0.001)
     elec.on_frame(cmd())
     tau, brake = elec.end_cycle(0.001)
-    assert not m.flt_cmd_timeout and m.enabled and brake[0] == 0
+    assert m.flt_cmd_timeout and brake[0] == 1
+    reset = codec.encode({"TAU_CMD": 0.0, "ENABLE": 0, "BRAKE": 1, "FAULT_RESET": 1, "ALIVE": alive.next()})
+    elec.on_frame(can.Message(arbitration_id=codec.frame_id, data=reset, is_extended_id=False))
+    elec.end_cycle(0.001)
+    assert not m.flt_cmd_timeout  # a FAULT_RESET edge with the cause gone (commands arrive) clears it
+    elec.on_frame(cmd())
+    tau, brake = elec.end_cycle(0.001)
+    assert m.enabled and brake[0] == 0

@@ -69,7 +69,7 @@ def test_hand_worked_sensor_frame_bytes():
 
 def test_hand_worked_command_frame_bytes():
     # TAU_CMD -12.34 Nm / 0.01 = -1234 = 0xFB2E; ENABLE bit 16; ALIVE 3 in bits 20..23 -> byte 2 = 0x31.
-    data = protocol.codec("JOINT_CMD_2").encode(dict(TAU_CMD=-12.34, ENABLE=1, BRAKE=0, ALIVE=3))
+    data = protocol.codec("JOINT_CMD_2").encode(dict(TAU_CMD=-12.34, ENABLE=1, BRAKE=0, FAULT_RESET=0, ALIVE=3))
     body = bytes([0x2E, 0xFB, 0x31])
     assert data == body + bytes([e2e.crc8_sae_j1850(b"\x02\x01" + body)])
     assert protocol.codec("JOINT_CMD_2").decode(data)["TAU_CMD"] == pytest.approx(-12.34)
@@ -121,13 +121,13 @@ def test_codec_is_byte_identical_to_cantools_over_the_full_range(name):
 def test_encode_refuses_an_out_of_range_value_like_cantools_strict():
     c = protocol.codec("JOINT_CMD_1")
     with pytest.raises(SignalRangeError, match=r"TAU_CMD: 400.0 outside the allowed range \[-327.68, 327.67\]"):
-        c.encode(dict(TAU_CMD=400.0, ENABLE=1, BRAKE=0, ALIVE=0))
+        c.encode(dict(TAU_CMD=400.0, ENABLE=1, BRAKE=0, FAULT_RESET=0, ALIVE=0))
     with pytest.raises(cantools.database.EncodeError):
-        DB.get_message_by_name("JOINT_CMD_1").encode(dict(TAU_CMD=400.0, ENABLE=1, BRAKE=0, ALIVE=0, CRC=0))
+        DB.get_message_by_name("JOINT_CMD_1").encode(dict(TAU_CMD=400.0, ENABLE=1, BRAKE=0, FAULT_RESET=0, ALIVE=0, CRC=0))
     with pytest.raises(SignalRangeError, match="ENABLE"):
-        c.encode(dict(TAU_CMD=0.0, ENABLE=2, BRAKE=0, ALIVE=0))
+        c.encode(dict(TAU_CMD=0.0, ENABLE=2, BRAKE=0, FAULT_RESET=0, ALIVE=0))
     with pytest.raises(SignalRangeError, match="not a number"):
-        c.encode(dict(TAU_CMD="1", ENABLE=1, BRAKE=0, ALIVE=0))
+        c.encode(dict(TAU_CMD="1", ENABLE=1, BRAKE=0, FAULT_RESET=0, ALIVE=0))
     with pytest.raises(SignalRangeError):
         protocol.codec("HOST_REQ").encode(dict(CMD_ID=1, SEQ=0, ARG_U16=0, ARG_F32=float("nan")))
 
@@ -201,7 +201,7 @@ def test_flags_given_as_bools_or_floats_encode_like_cantools():
     m = DB.get_message_by_name("JOINT_CMD_FD")
     v = {**{f"TAU_CMD_{j}": 0.0 for j in range(1, 8)}, **{f"ENABLE_{j}": [True, 0.7, 1.0, 0, 0.2, False, 1][j - 1]
                                                          for j in range(1, 8)},
-         **{f"BRAKE_{j}": 1 for j in range(1, 8)}, "ALIVE": 2}
+         **{f"BRAKE_{j}": 1 for j in range(1, 8)}, **{f"FAULT_RESET_{j}": j % 2 for j in range(1, 8)}, "ALIVE": 2}
     data = c.encode(v)
     assert data == m.encode(dict(v, CRC=data[-1]), strict=True)
     assert [c.decode(data)[f"ENABLE_{j}"] for j in range(1, 8)] == [1, 1, 1, 0, 0, 0, 1]
