@@ -17,10 +17,16 @@ Errors and fault confinement (ISO 11898-1, the rules that matter here):
 - a transmitter whose transceiver is broken sees a bit error right after the
   arbitration field (error frame, then retransmission);
 - transmitter TEC += 8 per error, -1 per success; receivers REC += 1 per error,
-  -1 per good frame (from above 127 back to 127); error passive at TEC or
-  REC >= 128 (ESI set, 8-bit suspend transmission after each frame), bus off at
-  TEC > 255: the node neither sends nor receives; it recovers (counters 0)
-  after 128 occurrences of 11 recessive bits only if set to auto-recover.
+  -1 per frame received without error (every node that is not bus off, whatever
+  its acceptance filter takes: the filter sits behind the CAN controller; from
+  above 127 back to 127); error passive at TEC or REC >= 128 (ESI set, 8-bit
+  suspend transmission after each frame), bus off at TEC > 255: the node neither
+  sends nor receives; it recovers (counters 0) after 128 occurrences of 11
+  consecutive recessive bits, only if set to auto-recover. Recessive runs are
+  counted as the wire has them: the 11-bit tail of every frame and of every
+  error frame (ACK delimiter, EOF, intermission; error delimiter, intermission)
+  plus the idle time after it, up to the next start of frame or to the end of
+  the simulated window (an idle bus lets a node recover).
 Not modelled: ACK errors, overload frames, bit-level synchronisation.
 """
 from __future__ import annotations
@@ -38,6 +44,8 @@ from .canframe import ERROR_FRAME_BITS, IFS_BITS, TAIL_BITS, frame_bits
 ERROR_PASSIVE_AT, BUS_OFF_ABOVE = 128, 255
 SUSPEND_BITS = 8
 RECOVERY_SEQUENCES = 128  # 11-recessive-bit sequences a bus-off node must see before it is back
+RECESSIVE_SEQUENCE_BITS = 11
+RECESSIVE_TAIL_BITS = 11  # ACK delimiter + EOF + intermission, or error delimiter + intermission
 
 
 class ErrorState(enum.Enum):
@@ -93,6 +101,7 @@ class Node:
     lost: int = 0  # frames refused: queue full or the node bus off
     bus_off_count: int = 0
     bus_off_at_s: float | None = None
+    recovered_at_s: float | None = None
 
     def accepts(self, fid: int) -> bool:
         return self.accept is None or fid in self.accept
@@ -149,11 +158,38 @@ class Babbler:
 
 
 class CycleLoad:
-    """Bus time per control cycle k (t in [k c, (k+1) c)): the load figures of both bus models."""
+    """Bus time per control cycle k (t in [k c, (k+1) c)): the load figures of both bus models.
 
-    def __init__(self, cycle_s: float):
+    Memory stays bounded however long a run lasts (hil-sim serve runs for hours): the last
+    `keep_cycles` cycles are kept one by one (for window() and late additions); older ones are folded into a running
+    total and peak."""
+
+    def __init__(self, cycle_s: float, keep_cycles: int = 4096):
         self.cycle_s = cycle_s
-        self.busy: dict[int, float] = defaultdict(float)
+        self.keep_cycles = keep_cycles
+        self.busy: dict[int, float] = defaultdict(float)  # the recent cycles
+        self._folded_s = 0.0  # bus time of the cycles folded away
+        self._folded_peak_s = 0.0
+        self._folded_below = 0  # every cycle below this index is folded
+
+    def _fold(self) -> None:
+        newest = max(self.busy)
+        keep_from = newest - self.keep_cycles
+        for k in [k for k in self.busy if k < keep_from]:
+            v = self.busy.pop(k)
+            self._folded_s += v
+            if v > self._folded_peak_s:
+                self._folded_peak_s = v
+        self._folded_below = max(self._folded_below, keep_from)
+
+    def _at(self, k: int, v: float) -> None:
+        if k < self._folded_below:  # far behind the newest cycle: straight into the totals
+            self._folded_s += v
+            self._folded_peak_s = max(self._folded_peak_s, v)
+            return
+        self.busy[k] += v
+        if len(self.busy) > 2 * self.keep_cycles:
+            self._fold()
 
     def add(self, start: float, end: float) -> None:
         """Bus time on the wire, split over the cycles it falls in."""
@@ -163,23 +199,25 @@ class CycleLoad:
         while t < end - 1e-15:
             edge = (k + 1) * c
             seg_end = end if end < edge else edge
-            self.busy[k] += seg_end - t
+            self._at(k, seg_end - t)
             t, k = seg_end, k + 1
 
     def add_demand(self, t: float, duration_s: float) -> None:
         """Bus time a frame sent at t asks of its cycle (no queuing: may exceed the cycle)."""
-        self.busy[int(t / self.cycle_s + 1e-9)] += duration_s
+        self._at(int(t / self.cycle_s + 1e-9), duration_s)
 
     def mean(self, duration_s: float) -> float:
+        """Mean load over the cycles of the first duration_s (the folded ones all lie within it)."""
         cycles = max(1, int(round(duration_s / self.cycle_s)))
-        return sum(v for k, v in self.busy.items() if k < cycles) / (cycles * self.cycle_s)
+        recent = sum(v for k, v in self.busy.items() if k < cycles)
+        return (self._folded_s + recent) / (cycles * self.cycle_s)
 
     def peak(self) -> float:
-        return max(self.busy.values(), default=0.0) / self.cycle_s
+        return max(self._folded_peak_s, max(self.busy.values(), default=0.0)) / self.cycle_s
 
     def window(self, k0: int, k1: int) -> tuple[float, float]:
-        """(mean, peak) load over cycles [k0, k1)."""
-        loads = [self.busy.get(k, 0.0) / self.cycle_s for k in range(k0, k1)]
+        """(mean, peak) load over cycles [k0, k1), of those still kept one by one."""
+        loads = [self.busy.get(k, 0.0) / self.cycle_s for k in range(max(k0, self._folded_below), k1)]
         return sum(loads) / max(1, len(loads)), max(loads, default=0.0)
 
 
@@ -206,6 +244,9 @@ class TimedBus:
         self._receivers: dict[int, list[Node]] = {}
         self._pending: list[_Pending] = []  # every node's queued frames, for one-pass arbitration
         self._any_off = False  # has any node ever gone bus off (the recovery bookkeeping runs only then)
+        self._any_rec = False  # does any node have REC > 0 (the decrement on good frames runs only then)
+        self._run_start_s = 0.0  # the current run of recessive bits on the wire began here
+        self._run_credited = 0  # 11-bit sequences of that run already credited to bus-off nodes
         # statistics
         self.frames = 0
         self.load = CycleLoad(cycle_s)
@@ -295,6 +336,8 @@ class TimedBus:
                 break
             start, node, pending = pick
             self._transmit(start, node, pending, t_end)
+        if self._inflight is None:
+            self._credit_recessive(t_end)  # the bus idles to the window's end
         self.t_end_s = max(self.t_end_s, t_end)
 
     def _feed_babblers(self) -> None:
@@ -345,8 +388,7 @@ class TimedBus:
         passive = node.state is ErrorState.PASSIVE
         nominal, data = frame_bits(msg, esi=passive and msg.is_fd)
         bit, dbit = self._bit_s, self._data_bit_s
-        if self._off_nodes():
-            self._idle_gap(start)
+        self._credit_recessive(start)  # its start of frame ends the recessive run
         corrupt = node.transceiver_fault or (bool(self.rules) and any(
             r.action == "corrupt" and r.fires(msg, node.name, start) for r in self.rules))
         if corrupt:
@@ -357,6 +399,7 @@ class TimedBus:
             end = start + used + (ERROR_FRAME_BITS + IFS_BITS) * bit
             self._busy(start, end)
             self.free_s = end
+            self._new_run(end - RECESSIVE_TAIL_BITS * bit)
             self.error_frames += 1
             node.tx_errors += 1
             node.tec += 8
@@ -364,6 +407,7 @@ class TimedBus:
                 if other is not node and other.state is not ErrorState.BUS_OFF:
                     other.rec += 1
                     other.update_state()
+                    self._any_rec = True
             if node.tec > BUS_OFF_ABOVE:
                 self._bus_off(node, end)
             else:
@@ -382,6 +426,7 @@ class TimedBus:
         eof = end - IFS_BITS * bit
         self._busy(start, end)
         self.free_s = end
+        self._new_run(end - RECESSIVE_TAIL_BITS * bit)
         if passive:
             node.suspend_until_s = end + SUSPEND_BITS * bit
         node.tx_frames += 1
@@ -410,11 +455,15 @@ class TimedBus:
                 continue
             node.inbox.append(msg)
             node.rx_frames += 1
-            if node.rec > 0:
-                node.rec = 127 if node.rec > 127 else node.rec - 1
-                node.update_state()
-        for node in self._off_nodes():  # a good frame ends with 11 recessive bits
-            self._recovery_tick(node, 1, eof)
+        if self._any_rec:
+            # every node's controller received it without error, whatever its filter passes on
+            any_left = False
+            for node in self.nodes.values():
+                if node.rec > 0 and node.name != sender and node.state is not ErrorState.BUS_OFF:
+                    node.rec = 127 if node.rec > 127 else node.rec - 1
+                    node.update_state()
+                any_left = any_left or node.rec > 0
+            self._any_rec = any_left
         for tap in self.taps:
             tap(msg, sender)
         for cb in self.watchers.get(fid, ()):
@@ -434,20 +483,34 @@ class TimedBus:
         node.queue.clear()
         node.inbox.clear()
 
-    def _recovery_tick(self, node: Node, sequences: int, t: float) -> None:
-        if not node.cfg.auto_recovery:
-            return
-        node.recovery_seen += sequences
-        if node.recovery_seen >= RECOVERY_SEQUENCES:
-            node.state, node.tec, node.rec = ErrorState.ACTIVE, 0, 0
-            node.suspend_until_s = t
+    def _new_run(self, start_s: float) -> None:
+        """A run of recessive bits begins (the tail of a frame or error frame)."""
+        self._run_start_s = start_s
+        self._run_credited = 0
 
-    def _idle_gap(self, start: float) -> None:
-        gap_bits = int((start - self.free_s) * self.bitrate + 1e-9)
-        if gap_bits >= 11:
-            for node in self.nodes.values():
-                if node.state is ErrorState.BUS_OFF:
-                    self._recovery_tick(node, gap_bits // 11, start)
+    def _credit_recessive(self, until_s: float) -> None:
+        """Credit bus-off nodes with the 11-bit recessive sequences the current run completed by until_s;
+        a node that reaches 128 recovers at the end of its 128th sequence."""
+        if not self._any_off or until_s <= self._run_start_s:
+            return
+        seq_s = RECESSIVE_SEQUENCE_BITS * self._bit_s
+        total = int((until_s - self._run_start_s) / seq_s + 1e-9)
+        new = total - self._run_credited
+        if new <= 0:
+            return
+        for node in self._off_nodes():
+            if not node.cfg.auto_recovery:
+                continue
+            need = RECOVERY_SEQUENCES - node.recovery_seen
+            if new >= need:
+                t = self._run_start_s + (self._run_credited + need) * seq_s
+                node.state, node.tec, node.rec = ErrorState.ACTIVE, 0, 0
+                node.recovery_seen = RECOVERY_SEQUENCES
+                node.suspend_until_s = t
+                node.recovered_at_s = t
+            else:
+                node.recovery_seen += new
+        self._run_credited = total
 
     def _busy(self, start: float, end: float) -> None:
         self.load.add(start, end)

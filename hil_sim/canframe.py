@@ -138,7 +138,12 @@ def frame_bits(msg: can.Message, esi: bool = False) -> tuple[int, int]:
                         esi or bool(msg.error_state_indicator))
     data = b"" if msg.is_remote_frame else bytes(msg.data)
     n = len(data)
-    dlc = (msg.dlc if msg.is_remote_frame else n) & 0xF
+    if msg.is_remote_frame:
+        dlc = msg.dlc & 0xF
+    elif n == 8 and 8 < msg.dlc <= 15:
+        dlc = msg.dlc  # a classic DLC of 9 to 15 still means 8 data bytes: the wire carries the DLC sent
+    else:
+        dlc = n
     key = (fid, msg.is_extended_id, msg.is_remote_frame, dlc)
     head = _CLASSIC_HEADS.get(key) or _classic_head(*key)
     head_bits, crc, s_head, state = head

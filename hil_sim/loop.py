@@ -201,7 +201,6 @@ class Loop:
                             for f in ("JOINT_SENSORS", "JOINT_AUX") for j in range(1, n + 1)}
         self.bus.watch(SYNC_ID, self._on_sync)
         self.k = 0
-        self.host_rx: list[can.Message] = []
         self.sync_rx_s: float | None = None  # when this cycle's SYNC reached the joint modules
         self.late_frames = 0
 
@@ -272,7 +271,7 @@ class Loop:
             bus.send(NODE_CONTROLLER, m, t_tx)
         bus.run_until(t0 + dt)
         delay = self._joints_rx(t0)
-        self.host_rx.extend(m for m in bus.receive(NODE_HOST) if m.arbitration_id in _HOST_RX_IDS)
+        bus.receive(NODE_HOST)  # the scripted host sends on time and reads no answer: drain its inbox
         tau, brake = self.elec.end_cycle(dt, self.plant.effective_delay_s(dt, delay))
         self.plant.step(dt, tau, brake, delay_s=delay)
         self.k += 1

@@ -21,9 +21,11 @@ every completed chunk reads back with a non-seeking reader.
 """
 from __future__ import annotations
 
+import atexit
 import json
 import multiprocessing
 import signal
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -266,6 +268,10 @@ class RecorderProcess:
             child, self._conn, str(path), n_joints, dict(param_values or {}), chunk_size, metadata))
         self._proc.start()
         child.close()
+        # a recorder its owner never closed must not hang the interpreter's exit: multiprocessing's own exit
+        # handler would SIGTERM the child (which ignores it) and join it forever, the pipe held open by this
+        # process. This handler runs first (atexit is last in, first out) and finishes the file.
+        atexit.register(self._close_at_exit)
         self.path = Path(path)
         self._batch: list[tuple] = []
         self.closed = False
@@ -310,10 +316,17 @@ class RecorderProcess:
     def injected_fault(self, entry: dict) -> None:
         self._add((_FAULT_ENTRY, dict(entry)))
 
+    def _close_at_exit(self) -> None:
+        try:
+            self.close()
+        except Exception as e:  # noqa: BLE001 (at exit there is nobody to raise to)
+            print(f"hil-sim recorder: {self.path}: {e}", file=sys.stderr)
+
     def close(self) -> None:
         if self.closed:
             return
         self.closed = True
+        atexit.unregister(self._close_at_exit)
         self._flush()
         try:
             self._conn.send(None)

@@ -124,6 +124,41 @@ def make_locked_server(host: str, port: int, interface: str, channel: str):
     return LockedServer()
 
 
+class Durations:
+    """Streaming distribution of durations: 1 us bins up to max_s, a count above, the exact maximum.
+
+    Fixed memory however long serve runs (a list of every tick's figure grew by about 117 bytes per
+    tick); percentiles to the bin's 1 us."""
+
+    def __init__(self, max_s: float = 0.1):
+        self.bins = [0] * (int(max_s * 1e6) + 1)
+        self.above = 0
+        self.count = 0
+        self.max_s = 0.0
+
+    def add(self, x_s: float) -> None:
+        self.count += 1
+        if x_s > self.max_s:
+            self.max_s = x_s
+        i = int(x_s * 1e6) if x_s > 0.0 else 0
+        if i < len(self.bins):
+            self.bins[i] += 1
+        else:
+            self.above += 1
+
+    def percentile_us(self, p: float) -> float:
+        """The p-quantile (0..1) in us: the lower edge of the bin it falls in (the maximum if above)."""
+        if not self.count:
+            return 0.0
+        rank = min(self.count - 1, int(p * self.count))
+        seen = 0
+        for i, c in enumerate(self.bins):
+            seen += c
+            if seen > rank:
+                return float(i)
+        return self.max_s * 1e6
+
+
 class SharedBus:
     """The loop's window onto a python-can bus: publish every loop frame, collect outside frames."""
 
@@ -164,7 +199,7 @@ def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float,
     if recorder is not None:
         loop.bus.add_tap(lambda m, s: recorder.frame(m))
     ticks = None if duration_s is None else int(round(duration_s * rate_hz))
-    lateness, work = [], []
+    lateness, work = Durations(), Durations()
     overruns = 0
     t0 = time.monotonic() + 0.01
     k = 0
@@ -184,7 +219,7 @@ def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float,
             if remaining > YIELD_ABOVE_S:
                 time.sleep(0)
         start = time.monotonic()
-        lateness.append(start - deadline)
+        lateness.add(start - deadline)
         for m in shared.poll():
             m.timestamp = loop.t_s
             loop.bus.send("external", m)
@@ -192,18 +227,15 @@ def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float,
         if recorder is not None:
             recorder.truth(loop.t_s, loop.plant.tau_ext_Nm, list(loop.plant.truth.values()))
         end = time.monotonic()
-        work.append(end - start)
+        work.add(end - start)
         if end > deadline + dt_wall:
             overruns += 1
         k += 1
-    lateness.sort()
-    work.sort()
-    pct = lambda xs, p: xs[min(len(xs) - 1, int(p * len(xs)))] * 1e6 if xs else 0.0  # noqa: E731
     return {"ticks": k, "simulated_s": round(k / rate_hz, 6), "rate_hz": rate_hz, "low_cpu": low_cpu,
             "realtime_factor": realtime_factor, "overruns": overruns,
-            "lateness_us": {"median": round(pct(lateness, 0.5), 1), "p99": round(pct(lateness, 0.99), 1),
-                            "max": round(lateness[-1] * 1e6, 1) if lateness else 0.0},
-            "tick_work_us": {"median": round(pct(work, 0.5), 1), "p99": round(pct(work, 0.99), 1)},
+            "lateness_us": {"median": lateness.percentile_us(0.5), "p99": lateness.percentile_us(0.99),
+                            "max": round(lateness.max_s * 1e6, 1)},
+            "tick_work_us": {"median": work.percentile_us(0.5), "p99": work.percentile_us(0.99)},
             "frames_to_shared_bus": shared.sent, "frames_from_shared_bus": shared.received,
             "frames_dropped": shared.dropped}
 
@@ -233,25 +265,30 @@ def cmd_serve(args) -> int:
             Path(args.out).unlink(missing_ok=True)  # nothing was served: leave no empty recording behind
         return 4
 
-    if args.interface:
-        kw = {"interface": args.interface}
-        if args.channel:
-            kw["channel"] = args.channel
-        try:
-            bus = can.Bus(**kw)
-        except Exception as e:  # python-can raises interface-specific errors
-            return give_up(f"hil-sim serve: cannot open {kw}: {e}")
-        where = f"python-can interface {args.interface} channel {args.channel}"
-    else:
-        channel = f"hil-sim-{os.getpid()}"
-        try:
-            server = make_locked_server(args.host, args.port, "virtual", channel)
-        except (OSError, OverflowError) as e:
-            return give_up(f"hil-sim serve: cannot listen on {args.host}:{args.port}: "
-                           f"{getattr(e, 'strerror', None) or e}")
-        threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True).start()
-        bus = can.Bus(interface="virtual", channel=channel)
-        where = f"python-can-remote ws://{args.host}:{server.server_port}/ (clients: -i remote -c ws://{args.host}:{server.server_port}/)"
+    try:  # until serve's own try/finally takes over: whatever fails here, the recording is closed
+        if args.interface:
+            kw = {"interface": args.interface}
+            if args.channel:
+                kw["channel"] = args.channel
+            try:
+                bus = can.Bus(**kw)
+            except Exception as e:  # python-can raises interface-specific errors
+                return give_up(f"hil-sim serve: cannot open {kw}: {e}")
+            where = f"python-can interface {args.interface} channel {args.channel}"
+        else:
+            channel = f"hil-sim-{os.getpid()}"
+            try:
+                server = make_locked_server(args.host, args.port, "virtual", channel)
+            except (OSError, OverflowError) as e:
+                return give_up(f"hil-sim serve: cannot listen on {args.host}:{args.port}: "
+                               f"{getattr(e, 'strerror', None) or e}")
+            threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True).start()
+            bus = can.Bus(interface="virtual", channel=channel)
+            where = f"python-can-remote ws://{args.host}:{server.server_port}/ (clients: -i remote -c ws://{args.host}:{server.server_port}/)"
+    except BaseException:
+        if recorder is not None:
+            recorder.close()
+        raise
     shared = SharedBus(bus)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
