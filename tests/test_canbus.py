@@ -261,7 +261,7 @@ def test_a_bus_off_node_recovers_after_128_times_11_recessive_bits_only_if_allow
     bus.add_node("b")
     bus.nodes["a"].transceiver_fault = True
     bus.send("a", M(arbitration_id=0x120, is_extended_id=False, data=b""), 0.0)
-    bus.run_until(5e-3)
+    bus.run_until(1.2e-3)  # 32 error frames of 31 bits: bus off at 1.088 ms (an idle bus would recover it by 2.49)
     a = bus.nodes["a"]
     assert a.state is ErrorState.BUS_OFF
     a.transceiver_fault = False
@@ -295,3 +295,103 @@ def test_a_node_first_met_as_a_sender_only_transmits_so_nothing_piles_up_unread(
         bus.run_until((k + 1) * 1e-3)
     assert bus.nodes["outside"].inbox == [] and bus.nodes["outside"].tx_frames == 1
     assert len(bus.receive("b")) == 51
+
+
+# ---- the review of the bus model (each fails on the model before it)
+
+def test_rec_falls_on_every_good_frame_whatever_the_acceptance_filter_takes():
+    # GIVEN 5 % CRC errors on a sensor frame for 3 s and a host that accepts only its own answers
+    bus = TimedBus(1_000_000, None, 1e-3, frozenset())
+    bus.add_node("joint5")
+    bus.add_node("host", accept=frozenset({0x581}))
+    bus.rules.append(FrameRule("corrupt", frozenset({0x115}), 0.0, 3.0, 0.05, random.Random(5)))
+    for k in range(3000):
+        bus.send("joint5", M(arbitration_id=0x115, is_extended_id=False, data=bytes(8)), k * 1e-3)
+        bus.run_until((k + 1) * 1e-3)
+    host = bus.nodes["host"]
+    # THEN ISO 11898-1's +1 per error, -1 per good frame keeps the host's REC near 0, error active
+    assert bus.error_frames > 100 and host.rec <= 2 and host.state is ErrorState.ACTIVE
+    assert host.inbox == []  # its filter still passes nothing on
+
+
+def test_a_bus_off_node_recovers_on_an_idle_bus_after_exactly_128_times_11_bits():
+    bus = TimedBus(1_000_000, None, 1e-3, frozenset())
+    bus.add_node("a", NodeConfig(auto_recovery=True))
+    bus.add_node("b")
+    a = bus.nodes["a"]
+    a.transceiver_fault = True
+    bus.send("a", M(arbitration_id=0x120, is_extended_id=False, data=b""), 0.0)
+    bus.run_until(2e-3)
+    assert a.state is ErrorState.BUS_OFF
+    t_off = a.bus_off_at_s
+    # its last error frame's 11-bit tail (error delimiter, intermission) is the first of the 128 sequences
+    expected = t_off - 11e-6 + 128 * 11e-6
+    bus.run_until(expected - 0.5e-6)
+    assert a.state is ErrorState.BUS_OFF
+    bus.run_until(expected + 0.5e-6)  # nothing else on the bus: idle time alone
+    assert a.state is ErrorState.ACTIVE and a.recovered_at_s == pytest.approx(expected, abs=1e-12)
+
+
+def test_the_tail_of_every_error_frame_counts_towards_bus_off_recovery():
+    # GIVEN node a bus off, then an error storm from six other nodes (no idle gap, no good frame)
+    bus = TimedBus(1_000_000, None, 1e-3, frozenset())
+    bus.add_node("a", NodeConfig(auto_recovery=True))
+    a = bus.nodes["a"]
+    a.transceiver_fault = True
+    bus.send("a", M(arbitration_id=0x7F0, is_extended_id=False, data=b""), 0.0)
+    bus.run_until(2e-3)
+    assert a.state is ErrorState.BUS_OFF
+    errors = []
+    bus.add_tap(lambda m, s: errors.append(m.timestamp) if m.is_error_frame and s != "a" else None)
+    for i in range(6):
+        bus.add_node(f"c{i}")
+        bus.nodes[f"c{i}"].transceiver_fault = True
+        bus.send(f"c{i}", M(arbitration_id=0x100 + i, is_extended_id=False, data=b""), 2e-3)
+    bus.run_until(20e-3)
+    # THEN a recovers during the storm: its own tail plus 127 error-frame tails make the 128 (the storm goes on,
+    # so its REC climbs again afterwards)
+    assert a.recovered_at_s is not None and a.bus_off_count == 1
+    idle = int((2e-3 - (a.bus_off_at_s - 11e-6)) / 11e-6 + 1e-9)  # its own tail and the idle bus before the storm
+    assert 0 < idle < 128
+    assert sum(1 for t in errors if t < a.recovered_at_s) == 128 - idle  # the last one's tail completes the 128
+
+
+def test_a_classic_frame_with_dlc_9_to_15_is_counted_with_the_dlc_it_sends():
+    for dlc in (9, 12, 15):
+        data = bytes(range(8))
+        m = M(arbitration_id=0x123, is_extended_id=False, data=data, dlc=dlc, check=False)
+        stream = "0" + format(0x123, "011b") + "000" + format(dlc, "04b") + "".join(format(b, "08b") for b in data)
+        stream += _ref_crc(stream, 0x4599, 15)
+        assert frame_bits(m) == (len(_ref_stuff(stream, True)) + 13, 0)
+
+
+def test_cycle_load_keeps_a_bounded_window_and_exact_totals():
+    from hil_sim.canbus import CycleLoad
+    load = CycleLoad(1e-3, keep_cycles=100)
+    rng = random.Random(3)
+    per_cycle = [rng.uniform(0, 0.9e-3) for _ in range(5000)]
+    for k, busy in enumerate(per_cycle):
+        load.add(k * 1e-3, k * 1e-3 + busy)
+    assert len(load.busy) <= 201  # not one entry per cycle of the run
+    assert load.mean(5.0) == pytest.approx(sum(per_cycle) / 5.0, rel=1e-9)
+    assert load.peak() == pytest.approx(max(per_cycle) / 1e-3, rel=1e-9)
+    mean, peak = load.window(4900, 5000)
+    assert mean == pytest.approx(sum(per_cycle[4900:]) / 100 / 1e-3, rel=1e-9)
+
+
+def test_serve_statistics_stream_in_fixed_memory_and_match_the_sorted_list():
+    from hil_sim.serve import Durations
+    d = Durations(max_s=0.01)
+    rng = random.Random(4)
+    xs = [rng.expovariate(1 / 300e-6) for _ in range(20000)]
+    for x in xs:
+        d.add(x)
+    size = len(d.bins)
+    for x in xs:
+        d.add(x)
+    assert len(d.bins) == size
+    xs2 = sorted(xs + xs)
+    for p in (0.5, 0.99):
+        exact = xs2[int(p * len(xs2))] * 1e6
+        assert exact - 1.0 <= d.percentile_us(p) <= exact
+    assert d.max_s == max(xs)

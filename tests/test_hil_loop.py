@@ -349,3 +349,34 @@ def test_serve_paces_every_tick_busy_or_sleeping_between_them(low_cpu):
     stats = json.loads(p.stdout)
     assert stats["low_cpu"] is low_cpu and stats["ticks"] == 400
     assert stats["lateness_us"]["median"] < 1000  # the ticks start on schedule (the median; the VM stalls)
+
+
+def test_a_recorder_never_closed_does_not_hang_exit_and_leaves_a_readable_file(tmp_path):
+    out = tmp_path / "forgotten.mcap"
+    script = (
+        "import can\n"
+        "from hil_sim.recorder import RecorderProcess\n"
+        f"rec = RecorderProcess({str(out)!r}, 7)\n"
+        "for k in range(200):\n"
+        "    rec.frame(can.Message(timestamp=k * 1e-3, arbitration_id=0x80, is_extended_id=False, data=b'\\x01\\x02\\x03'))\n"
+        "# no close(): the interpreter exits with the child still running\n")
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    from host_tools.mcap_io import McapCanReader
+    frames = list(McapCanReader(str(out)))
+    assert len(frames) == 200 and frames[-1].timestamp == pytest.approx(0.199)
+
+
+def test_bus_off_joint_holds_the_silent_joint_at_its_last_reading():
+    from hil_sim import scenario
+    from hil_sim.faults import FaultInjector
+    from hil_sim.loop import Loop
+    sc = scenario.load("bus_off_joint")
+    loop = Loop(sc)
+    injector = FaultInjector(loop, sc.faults)
+    for k in range(2000):
+        injector.before_tick(k * sc.dt_s)
+        loop.tick()
+    assert loop.fw.fault_code.name == "SENSOR_TIMEOUT" and loop.fw.fault_joint == 3
+    # the braked joint stands still; the firmware's estimate is held (it was extrapolated to 0.68 rad)
+    assert abs(loop.fw.q[2] - loop.plant.q[2]) < 0.01 and loop.fw.dq[2] == 0.0 and loop.fw.stale[2]

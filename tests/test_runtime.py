@@ -130,3 +130,71 @@ def test_a_sensor_frame_after_its_deadline_is_late_in_the_next_cycle_and_a_host_
     finally:
         fw_bus.shutdown()
         mod_bus.shutdown()
+
+
+def test_a_35_ms_stall_at_100_hz_skips_to_the_current_cycle_instead_of_faulting():
+    channel = f"rt-stall-{time.monotonic_ns()}"
+    robot = load_builtin("sea1")
+    fw = Firmware(FirmwareConfig.from_description(robot, dt_s=0.01, param_values={"sensor_deadline_us": 6000}))
+    rt, fw_bus, modules_bus, elec, q, theta = _runtime_and_module(fw, robot, channel)
+    stop = threading.Event()
+
+    def modules():
+        while not stop.is_set():
+            m = modules_bus.recv(timeout=0.05)
+            if m is not None and m.arbitration_id == protocol.codec("SYNC").frame_id:
+                for f in elec.on_sync(0.0, q, theta, np.zeros(1), np.zeros(1)):
+                    modules_bus.send(f)
+            elif m is not None:
+                elec.on_frame(m)
+
+    step = fw.step
+
+    def stalling_step(rx, k, late=()):
+        if k == 20:
+            time.sleep(0.035)  # the process is descheduled for 3.5 cycles
+        return step(rx, k, late)
+
+    fw.step = stalling_step
+    th = threading.Thread(target=modules, daemon=True)
+    th.start()
+    try:
+        rt.run(60)
+    finally:
+        stop.set()
+        th.join(2)
+        fw_bus.shutdown()
+        modules_bus.shutdown()
+    assert rt.missed_cycles >= 3 and rt.cycles_run + rt.missed_cycles == 60
+    assert fw.fault_code.name == "NONE" and fw.state is State.DISABLED
+
+
+def test_a_core_that_raises_still_leaves_the_joints_disabled_and_braked():
+    channel = f"rt-raise-{time.monotonic_ns()}"
+    robot = load_builtin("sea1")
+    fw = Firmware(FirmwareConfig.from_description(robot, dt_s=0.01))
+    rt, fw_bus, listener, _, _, _ = _runtime_and_module(fw, robot, channel)
+    step = fw.step
+
+    def broken(rx, k, late=()):
+        if k == 3:
+            raise RuntimeError("a bug in the core")
+        return step(rx, k, late)
+
+    fw.step = broken
+    try:
+        try:
+            rt.run(10)
+        except RuntimeError:
+            pass
+        else:
+            raise AssertionError("the core's exception must reach the caller")
+        got = []
+        while (m := listener.recv(timeout=0.2)) is not None:
+            got.append(m)
+    finally:
+        fw_bus.shutdown()
+        listener.shutdown()
+    cmd = protocol.joint_frame("JOINT_CMD", 1)
+    last = [cmd.decode(m.data) for m in got if m.arbitration_id == cmd.frame_id][-1]
+    assert last["ENABLE"] == 0 and last["BRAKE"] == 1 and last["TAU_CMD"] == 0.0
