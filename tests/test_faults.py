@@ -455,3 +455,9 @@ def test_a_reset_is_busy_while_one_waits_for_the_modules():
     cmd = Rig.decoded(rig.last_tx, "JOINT_CMD_1")[0]
     assert cmd["FAULT_RESET"] == 1 and cmd["ENABLE"] == 0 and cmd["BRAKE"] == 1
     assert _answer(rig, 1)["STATUS"] == Status.OK
+
+
+def test_generated_fault_doc_is_in_step_with_the_table():
+    from pathlib import Path
+    doc = Path(__file__).resolve().parents[1] / "docs" / "FAULTS.md"
+    assert doc.read_text() == faults.markdown(), "regenerate: make docs"
