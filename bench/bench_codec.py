@@ -15,13 +15,14 @@ from joint_firmware import protocol
 FRAMES = {
     "JOINT_SENSORS_3": dict(MOTOR_COUNTS=123456, LINK_COUNTS=99999, ENC_MOTOR_ERR=0, ENC_LINK_ERR=0,
                             DRIVER_ENABLED=1, BRAKE_ENGAGED=0, DRIVER_FAULT=0, ALIVE=7),
-    "JOINT_CMD_3": dict(TAU_CMD=-12.34, ENABLE=1, BRAKE=0, ALIVE=3),
+    "JOINT_CMD_3": dict(TAU_CMD=-12.34, ENABLE=1, BRAKE=0, FAULT_RESET=0, ALIVE=3),
     "JOINT_CMD_FD": {**{f"TAU_CMD_{j}": 1.5 * j for j in range(1, 8)},
                      **{f"ENABLE_{j}": 1 for j in range(1, 8)},
-                     **{f"BRAKE_{j}": 0 for j in range(1, 8)}, "ALIVE": 9},
+                     **{f"BRAKE_{j}": 0 for j in range(1, 8)},
+                     **{f"FAULT_RESET_{j}": 0 for j in range(1, 8)}, "ALIVE": 9},
     "JOINT_AUX_3": dict(STRAIN_ADC=33000, MOTOR_CURRENT=1.234, TEMPERATURE=41.5, FLT_OVERCURRENT=0,
                         FLT_OVERTEMP=0, FLT_UNDERVOLTAGE=0, FLT_CMD_TIMEOUT=0, FLT_GATE_DRIVER=0, ALIVE=1),
-    "TELEM_JOINT_3": dict(RESIDUAL=3.21, TAU_J=-15.5, Q=0.7854, DQ=-1.25),
+    "TELEM_JOINT_3": dict(RESIDUAL=3.21, TAU_J=-15.5, Q=0.7854, DQ=-1.25, STALE=0),
     "HOST_REQ": dict(CMD_ID=4, SEQ=17, ARG_U16=3, ARG_F32=0.5),
 }
 

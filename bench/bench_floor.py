@@ -40,10 +40,10 @@ def frame_costs() -> dict[str, float]:
     v = {"MOTOR_COUNTS": 123456, "LINK_COUNTS": 654321, "ENC_MOTOR_ERR": 0, "ENC_LINK_ERR": 0,
          "DRIVER_ENABLED": 1, "BRAKE_ENGAGED": 0, "DRIVER_FAULT": 0, "ALIVE": 3}
     fd = protocol.codec("JOINT_CMD_FD")
-    cv = {f"{s}_{j + 1}": 0 for j in range(7) for s in ("TAU_CMD", "ENABLE", "BRAKE")}
+    cv = {f"{s}_{j + 1}": 0 for j in range(7) for s in ("TAU_CMD", "ENABLE", "BRAKE", "FAULT_RESET")}
     cv["ALIVE"] = 1
     cmd = protocol.joint_frame("JOINT_CMD", 1)
-    c1 = {"TAU_CMD": 1.5, "ENABLE": 1, "BRAKE": 0, "ALIVE": 1}
+    c1 = {"TAU_CMD": 1.5, "ENABLE": 1, "BRAKE": 0, "FAULT_RESET": 0, "ALIVE": 1}
     sync = protocol.codec("SYNC")
     return {
         "sensor frame": best_us(lambda: sens.decode(protocol.message(sens.frame_id, sens.encode(v)).data)),

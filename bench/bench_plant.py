@@ -33,6 +33,7 @@ def command_frames(n: int, ticks: int, tau: np.ndarray, fd: bool = False) -> lis
             v = {f"TAU_CMD_{j + 1}": round(float(tau[j]), 2) for j in range(n)}
             v.update({f"ENABLE_{j + 1}": 1 for j in range(n)})
             v.update({f"BRAKE_{j + 1}": 0 for j in range(n)})
+            v.update({f"FAULT_RESET_{j + 1}": 0 for j in range(n)})
             v["ALIVE"] = alive[0].next()
             out.append([can.Message(arbitration_id=fd_codec.frame_id, is_extended_id=False, is_fd=True,
                                     bitrate_switch=True, data=fd_codec.encode(v))])
@@ -41,7 +42,8 @@ def command_frames(n: int, ticks: int, tau: np.ndarray, fd: bool = False) -> lis
         for j in range(n):
             c = protocol.joint_frame("JOINT_CMD", j + 1)
             frames.append(can.Message(arbitration_id=c.frame_id, is_extended_id=False, data=c.encode(
-                {"TAU_CMD": round(float(tau[j]), 2), "ENABLE": 1, "BRAKE": 0, "ALIVE": alive[j].next()})))
+                {"TAU_CMD": round(float(tau[j]), 2), "ENABLE": 1, "BRAKE": 0, "FAULT_RESET": 0,
+                 "ALIVE": alive[j].next()})))
         out.append(frames)
     return out
 
