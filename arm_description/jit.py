@@ -1,0 +1,133 @@
+"""The one place that configures numba for the project's compiled kernels.
+
+Every kernel module imports `njit` from here. Kernels are written in numba's
+subset of Python, so `NUMBA_DISABLE_JIT=1` runs the same source as plain
+Python (slow, but the reference the compiled code is checked against).
+
+Cache: numba caches each compiled function next to a key of its own file's
+timestamp, and does not see an edit in a function it calls from another
+module (numba issue #1833). So the cache directory is keyed here by a hash of
+every kernel module's source (any file of the three packages that imports this
+module), the DBC, the numba/numpy/Python versions and the compile flags: an
+edit anywhere in the compiled path gives a new, empty directory and a fresh
+compile, never stale code. The directory lives in the user's cache
+(`$JCS_CACHE_DIR`, else `$XDG_CACHE_HOME` or `~/.cache`, then
+`joint-collision-sim/`), never in the source tree.
+
+`ensure_compiled(warm)` prints "compiling simulation kernels, first run only
+..." on stderr when the current hash has no complete cache yet, runs `warm`
+(which calls every kernel once with its configuration-time types) and marks
+the directory complete.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+
+_ROOT = Path(__file__).resolve().parent.parent
+_PACKAGES = ("arm_description", "joint_firmware", "hil_sim")
+_MARK = "from arm_description.jit import njit"
+_KEEP_OLD = 4  # cache directories of earlier sources kept (another checkout may still use one)
+
+
+def _kernel_sources() -> list[Path]:
+    files = [Path(__file__).resolve()]
+    for pkg in _PACKAGES:
+        for p in sorted((_ROOT / pkg).rglob("*.py")):
+            try:
+                if _MARK in p.read_text(encoding="utf-8"):
+                    files.append(p)
+            except OSError:
+                continue
+    dbc = _ROOT / "joint_firmware" / "protocol.dbc"
+    if dbc.exists():
+        files.append(dbc)
+    return files
+
+
+def source_hash() -> str:
+    """Hash of everything a compiled kernel's code depends on."""
+    import numpy
+
+    h = hashlib.sha256()
+    for p in _kernel_sources():
+        h.update(str(p.relative_to(_ROOT)).encode())
+        h.update(p.read_bytes())
+    try:
+        from importlib.metadata import version
+        nb = version("numba")
+    except Exception:  # not installed: the import below fails with its own message
+        nb = "?"
+    flags = ",".join(f"{k}={os.environ.get(k, '')}" for k in ("NUMBA_BOUNDSCHECK", "NUMBA_OPT", "NUMBA_FASTMATH"))
+    h.update(f"{nb}|{numpy.__version__}|{platform.python_version()}|{platform.machine()}|{flags}".encode())
+    return h.hexdigest()[:16]
+
+
+def _cache_root() -> Path:
+    base = os.environ.get("JCS_CACHE_DIR")
+    if base:
+        return Path(base)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "joint-collision-sim"
+
+
+SOURCE_HASH = source_hash()
+CACHE_DIR = _cache_root() / f"numba-{SOURCE_HASH}"
+# before numba is imported: numba reads its configuration from the environment once
+os.environ["NUMBA_CACHE_DIR"] = str(CACHE_DIR)
+DISABLED = os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
+
+import numba  # noqa: E402
+
+numba.config.CACHE_DIR = str(CACHE_DIR)
+
+
+def njit(fn=None, **kw):
+    """numba.njit with the project's settings: cached, no fastmath (results must match plain Python
+    to the last bit), error_model numpy (a division by zero gives inf/nan as in numpy, never raises)."""
+    opts = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
+    opts.update(kw)
+    if fn is None:
+        return lambda f: numba.njit(**opts)(f)
+    return numba.njit(**opts)(fn)
+
+
+def _prune_old() -> None:
+    root = CACHE_DIR.parent
+    try:
+        old = sorted((p for p in root.glob("numba-*") if p != CACHE_DIR), key=lambda p: p.stat().st_mtime)
+    except OSError:
+        return
+    for p in old[:-_KEEP_OLD] if len(old) > _KEEP_OLD else []:
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def ensure_compiled(warm, stream=None) -> float | None:
+    """Compile (or load) every kernel before the first tick; say so when it is a compile.
+
+    Returns the seconds the compile took, or None when the cache was complete (or the JIT is off).
+    """
+    if DISABLED:
+        return None
+    mark = CACHE_DIR / "complete"
+    if mark.exists():
+        warm()  # loads from the cache: well under a second
+        return None
+    stream = stream or sys.stderr
+    print("compiling simulation kernels, first run only ...", end="", file=stream, flush=True)
+    t0 = time.perf_counter()
+    warm()
+    dt = time.perf_counter() - t0
+    print(f" done in {dt:.0f} s", file=stream, flush=True)
+    try:
+        CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        mark.write_text(f"{SOURCE_HASH}\n")
+        _prune_old()
+    except OSError:
+        pass  # a read-only cache: compiles again next time, still correct
+    return dt

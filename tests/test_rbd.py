@@ -1,0 +1,124 @@
+"""The compiled rigid-body kernels against Pinocchio, the oracle, on 1000 random states per robot.
+
+Robots: the shipped lwr7 and sea1, and tests/data/tree_arm.urdf (a tree with two branches, joints about
+X, Y, Z and unaligned axes, rotated placements, a fixed tool link). External forces are random spatial
+forces on every body, given to Pinocchio in each joint's frame and to the kernels in world coordinates.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from arm_description import load_builtin, load_urdf_robot
+from arm_description import rbd
+
+DATA = Path(__file__).with_name("data")
+STATES = 1000
+REL = 1e-9
+
+
+def _robots():
+    return {
+        "lwr7": load_builtin("lwr7").model,
+        "sea1": load_builtin("sea1").model,
+        "tree_arm": load_urdf_robot(DATA / "tree_arm.urdf", DATA / "tree_arm_joints.toml").model,
+    }
+
+
+ROBOTS = _robots()
+
+
+def close(got, ref):
+    ref = np.asarray(ref)
+    err = float(np.max(np.abs(np.asarray(got) - ref)))
+    return err <= REL * float(np.max(np.abs(ref))) + 1e-12, err
+
+
+def states(model, seed):
+    rng = np.random.default_rng(seed)
+    n = model.nv
+    for _ in range(STATES):
+        q = rng.uniform(-np.pi, np.pi, n)
+        dq = rng.uniform(-3.0, 3.0, n)
+        tau = rng.uniform(-50.0, 50.0, n)
+        ddq = rng.uniform(-10.0, 10.0, n)
+        f_local = rng.uniform(-20.0, 20.0, (n, 6))
+        yield q, dq, tau, ddq, f_local
+
+
+def world_forces(model, data, q, f_local):
+    pin.forwardKinematics(model, data, q)
+    fw = np.empty_like(f_local)
+    fext = pin.StdVec_Force()
+    fext.append(pin.Force.Zero())
+    for i in range(model.nv):
+        f = pin.Force(f_local[i])
+        fext.append(f)
+        fw[i] = data.oMi[i + 1].act(f).vector
+    return fext, fw
+
+
+@pytest.mark.parametrize("name", sorted(ROBOTS))
+def test_every_kernel_agrees_with_pinocchio_on_random_states(name):
+    model = ROBOTS[name]
+    data = model.createData()
+    fm = rbd.FlatModel.from_pinocchio(model)
+    w = rbd.Work(model.nv)
+    n = model.nv
+    out, M, J = np.zeros(n), np.zeros((n, n)), np.zeros((3, n))
+    worst = {}
+    for k, (q, dq, tau, ddq, f_local) in enumerate(states(model, seed=len(name))):
+        fext, fw = world_forces(model, data, q, f_local)
+        checks = {}
+        rbd.aba(fm.mi, fm.mf, fm.grav, q, dq, tau, fw, *w.arrays, out)
+        checks["aba"] = (out.copy(), pin.aba(model, data, q, dq, tau, fext))
+        rbd.rnea(fm.mi, fm.mf, fm.grav, q, dq, ddq, fw, *w.arrays[:3], out)
+        checks["rnea"] = (out.copy(), pin.rnea(model, data, q, dq, ddq, fext))
+        rbd.gravity(fm.mi, fm.mf, fm.grav, q, *w.arrays[:3], out)
+        checks["g"] = (out.copy(), pin.computeGeneralizedGravity(model, data, q))
+        rbd.coriolis_t(fm.mi, fm.mf, q, dq, *w.arrays[:3], out)
+        checks["C^T dq"] = (out.copy(), pin.computeCoriolisMatrix(model, data, q, dq).T @ dq)
+        rbd.crba(fm.mi, fm.mf, q, *w.arrays[:3], M)
+        Mp = pin.crba(model, data, q)
+        checks["crba"] = (M.copy(), np.triu(Mp) + np.triu(Mp, 1).T)
+        # a point on the last body, offset in its joint frame
+        body = n - 1 - (k % n)
+        off = np.array([0.05, -0.02, 0.1])
+        rbd.placements(fm.mi, fm.mf, q, *w.arrays[:3])
+        R = w.fr[body, :9].reshape(3, 3)
+        p = w.fr[body, 9:] + R @ off
+        rbd.point_jacobian(fm.mi, w.vec, body, p[0], p[1], p[2], J)
+        pin.computeJointJacobians(model, data, q)
+        Jj = pin.getJointJacobian(model, data, body + 1, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).reshape(6, n)
+        Jp = Jj[:3] - pin.skew(p - data.oMi[body + 1].translation) @ Jj[3:]  # v_p = v_o + w x (p - o)
+        checks["point jacobian"] = (J.copy(), Jp)
+        tau_f = np.zeros(n)
+        F = f_local[0, :3]
+        rbd.force_torques(fm.mi, w.vec, body, p[0], p[1], p[2], F[0], F[1], F[2], tau_f)
+        checks["J^T F"] = (tau_f, Jp.T @ F)
+        for what, (got, ref) in checks.items():
+            ok, err = close(got, ref)
+            assert ok, f"{name} state {k}: {what} differs from Pinocchio by {err:.3g}"
+            worst[what] = max(worst.get(what, 0.0), err)
+    assert set(worst) == {"aba", "rnea", "g", "C^T dq", "crba", "point jacobian", "J^T F"}
+
+
+def test_the_flat_model_refuses_a_prismatic_joint():
+    model = pin.Model()
+    model.addJoint(0, pin.JointModelPZ(), pin.SE3.Identity(), "slider")
+    with pytest.raises(ValueError, match="slider.*revolute"):
+        rbd.FlatModel.from_pinocchio(model)
+
+
+def test_tree_arm_has_a_branch_and_unaligned_axes():
+    """The test robot is what it claims to be (else the agreement above would prove less)."""
+    model = ROBOTS["tree_arm"]
+    fm = rbd.FlatModel.from_pinocchio(model)
+    assert list(fm.mi) == [-1, 0, 1, 0, 3]  # j2 and j4 both hang on link 1
+    axes = fm.mf[:, rbd.AX:rbd.AX + 3]
+    unaligned = [a for a in axes if np.count_nonzero(np.abs(a) > 1e-12) > 1]
+    assert len(unaligned) == 2
+    assert {int(np.argmax(np.abs(a))) for a in axes if np.count_nonzero(np.abs(a) > 1e-12) == 1} == {0, 1, 2}
