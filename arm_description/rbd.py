@@ -253,8 +253,15 @@ def kinematics(mi, mf, q, dq, fr, vec, mat):
 @njit
 def aba(mi, mf, grav, q, dq, tau, fext, fr, vec, mat, sc, ddq):
     """ddq from tau (n,) and external spatial forces fext (n, 6) in world coordinates about the origin."""
-    n = q.shape[0]
     kinematics(mi, mf, q, dq, fr, vec, mat)
+    aba_terms(mi, grav, tau, fext, vec, mat, sc, ddq)
+
+
+@njit
+def aba_terms(mi, grav, tau, fext, vec, mat, sc, ddq):
+    """The articulated-body passes after `kinematics` (a caller that needs the kinematics itself, for
+    contact points, computes them once)."""
+    n = tau.shape[0]
     for i in range(n):
         IA = mat[i, 1]
         for r in range(6):

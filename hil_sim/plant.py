@@ -11,6 +11,9 @@ forces; the rotor side is diagonal. Friction is viscous plus Coulomb smoothed
 by tanh(v / v_smooth); joint limits are one-sided spring-damper end stops that
 never pull. A locked brake holds the rotor (theta' = 0).
 
+The whole control tick runs as one compiled kernel (hil_sim/kernels.py, on the rigid-body kernels of
+arm_description/rbd.py); this class prepares its flat arrays once and names them.
+
 Integration: classic RK4 with `substeps` steps per control tick (default 2 at
 1 kHz, h = 0.5 ms). The highest mode of the default 7-DoF arm (wrist rotor
 against link 7, about 650 rad/s) then has omega*h = 0.33, where RK4's
@@ -30,10 +33,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from . import kernels as kn
 from .contacts import Contact, ForceProfile, LinkPoint, SphereContact
-from arm_description import Robot
-
-LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+from arm_description import Robot, rbd
 
 
 @dataclass
@@ -60,6 +62,8 @@ class FlexibleJointPlant:
                  substeps: int = 2, gravity: bool = True, end_stops: bool = True,
                  stop_stiffness_Nm_rad: float = 2.0e4, stop_damping_Nms_rad: float = 50.0,
                  coulomb_smooth_rad_s: float = 0.01, integrator: str = "rk4"):
+        if integrator not in ("rk4", "euler"):
+            raise ValueError(f"integrator {integrator!r}: expected 'rk4' or 'euler'")
         self.robot = robot
         self.model = robot.model.copy()
         if not gravity:
@@ -69,29 +73,20 @@ class FlexibleJointPlant:
         self.forces = list(forces)
         for c in self.contacts + [f for f in self.forces if f.point is not None]:
             self._attach(c.point, c.name)
-        self.data = self.model.createData()
-        self.kdata = self.model.createData()  # kinematics of contact points, separate from ABA's
+        self.data = self.model.createData()  # Pinocchio's, for the tests' oracle and energy_J
+        self.kdata = self.model.createData()
         self.substeps = int(substeps)
         self.K = robot.array("stiffness_Nm_rad")
         self.D = robot.array("damping_Nms_rad")
         self.B = robot.array("B_kgm2")
-        self.fv_link = robot.array("friction_viscous_link_Nms_rad")
-        self.fc_link = robot.array("friction_coulomb_link_Nm")
-        self.fv_motor = robot.array("friction_viscous_motor_Nms_rad")
-        self.fc_motor = robot.array("friction_coulomb_motor_Nm")
-        self.has_friction = bool(np.any(self.fv_link) or np.any(self.fc_link) or np.any(self.fv_motor)
-                                 or np.any(self.fc_motor))
-        self.v_smooth = float(coulomb_smooth_rad_s)
-        self._inv_vs = 1.0 / self.v_smooth
         self.q_min = robot.array("q_min_rad")
         self.q_max = robot.array("q_max_rad")
+        self.fc_link = robot.array("friction_coulomb_link_Nm")
         self.end_stops = end_stops
-        self._q_min_l, self._q_max_l = self.q_min.tolist(), self.q_max.tolist()
-        self._stops_near: list[int] = []  # joints within reach of an end stop this tick
-        self._q_mid = 0.5 * (self.q_max + self.q_min)
-        self._q_half = 0.5 * (self.q_max - self.q_min) - 0.05
         self.k_stop = float(stop_stiffness_Nm_rad)
         self.d_stop = float(stop_damping_Nms_rad)
+        self.v_smooth = float(coulomb_smooth_rad_s)
+        self.integrator = integrator
         # state x = [P, V]: P = (q, theta, one displacement per transient body region), V = its rates
         self.body_index = {}
         k = 2 * n
@@ -102,38 +97,93 @@ class FlexibleJointPlant:
         self.npos = k
         self.x = np.zeros(2 * k)
         self._bodies = [(c, self.body_index[c.name]) for c in self.contacts if c.name in self.body_index]
-        self._refresh_body_consts()
-        self._link_forces = [f for f in self.forces if f.point is not None]
-        self._joint_forces = [f for f in self.forces if f.joint]
-        self.integrator = integrator
-        self._build_linear()
-        self._build_buffers()
+        self.flat = rbd.FlatModel.from_pinocchio(self.model)
+        self.work = rbd.Work(n)
+        self._build_arrays()
         self.t_s = 0.0
-        self.tau_m_Nm = np.zeros(n)
-        self.free = np.ones(n)  # 1 where the rotor turns, 0 where the brake locks it
-        self._invB_free = 1.0 / self.B
-        self._fext = pin.StdVec_Force()
-        for _ in range(self.model.njoints):
-            self._fext.append(pin.Force.Zero())
-        self._zero_force = pin.Force.Zero()
-        self._fext_set: list[int] = []  # links whose entry in _fext is not zero
-        self._parents = [int(i) for i in self.model.parents]
-        self._near: list = []
-        self._near_consts: list = []  # per near contact: (contact, frame id, plane or None, k, d, body index)
-        self._pending = None
         self.truth = {c.name: ContactTruth(c.name, c.point.link) for c in self.contacts}
         for f in self.forces:
             self.truth[f.name] = ContactTruth(f.name, f.point.link if f.point else f.joint)
+        self._truth_order = [self.truth[c.name] for c in self.contacts + self.forces]
+        self._tau_ext = np.zeros(n)
         self.tau_ext_Nm = np.zeros(n)  # true external joint torque at the end of the last tick
 
     # ---- setup
+    def _build_arrays(self) -> None:
+        """The kernel's constants and work arrays (layouts in hil_sim/kernels.py), once."""
+        n, rb = self.n, self.robot
+        pj = np.zeros((n, kn.PJ_COLS))
+        pj[:, kn.K_], pj[:, kn.D_], pj[:, kn.B_] = self.K, self.D, self.B
+        pj[:, kn.FVL] = rb.array("friction_viscous_link_Nms_rad")
+        pj[:, kn.FCL] = self.fc_link
+        pj[:, kn.FVM] = rb.array("friction_viscous_motor_Nms_rad")
+        pj[:, kn.FCM] = rb.array("friction_coulomb_motor_Nm")
+        pj[:, kn.QMIN], pj[:, kn.QMAX] = self.q_min, self.q_max
+        self._pj = pj
+        pc = np.zeros(kn.PC_LEN)
+        pc[kn.INV_VS] = 1.0 / self.v_smooth
+        pc[kn.K_STOP], pc[kn.D_STOP] = self.k_stop, self.d_stop
+        pc[kn.END_STOPS] = 1.0 if self.end_stops else 0.0
+        pc[kn.INTEGRATOR] = 0.0 if self.integrator == "rk4" else 1.0
+        self._pc = pc
+        nc, nf = len(self.contacts), len(self.forces)
+        self._ci = np.full((nc, 3), -1, dtype=np.int64)
+        self._cf = np.zeros((nc, kn.CF_COLS))
+        for k, c in enumerate(self.contacts):
+            row = self._cf[k]
+            self._ci[k, kn.BODY] = c.point.link - 1
+            row[kn.OFF:kn.OFF + 3] = c.point.offset_m
+            if isinstance(c, SphereContact):
+                self._ci[k, kn.KIND] = kn.SPHERE
+                row[kn.SURF:kn.SURF + 3] = c.center_m
+                row[kn.RAD] = c.radius_m
+            else:
+                self._ci[k, kn.KIND] = kn.PLANE
+                row[kn.SURF:kn.SURF + 3] = c.surface_m
+                row[kn.NRM:kn.NRM + 3] = c.normal
+            row[kn.KC], row[kn.DC] = c.stiffness_N_m, c.damping_Ns_m
+            if c.name in self.body_index:
+                self._ci[k, kn.STATE] = self.body_index[c.name]
+                row[kn.KRET], row[kn.DRET] = c.return_stiffness_N_m, c.return_damping_Ns_m
+                row[kn.MASS] = c.region.mass_kg
+            else:
+                row[kn.MASS] = 1.0  # unused: no state
+        self._fi = np.full((nf, 3), -1, dtype=np.int64)
+        self._ff = np.zeros((nf, kn.FF_COLS))
+        shapes = {"step": kn.STEP, "ramp": kn.RAMP, "pulse": kn.PULSE}
+        for k, f in enumerate(self.forces):
+            if f.shape not in shapes:
+                raise ValueError(f"{f.name}: shape {f.shape!r}: expected one of {', '.join(shapes)}")
+            self._fi[k, kn.SHAPE] = shapes[f.shape]
+            self._ff[k, kn.START], self._ff[k, kn.AMP], self._ff[k, kn.DUR] = f.start_s, f.amplitude, f.duration_s
+            if f.joint:
+                self._fi[k, kn.FJOINT] = f.joint - 1
+            else:
+                self._fi[k, kn.FBODY] = f.point.link - 1
+                self._ff[k, kn.FOFF:kn.FOFF + 3] = f.point.offset_m
+                self._ff[k, kn.FDIR:kn.FDIR + 3] = f.direction
+        self._u = np.zeros((4, n))
+        self._u[1] = 1.0  # rotors free
+        self._sv = np.zeros(kn.SV_LEN)
+        self._ws = np.zeros((5, 2 * self.npos))
+        self._wn = np.zeros((2, n))
+        self._wf = np.zeros((n + 1, 6))
+        self._truth_F = np.zeros((nc + nf, 3))
+        self._truth_mag = np.zeros(nc + nf)
+
+    def _mass_matrix(self, q_rad: np.ndarray) -> np.ndarray:
+        M = np.zeros((self.n, self.n))
+        fm = self.flat
+        rbd.crba(fm.mi, fm.mf, np.ascontiguousarray(q_rad, dtype=float), *self.work.arrays[:3], M)
+        return M
+
     def stability_margins(self, q_rad: np.ndarray, dt_s: float) -> dict[str, np.ndarray]:
         """Per joint at configuration q: omega*h of the free-rotor spring mode and the damping rate * h.
 
         RK4 is stable for omega*h < 2.8 on the imaginary axis and rate*h < 2.78 on the real one; the
         energy test's accuracy holds for omega*h below about 0.4 (docs/PLANT.md).
         """
-        M = pin.crba(self.model, self.data, np.asarray(q_rad, float))
+        M = self._mass_matrix(q_rad)
         inv = 1.0 / np.diag(M) + 1.0 / self.B
         h = dt_s / self.substeps
         return dict(omega_h=np.sqrt(self.K * inv) * h, damping_h=(self.D + self.fc_link / self.v_smooth) * inv * h)
@@ -172,8 +222,21 @@ class FlexibleJointPlant:
     def dtheta(self) -> np.ndarray:
         return self.x[self.npos + self.n: self.npos + 2 * self.n]
 
+    @property
+    def tau_m_Nm(self) -> np.ndarray:
+        """The motor torques acting now."""
+        return self._u[0].copy()
+
+    @property
+    def free(self) -> np.ndarray:
+        """1 where the rotor turns, 0 where the brake locks it."""
+        return self._u[1].copy()
+
     def gravity_Nm(self, q: np.ndarray) -> np.ndarray:
-        return pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, float)).copy()
+        g = np.zeros(self.n)
+        fm = self.flat
+        rbd.gravity(fm.mi, fm.mf, fm.grav, np.ascontiguousarray(q, dtype=float), *self.work.arrays[:3], g)
+        return g
 
     def set_state(self, q_rad, theta_rad=None, dq_rad_s=None, dtheta_rad_s=None) -> None:
         """Set the state; theta defaults to the static equilibrium q + K^-1 g(q)."""
@@ -186,199 +249,16 @@ class FlexibleJointPlant:
         self.x[npos + n:npos + 2 * n] = 0.0 if dtheta_rad_s is None else dtheta_rad_s
 
     # ---- dynamics
-    def _contact_forces(self, t: float, x: np.ndarray):
-        """World forces on the robot at each pressing contact and scripted link force; body forces.
-
-        Entries are (contact, p, F, spatial force about the world origin): p the world point (array),
-        F the world force (3 floats). A near contact that does not press makes no entry (its gap is all
-        it costs), so a stage without any pressing contact runs the plain ABA. Plane contacts work in
-        plain floats on the constants `_prepare_tick` took for this tick (a 3-vector numpy operation
-        costs more than its arithmetic).
-        """
-        n, npos = self.n, self.npos
-        model, kd = self.model, self.kdata
-        q, dq = x[:n], x[npos:npos + n]
-        pin.forwardKinematics(model, kd, q, dq)
-        out = []
-        body_force: dict[str, float] = {}
-        for c, fid, plane, k_c, d_c, kb in self._near_consts:
-            p = pin.updateFramePlacement(model, kd, fid).translation  # returns data.oMf[fid]
-            px, py, pz = p.tolist()
-            if plane is None:  # a sphere: its normal depends on where the point is
-                nx, ny, nz = c.normal_at(p).tolist()
-                gap, ds = c.gap_m(p), 0.0
-            else:
-                sx, sy, sz, nx, ny, nz = plane
-                s, ds = (float(x[kb]), float(x[npos + kb])) if kb is not None else (0.0, 0.0)
-                gap = (px - sx) * nx + (py - sy) * ny + (pz - sz) * nz - s
-            if gap >= 0.0:
-                continue
-            vx, vy, vz = pin.getFrameVelocity(model, kd, fid, LWA).linear.tolist()
-            f = -k_c * gap - d_c * (vx * nx + vy * ny + vz * nz - ds)
-            if f <= 0.0:
-                continue  # separating faster than the spring pushes: the damper never pulls
-            out.append(self._entry(c, p, (f * nx, f * ny, f * nz)))
-            if kb is not None:
-                body_force[c.name] = f
-        for fp in self._link_forces:
-            p = pin.updateFramePlacement(model, kd, fp.point.frame_id).translation
-            out.append(self._entry(fp, p, tuple((fp.value(t) * fp.direction).tolist())))
-        return out, body_force
-
-    @staticmethod
-    def _entry(c, p: np.ndarray, F: tuple[float, float, float]) -> tuple:
-        px, py, pz = p.tolist()
-        fx, fy, fz = F
-        # the force at p as a spatial force about the world origin: (F, p x F)
-        return c, p, F, pin.Force(np.array((fx, fy, fz, py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx)))
-
-    def _build_linear(self) -> None:
-        """The affine part of the joint torques as one matrix product.
-
-        y = L @ x + b gives [tau_link, tau_rotor]: tau_link = tau_J - f_v,link q',
-        tau_rotor = tau_m - tau_J - f_v,motor theta', with tau_J = K (theta - q) + D (theta' - q').
-        Only the smoothed Coulomb terms, end stops and contact forces remain per stage.
-        """
-        n, npos = self.n, self.npos
-        L = np.zeros((2 * n, 2 * npos))
-        for j in range(n):
-            q, th, dq, dth = j, n + j, npos + j, npos + n + j
-            for row, sign in ((j, 1.0), (n + j, -1.0)):
-                L[row, q] -= sign * self.K[j]
-                L[row, th] += sign * self.K[j]
-                L[row, dq] -= sign * self.D[j]
-                L[row, dth] += sign * self.D[j]
-            L[j, dq] -= self.fv_link[j]
-            L[n + j, dth] -= self.fv_motor[j]
-        self._L = L
-        self._b = np.zeros(2 * n)
-        self._fc = np.concatenate([self.fc_link, self.fc_motor])
-        self._has_coulomb = bool(np.any(self._fc))
-
-    def _build_buffers(self) -> None:
-        """Preallocated RK4 stage arrays and their views: a stage writes in place instead of building
-        ~10 temporaries (each small numpy call costs ~0.4 us here, about its whole arithmetic)."""
-        n, npos = self.n, self.npos
-        size = 2 * npos
-        self._K = np.empty((4, size))
-        self._K_rows = list(self._K)
-        self._k_parts = [(k[:npos], k[npos:npos + n], k[npos + n:npos + 2 * n], k[npos + 2 * n:]) for k in self._K]
-        self._xs = xs = np.empty(size)  # the state a stage is evaluated at
-        self._xs_parts = (xs[:n], xs[npos:npos + n], xs[npos:npos + 2 * n], xs[npos:])
-        self._y = np.empty(2 * n)
-        self._y_link, self._y_rotor = self._y[:n], self._y[n:]
-        self._coulomb = np.empty(2 * n)
-        self._w = np.empty(4)
+    def _args(self):
+        fm = self.flat
+        return (fm.mi, fm.mf, fm.grav, self._pj, self._pc, self._ci, self._cf, self._fi, self._ff)
 
     def derivative(self, t: float, x: np.ndarray) -> np.ndarray:
         """x' = [V, accelerations of q, theta and the body displacements] at (t, x), as a new array."""
-        np.copyto(self._xs, x)
-        self._stage(t, 0)
-        return self._K[0].copy()
-
-    def _stage(self, t: float, i: int) -> None:
-        """x' at (t, self._xs) into stage row i."""
-        n = self.n
-        xs = self._xs
-        q, dq, v, vel = self._xs_parts
-        y = self._y
-        np.dot(self._L, xs, out=y)
-        y += self._b
-        if self._has_coulomb:
-            c = self._coulomb
-            np.multiply(v, self._inv_vs, out=c)
-            np.tanh(c, out=c)
-            c *= self._fc
-            y -= c
-        tau_link = self._y_link
-        if self._stops_near:
-            tau_link = tau_link + self._stop_torque(q, dq)
-        if self._joint_forces:
-            tau_link = tau_link.copy()
-            for fp in self._joint_forces:
-                tau_link[fp.joint - 1] += fp.value(t)
-        k_pos, k_link, k_rotor, k_body = self._k_parts[i]
-        k_pos[:] = vel
-        np.multiply(self._y_rotor, self._invB_free, out=k_rotor)
-        if not (self._near or self._link_forces or self._bodies):
-            k_link[:] = pin.aba(self.model, self.data, q, dq, tau_link)
-            return
-        forces, body_force = self._contact_forces(t, xs) if (self._near or self._link_forces) else ([], {})
-        if forces:
-            fext = self._fext
-            for jid in self._fext_set:  # only the links that carried a force last time
-                fext[jid] = self._zero_force
-            per_link: dict[int, pin.Force] = {}
-            for c, _, _, f in forces:
-                jid = c.point.link
-                per_link[jid] = per_link[jid] + f if jid in per_link else f
-            oMi_all = self.kdata.oMi
-            for jid, f in per_link.items():
-                fext[jid] = oMi_all[jid].actInv(f)  # moved into the joint frame
-            self._fext_set = list(per_link)
-            k_link[:] = pin.aba(self.model, self.data, q, dq, tau_link, fext)
-        else:
-            k_link[:] = pin.aba(self.model, self.data, q, dq, tau_link)
-        npos = self.npos
-        for name, k, k_ret, d_ret, mass in self._body_consts:
-            # the region is pushed along -normal by the contact force; a weak, critically damped
-            # return spring (the person's posture) brings it back
-            s_m, ds_m = float(xs[k]), float(xs[npos + k])
-            k_body[k - 2 * n] = (-body_force.get(name, 0.0) - k_ret * s_m - d_ret * ds_m) / mass
-
-    def _refresh_body_consts(self) -> None:
-        """The body regions' constants for the coming stages (a property such as the critical damping
-        costs a square root per call); taken again each tick, so a changed setting is seen."""
-        self._body_consts = [(c.name, k, c.return_stiffness_N_m, c.return_damping_Ns_m, c.region.mass_kg)
-                             for c, k in self._bodies]
-
-    def _stop_torque(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        """One-sided spring-damper end stops that never pull, on the joints near a stop this tick.
-
-        Plain floats over those few joints: four numpy where/maximum calls on all joints cost
-        ~12 us per RK4 stage, this ~1 us (the others are inside their range all tick, torque 0).
-        """
-        out = np.zeros(self.n)
-        k, d = self.k_stop, self.d_stop
-        for j in self._stops_near:
-            qj, dqj = float(q[j]), float(dq[j])
-            over = qj - self._q_max_l[j]
-            if over > 0.0:
-                out[j] = -max(0.0, k * over + d * dqj)
-                continue
-            under = qj - self._q_min_l[j]
-            if under < 0.0:
-                out[j] = max(0.0, -k * under - d * dqj)
+        out = np.zeros(2 * self.npos)
+        kn.plant_derivative(*self._args(), self._u, float(t), np.ascontiguousarray(x, dtype=float).copy(), out,
+                            *self.work.arrays, self._wn, self._wf)
         return out
-
-    def _prepare_tick(self, dt_s: float) -> None:
-        """Decide once per tick which contacts and end stops can act, so far ones cost nothing."""
-        n, npos = self.n, self.npos
-        q, dq = self.x[:n], self.x[npos:npos + n]
-        if self.end_stops:
-            # a stop can act within this tick if q is within 50 mrad of it: no joint moves 50 mrad in a
-            # tick below 50 rad/s, far beyond any drive's speed
-            self._stops_near = np.flatnonzero(np.abs(q - self._q_mid) > self._q_half).tolist()
-        self._refresh_body_consts()
-        if not self.contacts:
-            self._near, self._near_consts = [], []
-            return
-        pin.forwardKinematics(self.model, self.kdata, q, dq)
-        near = []
-        for c in self.contacts:
-            fid = c.point.frame_id
-            p = pin.updateFramePlacement(self.model, self.kdata, fid).translation
-            v = pin.getFrameVelocity(self.model, self.kdata, fid, LWA).linear
-            k = self.body_index.get(c.name)
-            s, ds = (self.x[k], self.x[npos + k]) if k is not None else (0.0, 0.0)
-            margin = (float(np.linalg.norm(v)) + abs(ds)) * dt_s * 2.0 + 0.002
-            if c.gap_m(p, s) < margin:
-                near.append(c)
-        self._near = near
-        self._near_consts = [
-            (c, c.point.frame_id, None if isinstance(c, SphereContact) else
-             (*c.surface_m.tolist(), *c.normal.tolist()), c.stiffness_N_m, c.damping_Ns_m, self.body_index.get(c.name))
-            for c in near]
 
     def step(self, dt_s: float, tau_m_Nm: np.ndarray | None = None, brake: np.ndarray | None = None,
              delay_s: float = 0.0) -> None:
@@ -387,53 +267,18 @@ class FlexibleJointPlant:
         New torques and brake states take effect `delay_s` into the tick (rounded up to a substep
         boundary): the bus and driver latency between the sensor sample and the command's effect.
         """
-        npos = self.npos
-        self._pending = None
+        u, sv = self._u, self._sv
+        sv[kn.PENDING] = 0.0
         if tau_m_Nm is not None or brake is not None:
-            if delay_s > 0.0:
-                self._pending = (tau_m_Nm, brake, delay_s)
-            else:
-                self._apply_inputs(tau_m_Nm, brake)
-        self._prepare_tick(dt_s)
-        h = dt_s / self.substeps
-        x, t, stage = self.x, self.t_s, self._stage
-        xs, (k1, k2, k3, _) = self._xs, self._K_rows
-        t_start = t
-        if self.integrator == "rk4":
-            w = self._w
-            w[:] = (h / 6.0, h / 3.0, h / 3.0, h / 6.0)
-            half = 0.5 * h
-            for _ in range(self.substeps):
-                x = self._switch_inputs_if_due(x, t - t_start)
-                np.copyto(xs, x)
-                stage(t, 0)
-                np.multiply(k1, half, out=xs)
-                xs += x
-                stage(t + half, 1)
-                np.multiply(k2, half, out=xs)
-                xs += x
-                stage(t + half, 2)
-                np.multiply(k3, h, out=xs)
-                xs += x
-                stage(t + h, 3)
-                x = x + w @ self._K  # x + h (k1 + 2 k2 + 2 k3 + k4) / 6 in one product
-                t += h
-        else:
-            # semi-implicit (symplectic) Euler, first order: kept as the cheap reference
-            # that the RK4 choice is measured against (docs/PLANT.md)
-            for _ in range(self.substeps):
-                x = self._switch_inputs_if_due(x, t - t_start)
-                np.copyto(xs, x)
-                stage(t, 0)
-                v = x[npos:] + h * k1[npos:]
-                x = np.concatenate((x[:npos] + h * v, v))
-                t += h
-        self.x = x
-        if self._pending is not None:  # a delay of a whole tick or more: effective from the next tick
-            self._apply_inputs(*self._pending[:2])
-            self._pending = None
+            u[2] = u[0] if tau_m_Nm is None else tau_m_Nm
+            u[3] = u[1] if brake is None else 1.0 - np.asarray(brake, float)
+            sv[kn.PENDING] = 1.0
+            sv[kn.DELAY] = max(0.0, float(delay_s))
+        kn.plant_tick(*self._args(), self.x, u, sv, float(self.t_s), float(dt_s), self.substeps,
+                      self._ws, *self.work.arrays, self._wn, self._wf, self._truth_F, self._truth_mag,
+                      self._tau_ext)
         self.t_s = self.t_s + dt_s
-        self._update_truth()
+        self._record_truth()
 
     def effective_delay_s(self, dt_s: float, delay_s: float) -> float:
         """When into a tick of dt_s inputs given with delay_s take effect: the first substep boundary at or
@@ -443,75 +288,37 @@ class FlexibleJointPlant:
         h = dt_s / self.substeps
         return min(dt_s, math.ceil(delay_s / h - 1e-12 / h) * h)
 
-    def _switch_inputs_if_due(self, x: np.ndarray, elapsed_s: float) -> np.ndarray:
-        """At the first substep boundary at or after the command delay, the new inputs take effect."""
-        if self._pending is not None and elapsed_s >= self._pending[2] - 1e-12:
-            self.x = x
-            self._apply_inputs(*self._pending[:2])
-            self._pending = None
-            return self.x
-        return x
-
-    def _apply_inputs(self, tau_m_Nm, brake) -> None:
-        n, npos = self.n, self.npos
-        if tau_m_Nm is not None:
-            self.tau_m_Nm = np.asarray(tau_m_Nm, float)
-            self._b[n:] = self.tau_m_Nm
-        if brake is not None:
-            free = 1.0 - np.asarray(brake, float)
-            self.x[npos + n:npos + 2 * n] *= free  # an engaging brake stops the rotor
-            self.free = free
-            self._invB_free = free / self.B
-
     # ---- ground truth
-    def _update_truth(self) -> None:
-        n = self.n
-        tau_ext = np.zeros(n)
-        forces = []
-        if self._near or self._link_forces:
-            forces, _ = self._contact_forces(self.t_s, self.x)
-        active = {id(c): (p, np.array(F)) for c, p, F, _ in forces}
-        for c in self.contacts + self.forces:
-            tr = self.truth[c.name]
-            if c in self.forces and c.joint:
-                F = np.zeros(3)
-                mag = abs(c.value(self.t_s))
-                tau_ext[c.joint - 1] += c.value(self.t_s)
-            elif id(c) in active:
-                p, F = active[id(c)]
-                tau_ext += self.joint_torques_of_force(c.point.link, p, F)
-                mag = float(np.linalg.norm(F))
-            else:
-                F, mag = np.zeros(3), 0.0
-            tr.force_N = F
+    def update_truth(self) -> None:
+        """The ground truth at the current state and time (step does this after every tick)."""
+        kn.truth(self.flat.mi, self.flat.mf, self._ci, self._cf, self._fi, self._ff, self.x, float(self.t_s),
+                 *self.work.arrays[:3], self._wf[self.n], self._truth_F, self._truth_mag, self._tau_ext)
+        self._record_truth()
+
+    def _record_truth(self) -> None:
+        t = self.t_s
+        self.tau_ext_Nm = self._tau_ext.copy()  # a new array per tick: a consumer may keep the last one
+        for k, tr in enumerate(self._truth_order):
+            mag = float(self._truth_mag[k])
+            tr.force_N = self._truth_F[k].copy()
             was = tr.in_contact
             tr.in_contact = mag > 1e-9
             if tr.in_contact and not was and tr.onset_s is None:
-                tr.onset_s = self.t_s
+                tr.onset_s = t
             if was and not tr.in_contact:
-                tr.release_s = self.t_s
-            tr.peak_force_N = max(tr.peak_force_N, mag)
-        self.tau_ext_Nm = tau_ext
+                tr.release_s = t
+            if mag > tr.peak_force_N:
+                tr.peak_force_N = mag
 
     def joint_torques_of_force(self, link: int, p_world: np.ndarray, F_world: np.ndarray) -> np.ndarray:
-        """J_p^T F from the joint axes: tau_j = z_j . ((p - o_j) x F) for each joint j moving the point.
-
-        Written from the geometry (not pin's Jacobian) so tests can check it against
-        pin.computeFrameJacobian independently. Uses self.kdata's kinematics.
-        """
-        tau = [0.0] * self.n
-        px, py, pz = p_world.tolist()
-        fx, fy, fz = F_world.tolist()
-        oMi_all, parents = self.kdata.oMi, self._parents
-        j = link
-        while j > 0:  # in plain floats: a 3-vector numpy op costs more than its arithmetic
-            oMi = oMi_all[j]
-            zx, zy, zz = oMi.rotation[:, 2].tolist()
-            ox, oy, oz = oMi.translation.tolist()
-            rx, ry, rz = px - ox, py - oy, pz - oz
-            tau[j - 1] = zx * (ry * fz - rz * fy) + zy * (rz * fx - rx * fz) + zz * (rx * fy - ry * fx)
-            j = parents[j]
-        return np.array(tau)
+        """J_p^T F at the current state for a world force F at world point p on `link` (1..n)."""
+        fm = self.flat
+        rbd.placements(fm.mi, fm.mf, np.ascontiguousarray(self.q), *self.work.arrays[:3])
+        tau = np.zeros(self.n)
+        px, py, pz = (float(v) for v in p_world)
+        fx, fy, fz = (float(v) for v in F_world)
+        rbd.force_torques(fm.mi, self.work.vec, link - 1, px, py, pz, fx, fy, fz, tau)
+        return tau
 
     def energy_J(self) -> dict[str, float]:
         """Link kinetic + potential, rotor kinetic, spring, end-stop and contact/body energies."""

@@ -167,8 +167,7 @@ def test_contact_torques_equal_J_transpose_F_from_pinocchios_frame_jacobian(link
     wall = WallContact("wall", point, surface_m=p0 + np.array([0.005, 0.0, 0.0]), normal=np.array([1.0, 0, 0]))
     plant = FlexibleJointPlant(robot, contacts=[wall])
     plant.set_state(q)
-    plant._prepare_tick(0.001)
-    plant._update_truth()
+    plant.update_truth()
     F = plant.truth["wall"].force_N
     assert np.linalg.norm(F) == pytest.approx(wall.stiffness_N_m * 0.005, rel=1e-6)
     # independent: Pinocchio's frame Jacobian at the contact frame, LOCAL_WORLD_ALIGNED
@@ -179,8 +178,6 @@ def test_contact_torques_equal_J_transpose_F_from_pinocchios_frame_jacobian(link
     # and the plant applies what it reports: ABA with the contact as an external force equals ABA with J^T F
     x = plant.x.copy()
     a_contact = plant.derivative(0.0, x)[plant.npos:plant.npos + 7]
-    plant.contacts, plant._near = [], []
-    plant.forces = []
     tau_J = robot.array("stiffness_Nm_rad") * (plant.theta - plant.q)
     a_torque = pin.aba(plant.model, plant.model.createData(), q, np.zeros(7), tau_J + J.T @ F)
     np.testing.assert_allclose(a_contact, a_torque, rtol=1e-7, atol=1e-7)

@@ -1,0 +1,259 @@
+"""The simulator's compiled kernels: the plant's whole control tick (RK4 substeps, springs, dampers,
+friction, end stops, contacts and body regions, scripted loads, the command-delay switch, ground
+truth). `FlexibleJointPlant` (plant.py) prepares the flat arrays once and names them.
+
+Array layouts (built by plant.py; the column constants below are the one definition):
+- pj (n, PJ_COLS): per joint K, D, B, link/motor viscous and Coulomb friction, q range
+- pc (PC_LEN,): 1/v_smooth, end-stop stiffness and damping, end stops on, integrator (0 RK4, 1 Euler)
+- ci (nc, 3) int: contact kind (0 plane, 1 sphere), body (0-based), state index of its body region or -1
+- cf (nc, CF_COLS): offset in the body's joint frame, surface point or centre, normal, radius,
+  stiffness, damping, return stiffness, return damping, region mass
+- fi (nf, 3) int: load shape (0 step, 1 ramp, 2 pulse), joint (0-based) or -1, body or -1
+- ff (nf, FF_COLS): start, amplitude, duration, offset, world direction
+- x: state [P, V], P = (q, theta, body displacements), V their rates
+- u (4, n): applied motor torque, rotor free (1) or braked (0); the pending ones
+- sv (SV_LEN,): pending inputs (0/1), their delay into the tick
+- ws (5, size): the four RK4 stage rows and the stage state; wn (2, n): link torque, ddq;
+  wf (n + 1, 6): external spatial forces per body, then a point's state (p, v)
+- truth_F (nc + nf, 3), truth_mag (nc + nf,), tau_ext (n,): ground truth after the tick
+"""
+from __future__ import annotations
+
+import math
+
+from arm_description import rbd
+from arm_description.jit import njit
+
+# pj columns
+K_, D_, B_, FVL, FCL, FVM, FCM, QMIN, QMAX = range(9)
+PJ_COLS = 9
+# pc entries
+INV_VS, K_STOP, D_STOP, END_STOPS, INTEGRATOR = range(5)
+PC_LEN = 5
+# ci columns
+KIND, BODY, STATE = range(3)
+PLANE, SPHERE = 0, 1
+# cf columns
+OFF = 0  # (3)
+SURF = 3  # surface point or sphere centre (3)
+NRM = 6  # outward normal (3)
+RAD, KC, DC, KRET, DRET, MASS = 9, 10, 11, 12, 13, 14
+CF_COLS = 15
+# fi columns / shapes
+SHAPE, FJOINT, FBODY = range(3)
+STEP, RAMP, PULSE = range(3)
+# ff columns
+START, AMP, DUR, FOFF, FDIR = 0, 1, 2, 3, 6
+FF_COLS = 9
+# sv entries
+PENDING, DELAY = range(2)
+SV_LEN = 2
+
+
+@njit
+def load_value(fi, ff, k, t_s):
+    """A scripted load's value at t_s (N or Nm)."""
+    dt = t_s - ff[k, START]
+    if dt < 0.0:
+        return 0.0
+    shape = fi[k, SHAPE]
+    if shape == STEP:
+        return ff[k, AMP]
+    if shape == RAMP:
+        d = ff[k, DUR]
+        return ff[k, AMP] * min(1.0, dt / d) if d > 0.0 else ff[k, AMP]
+    return ff[k, AMP] if dt < ff[k, DUR] else 0.0
+
+
+@njit
+def contact_force(ci, cf, c, x, npos, pt):
+    """The pressing force along the normal of contact c at the point state pt (p, v), and the normal.
+
+    Returns (f, nx, ny, nz); f <= 0 means no force (not touching, or separating faster than the spring
+    pushes: the damper never pulls).
+    """
+    px, py, pz = pt[0], pt[1], pt[2]
+    if ci[c, KIND] == SPHERE:
+        dx, dy, dz = px - cf[c, SURF], py - cf[c, SURF + 1], pz - cf[c, SURF + 2]
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if d > 1e-12:
+            nx, ny, nz = dx / d, dy / d, dz / d
+        else:
+            nx, ny, nz = 0.0, 0.0, 1.0
+        gap, ds = d - cf[c, RAD], 0.0
+    else:
+        nx, ny, nz = cf[c, NRM], cf[c, NRM + 1], cf[c, NRM + 2]
+        kb = ci[c, STATE]
+        s, ds = (x[kb], x[npos + kb]) if kb >= 0 else (0.0, 0.0)
+        gap = (px - cf[c, SURF]) * nx + (py - cf[c, SURF + 1]) * ny + (pz - cf[c, SURF + 2]) * nz - s
+    if gap >= 0.0:
+        return 0.0, nx, ny, nz
+    f = -cf[c, KC] * gap - cf[c, DC] * (pt[3] * nx + pt[4] * ny + pt[5] * nz - ds)
+    return f, nx, ny, nz
+
+
+@njit
+def stage(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t, xs, kout, fr, vec, mat, sc, wn, wf, pt):
+    """x' at (t, xs) into kout."""
+    n = pj.shape[0]
+    npos = xs.shape[0] // 2
+    inv_vs = pc[INV_VS]
+    tau_link, ddq = wn[0], wn[1]
+    for j in range(n):
+        q, th, dq, dth = xs[j], xs[n + j], xs[npos + j], xs[npos + n + j]
+        tau_J = pj[j, K_] * (th - q) + pj[j, D_] * (dth - dq)
+        tl = tau_J - pj[j, FVL] * dq - pj[j, FCL] * math.tanh(dq * inv_vs)
+        if pc[END_STOPS] != 0.0:
+            # one-sided spring-damper end stops that never pull
+            over = q - pj[j, QMAX]
+            under = q - pj[j, QMIN]
+            if over > 0.0:
+                tl -= max(0.0, pc[K_STOP] * over + pc[D_STOP] * dq)
+            elif under < 0.0:
+                tl += max(0.0, -pc[K_STOP] * under - pc[D_STOP] * dq)
+        tau_link[j] = tl
+        rotor = u[0, j] - tau_J - pj[j, FVM] * dth - pj[j, FCM] * math.tanh(dth * inv_vs)
+        kout[npos + n + j] = rotor * u[1, j] / pj[j, B_]
+    for k in range(fi.shape[0]):
+        if fi[k, FJOINT] >= 0:
+            tau_link[fi[k, FJOINT]] += load_value(fi, ff, k, t)
+    for k in range(npos):
+        kout[k] = xs[npos + k]
+    for i in range(n):
+        for k in range(6):
+            wf[i, k] = 0.0
+    rbd.kinematics(mi, mf, xs[:n], xs[npos:npos + n], fr, vec, mat)
+    # body regions: pushed along -normal by the contact force, brought back by a weak return spring
+    for c in range(ci.shape[0]):
+        kb = ci[c, STATE]
+        if kb >= 0:
+            kout[npos + kb] = (-cf[c, KRET] * xs[kb] - cf[c, DRET] * xs[npos + kb]) / cf[c, MASS]
+    for c in range(ci.shape[0]):
+        b = ci[c, BODY]
+        rbd.point_state(fr, vec, b, cf[c, OFF:OFF + 3], pt)
+        f, nx, ny, nz = contact_force(ci, cf, c, xs, npos, pt)
+        if f <= 0.0:
+            continue
+        add_point_force(wf, b, pt, f * nx, f * ny, f * nz)
+        kb = ci[c, STATE]
+        if kb >= 0:
+            kout[npos + kb] -= f / cf[c, MASS]
+    for k in range(fi.shape[0]):
+        b = fi[k, FBODY]
+        if b >= 0:
+            rbd.point_state(fr, vec, b, ff[k, FOFF:FOFF + 3], pt)
+            v = load_value(fi, ff, k, t)
+            add_point_force(wf, b, pt, v * ff[k, FDIR], v * ff[k, FDIR + 1], v * ff[k, FDIR + 2])
+    rbd.aba_terms(mi, grav, tau_link, wf, vec, mat, sc, ddq)
+    for j in range(n):
+        kout[npos + j] = ddq[j]
+
+
+@njit
+def add_point_force(wf, b, pt, fx, fy, fz):
+    """The world force F at world point p as a spatial force about the origin, (F, p x F), on body b."""
+    px, py, pz = pt[0], pt[1], pt[2]
+    wf[b, 0] += fx
+    wf[b, 1] += fy
+    wf[b, 2] += fz
+    wf[b, 3] += py * fz - pz * fy
+    wf[b, 4] += pz * fx - px * fz
+    wf[b, 5] += px * fy - py * fx
+
+
+@njit
+def apply_pending(u, x, npos, n, sv):
+    """The new inputs take effect: an engaging brake stops the rotor."""
+    for j in range(n):
+        u[0, j] = u[2, j]
+        u[1, j] = u[3, j]
+        x[npos + n + j] *= u[1, j]
+    sv[PENDING] = 0.0
+
+
+@njit
+def plant_tick(mi, mf, grav, pj, pc, ci, cf, fi, ff, x, u, sv, t_s, dt_s, substeps,
+               ws, fr, vec, mat, sc, wn, wf, truth_F, truth_mag, tau_ext):
+    """Advance the state x one control tick of dt_s from time t_s; then the ground truth at t_s + dt_s.
+
+    The motor torques are held over the tick (zero-order hold). Pending inputs take effect at the first
+    substep boundary at or after their delay (a delay of a whole tick or more: after the tick).
+    """
+    n = pj.shape[0]
+    size = x.shape[0]
+    npos = size // 2
+    h = dt_s / substeps
+    half = 0.5 * h
+    xs = ws[4]
+    pt = wf[n]  # the row after the bodies' forces: a point's state (p, v)
+    t = t_s
+    for _ in range(substeps):
+        if sv[PENDING] != 0.0 and t - t_s >= sv[DELAY] - 1e-12:
+            apply_pending(u, x, npos, n, sv)
+        if pc[INTEGRATOR] == 0.0:
+            for k in range(size):
+                xs[k] = x[k]
+            stage(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t, xs, ws[0], fr, vec, mat, sc, wn, wf, pt)
+            for k in range(size):
+                xs[k] = x[k] + half * ws[0, k]
+            stage(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t + half, xs, ws[1], fr, vec, mat, sc, wn, wf, pt)
+            for k in range(size):
+                xs[k] = x[k] + half * ws[1, k]
+            stage(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t + half, xs, ws[2], fr, vec, mat, sc, wn, wf, pt)
+            for k in range(size):
+                xs[k] = x[k] + h * ws[2, k]
+            stage(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t + h, xs, ws[3], fr, vec, mat, sc, wn, wf, pt)
+            for k in range(size):
+                x[k] += (h / 6.0) * ws[0, k] + (h / 3.0) * ws[1, k] + (h / 3.0) * ws[2, k] + (h / 6.0) * ws[3, k]
+        else:
+            # semi-implicit (symplectic) Euler, first order: the cheap reference RK4 is measured against
+            for k in range(size):
+                xs[k] = x[k]
+            stage(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t, xs, ws[0], fr, vec, mat, sc, wn, wf, pt)
+            for k in range(npos):
+                x[npos + k] += h * ws[0, npos + k]
+                x[k] += h * x[npos + k]
+        t += h
+    if sv[PENDING] != 0.0:
+        apply_pending(u, x, npos, n, sv)
+    truth(mi, mf, ci, cf, fi, ff, x, t_s + dt_s, fr, vec, mat, pt, truth_F, truth_mag, tau_ext)
+
+
+@njit
+def truth(mi, mf, ci, cf, fi, ff, x, t, fr, vec, mat, pt, truth_F, truth_mag, tau_ext):
+    """Each contact's and load's world force at (t, x), and the true external joint torque J^T F."""
+    n = tau_ext.shape[0]
+    npos = x.shape[0] // 2
+    rbd.kinematics(mi, mf, x[:n], x[npos:npos + n], fr, vec, mat)
+    for j in range(n):
+        tau_ext[j] = 0.0
+    nc = ci.shape[0]
+    for c in range(nc):
+        b = ci[c, BODY]
+        rbd.point_state(fr, vec, b, cf[c, OFF:OFF + 3], pt)
+        f, nx, ny, nz = contact_force(ci, cf, c, x, npos, pt)
+        if f <= 0.0:
+            f = 0.0
+        truth_F[c, 0], truth_F[c, 1], truth_F[c, 2] = f * nx, f * ny, f * nz
+        truth_mag[c] = f
+        if f > 0.0:
+            rbd.force_torques(mi, vec, b, pt[0], pt[1], pt[2], f * nx, f * ny, f * nz, tau_ext)
+    for k in range(fi.shape[0]):
+        v = load_value(fi, ff, k, t)
+        truth_mag[nc + k] = abs(v)
+        j = fi[k, FJOINT]
+        if j >= 0:
+            tau_ext[j] += v
+            truth_F[nc + k, 0], truth_F[nc + k, 1], truth_F[nc + k, 2] = 0.0, 0.0, 0.0
+            continue
+        b = fi[k, FBODY]
+        rbd.point_state(fr, vec, b, ff[k, FOFF:FOFF + 3], pt)
+        fx, fy, fz = v * ff[k, FDIR], v * ff[k, FDIR + 1], v * ff[k, FDIR + 2]
+        truth_F[nc + k, 0], truth_F[nc + k, 1], truth_F[nc + k, 2] = fx, fy, fz
+        rbd.force_torques(mi, vec, b, pt[0], pt[1], pt[2], fx, fy, fz, tau_ext)
+
+
+@njit
+def plant_derivative(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t, xs, kout, fr, vec, mat, sc, wn, wf):
+    """x' at (t, xs): for tests and linearisation."""
+    stage(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t, xs, kout, fr, vec, mat, sc, wn, wf, wf[wf.shape[0] - 1])
