@@ -23,8 +23,9 @@ import math
 
 import can
 import numpy as np
-import pinocchio as pin
 
+from arm_description import rbd
+from . import kernels
 from . import params as P
 from . import protocol
 from .config import FirmwareConfig
@@ -65,13 +66,14 @@ class Firmware:
         self.pv = cfg.values()  # parameter values by name (the parameter table's, plus overrides)
         self._pj_cache: dict[str, np.ndarray | list[float]] = {}
         self.model = cfg.model
-        self.data = cfg.model.createData()
         self.sensing = EncoderSensing(cfg)
         lsb_link = np.array([2 * math.pi / (1 << j.link_bits) for j in cfg.joints])
         lsb_motor = 2 * math.pi / (cfg.array("gear_ratio") * cfg.array("motor_cpr"))
         self.estimator = VelocityEstimator(cfg.dt_s, np.concatenate([lsb_link, lsb_motor]),
                                            cfg.encoder_noise_counts, cfg.kalman_jerk_psd)
         self.observer = MomentumObserver(cfg.model, self._pj("k_obs_1_s"), cfg.dt_s)
+        self._ctl_work = rbd.Work(n)  # the control law's scratch arrays (g of the reference)
+        self._ctl_g = np.zeros(n)
         self.detector = Detector(n)
         self.traj = PointToPoint(n)
         self.sm = StateMachine()
@@ -534,7 +536,7 @@ class Firmware:
             # of the constant-acceleration model); from the second on it holds its last good reading at
             # rest, so a joint that stays silent is never extrapolated (STALE in its telemetry either way)
             if not all(self.fresh):
-                pred = (self.estimator.F @ self.estimator.x)[0]
+                pred = self.estimator.predict()
                 for j in range(n):
                     if not self.fresh[j]:
                         if self.missing[j] <= 1:
@@ -607,15 +609,18 @@ class Firmware:
 
     # ---- 6. control
     def _gravity(self, q: np.ndarray) -> np.ndarray:
-        return pin.computeGeneralizedGravity(self.model, self.data, q)
+        fm, g = self.observer.flat, np.zeros(self.n)
+        rbd.gravity(fm.mi, fm.mf, fm.grav, np.ascontiguousarray(q, dtype=float), *self._ctl_work.arrays[:3], g)
+        return g
 
     def _pd(self, q_ref: np.ndarray, dq_ref: np.ndarray) -> np.ndarray:
-        """Motor-side PD with gravity compensation: theta_ref = q_ref + K^-1 g(q_ref)."""
-        g = self._gravity(q_ref).tolist()
-        # per joint in plain floats, the same operations in the same order as the vector form
-        return np.array([gj + kp * ((qr + gj / k) - th) + kd * (dqr - dth) for gj, qr, k, th, dqr, dth, kp, kd in zip(
-            g, q_ref.tolist(), self._K_list, self.theta.tolist(), dq_ref.tolist(), self.dtheta.tolist(),
-            self._pj_list("kp_Nm_rad"), self._pj_list("kd_Nms_rad"))])
+        """Motor-side PD with gravity compensation: theta_ref = q_ref + K^-1 g(q_ref) (compiled)."""
+        fm, out = self.observer.flat, np.zeros(self.n)
+        kernels.pd_gravity(fm.mi, fm.mf, fm.grav, np.ascontiguousarray(q_ref, dtype=float),
+                           np.ascontiguousarray(dq_ref, dtype=float), self.theta, self.dtheta, self.K,
+                           self._pj("kp_Nm_rad"), self._pj("kd_Nms_rad"), *self._ctl_work.arrays[:3],
+                           self._ctl_g, out)
+        return out
 
     def _control(self) -> list[can.Message]:
         st = self.sm.state

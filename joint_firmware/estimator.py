@@ -4,7 +4,7 @@ Per measured angle (q and theta of every joint) a constant-acceleration model
 [angle, rate, acceleration] driven by white jerk, measured in angle only. The
 filter is built with filterpy at configuration and run until its covariance
 converges; at run time only the fixed gain is applied (the steady-state form an
-MCU would run):  x = F x;  x += K_ss (z - x[0]).
+MCU would run):  x = F x;  x += K_ss (z - x[0])  (the compiled kernels.estimator_step).
 """
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ import math
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
+
+from . import kernels
 
 
 def steady_state_gain(dt_s: float, jerk_psd: float, meas_var: float, iterations: int = 20000) -> np.ndarray:
@@ -50,19 +52,23 @@ class VelocityEstimator:
             if key not in gains:
                 gains[key] = steady_state_gain(dt_s, jerk_psd, key)
             cols.append(gains[key])
-        self.K = np.array(cols).T  # (3, m)
+        self.K = np.ascontiguousarray(np.array(cols).T)  # (3, m)
         self.x = np.zeros((3, len(var)))
+        self._pred = np.zeros(len(var))
 
     def reset(self, angles: np.ndarray) -> None:
         self.x[:] = 0.0
         self.x[0] = angles
 
     def step(self, z: np.ndarray) -> np.ndarray:
-        """One tick: predict and correct with measured angles z (m,). Returns the state (3, m)."""
-        x = self.F @ self.x
-        x += self.K * (z - x[0])
-        self.x = x
-        return x
+        """One tick: predict and correct with measured angles z (m,), in place. Returns the state (3, m)."""
+        kernels.estimator_step(self.F, self.K, self.x, np.ascontiguousarray(z, dtype=float))
+        return self.x
+
+    def predict(self) -> np.ndarray:
+        """The angles one tick ahead without a measurement (m,), state unchanged."""
+        kernels.estimator_predict(self.F, self.x, self._pred)
+        return self._pred.copy()
 
     @staticmethod
     def bandwidth_hz(dt_s: float, k: np.ndarray) -> float:

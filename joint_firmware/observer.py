@@ -4,45 +4,59 @@
     r_k = K_O ( p_k - p_0 - sum_{i<k} (tau_J,i - beta(q_i, q'_i) + r_i) dt )
     beta(q, q') = g(q) - C(q, q')^T q'
 
-so that r' = K_O (tau_ext - r): each r_j follows tau_ext,j through K_O / (s + K_O).
+so that r' = K_O (tau_ext - r): each r_j follows tau_ext,j through K_O / (s + K_O). The per-tick math
+is the compiled `joint_firmware.kernels.observer_step` (M, C^T q' and g from one kinematics pass).
 """
 from __future__ import annotations
 
 import numpy as np
-import pinocchio as pin
+
+from arm_description import rbd
+from . import kernels
 
 
 class MomentumObserver:
-    def __init__(self, model: pin.Model, k_obs_1_s: np.ndarray, dt_s: float):
+    def __init__(self, model, k_obs_1_s: np.ndarray, dt_s: float):
         self.model = model
-        self.data = model.createData()
+        self.flat = rbd.FlatModel.from_pinocchio(model)
+        self.work = rbd.Work(model.nv)
         self.k = np.asarray(k_obs_1_s, float)
-        self.dt = dt_s
+        self.dt = float(dt_s)
         n = model.nv
-        self.p0 = np.zeros(n)
-        self.S = np.zeros(n)
-        self.r = np.zeros(n)
-        self.initialized = False
-        self.g = np.zeros(n)
+        self._st = np.zeros((4, n))  # p0, S, r, g
+        self._ctq = np.zeros(n)
         self.M = np.eye(n)
+        self.initialized = False
+
+    @property
+    def p0(self) -> np.ndarray:
+        return self._st[0]
+
+    @property
+    def S(self) -> np.ndarray:
+        return self._st[1]
+
+    @property
+    def r(self) -> np.ndarray:
+        return self._st[2].copy()
+
+    @property
+    def g(self) -> np.ndarray:
+        return self._st[3].copy()
 
     def reset(self, q: np.ndarray, dq: np.ndarray) -> None:
         """Start over at the current state: after a gap, nothing of the old integral is valid."""
-        self.p0 = pin.crba(self.model, self.data, q) @ dq
-        self.S[:] = 0.0
-        self.r[:] = 0.0
+        fm = self.flat
+        kernels.observer_reset(fm.mi, fm.mf, np.ascontiguousarray(q, dtype=float),
+                               np.ascontiguousarray(dq, dtype=float), *self.work.arrays[:3], self.M, self._st)
         self.initialized = True
 
     def step(self, q: np.ndarray, dq: np.ndarray, tau_J_Nm: np.ndarray) -> np.ndarray:
         if not self.initialized:
             self.reset(q, dq)
-        model, data = self.model, self.data
-        M = pin.crba(model, data, q)
-        C = pin.computeCoriolisMatrix(model, data, q, dq)
-        g = pin.computeGeneralizedGravity(model, data, q)
-        self.M, self.g = M, g
-        beta = g - C.T @ dq
-        r = self.k * (M @ dq - self.p0 - self.S)
-        self.S += (tau_J_Nm - beta + r) * self.dt
-        self.r = r
-        return r
+        fm = self.flat
+        self.k = np.ascontiguousarray(self.k, dtype=float)
+        kernels.observer_step(fm.mi, fm.mf, fm.grav, self.k, self.dt, np.ascontiguousarray(q, dtype=float),
+                              np.ascontiguousarray(dq, dtype=float), np.ascontiguousarray(tau_J_Nm, dtype=float),
+                              *self.work.arrays[:3], self.M, self._st, self._ctq)
+        return self._st[2].copy()

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from . import kernels
 from .config import FirmwareConfig
 from .protocol import MOTOR_COUNTS_MODULO as MOTOR_MOD
 
@@ -48,8 +49,9 @@ class EncoderSensing:
     def angles(self, motor_acc: np.ndarray, link_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(theta, q) in rad from unwrapped rotor counts and raw link counts."""
         theta = motor_acc * self.motor_scale
-        q_turn = link_raw * self.link_scale - self.link_offset
-        q = self.centre + np.mod(q_turn - self.centre + math.pi, 2 * math.pi) - math.pi
+        q = np.empty(self.n)
+        kernels.link_angles(np.ascontiguousarray(link_raw, dtype=float), self.link_scale, self.link_offset,
+                            self.centre, q)
         return theta, q
 
     def torque_Nm(self, theta: np.ndarray, q: np.ndarray) -> np.ndarray:
