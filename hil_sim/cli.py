@@ -250,6 +250,8 @@ def cmd_run(args) -> int:
                        (Path(args.plot) if args.plot else None, (".png", ".pdf", ".svg"))):
         if p is not None and p.suffix.lower() not in allowed:
             raise ConfigError(str(p), "", None, f"a file ending in {', '.join(allowed)}")
+    from .warmup import ensure
+    ensure()  # compiles on the first run after an install, saying so on stderr
     progress = None
     show_bar = sys.stderr.isatty() and not args.json and sc.duration_s > 1.0
     started = time.perf_counter()

@@ -253,6 +253,8 @@ def cmd_serve(args) -> int:
         raise ConfigError("--realtime-factor", "", args.realtime_factor, "a factor in [0.01, 100]")
     if args.no_script:
         sc.commands = []
+    from .warmup import ensure
+    ensure()  # before the loop is paced: a compile inside the first ticks would overrun them all
     loop = Loop(sc)
     server = None
     # the recorder's process is forked first, before this process has any thread (the server's)

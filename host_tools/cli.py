@@ -501,6 +501,8 @@ def cmd_replay_offline(args) -> int:
     from joint_firmware.core import Firmware
     from .mcap_io import read_metadata
     from .replay import describe_changes, rerun
+    from hil_sim.warmup import ensure
+    ensure()
     try:
         got, frames = _load_selected(args)
     except EmptySelection as e:

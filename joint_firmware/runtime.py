@@ -157,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
                                               command_frames="fd" if args.fd else "classic", param_values=overrides)
         if cfg.command_frames == "fd" and cfg.n != 7:
             raise ConfigError("--fd", args.robot, None, "a 7-joint arm (JOINT_CMD_FD carries 7 joints)")
+        from arm_description import jit
+        from .warmup import warm_firmware
+        jit.ensure_compiled(warm_firmware)  # before the first paced cycle
         fw = Firmware(cfg)
     except (ConfigError, ValueError, KeyError) as e:
         print(f"joint_firmware: {e}", file=sys.stderr)

@@ -1,0 +1,118 @@
+"""The compiled path as a user meets it: one implementation (compiled, cached, or NUMBA_DISABLE_JIT=1
+give the same bytes), a first run that says it compiles, a cache that never serves stale code, and
+kernels that compile one signature each (a second one would be a silent recompile in the loop)."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+HIL_SIM = [sys.executable, "-m", "hil_sim.cli"]
+MESSAGE = "compiling simulation kernels, first run only ..."
+
+
+def _env(cache: Path, **extra) -> dict:
+    env = dict(os.environ, JCS_CACHE_DIR=str(cache), PYTHONPATH=str(ROOT))
+    env.pop("NUMBA_DISABLE_JIT", None)
+    env.update(extra)
+    return env
+
+
+def test_cold_compile_cache_load_and_plain_python_record_byte_identical_runs(tmp_path):
+    """GIVEN an empty kernel cache WHEN sea_impact runs (through the contact and its detection) cold,
+    again from the cache, and with NUMBA_DISABLE_JIT=1 THEN the first run says it compiles, the others
+    do not, and the MCAP and the raw log of all three are byte-identical."""
+    cache = tmp_path / "cache"
+    runs = {}
+    for name, extra in (("cold", {}), ("cached", {}), ("python", {"NUMBA_DISABLE_JIT": "1"})):
+        out, log = tmp_path / f"{name}.mcap", tmp_path / f"{name}.log"
+        p = subprocess.run(HIL_SIM + ["run", "sea_impact", "--duration", "1.1", "--out", str(out), "--log", str(log),
+                                      "--json"], env=_env(cache, **extra), capture_output=True, text=True,
+                           timeout=600)
+        assert p.returncode == 0, p.stderr
+        runs[name] = (p.stderr, out.read_bytes(), log.read_bytes())
+    assert MESSAGE in runs["cold"][0] and " done in " in runs["cold"][0]
+    assert MESSAGE not in runs["cached"][0] and MESSAGE not in runs["python"][0]
+    assert b"JOINT_SENSORS" not in runs["cold"][2]  # a raw .log: frames, no names
+    assert runs["cold"][1] == runs["cached"][1] == runs["python"][1]
+    assert runs["cold"][2] == runs["cached"][2] == runs["python"][2]
+    assert len(runs["cold"][2]) > 20_000
+
+
+PROBE = """
+import numpy as np
+import pytest
+from arm_description import load_builtin, rbd
+from joint_firmware import kernels
+fm = rbd.FlatModel.from_pinocchio(load_builtin("sea1").model)
+w = rbd.Work(1)
+g, out = np.zeros(1), np.zeros(1)
+q = np.array([0.4])
+kernels.pd_gravity(fm.mi, fm.mf, fm.grav, q, np.zeros(1), q.copy(), np.zeros(1), np.array([1.0e4]),
+                   np.zeros(1), np.zeros(1), *w.arrays[:3], g, out)
+print(repr(float(out[0])), kernels.pd_gravity.stats.cache_hits.most_common(1))
+"""
+
+
+def _probe(pkg_root: Path, cache: Path) -> tuple[float, bool]:
+    env = _env(cache)
+    env["PYTHONPATH"] = str(pkg_root)
+    p = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, timeout=300,
+                       cwd=pkg_root)
+    assert p.returncode == 0, p.stderr
+    value, hits = p.stdout.split(" ", 1)
+    return float(value), "1)" in hits  # a cache hit on the kernel's one signature
+
+
+def test_an_edit_to_a_kernel_or_to_a_function_it_calls_in_another_module_is_compiled_not_served_stale(tmp_path):
+    """numba's own cache keys a function by its file only (an edit in a callee's module goes unseen);
+    the project's cache directory is keyed by every kernel module's source."""
+    pkg = tmp_path / "src"
+    for name in ("arm_description", "joint_firmware", "hil_sim"):
+        shutil.copytree(ROOT / name, pkg / name, ignore=shutil.ignore_patterns("__pycache__"))
+    cache = tmp_path / "cache"
+    base, hit = _probe(pkg, cache)
+    again, hit_again = _probe(pkg, cache)
+    assert base == again and not hit and hit_again  # compiled once, then loaded
+    # g(0.4) of sea1 through pd_gravity: out = g + kp (...) + kd (...) = g with kp = kd = 0
+    assert abs(base) > 1.0
+    # 1. the kernel itself (joint_firmware/kernels.py): out = 2 g + ...
+    k = pkg / "joint_firmware" / "kernels.py"
+    k.write_text(k.read_text().replace("out[j] = g[j] + kp[j]", "out[j] = 2.0 * g[j] + kp[j]"))
+    edited, hit = _probe(pkg, cache)
+    assert not hit and edited == 2.0 * base
+    # 2. a function it calls from another module (arm_description/rbd.py gravity_terms): g tripled
+    r = pkg / "arm_description" / "rbd.py"
+    src = r.read_text()
+    assert src.count("g[i] = dot6(vec[i, S], vec[i, F])") == 1
+    r.write_text(src.replace("g[i] = dot6(vec[i, S], vec[i, F])", "g[i] = 3.0 * dot6(vec[i, S], vec[i, F])"))
+    callee, hit = _probe(pkg, cache)
+    assert not hit and callee == 6.0 * base
+
+
+@pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"), reason="no compiled signatures")
+def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
+    """The Python side passes the same types every tick: after warm-up and a run of the 7-DoF loop with
+    contacts on the timed bus, no entry kernel has a second compiled signature."""
+    from hil_sim import kernels as hk
+    from hil_sim import scenario as scn
+    from hil_sim.run import run_scenario
+    from hil_sim.warmup import warm_all
+    from arm_description import rbd
+    from joint_firmware import kernels as fk
+    warm_all()
+    sc = scn.load("hand_impact", {"duration_s": "0.8"})
+    res = run_scenario(sc, None, None, None)
+    contact = res.to_json()["contacts"][0]
+    assert contact["onset_s"] is not None and contact["peak_force_N"] > 10.0  # the contact happened
+    entries = [hk.plant_tick, hk.truth, hk.plant_derivative, fk.observer_step, fk.observer_reset,
+               fk.estimator_step, fk.estimator_predict, fk.link_angles, fk.pd_gravity, rbd.crba, rbd.gravity,
+               rbd.placements, rbd.force_torques]
+    for k in entries:
+        assert len(k.signatures) == 1, f"{k.__name__}: {k.signatures}"
