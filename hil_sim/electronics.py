@@ -20,8 +20,9 @@ Per joint module, seeded and deterministic:
   counted; after `cmd_timeout_cycles` consecutive cycles without a valid command
   the driver goes to its safe state (disabled, brake engaged, FLT_CMD_TIMEOUT).
 
-Frames out are exactly per the DBC (codecs from joint_firmware.protocol, which
-is the firmware's published interface, not its internals). On a CAN FD bus the
+Frames out are exactly per the DBC (layouts from joint_firmware.wire, which reads
+them from the DBC, packed by the compiled kernels of hil_sim/kernels.py; the
+module state lives in their arrays, `mods[j]` is a named view of one row). On a CAN FD bus the
 modules send the same 8-byte layouts as FD frames with bit-rate switch.
 """
 from __future__ import annotations
@@ -32,8 +33,10 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from joint_firmware import protocol
-from joint_firmware.e2e import AliveCounterTx, E2eMonitor, E2eResult
+from joint_firmware import protocol, wire
+from joint_firmware.e2e import E2eMonitor, E2eResult
+
+from . import kernels as kn
 
 from arm_description import Robot
 
@@ -41,6 +44,11 @@ MOTOR_COUNTS_MODULO = protocol.MOTOR_COUNTS_MODULO
 TWO_PI = 2.0 * math.pi
 _CURRENT_RANGE = protocol.signal_range("JOINT_AUX_1", "MOTOR_CURRENT")
 _TEMPERATURE_RANGE = protocol.signal_range("JOINT_AUX_1", "TEMPERATURE")
+# the order in which the sampling kernel writes each frame's values
+SENSOR_SIGNALS = ("MOTOR_COUNTS", "LINK_COUNTS", "ENC_MOTOR_ERR", "ENC_LINK_ERR", "DRIVER_ENABLED", "BRAKE_ENGAGED",
+                  "DRIVER_FAULT", "ALIVE")
+AUX_SIGNALS = ("STRAIN_ADC", "MOTOR_CURRENT", "TEMPERATURE", "FLT_OVERCURRENT", "FLT_OVERTEMP", "FLT_UNDERVOLTAGE",
+               "FLT_CMD_TIMEOUT", "FLT_GATE_DRIVER", "ALIVE")
 
 
 @dataclass
@@ -67,46 +75,93 @@ class SensorSettings:
         return 32767.0 / (self.sg_full_scale_factor * tau_max_Nm)
 
 
-@dataclass
+class _NormalBlocks:
+    """Standard normal draws of one seeded stream, `width` per call, drawn 1024 calls at a time."""
+
+    BLOCK = 1024
+
+    def __init__(self, rng: np.random.Generator, width: int):
+        self.rng, self.width = rng, width
+        self._buf = np.empty((0, width))
+        self._k = 0
+
+    def next(self) -> np.ndarray:
+        if self._k >= len(self._buf):
+            self._buf = self.rng.standard_normal((self.BLOCK, self.width))
+            self._k = 0
+        row = self._buf[self._k]
+        self._k += 1
+        return row
+
+
+class _Int:
+    """A module field kept in the modules' int array (the kernels read and write it there)."""
+
+    def __init__(self, col: int, kind=bool):
+        self.col, self.kind = col, kind
+
+    def __get__(self, obj, cls=None):
+        return self if obj is None else self.kind(obj._i[self.col])
+
+    def __set__(self, obj, value) -> None:
+        obj._i[self.col] = int(value)
+
+
+class _Float:
+    def __init__(self, col: int):
+        self.col = col
+
+    def __get__(self, obj, cls=None):
+        return self if obj is None else float(obj._f[self.col])
+
+    def __set__(self, obj, value) -> None:
+        obj._f[self.col] = float(value)
+
+
 class JointFaults:
     """Injected hardware faults of one module (set by scenarios / fault injection)."""
 
-    motor_encoder_stuck: bool = False
-    link_encoder_stuck: bool = False
-    link_encoder_wire_break: bool = False  # reads 0 and sets ENC_LINK_ERR
-    encoder_glitch_counts: int = 0  # one-shot offset added to the next link reading
-    strain_gauge_wire_break: bool = False  # ADC at the upper rail
-    driver_fault: bool = False  # gate-driver fault: driver trips
+    motor_encoder_stuck = _Int(kn.X_MSTUCK)
+    link_encoder_stuck = _Int(kn.X_LSTUCK)
+    link_encoder_wire_break = _Int(kn.X_LBREAK)  # reads 0 and sets ENC_LINK_ERR
+    encoder_glitch_counts = _Int(kn.X_GLITCH, int)  # one-shot offset added to the next link reading
+    strain_gauge_wire_break = _Int(kn.X_SGBREAK)  # ADC at the upper rail
+    driver_fault = _Int(kn.X_DRIVER)  # gate-driver fault: driver trips
+    strain_gauge_offset_Nm = _Float(kn.X_SGOFFSET)  # the bridge's offset drifted by this torque
+
+    def __init__(self, irow: np.ndarray, frow: np.ndarray):
+        self._i, self._f = irow, frow
 
     @property
     def active(self) -> bool:
-        return (self.motor_encoder_stuck or self.link_encoder_stuck or self.link_encoder_wire_break
-                or bool(self.encoder_glitch_counts) or self.strain_gauge_wire_break or self.driver_fault)
+        return bool(self._i[kn.X_MSTUCK:kn.X_DRIVER + 1].any()) or self.strain_gauge_offset_Nm != 0.0
 
 
-@dataclass
 class ModuleState:
-    joint: int
-    sensors_tx: AliveCounterTx = field(default_factory=AliveCounterTx)
-    aux_tx: AliveCounterTx = field(default_factory=AliveCounterTx)
-    cmd_monitor: E2eMonitor | None = None
-    enabled: bool = False
-    brake: bool = True
-    enable_request_prev: bool = False
-    fault_reset_prev: bool = False
-    valid_cmd_this_cycle: bool = False
-    missed_cycles: int = 0
-    tau_cmd_Nm: float = 0.0
-    current_A: float = 0.0
-    temperature_C: float = 25.0
-    flt_overcurrent: bool = False
-    flt_overtemp: bool = False
-    flt_cmd_timeout: bool = False
-    flt_gate: bool = False
-    last_motor_counts: int = 0
-    last_link_counts: int = 0
-    faults: JointFaults = field(default_factory=JointFaults)
-    cmd_dropped: int = 0
+    """One joint module's state: a view of its rows in the modules' arrays."""
+
+    enabled = _Int(kn.ENABLED)
+    brake = _Int(kn.BRAKE)
+    enable_request_prev = _Int(kn.EN_PREV)
+    fault_reset_prev = _Int(kn.RST_PREV)
+    valid_cmd_this_cycle = _Int(kn.VALID)
+    missed_cycles = _Int(kn.MISSED, int)
+    flt_overcurrent = _Int(kn.F_OC)
+    flt_overtemp = _Int(kn.F_OT)
+    flt_cmd_timeout = _Int(kn.F_TO)
+    flt_gate = _Int(kn.F_GATE)
+    last_motor_counts = _Int(kn.LAST_MC, int)
+    last_link_counts = _Int(kn.LAST_LC, int)
+    cmd_dropped = _Int(kn.DROPPED, int)
+    tau_cmd_Nm = _Float(kn.TAU_CMD)
+    current_A = _Float(kn.CURRENT)
+    temperature_C = _Float(kn.TEMP)
+
+    def __init__(self, joint: int, irow: np.ndarray, frow: np.ndarray, cmd_monitor: E2eMonitor):
+        self.joint = joint
+        self._i, self._f = irow, frow
+        self.cmd_monitor = cmd_monitor
+        self.faults = JointFaults(irow, frow)
 
     @property
     def latched_fault(self) -> bool:
@@ -120,102 +175,90 @@ class JointElectronics:
         self.robot = robot
         self.n = n = robot.n
         self.s = s = settings or SensorSettings()
-        self.rng = np.random.default_rng(seed)
+        # two seeded streams of standard normals, drawn by numpy in blocks (a Generator passed into a
+        # compiled kernel costs 7 us per call to unbox): encoder noise (2n per SYNC: rotors, then links),
+        # strain-gauge noise (n per aux frame)
+        enc_seed, sg_seed = np.random.SeedSequence(seed).spawn(2)
+        self._enc_noise = _NormalBlocks(np.random.default_rng(enc_seed), 2 * n)
+        self._sg_noise = _NormalBlocks(np.random.default_rng(sg_seed), n)
         self.use_fd = use_fd
         self.N = robot.array("gear_ratio")
         self.cpr = robot.array("motor_encoder_cpr")
         self.link_bits = np.array([d.link_encoder_bits for d in robot.drives])
         self.link_modulo = (1 << self.link_bits).astype(np.int64)
-        self._link_mod_list = [int(m) for m in self.link_modulo]
-        self._motor_scale = self.N * self.cpr / TWO_PI
-        self._link_scale = self.link_modulo / TWO_PI
         self.K = robot.array("stiffness_Nm_rad")
         self.D = robot.array("damping_Nms_rad")
         self.kt_link = robot.array("motor_kt_Nm_A") * self.N  # link-side Nm per A
         self.i_max = robot.array("current_max_A")
         self.tau_max = robot.array("tau_max_Nm")
         self.sg_gain = np.array([s.sg_gain_counts_per_Nm(t) for t in self.tau_max])
-        self.mods = [ModuleState(j + 1, cmd_monitor=E2eMonitor(s.cmd_timeout_cycles, s.cmd_max_delta))
+        # the kernels' arrays (layouts in hil_sim/kernels.py)
+        ec = self._ec = np.zeros((n, kn.EC_COLS))
+        ec[:, kn.MOTOR_SCALE] = self.N * self.cpr / TWO_PI
+        ec[:, kn.LINK_SCALE] = self.link_modulo / TWO_PI
+        ec[:, kn.LINK_MOD] = self.link_modulo
+        ec[:, kn.EK], ec[:, kn.ED] = self.K, self.D
+        ec[:, kn.KT_LINK], ec[:, kn.I_MAX], ec[:, kn.SG_GAIN] = self.kt_link, self.i_max, self.sg_gain
+        self._es = np.zeros(kn.ES_LEN)
+        self._refresh_settings()
+        self._ei = np.zeros((n, kn.EI_COLS), dtype=np.int64)
+        self._ei[:, kn.BRAKE] = 1
+        self._ef = np.zeros((n, kn.EF_COLS))
+        self._ef[:, kn.TEMP] = 25.0
+        self.mods = [ModuleState(j + 1, self._ei[j], self._ef[j], E2eMonitor(s.cmd_timeout_cycles, s.cmd_max_delta))
                      for j in range(n)]
         self.sens_codecs = [protocol.joint_frame("JOINT_SENSORS", j + 1) for j in range(n)]
         self.aux_codecs = [protocol.joint_frame("JOINT_AUX", j + 1) for j in range(n)]
         self.cmd_codecs = [protocol.joint_frame("JOINT_CMD", j + 1) for j in range(n)]
+        sens = [wire.Layout.of(c.name, SENSOR_SIGNALS) for c in self.sens_codecs]
+        aux = [wire.Layout.of(c.name, AUX_SIGNALS) for c in self.aux_codecs]
+        self._sens_li, self._sens_lf = sens[0].li, sens[0].lf  # one layout per family (the IDs differ)
+        self._aux_li, self._aux_lf = aux[0].li, aux[0].lf
+        self._crc_sens = np.array([x.crc_state for x in sens], dtype=np.int64)
+        self._crc_aux = np.array([x.crc_state for x in aux], dtype=np.int64)
+        self._ids_sens = [c.frame_id for c in self.sens_codecs]
+        self._ids_both = [c.frame_id for pair in zip(self.sens_codecs, self.aux_codecs) for c in pair]
+        self._no_noise = np.zeros(2 * n)
+        self._phys = np.zeros(max(len(SENSOR_SIGNALS), len(AUX_SIGNALS)))
+        self._out = np.zeros((2 * n, 8), dtype=np.uint8)
+        self._tau = np.zeros(n)
+        self._brake = np.zeros(n)
         self.cmd_ids = {c.frame_id: j for j, c in enumerate(self.cmd_codecs)}
         self.fd_codec = protocol.codec("JOINT_CMD_FD")
         self._fd_cache: tuple = (None, None)
         self._fd_keys = [(f"TAU_CMD_{j}", f"ENABLE_{j}", f"BRAKE_{j}", f"FAULT_RESET_{j}") for j in range(1, n + 1)]
-        self._kt_link_l, self._i_max_l = self.kt_link.tolist(), self.i_max.tolist()  # floats for the per-joint loop
         self.sync_count = 0
         self.frames_rejected = {r: 0 for r in E2eResult}
 
+    def _refresh_settings(self) -> None:
+        """The settings as the kernels read them (taken at construction)."""
+        s, es = self.s, self._es
+        es[kn.ENC_NOISE], es[kn.MOTOR_ZERO], es[kn.LINK_OFFSET] = s.encoder_noise_counts, s.motor_zero_counts, \
+            s.link_offset_rad
+        es[kn.SG_NOISE], es[kn.SG_DRIFT], es[kn.CURRENT_LAG] = s.sg_noise_counts, s.sg_gain_drift_per_K, \
+            s.current_lag_s
+        es[kn.CMD_TIMEOUT], es[kn.R_WIND], es[kn.R_TH] = s.cmd_timeout_cycles, s.winding_resistance_ohm, \
+            s.thermal_resistance_K_W
+        es[kn.C_TH], es[kn.AMBIENT], es[kn.OVERTEMP] = s.thermal_capacity_J_K, s.ambient_C, s.overtemp_C
+        es[kn.MOTOR_MOD] = MOTOR_COUNTS_MODULO
+        es[kn.CUR_MIN], es[kn.CUR_MAX] = _CURRENT_RANGE
+        es[kn.TEMP_MIN], es[kn.TEMP_MAX] = _TEMPERATURE_RANGE
+
     # ---- sampling at SYNC
-    def sample_counts(self, q_rad: np.ndarray, theta_rad: np.ndarray) -> tuple[list[int], list[int]]:
-        """Raw (motor, link) counts of the given true angles, with noise and quantization."""
-        s = self.s
-        motor_f = theta_rad * self._motor_scale
-        link_f = (q_rad + s.link_offset_rad) * self._link_scale
-        if s.encoder_noise_counts > 0:
-            noise = self.rng.normal(0.0, s.encoder_noise_counts, 2 * self.n)
-            motor_f = motor_f + noise[: self.n]
-            link_f = link_f + noise[self.n:]
-        zero, mod = s.motor_zero_counts, MOTOR_COUNTS_MODULO
-        # round half to even, like np.rint, in plain ints (cheaper than four numpy calls for <= 7 values)
-        motor = [(round(v) + zero) % mod for v in motor_f.tolist()]
-        link = [round(v) % m for v, m in zip(link_f.tolist(), self._link_mod_list)]
-        return motor, link
-
-    def strain_gauge_counts(self, tau_true_Nm: np.ndarray) -> np.ndarray:
-        s = self.s
-        temps = np.array([m.temperature_C for m in self.mods])
-        gain = self.sg_gain * (1.0 + s.sg_gain_drift_per_K * (temps - 25.0))
-        raw = 32768.0 + gain * tau_true_Nm
-        if s.sg_noise_counts > 0:
-            raw = raw + self.rng.normal(0.0, s.sg_noise_counts, self.n)
-        return np.clip(np.rint(raw), 0, 65535).astype(np.int64)
-
     def on_sync(self, t_s: float, q_rad: np.ndarray, theta_rad: np.ndarray, dq_rad_s: np.ndarray,
                 dtheta_rad_s: np.ndarray) -> list[can.Message]:
         """Sample and send: one JOINT_SENSORS_j per joint, and JOINT_AUX_j every aux period."""
         self.sync_count += 1
-        motor, link = self.sample_counts(q_rad, theta_rad)
-        send_aux = self.s.aux_period_ticks and (self.sync_count - 1) % self.s.aux_period_ticks == 0
-        if send_aux:
-            tau_true = self.K * (theta_rad - q_rad) + self.D * (dtheta_rad_s - dq_rad_s)
-            sg = self.strain_gauge_counts(tau_true)
-        out = []
+        send_aux = bool(self.s.aux_period_ticks) and (self.sync_count - 1) % self.s.aux_period_ticks == 0
+        enc = self._enc_noise.next() if self.s.encoder_noise_counts > 0 else self._no_noise
+        sg = self._sg_noise.next() if send_aux and self.s.sg_noise_counts > 0 else self._no_noise
+        rows = kn.sample_frames(q_rad, theta_rad, dq_rad_s, dtheta_rad_s, self._ec, self._es, self._ei, self._ef,
+                                enc, sg, send_aux, self._sens_li, self._sens_lf, self._aux_li, self._aux_lf,
+                                self._crc_sens, self._crc_aux, self._phys, self._out)
+        ids = self._ids_both if send_aux else self._ids_sens
         fd = self.use_fd  # on an FD bus the modules send FD frames with bit-rate switch (same 8-byte layout)
-        message = protocol.message
-        for j, m in enumerate(self.mods):
-            f = m.faults
-            mc, lc = motor[j], link[j]
-            link_err = 0
-            if f.active:
-                if f.motor_encoder_stuck:
-                    mc = m.last_motor_counts
-                if f.link_encoder_stuck:
-                    lc = m.last_link_counts
-                if f.encoder_glitch_counts:
-                    lc = (lc + f.encoder_glitch_counts) % self._link_mod_list[j]
-                    f.encoder_glitch_counts = 0
-                if f.link_encoder_wire_break:
-                    link_err, lc = 1, 0
-            m.last_motor_counts, m.last_link_counts = mc, lc
-            codec = self.sens_codecs[j]
-            out.append(message(codec.frame_id, codec.encode({
-                "MOTOR_COUNTS": mc, "LINK_COUNTS": lc, "ENC_MOTOR_ERR": 0, "ENC_LINK_ERR": link_err,
-                "DRIVER_ENABLED": int(m.enabled), "BRAKE_ENGAGED": int(m.brake),
-                "DRIVER_FAULT": int(m.latched_fault), "ALIVE": m.sensors_tx.next()}), t_s, fd))
-            if send_aux:
-                adc = 65535 if f.strain_gauge_wire_break else int(sg[j])
-                codec = self.aux_codecs[j]
-                out.append(message(codec.frame_id, codec.encode({
-                    "STRAIN_ADC": adc,
-                    "MOTOR_CURRENT": max(_CURRENT_RANGE[0], min(_CURRENT_RANGE[1], round(m.current_A, 3))),
-                    "TEMPERATURE": max(_TEMPERATURE_RANGE[0], min(_TEMPERATURE_RANGE[1], m.temperature_C)),
-                    "FLT_OVERCURRENT": int(m.flt_overcurrent), "FLT_OVERTEMP": int(m.flt_overtemp),
-                    "FLT_UNDERVOLTAGE": 0, "FLT_CMD_TIMEOUT": int(m.flt_cmd_timeout),
-                    "FLT_GATE_DRIVER": int(m.flt_gate), "ALIVE": m.aux_tx.next()}), t_s, fd))
-        return out
+        message, out = protocol.message, self._out
+        return [message(ids[k], out[k], t_s, fd) for k in range(rows)]
 
     # ---- commands in
     def on_frame(self, msg: can.Message, joint: int | None = None) -> None:
@@ -271,23 +314,8 @@ class JointElectronics:
                 self._apply(m, v[tau_key], bool(v[enable_key]), bool(v[brake_key]), bool(v[reset_key]))
 
     def _apply(self, m: ModuleState, tau_Nm: float, enable: bool, brake: bool, fault_reset: bool = False) -> None:
-        m.valid_cmd_this_cycle = True
-        m.enable_request_prev = enable
-        rising = fault_reset and not m.fault_reset_prev
-        m.fault_reset_prev = fault_reset
-        if m.latched_fault and rising:
-            # a fault-reset edge clears the latched faults whose cause is gone (the command that carries it
-            # proves commands arrive again; a gate driver still faulty or a winding still hot stays latched)
-            if not m.faults.driver_fault:
-                m.flt_gate = False
-            m.flt_overcurrent = m.flt_cmd_timeout = False
-            m.flt_overtemp = m.temperature_C >= self.s.overtemp_C - 10.0
-            m.missed_cycles = 0
-        m.enabled = enable and not m.latched_fault
-        m.brake = brake or not m.enabled
-        # an enabled driver applies its torque also against an engaged brake (the holding torque is built
-        # before the brake opens); the brake itself holds the rotor in the plant
-        m.tau_cmd_Nm = tau_Nm if m.enabled else 0.0
+        kn.apply_command(self._ei, self._ef, m.joint - 1, float(tau_Nm), bool(enable), bool(brake), bool(fault_reset),
+                         float(self.s.overtemp_C))
 
     # ---- end of a cycle: command supervision and the driver's output
     def end_cycle(self, dt_s: float, act_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -297,40 +325,5 @@ class JointElectronics:
         applies it). The current loop's first-order lag starts there: the torque returned is the mean
         motor torque over [act_s, dt_s], which the plant applies from act_s on, and the current carried
         into the next cycle is the one reached at dt_s."""
-        s = self.s
-        span = dt_s - act_s
-        if span <= 0.0:  # the command acts from the next cycle on: its lag is that cycle's
-            span = dt_s
-        if s.current_lag_s > 0:
-            alpha = 1.0 - math.exp(-span / s.current_lag_s)  # reached by the end of the cycle
-            mean_frac = 1.0 - s.current_lag_s / span * alpha  # mean over the span, as a fraction of the step
-        else:
-            alpha = mean_frac = 1.0
-        timeout, r_wind, c_th = s.cmd_timeout_cycles, s.winding_resistance_ohm, s.thermal_capacity_J_K
-        r_th, ambient, overtemp = s.thermal_resistance_K_W, s.ambient_C, s.overtemp_C
-        tau, brake = [], []
-        for m, kt, i_max in zip(self.mods, self._kt_link_l, self._i_max_l):
-            if m.valid_cmd_this_cycle:
-                m.missed_cycles = 0
-            else:
-                m.missed_cycles += 1
-                if m.missed_cycles >= timeout and m.enabled:
-                    m.flt_cmd_timeout = True
-            m.valid_cmd_this_cycle = False
-            if m.faults.driver_fault:
-                m.flt_gate = True
-            if m.latched_fault:
-                m.enabled, m.brake, m.tau_cmd_Nm = False, True, 0.0
-            i_cmd = m.tau_cmd_Nm / kt
-            if abs(i_cmd) > i_max:
-                i_cmd = math.copysign(i_max, i_cmd)  # the driver saturates at its current limit
-            i0 = m.current_A
-            i_mean = i0 + mean_frac * (i_cmd - i0)
-            i = m.current_A = i0 + alpha * (i_cmd - i0)
-            temp = m.temperature_C
-            temp = m.temperature_C = temp + dt_s * (r_wind * i * i - (temp - ambient) / r_th) / c_th
-            if temp >= overtemp:
-                m.flt_overtemp = True
-            tau.append(i_mean * kt)
-            brake.append(1.0 if m.brake else 0.0)
-        return np.array(tau), np.array(brake)
+        kn.end_cycle(float(dt_s), float(act_s), self._ec, self._es, self._ei, self._ef, self._tau, self._brake)
+        return self._tau.copy(), self._brake.copy()

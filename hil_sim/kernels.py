@@ -1,6 +1,8 @@
 """The simulator's compiled kernels: the plant's whole control tick (RK4 substeps, springs, dampers,
 friction, end stops, contacts and body regions, scripted loads, the command-delay switch, ground
-truth). `FlexibleJointPlant` (plant.py) prepares the flat arrays once and names them.
+truth), and the joint modules' sampling, frame packing, command handling and drivers.
+`FlexibleJointPlant` (plant.py) and `JointElectronics` (electronics.py) prepare the flat arrays once and
+name them.
 
 Array layouts (built by plant.py; the column constants below are the one definition):
 - pj (n, PJ_COLS): per joint K, D, B, link/motor viscous and Coulomb friction, q range
@@ -23,6 +25,7 @@ import math
 
 from arm_description import rbd
 from arm_description.jit import njit
+from joint_firmware import wire
 
 # pj columns
 K_, D_, B_, FVL, FCL, FVM, FCM, QMIN, QMAX = range(9)
@@ -257,3 +260,156 @@ def truth(mi, mf, ci, cf, fi, ff, x, t, fr, vec, mat, pt, truth_F, truth_mag, ta
 def plant_derivative(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t, xs, kout, fr, vec, mat, sc, wn, wf):
     """x' at (t, xs): for tests and linearisation."""
     stage(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t, xs, kout, fr, vec, mat, sc, wn, wf, wf[wf.shape[0] - 1])
+
+
+# ---- joint electronics (electronics.py prepares these arrays; one row per joint module)
+# ei: module state, int64 (n, EI_COLS)
+(ENABLED, BRAKE, EN_PREV, RST_PREV, VALID, MISSED, F_OC, F_OT, F_TO, F_GATE, LAST_MC, LAST_LC, ALIVE_S, ALIVE_A,
+ DROPPED, X_MSTUCK, X_LSTUCK, X_LBREAK, X_GLITCH, X_SGBREAK, X_DRIVER) = range(21)
+EI_COLS = 21
+# ef: module state, float64 (n, EF_COLS)
+TAU_CMD, CURRENT, TEMP, X_SGOFFSET = range(4)  # X_SGOFFSET: an injected bridge offset drift, Nm
+EF_COLS = 4
+# ec: per-joint constants (n, EC_COLS)
+MOTOR_SCALE, LINK_SCALE, LINK_MOD, EK, ED, KT_LINK, I_MAX, SG_GAIN = range(8)
+EC_COLS = 8
+# es: settings (ES_LEN,)
+(ENC_NOISE, MOTOR_ZERO, LINK_OFFSET, SG_NOISE, SG_DRIFT, CURRENT_LAG, CMD_TIMEOUT, R_WIND, R_TH, C_TH, AMBIENT,
+ OVERTEMP, MOTOR_MOD, CUR_MIN, CUR_MAX, TEMP_MIN, TEMP_MAX) = range(17)
+ES_LEN = 17
+
+
+@njit
+def latched(ei, j):
+    return ei[j, F_OC] != 0 or ei[j, F_OT] != 0 or ei[j, F_TO] != 0 or ei[j, F_GATE] != 0
+
+
+@njit
+def sample_frames(q, theta, dq, dtheta, ec, es, ei, ef, enc_noise, sg_noise, send_aux, sens_li, sens_lf, aux_li,
+                  aux_lf, crc_sens, crc_aux, phys, out):
+    """Sample every module's encoders (noise, quantization, injected faults) and pack its JOINT_SENSORS
+    frame, and its JOINT_AUX frame when send_aux, into the rows of out in send order; returns the count.
+
+    enc_noise (2n,): standard normals for the rotors then the links; sg_noise (n,): for the gauges.
+    """
+    n = q.shape[0]
+    sigma = es[ENC_NOISE]
+    sg_sigma = es[SG_NOISE]
+    zero, mmod = int(es[MOTOR_ZERO]), int(es[MOTOR_MOD])
+    rows = 0
+    for j in range(n):
+        motor_f = theta[j] * ec[j, MOTOR_SCALE]
+        link_f = (q[j] + es[LINK_OFFSET]) * ec[j, LINK_SCALE]
+        if sigma > 0.0:
+            motor_f += sigma * enc_noise[j]
+            link_f += sigma * enc_noise[n + j]
+        lmod = int(ec[j, LINK_MOD])
+        mc = (round(motor_f) + zero) % mmod
+        lc = round(link_f) % lmod
+        link_err = 0
+        if ei[j, X_MSTUCK] != 0:
+            mc = ei[j, LAST_MC]
+        if ei[j, X_LSTUCK] != 0:
+            lc = ei[j, LAST_LC]
+        if ei[j, X_GLITCH] != 0:
+            lc = (lc + ei[j, X_GLITCH]) % lmod
+            ei[j, X_GLITCH] = 0  # one shot
+        if ei[j, X_LBREAK] != 0:
+            link_err, lc = 1, 0
+        ei[j, LAST_MC], ei[j, LAST_LC] = mc, lc
+        # MOTOR_COUNTS, LINK_COUNTS, ENC_MOTOR_ERR, ENC_LINK_ERR, DRIVER_ENABLED, BRAKE_ENGAGED, DRIVER_FAULT, ALIVE
+        phys[0], phys[1], phys[2], phys[3] = mc, lc, 0.0, link_err
+        phys[4], phys[5] = ei[j, ENABLED], ei[j, BRAKE]
+        phys[6] = 1.0 if latched(ei, j) else 0.0
+        phys[7] = ei[j, ALIVE_S]
+        ei[j, ALIVE_S] = (ei[j, ALIVE_S] + 1) % 16
+        wire.pack(sens_li, sens_lf, 8, True, crc_sens[j], phys, out[rows])
+        rows += 1
+        if send_aux:
+            tau_true = ec[j, EK] * (theta[j] - q[j]) + ec[j, ED] * (dtheta[j] - dq[j]) + ef[j, X_SGOFFSET]
+            gain = ec[j, SG_GAIN] * (1.0 + es[SG_DRIFT] * (ef[j, TEMP] - 25.0))
+            raw = 32768.0 + gain * tau_true
+            if sg_sigma > 0.0:
+                raw += sg_sigma * sg_noise[j]
+            adc = float(round(raw))
+            adc = 0.0 if adc < 0.0 else (65535.0 if adc > 65535.0 else adc)
+            if ei[j, X_SGBREAK] != 0:
+                adc = 65535.0  # a broken bridge wire reads at the rail
+            # STRAIN_ADC, MOTOR_CURRENT, TEMPERATURE, FLT_OVERCURRENT, FLT_OVERTEMP, FLT_UNDERVOLTAGE,
+            # FLT_CMD_TIMEOUT, FLT_GATE_DRIVER, ALIVE
+            cur = min(es[CUR_MAX], max(es[CUR_MIN], ef[j, CURRENT]))
+            temp = min(es[TEMP_MAX], max(es[TEMP_MIN], ef[j, TEMP]))
+            phys[0], phys[1], phys[2] = adc, cur, temp
+            phys[3], phys[4], phys[5], phys[6], phys[7] = ei[j, F_OC], ei[j, F_OT], 0.0, ei[j, F_TO], ei[j, F_GATE]
+            phys[8] = ei[j, ALIVE_A]
+            ei[j, ALIVE_A] = (ei[j, ALIVE_A] + 1) % 16
+            wire.pack(aux_li, aux_lf, 8, True, crc_aux[j], phys, out[rows])
+            rows += 1
+    return rows
+
+
+@njit
+def apply_command(ei, ef, j, tau_Nm, enable, brake, fault_reset, overtemp_C):
+    """A valid command reaches module j: enable/brake requests, the fault-reset edge (CiA 402), torque."""
+    ei[j, VALID] = 1
+    ei[j, EN_PREV] = 1 if enable else 0
+    rising = fault_reset and ei[j, RST_PREV] == 0
+    ei[j, RST_PREV] = 1 if fault_reset else 0
+    if latched(ei, j) and rising:
+        # the edge clears the latches whose cause is gone (a gate driver still faulty or a winding still hot
+        # stays latched); the command that carries it proves commands arrive again
+        if ei[j, X_DRIVER] == 0:
+            ei[j, F_GATE] = 0
+        ei[j, F_OC] = 0
+        ei[j, F_TO] = 0
+        ei[j, F_OT] = 1 if ef[j, TEMP] >= overtemp_C - 10.0 else 0
+        ei[j, MISSED] = 0
+    en = enable and not latched(ei, j)
+    ei[j, ENABLED] = 1 if en else 0
+    ei[j, BRAKE] = 1 if (brake or not en) else 0
+    # an enabled driver applies its torque also against an engaged brake (the holding torque is built
+    # before the brake opens); the brake itself holds the rotor in the plant
+    ef[j, TAU_CMD] = tau_Nm if en else 0.0
+
+
+@njit
+def end_cycle(dt_s, act_s, ec, es, ei, ef, tau_out, brake_out):
+    """Supervise commands, update current loops and temperatures; the mean motor torque over
+    [act_s, dt_s] and the brakes into tau_out, brake_out."""
+    span = dt_s - act_s
+    if span <= 0.0:  # the command acts from the next cycle on: its lag is that cycle's
+        span = dt_s
+    lag = es[CURRENT_LAG]
+    if lag > 0.0:
+        alpha = 1.0 - math.exp(-span / lag)  # reached by the end of the cycle
+        mean_frac = 1.0 - lag / span * alpha  # mean over the span, as a fraction of the step
+    else:
+        alpha = mean_frac = 1.0
+    for j in range(tau_out.shape[0]):
+        if ei[j, VALID] != 0:
+            ei[j, MISSED] = 0
+        else:
+            ei[j, MISSED] += 1
+            if ei[j, MISSED] >= es[CMD_TIMEOUT] and ei[j, ENABLED] != 0:
+                ei[j, F_TO] = 1
+        ei[j, VALID] = 0
+        if ei[j, X_DRIVER] != 0:
+            ei[j, F_GATE] = 1
+        if latched(ei, j):
+            ei[j, ENABLED], ei[j, BRAKE] = 0, 1
+            ef[j, TAU_CMD] = 0.0
+        kt, i_max = ec[j, KT_LINK], ec[j, I_MAX]
+        i_cmd = ef[j, TAU_CMD] / kt
+        if abs(i_cmd) > i_max:
+            i_cmd = math.copysign(i_max, i_cmd)  # the driver saturates at its current limit
+        i0 = ef[j, CURRENT]
+        i_mean = i0 + mean_frac * (i_cmd - i0)
+        i = i0 + alpha * (i_cmd - i0)
+        ef[j, CURRENT] = i
+        temp = ef[j, TEMP]
+        temp = temp + dt_s * (es[R_WIND] * i * i - (temp - es[AMBIENT]) / es[R_TH]) / es[C_TH]
+        ef[j, TEMP] = temp
+        if temp >= es[OVERTEMP]:
+            ei[j, F_OT] = 1
+        tau_out[j] = i_mean * kt
+        brake_out[j] = 1.0 if ei[j, BRAKE] != 0 else 0.0

@@ -144,9 +144,7 @@ def test_a_deflection_beyond_the_springs_range_faults():
 
 def test_strain_gauge_disagreement_and_a_broken_wire_fault_as_torque_plausibility():
     rig = _operational_rig()
-    true_counts = rig.elec.strain_gauge_counts
-    drift = np.eye(7)[1] * 20.0  # joint 2's bridge offset drifted by 20 Nm (limit: 15 Nm)
-    rig.elec.strain_gauge_counts = lambda tau: true_counts(tau + drift)
+    rig.elec.mods[1].faults.strain_gauge_offset_Nm = 20.0  # joint 2's bridge offset drifted by 20 Nm (limit: 15 Nm)
     for _ in range(60):
         rig.tick()
         if rig.fw.state is State.FAULT:
