@@ -112,7 +112,7 @@ class Work:
 
 
 # ---- 6-vector helpers (explicit components: a kernel must not allocate)
-@njit
+@njit(inline="always")
 def cross_motion(v, m, out):
     """out = v x m (motion cross motion); out may be m."""
     lx, ly, lz, wx, wy, wz = v[0], v[1], v[2], v[3], v[4], v[5]
@@ -125,7 +125,7 @@ def cross_motion(v, m, out):
     out[5] = wx * ay - wy * ax
 
 
-@njit
+@njit(inline="always")
 def cross_force(v, f, out):
     """out = v x* f (motion cross force); out may be f."""
     lx, ly, lz, wx, wy, wz = v[0], v[1], v[2], v[3], v[4], v[5]
@@ -138,12 +138,12 @@ def cross_force(v, f, out):
     out[5] = wx * ny - wy * nx + lx * fy - ly * fx
 
 
-@njit
+@njit(inline="always")
 def dot6(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3] + a[4] * b[4] + a[5] * b[5]
 
 
-@njit
+@njit(inline="always")
 def matvec6(M, x, out):
     for r in range(6):
         s = 0.0
@@ -229,7 +229,7 @@ def placements(mi, mf, q, fr, vec, mat):
         I[2, 3], I[2, 4], I[2, 5] = mcy, -mcx, 0.0
 
 
-@njit
+@njit(inline="always")
 def velocities(mi, dq, vec, mat):
     """v_i = v_parent + S_i q'_i, c_i = v_i x S_i q'_i, h_i = I_i v_i (after `placements`)."""
     n = dq.shape[0]
@@ -279,18 +279,17 @@ def aba_terms(mi, grav, tau, fext, vec, mat, sc, ddq):
         sc[i, 0], sc[i, 1] = D, u
         p = mi[i]
         if p >= 0:
-            # Ia = IA - U U^T / D, pa = pA + Ia c + U u / D, added to the parent
-            ci = vec[i, C]
-            tmp = vec[i, T]
+            # one pass adds Ia = IA - U U^T / D and pa = pA + Ia c + U u / D to the parent
+            inv_D = 1.0 / D
+            ci, IP, FP = vec[i, C], mat[p, 1], vec[p, F]
             for r in range(6):
+                ur = Ui[r] * inv_D
                 s = 0.0
                 for k in range(6):
-                    s += (IA[r, k] - Ui[r] * Ui[k] / D) * ci[k]
-                tmp[r] = s
-            for r in range(6):
-                for k in range(6):
-                    mat[p, 1, r, k] += IA[r, k] - Ui[r] * Ui[k] / D
-                vec[p, F, r] += pA[r] + tmp[r] + Ui[r] * u / D
+                    a = IA[r, k] - ur * Ui[k]
+                    IP[r, k] += a
+                    s += a * ci[k]
+                FP[r] += pA[r] + s + ur * u
     for i in range(n):
         p = mi[i]
         ai, ci, Ui = vec[i, A], vec[i, C], vec[i, U]
@@ -432,7 +431,7 @@ def point_jacobian(mi, vec, body, px, py, pz, J):
         j = mi[j]
 
 
-@njit
+@njit(inline="always")
 def point_state(fr, vec, body, off, out):
     """World position and velocity (6,) of a point fixed at `off` (3,) in body's joint frame."""
     R = fr[body]

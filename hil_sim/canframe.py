@@ -160,7 +160,8 @@ def frame_bits(msg: can.Message, esi: bool = False) -> tuple[int, int]:
         data = bytearray(data or b"")
     n = len(data)
     if msg.is_fd:
-        fd_length(n)  # refuses more than 64 bytes with a message
+        if n > 64:
+            fd_length(n)  # refuses it with a message
         return bits_of_frame(msg.arbitration_id, msg.is_extended_id, False, True, bool(msg.bitrate_switch),
                              bool(esi or msg.error_state_indicator), 0, data, n)
     if msg.is_remote_frame:

@@ -53,7 +53,7 @@ PENDING, DELAY = range(2)
 SV_LEN = 2
 
 
-@njit
+@njit(inline="always")
 def load_value(fi, ff, k, t_s):
     """A scripted load's value at t_s (N or Nm)."""
     dt = t_s - ff[k, START]
@@ -68,7 +68,7 @@ def load_value(fi, ff, k, t_s):
     return ff[k, AMP] if dt < ff[k, DUR] else 0.0
 
 
-@njit
+@njit(inline="always")
 def contact_force(ci, cf, c, x, npos, pt):
     """The pressing force along the normal of contact c at the point state pt (p, v), and the normal.
 
@@ -152,7 +152,7 @@ def stage(mi, mf, grav, pj, pc, ci, cf, fi, ff, u, t, xs, kout, fr, vec, mat, sc
         kout[npos + j] = ddq[j]
 
 
-@njit
+@njit(inline="always")
 def add_point_force(wf, b, pt, fx, fy, fz):
     """The world force F at world point p as a spatial force about the origin, (F, p x F), on body b."""
     px, py, pz = pt[0], pt[1], pt[2]
@@ -279,7 +279,7 @@ EC_COLS = 8
 ES_LEN = 17
 
 
-@njit
+@njit(inline="always")
 def latched(ei, j):
     return ei[j, F_OC] != 0 or ei[j, F_OT] != 0 or ei[j, F_TO] != 0 or ei[j, F_GATE] != 0
 

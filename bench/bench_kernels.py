@@ -1,0 +1,190 @@
+"""The compiled hot path (issue 15): each kernel against its Pinocchio peer, interleaved in one run.
+
+Run: .venv/bin/python bench/bench_kernels.py
+Figures are the best of interleaved rounds (this shared 2-core VM drifts by up to 2x over minutes):
+- plant tick (FlexibleJointPlant.step: RK4 with 2 substeps, 8 ABA stages, springs, friction, end stops,
+  contacts, truth), 7-DoF without contact and pressing a hand region, 1-DoF; peer: the 8 `pin.aba` calls
+  alone that any tick of a Python loop around Pinocchio must make (a floor for that design, not a tick);
+- firmware math per tick: the compiled observer (M, C^T q', g in one pass) and the PD with g(q_ref);
+  peer: pin.crba + pin.computeCoriolisMatrix + pin.computeGeneralizedGravity (observer) and gravity (PD);
+- one ABA call from Python: numba kernel against pin.aba (a call-overhead comparison: compiling single
+  calls gains nothing, whole steps do);
+- the joint modules' SYNC sampling with frame packing (7 sensor frames, aux every 10th);
+- compile: a cold compile of every kernel into an empty cache, then a process that loads them.
+Targets: plant 7-DoF <= 20 us without contact, <= 30 us with one; firmware tick <= 25 us (bench_firmware).
+"""
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from arm_description import load_builtin, rbd
+from hil_sim.contacts import BodyRegionContact, LinkPoint
+from hil_sim.electronics import JointElectronics, SensorSettings
+from hil_sim.iso15066 import REGIONS
+from hil_sim.plant import FlexibleJointPlant
+from joint_firmware import kernels as fk
+from joint_firmware.observer import MomentumObserver
+
+Q7 = np.array([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8])
+ROUNDS = 7
+
+
+def per_call_us(f, number: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(number):
+        f()
+    return (time.perf_counter() - t0) / number * 1e6
+
+
+def interleaved(pairs: dict[str, callable], number: int) -> dict[str, float]:
+    """Best per-call time of each function over ROUNDS rounds, the functions alternating in each round."""
+    best = {k: float("inf") for k in pairs}
+    for _ in range(ROUNDS):
+        for k, f in pairs.items():
+            best[k] = min(best[k], per_call_us(f, number))
+    return best
+
+
+def hand_plant() -> FlexibleJointPlant:
+    """The 7-DoF arm pressing a hand region (transient body state) with its flange point."""
+    robot = load_builtin("lwr7")
+    probe = FlexibleJointPlant(robot)
+    probe.set_state(Q7)
+    pt = LinkPoint(link=7, offset_m=np.array([0.0, 0.0, 0.05]))
+    rbd.placements(probe.flat.mi, probe.flat.mf, Q7, *probe.work.arrays[:3])
+    R = probe.work.fr[6, :9].reshape(3, 3)
+    p = probe.work.fr[6, 9:] + R @ pt.offset_m
+    n = np.array([0.0, 0.0, 1.0])
+    contact = BodyRegionContact("hand", pt, REGIONS["hand"], surface_m=p + 0.002 * n, normal=n)
+    plant = FlexibleJointPlant(robot, contacts=[contact])
+    plant.set_state(Q7)
+    return plant
+
+
+def plant_figures() -> list[tuple[str, float, float]]:
+    rows = []
+    for label, plant, q0 in (("7-DoF, no contact", None, Q7), ("7-DoF, pressing a hand region", "hand", Q7),
+                             ("1-DoF (sea1)", None, np.array([0.2]))):
+        if plant == "hand":
+            p = hand_plant()
+        else:
+            p = FlexibleJointPlant(load_builtin("lwr7" if len(q0) == 7 else "sea1"))
+            p.set_state(q0)
+        tau = p.gravity_Nm(q0)
+        brake = np.zeros(len(q0))
+        model, data = p.model, p.model.createData()
+        x = p.x.copy()
+        n = len(q0)
+        q, dq = x[:n].copy(), x[p.npos:p.npos + n].copy()
+
+        def tick():
+            p.x[:] = x  # the same state every call: a pressing contact stays pressed
+            p.step(0.001, tau, brake, 0.0003)
+
+        def eight_aba():
+            for _ in range(8):
+                pin.aba(model, data, q, dq, tau)
+
+        best = interleaved({"kernel": tick, "pin": eight_aba}, 2000)
+        if plant == "hand":
+            assert p.truth["hand"].force_mag_N > 1.0, "the bench's hand contact must press"
+        rows.append((label, best["kernel"], best["pin"]))
+    return rows
+
+
+def firmware_figures() -> list[tuple[str, float, float]]:
+    model = load_builtin("lwr7").model
+    obs = MomentumObserver(model, np.full(7, 100.0), 0.001)
+    q, dq, tau = Q7.copy(), np.full(7, 0.3), np.zeros(7)
+    obs.step(q, dq, tau)
+    data = model.createData()
+    fm, w = obs.flat, rbd.Work(7)
+    g, out = np.zeros(7), np.zeros(7)
+    K, kp, kd = np.full(7, 1e4), np.full(7, 500.0), np.full(7, 10.0)
+
+    def observer_kernel():
+        obs.step(q, dq, tau)
+
+    def observer_pin():
+        M = pin.crba(model, data, q)
+        C = pin.computeCoriolisMatrix(model, data, q, dq)
+        g0 = pin.computeGeneralizedGravity(model, data, q)
+        return M @ dq, C.T @ dq, g0
+
+    def pd_kernel():
+        fk.pd_gravity(fm.mi, fm.mf, fm.grav, q, dq, q, dq, K, kp, kd, *w.arrays[:3], g, out)
+
+    def pd_pin():
+        pin.computeGeneralizedGravity(model, data, q)
+
+    obs_best = interleaved({"kernel": observer_kernel, "pin": observer_pin}, 5000)
+    pd_best = interleaved({"kernel": pd_kernel, "pin": pd_pin}, 5000)
+    fw = rbd.FlatModel.from_pinocchio(model)
+    ws = rbd.Work(7)
+    fext = np.zeros((7, 6))
+    ddq = np.zeros(7)
+    fext_pin = pin.StdVec_Force()
+    for _ in range(model.njoints):
+        fext_pin.append(pin.Force.Zero())
+    aba_best = interleaved({
+        "kernel": lambda: rbd.aba(fw.mi, fw.mf, fw.grav, q, dq, tau, fext, *ws.arrays, ddq),
+        "pin": lambda: pin.aba(model, data, q, dq, tau, fext_pin)}, 10000)
+    return [("observer: M, C^T q', g and the update (7 joints)", obs_best["kernel"], obs_best["pin"]),
+            ("PD with gravity of the reference (7 joints)", pd_best["kernel"], pd_best["pin"]),
+            ("one ABA call from Python, with external forces", aba_best["kernel"], aba_best["pin"])]
+
+
+def electronics_figure() -> float:
+    robot = load_builtin("lwr7")
+    e = JointElectronics(robot, SensorSettings(encoder_noise_counts=0.3), seed=1, use_fd=True)
+    z = np.zeros(7)
+    th = Q7 + 0.001
+    e.on_sync(0.0, Q7, th, z, z)
+    return interleaved({"sync": lambda: e.on_sync(0.0, Q7, th, z, z)}, 5000)["sync"]
+
+
+WARM = "import time; t = time.perf_counter(); from hil_sim.warmup import ensure; ensure(); " \
+       "print(time.perf_counter() - t)"
+
+
+def compile_figures() -> tuple[float, float]:
+    """(cold compile s, cache load s) of every kernel, each in a fresh process (the README's first run)."""
+    with tempfile.TemporaryDirectory() as d:
+        env = dict(os.environ, JCS_CACHE_DIR=d)
+        env.pop("NUMBA_BOUNDSCHECK", None)
+        out = []
+        for _ in range(2):
+            p = subprocess.run([sys.executable, "-c", WARM], env=env, capture_output=True, text=True, check=True)
+            out.append(float(p.stdout.strip().splitlines()[-1]))
+        return out[0], out[1]
+
+
+def main() -> None:
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+          f"numba {__import__('numba').__version__}, pinocchio {pin.__version__}; {time.strftime('%Y-%m-%d')}")
+    print(f"best of {ROUNDS} interleaved rounds; per call in us")
+    print()
+    print(f"{'plant tick':<52} {'compiled':>9} {'8x pin.aba':>11} {'ratio':>6}")
+    for label, k, p in plant_figures():
+        print(f"{label:<52} {k:9.1f} {p:11.1f} {p / k:6.2f}")
+    print()
+    print(f"{'firmware math':<52} {'compiled':>9} {'pinocchio':>11} {'ratio':>6}")
+    for label, k, p in firmware_figures():
+        print(f"{label:<52} {k:9.2f} {p:11.2f} {p / k:6.2f}")
+    print()
+    print(f"joint modules at SYNC (sample, pack 7 frames + aux/10, can.Message each): {electronics_figure():.1f} us")
+    cold, warm = compile_figures()
+    print(f"kernels: cold compile into an empty cache {cold:.1f} s; a later process loads them in {warm:.2f} s")
+
+
+if __name__ == "__main__":
+    main()
