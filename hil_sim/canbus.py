@@ -28,18 +28,26 @@ Errors and fault confinement (ISO 11898-1, the rules that matter here):
   plus the idle time after it, up to the next start of frame or to the end of
   the simulated window (an idle bus lets a node recover).
 Not modelled: ACK errors, overload frames, bit-level synchronisation.
+
+The model runs compiled (`bus_run` and the functions it calls, on flat arrays of pending frames and
+nodes); `TimedBus` keeps the python-can messages, inboxes, taps, watchers and the fault rules (which
+draw from Python's random), and handles the events each run writes, in bus order.
 """
 from __future__ import annotations
 
 import enum
+import math
 import random
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import can
+import numpy as np
 
-from .canframe import ERROR_FRAME_BITS, IFS_BITS, TAIL_BITS, frame_bits
+from arm_description.jit import njit
+
+from .canframe import ERROR_FRAME_BITS, IFS_BITS, TAIL_BITS, bits_of_frame
 
 ERROR_PASSIVE_AT, BUS_OFF_ABOVE = 128, 255
 SUSPEND_BITS = 8
@@ -71,46 +79,370 @@ class NodeConfig:
     auto_recovery: bool = False  # leave bus off by itself (like SocketCAN's restart-ms > 0)
 
 
-@dataclass
-class _Pending:
-    ready_s: float
-    seq: int
-    msg: can.Message
-    key: tuple
-    cyclic: bool
-    node: "Node | None" = None
+# ---- the compiled core: pending frames, nodes and the bus as flat arrays (one row per frame / node)
+# pending frames: pi (P, PI_COLS) int64, pf (P,) ready time, pdata (P, 64) payload bytes
+(P_STATE, P_SEQ, P_KEY, P_NODE, P_CYCLIC, P_FID, P_EXT, P_FD, P_BRS, P_ESI, P_REMOTE, P_DLC, P_N, P_WATCHED,
+ P_BABBLE) = range(15)
+PI_COLS = 15
+FREE, QUEUED, SENT, RECYCLE = range(4)  # a slot: free; queued; sent (its message still Python's); to recycle
+# nodes: ni (NN, NI_COLS) int64, nf (NN, NF_COLS)
+N_STATE, N_TEC, N_REC, N_TXF, N_AUTO, N_RSEEN, N_TXN, N_TXERR, N_LOST, N_OFFN, N_QUEUED = range(11)
+NI_COLS = 11
+N_SUSPEND, N_OFF_AT, N_REC_AT = range(3)
+NF_COLS = 3
+S_ACTIVE, S_PASSIVE, S_OFF = range(3)
+# bus scalars: bs float64, bi int64
+B_FREE, B_RUN_START, B_T_END, B_BIT, B_DBIT, B_INFL_EOF, B_PICK_START = range(7)
+BS_LEN = 7
+B_INFL, B_RUN_CRED, B_ANY_OFF, B_ANY_REC, B_ERRORS, B_FRAMES, B_NNODES, B_SEQ, B_PICK, B_NEV = range(10)
+BI_LEN = 10
+# events for the Python side, in bus order: ev (E, 3) int64 kind, slot or node, node; evt (E, 2) times
+EV_SENT, EV_DELIVER, EV_ERROR, EV_BUSOFF = range(4)
+# what a run returned for
+RUN_DONE, RUN_WATCH, RUN_DECIDE, RUN_FULL = range(4)
+_STATE_OF = {S_ACTIVE: ErrorState.ACTIVE, S_PASSIVE: ErrorState.PASSIVE, S_OFF: ErrorState.BUS_OFF}
 
 
-@dataclass
+def arbitration_int(msg: can.Message) -> int:
+    """arbitration_key packed into one integer with the same order (base ID, SRR/RTR, IDE, extension, RTR)."""
+    a, b, c, d, e = arbitration_key(msg)
+    return (a << 21) | (b << 20) | (c << 19) | (d << 1) | e
+
+
+@njit(inline="always")
+def _emit(bi, ev, evt, kind, a, b, t0, t1):
+    k = bi[B_NEV]
+    ev[k, 0], ev[k, 1], ev[k, 2] = kind, a, b
+    evt[k, 0], evt[k, 1] = t0, t1
+    bi[B_NEV] = k + 1
+
+
+@njit(inline="always")
+def _update_state(ni, node):
+    if ni[node, N_STATE] == S_OFF:
+        return
+    ni[node, N_STATE] = S_PASSIVE if (ni[node, N_TEC] >= ERROR_PASSIVE_AT or ni[node, N_REC] >= ERROR_PASSIVE_AT) \
+        else S_ACTIVE
+
+
+@njit
+def _credit_recessive(until_s, ni, nf, bs, bi):
+    """Credit bus-off nodes with the 11-bit recessive sequences the current run completed by until_s;
+    a node that reaches 128 recovers at the end of its 128th sequence."""
+    if bi[B_ANY_OFF] == 0 or until_s <= bs[B_RUN_START]:
+        return
+    seq_s = RECESSIVE_SEQUENCE_BITS * bs[B_BIT]
+    total = int((until_s - bs[B_RUN_START]) / seq_s + 1e-9)
+    new = total - bi[B_RUN_CRED]
+    if new <= 0:
+        return
+    for node in range(bi[B_NNODES]):
+        if ni[node, N_STATE] != S_OFF or ni[node, N_AUTO] == 0:
+            continue
+        need = RECOVERY_SEQUENCES - ni[node, N_RSEEN]
+        if new >= need:
+            t = bs[B_RUN_START] + (bi[B_RUN_CRED] + need) * seq_s
+            ni[node, N_STATE], ni[node, N_TEC], ni[node, N_REC] = S_ACTIVE, 0, 0
+            ni[node, N_RSEEN] = RECOVERY_SEQUENCES
+            nf[node, N_SUSPEND] = t
+            nf[node, N_REC_AT] = t
+        else:
+            ni[node, N_RSEEN] += new
+    bi[B_RUN_CRED] = total
+
+
+@njit(inline="always")
+def _new_run(bs, bi, start_s):
+    """A run of recessive bits begins (the tail of a frame or error frame)."""
+    bs[B_RUN_START] = start_s
+    bi[B_RUN_CRED] = 0
+
+
+@njit
+def _bus_off(node, t, pi, ni, nf, bi, ev, evt):
+    bi[B_ANY_OFF] = 1
+    ni[node, N_STATE] = S_OFF
+    ni[node, N_OFFN] += 1
+    nf[node, N_OFF_AT] = t
+    ni[node, N_RSEEN] = 0
+    ni[node, N_LOST] += ni[node, N_QUEUED]
+    for s in range(pi.shape[0]):
+        if pi[s, P_STATE] == QUEUED and pi[s, P_NODE] == node:
+            pi[s, P_STATE] = RECYCLE
+    ni[node, N_QUEUED] = 0
+    _emit(bi, ev, evt, EV_BUSOFF, node, node, t, t)
+
+
+@njit
+def _arbitrate(t_end, pi, pf, nf, bs):
+    """(start, slot) of the next frame to go, slot -1 for none before t_end: at the earliest time a frame
+    is ready on an idle bus, the lowest (arbitration key, sequence) wins."""
+    free = bs[B_FREE]
+    earliest = math.inf
+    best = -1
+    for s in range(pi.shape[0]):
+        if pi[s, P_STATE] != QUEUED:
+            continue
+        sus = nf[pi[s, P_NODE], N_SUSPEND]
+        r = pf[s] if pf[s] > sus else sus
+        if r <= free:
+            if best < 0 or pi[s, P_KEY] < pi[best, P_KEY] or (pi[s, P_KEY] == pi[best, P_KEY]
+                                                               and pi[s, P_SEQ] < pi[best, P_SEQ]):
+                best = s
+        elif r < earliest:
+            earliest = r
+    if best >= 0:
+        return (free, best) if free < t_end else (0.0, -1)
+    if earliest >= t_end:
+        return 0.0, -1
+    for s in range(pi.shape[0]):  # the bus was idle: the frames ready at the earliest time compete
+        if pi[s, P_STATE] != QUEUED:
+            continue
+        sus = nf[pi[s, P_NODE], N_SUSPEND]
+        r = pf[s] if pf[s] > sus else sus
+        if r <= earliest and (best < 0 or pi[s, P_KEY] < pi[best, P_KEY] or (
+                pi[s, P_KEY] == pi[best, P_KEY] and pi[s, P_SEQ] < pi[best, P_SEQ])):
+            best = s
+    return earliest, best
+
+
+@njit
+def _deliver(slot, eof, pi, ni, bi, ev, evt):
+    """The frame reaches the other nodes at its end of frame; True when someone watches its ID."""
+    sender = pi[slot, P_NODE]
+    off = 0
+    for node in range(bi[B_NNODES]):
+        if ni[node, N_STATE] == S_OFF:
+            off |= 1 << node
+    _emit(bi, ev, evt, EV_DELIVER, slot, off, eof, eof)
+    if bi[B_ANY_REC] != 0:
+        # every node's controller received it without error, whatever its filter passes on
+        left = 0
+        for node in range(bi[B_NNODES]):
+            if ni[node, N_REC] > 0 and node != sender and ni[node, N_STATE] != S_OFF:
+                ni[node, N_REC] = 127 if ni[node, N_REC] > 127 else ni[node, N_REC] - 1
+                _update_state(ni, node)
+            if ni[node, N_REC] > 0:
+                left = 1
+        bi[B_ANY_REC] = left
+    return pi[slot, P_WATCHED] != 0
+
+
+@njit
+def _transmit(start, slot, rule_corrupt, t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k, ld_tot, cycle_s,
+              cnt, latmax):
+    """One transmission attempt from start; RUN_WATCH when it delivered a watched frame."""
+    node = pi[slot, P_NODE]
+    passive = ni[node, N_STATE] == S_PASSIVE
+    fd = pi[slot, P_FD] != 0
+    esi = (passive and fd) or pi[slot, P_ESI] != 0
+    nominal, data = bits_of_frame(pi[slot, P_FID], pi[slot, P_EXT] != 0, pi[slot, P_REMOTE] != 0, fd,
+                                  pi[slot, P_BRS] != 0, esi, pi[slot, P_DLC], pdata[slot], pi[slot, P_N])
+    bit, dbit = bs[B_BIT], bs[B_DBIT]
+    _credit_recessive(start, ni, nf, bs, bi)  # its start of frame ends the recessive run
+    if ni[node, N_TXF] != 0 or rule_corrupt:
+        if ni[node, N_TXF] != 0:  # a bit error seen by the transmitter right after arbitration
+            used = (13 if pi[slot, P_EXT] == 0 else 33) * bit
+        else:  # a CRC error: the receivers signal it after the ACK delimiter
+            used = (nominal - (TAIL_BITS - 3)) * bit + data * dbit
+        end = start + used + (ERROR_FRAME_BITS + IFS_BITS) * bit
+        load_add(ld_v, ld_k, ld_tot, cycle_s, start, end)
+        bs[B_FREE] = end
+        _new_run(bs, bi, end - RECESSIVE_TAIL_BITS * bit)
+        bi[B_ERRORS] += 1
+        ni[node, N_TXERR] += 1
+        ni[node, N_TEC] += 8
+        for other in range(bi[B_NNODES]):
+            if other != node and ni[other, N_STATE] != S_OFF:
+                ni[other, N_REC] += 1
+                _update_state(ni, other)
+                bi[B_ANY_REC] = 1
+        if ni[node, N_TEC] > BUS_OFF_ABOVE:
+            _bus_off(node, end, pi, ni, nf, bi, ev, evt)
+        else:
+            _update_state(ni, node)
+            if ni[node, N_STATE] == S_PASSIVE:
+                nf[node, N_SUSPEND] = end + SUSPEND_BITS * bit
+        _emit(bi, ev, evt, EV_ERROR, node, node, start + used, start + used)
+        return RUN_DONE  # the frame stays queued (unless bus off): automatic retransmission
+    pi[slot, P_STATE] = SENT
+    ni[node, N_QUEUED] -= 1
+    end = start + nominal * bit + data * dbit
+    eof = end - IFS_BITS * bit
+    load_add(ld_v, ld_k, ld_tot, cycle_s, start, end)
+    bs[B_FREE] = end
+    _new_run(bs, bi, end - RECESSIVE_TAIL_BITS * bit)
+    if passive:
+        nf[node, N_SUSPEND] = end + SUSPEND_BITS * bit
+    ni[node, N_TXN] += 1
+    if ni[node, N_TEC] > 0:
+        ni[node, N_TEC] -= 1
+        _update_state(ni, node)
+    bi[B_FRAMES] += 1
+    fid, lat = pi[slot, P_FID], eof - pf[slot]
+    if pi[slot, P_EXT] == 0:  # statistics by standard ID here; an extended ID's go to Python
+        cnt[fid] += 1
+        if lat > latmax[fid]:
+            latmax[fid] = lat
+    else:
+        _emit(bi, ev, evt, EV_SENT, slot, node, eof, lat)
+    if eof <= t_end:
+        if _deliver(slot, eof, pi, ni, bi, ev, evt):
+            return RUN_WATCH
+    else:
+        bi[B_INFL] = slot
+        bs[B_INFL_EOF] = eof
+    return RUN_DONE
+
+
+@njit
+def _feed_babblers(pi, pf, pdata, ni, bs, bi, bab, bab_t, tpl_i, tpl_data):
+    """A babbling node always has a frame pending from start to end: a copy of its template frame.
+    bab (NB, 3): node and two slots reserved for it; bab_t (NB, 2): start, end. False when both of its
+    slots still wait for Python to take their message (the run returns so that it can)."""
+    for b in range(bab.shape[0]):
+        node = bab[b, 0]
+        if ni[node, N_QUEUED] != 0 or ni[node, N_STATE] == S_OFF:
+            continue
+        t = bab_t[b, 0] if bab_t[b, 0] > bs[B_FREE] else bs[B_FREE]
+        if t >= bab_t[b, 1]:
+            continue
+        slot = bab[b, 1] if pi[bab[b, 1], P_STATE] == FREE else (bab[b, 2] if pi[bab[b, 2], P_STATE] == FREE else -1)
+        if slot < 0:
+            return False
+        for c in range(PI_COLS):
+            pi[slot, c] = tpl_i[b, c]
+        for c in range(64):
+            pdata[slot, c] = tpl_data[b, c]
+        bi[B_SEQ] += 1
+        pi[slot, P_SEQ] = bi[B_SEQ]
+        pi[slot, P_STATE] = QUEUED
+        pi[slot, P_NODE] = node
+        pi[slot, P_BABBLE] = b
+        pf[slot] = t
+        ni[node, N_QUEUED] += 1
+    return True
+
+
+@njit
+def bus_run(t_end, need_decision, decision, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data, ev, evt,
+            ld_v, ld_k, ld_tot, cycle_s, cnt, latmax):
+    """Arbitrate, transmit and deliver every frame that starts before t_end, writing events for the Python
+    side. Returns RUN_DONE when the window is done; RUN_WATCH after a delivery someone watches (it may
+    queue new frames), RUN_DECIDE when a transmission needs Python's fault rules (pick in bi[B_PICK]),
+    RUN_FULL when the event buffer is full: each of those is continued by calling again."""
+    bi[B_NEV] = 0
+    room = ev.shape[0] - 8  # one attempt writes at most 4 events
+    if bi[B_PICK] >= 0:  # resuming with Python's decision on the picked frame
+        slot = bi[B_PICK]
+        bi[B_PICK] = -1
+        if _transmit(bs[B_PICK_START], slot, decision, t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k,
+                     ld_tot, cycle_s, cnt, latmax) == RUN_WATCH:
+            return RUN_WATCH
+    elif bi[B_INFL] >= 0 and bs[B_INFL_EOF] <= t_end:
+        slot = bi[B_INFL]
+        bi[B_INFL] = -1
+        if _deliver(slot, bs[B_INFL_EOF], pi, ni, bi, ev, evt):
+            return RUN_WATCH
+    while bi[B_INFL] < 0:
+        if bi[B_NEV] >= room:
+            return RUN_FULL
+        if bab.shape[0] and not _feed_babblers(pi, pf, pdata, ni, bs, bi, bab, bab_t, tpl_i, tpl_data):
+            return RUN_FULL
+        start, slot = _arbitrate(t_end, pi, pf, nf, bs)
+        if slot < 0:
+            break
+        if need_decision and ni[pi[slot, P_NODE], N_TXF] == 0:
+            bi[B_PICK] = slot
+            bs[B_PICK_START] = start
+            return RUN_DECIDE
+        if _transmit(start, slot, False, t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k, ld_tot, cycle_s,
+                     cnt, latmax) == RUN_WATCH:
+            return RUN_WATCH
+    if bi[B_INFL] < 0:
+        _credit_recessive(t_end, ni, nf, bs, bi)  # the bus idles to the window's end
+    if t_end > bs[B_T_END]:
+        bs[B_T_END] = t_end
+    return RUN_DONE
+
+
+@njit
+def enqueue(pi, pf, pdata, ni, slot, seq, key, node, cyclic, fid, ext, fd, brs, esi, remote, dlc, n, watched, t,
+            data):
+    """A frame into a free slot of the pending table, queued at its node."""
+    pi[slot, P_STATE], pi[slot, P_SEQ], pi[slot, P_KEY], pi[slot, P_NODE] = QUEUED, seq, key, node
+    pi[slot, P_CYCLIC], pi[slot, P_FID], pi[slot, P_EXT], pi[slot, P_FD] = cyclic, fid, ext, fd
+    pi[slot, P_BRS], pi[slot, P_ESI], pi[slot, P_REMOTE], pi[slot, P_DLC] = brs, esi, remote, dlc
+    pi[slot, P_N], pi[slot, P_WATCHED], pi[slot, P_BABBLE] = n, watched, -1
+    for i in range(n):
+        pdata[slot, i] = data[i]
+    pf[slot] = t
+    ni[node, N_QUEUED] += 1
+
+
+class _IntField:
+    def __init__(self, col: int):
+        self.col = col
+
+    def __get__(self, obj, cls=None):
+        return self if obj is None else int(obj._bus._ni[obj.index, self.col])
+
+    def __set__(self, obj, value) -> None:
+        obj._bus._ni[obj.index, self.col] = int(value)
+
+
+class _TimeField:
+    def __init__(self, col: int, none_if_nan: bool = True):
+        self.col, self.none_if_nan = col, none_if_nan
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        v = float(obj._bus._nf[obj.index, self.col])
+        return None if (self.none_if_nan and v != v) else v
+
+    def __set__(self, obj, value) -> None:
+        obj._bus._nf[obj.index, self.col] = math.nan if value is None else float(value)
+
+
 class Node:
-    name: str
-    cfg: NodeConfig
-    accept: frozenset[int] | None = None  # acceptance filter: standard IDs this node receives; None: all
-    tec: int = 0
-    rec: int = 0
-    state: ErrorState = ErrorState.ACTIVE
-    queue: list[_Pending] = field(default_factory=list)
-    inbox: list[can.Message] = field(default_factory=list)
-    suspend_until_s: float = 0.0
-    transceiver_fault: bool = False
-    recovery_seen: int = 0
-    tx_frames: int = 0
-    rx_frames: int = 0
-    tx_errors: int = 0
-    overwritten: int = 0  # cyclic frames replaced in the queue by a newer one before they were sent
-    lost: int = 0  # frames refused: queue full or the node bus off
-    bus_off_count: int = 0
-    bus_off_at_s: float | None = None
-    recovered_at_s: float | None = None
+    """One bus node: a named view of its row in the bus's arrays, its inbox and acceptance filter."""
+
+    tec = _IntField(N_TEC)
+    rec = _IntField(N_REC)
+    recovery_seen = _IntField(N_RSEEN)
+    tx_frames = _IntField(N_TXN)
+    tx_errors = _IntField(N_TXERR)
+    lost = _IntField(N_LOST)  # frames refused: queue full or the node bus off
+    bus_off_count = _IntField(N_OFFN)
+    suspend_until_s = _TimeField(N_SUSPEND, none_if_nan=False)
+    bus_off_at_s = _TimeField(N_OFF_AT)
+    recovered_at_s = _TimeField(N_REC_AT)
+
+    def __init__(self, bus: "TimedBus", index: int, name: str, cfg: NodeConfig, accept: frozenset[int] | None):
+        self._bus, self.index, self.name, self.cfg, self.accept = bus, index, name, cfg, accept
+        self.inbox: list[can.Message] = []
+        self.rx_frames = 0
+        self.overwritten = 0  # cyclic frames replaced in the queue by a newer one before they were sent
 
     def accepts(self, fid: int) -> bool:
         return self.accept is None or fid in self.accept
 
-    def update_state(self) -> None:
-        if self.state is ErrorState.BUS_OFF:
-            return
-        self.state = (ErrorState.PASSIVE if self.tec >= ERROR_PASSIVE_AT or self.rec >= ERROR_PASSIVE_AT
-                      else ErrorState.ACTIVE)
+    @property
+    def state(self) -> ErrorState:
+        return _STATE_OF[int(self._bus._ni[self.index, N_STATE])]
+
+    @property
+    def transceiver_fault(self) -> bool:
+        return bool(self._bus._ni[self.index, N_TXF])
+
+    @transceiver_fault.setter
+    def transceiver_fault(self, on: bool) -> None:
+        self._bus._ni[self.index, N_TXF] = 1 if on else 0
+
+    @property
+    def queued(self) -> int:
+        return int(self._bus._ni[self.index, N_QUEUED])
 
     def summary(self) -> dict:
         return {"name": self.name, "state": self.state.value, "tec": self.tec, "rec": self.rec,
@@ -157,74 +489,98 @@ class Babbler:
     end_s: float
 
 
+@njit
+def load_at(ring_v, ring_k, tot, k, v):
+    """Bus time v in cycle k: kept one by one in a ring of the last cycles; a cycle that leaves the ring
+    (or one far behind the newest) is folded into the running total and peak (tot: total, peak, newest)."""
+    R = ring_v.shape[0]
+    slot = k % R
+    occ = ring_k[slot]
+    if occ == k:
+        ring_v[slot] += v
+    elif occ < k:
+        if occ >= 0:
+            tot[0] += ring_v[slot]
+            if ring_v[slot] > tot[1]:
+                tot[1] = ring_v[slot]
+        ring_k[slot] = k
+        ring_v[slot] = v
+        if k > tot[2]:
+            tot[2] = k
+    else:
+        tot[0] += v
+        if v > tot[1]:
+            tot[1] = v
+
+
+@njit
+def load_add(ring_v, ring_k, tot, cycle_s, start, end):
+    """Bus time on the wire from start to end, split over the cycles it falls in."""
+    k = int(start / cycle_s + 1e-12)
+    t = start
+    while t < end - 1e-15:
+        edge = (k + 1) * cycle_s
+        seg_end = end if end < edge else edge
+        load_at(ring_v, ring_k, tot, k, seg_end - t)
+        t = seg_end
+        k += 1
+
+
 class CycleLoad:
     """Bus time per control cycle k (t in [k c, (k+1) c)): the load figures of both bus models.
 
     Memory stays bounded however long a run lasts (hil-sim serve runs for hours): the last
-    `keep_cycles` cycles are kept one by one (for window() and late additions); older ones are folded into a running
-    total and peak."""
+    2 x `keep_cycles` cycles are kept one by one in a ring (for window() and late additions); older ones
+    are folded into a running total and peak. The compiled bus adds to the arrays directly."""
 
     def __init__(self, cycle_s: float, keep_cycles: int = 4096):
         self.cycle_s = cycle_s
         self.keep_cycles = keep_cycles
-        self.busy: dict[int, float] = defaultdict(float)  # the recent cycles
-        self._folded_s = 0.0  # bus time of the cycles folded away
-        self._folded_peak_s = 0.0
-        self._folded_below = 0  # every cycle below this index is folded
+        self.ring_v = np.zeros(2 * keep_cycles)
+        self.ring_k = np.full(2 * keep_cycles, -1, dtype=np.int64)
+        self.tot = np.array([0.0, 0.0, -1.0])  # folded bus time, folded peak, newest cycle
 
-    def _fold(self) -> None:
-        newest = max(self.busy)
-        keep_from = newest - self.keep_cycles
-        for k in [k for k in self.busy if k < keep_from]:
-            v = self.busy.pop(k)
-            self._folded_s += v
-            if v > self._folded_peak_s:
-                self._folded_peak_s = v
-        self._folded_below = max(self._folded_below, keep_from)
-
-    def _at(self, k: int, v: float) -> None:
-        if k < self._folded_below:  # far behind the newest cycle: straight into the totals
-            self._folded_s += v
-            self._folded_peak_s = max(self._folded_peak_s, v)
-            return
-        self.busy[k] += v
-        if len(self.busy) > 2 * self.keep_cycles:
-            self._fold()
+    @property
+    def busy(self) -> dict[int, float]:
+        """The cycles kept one by one."""
+        return {int(k): float(v) for k, v in zip(self.ring_k, self.ring_v) if k >= 0}
 
     def add(self, start: float, end: float) -> None:
         """Bus time on the wire, split over the cycles it falls in."""
-        c = self.cycle_s
-        k = int(start / c + 1e-12)
-        t = start
-        while t < end - 1e-15:
-            edge = (k + 1) * c
-            seg_end = end if end < edge else edge
-            self._at(k, seg_end - t)
-            t, k = seg_end, k + 1
+        load_add(self.ring_v, self.ring_k, self.tot, self.cycle_s, float(start), float(end))
 
     def add_demand(self, t: float, duration_s: float) -> None:
         """Bus time a frame sent at t asks of its cycle (no queuing: may exceed the cycle)."""
-        self._at(int(t / self.cycle_s + 1e-9), duration_s)
+        load_at(self.ring_v, self.ring_k, self.tot, int(t / self.cycle_s + 1e-9), float(duration_s))
 
     def mean(self, duration_s: float) -> float:
         """Mean load over the cycles of the first duration_s (the folded ones all lie within it)."""
         cycles = max(1, int(round(duration_s / self.cycle_s)))
-        recent = sum(v for k, v in self.busy.items() if k < cycles)
-        return (self._folded_s + recent) / (cycles * self.cycle_s)
+        kept = (self.ring_k >= 0) & (self.ring_k < cycles)
+        return (float(self.tot[0]) + float(self.ring_v[kept].sum())) / (cycles * self.cycle_s)
 
     def peak(self) -> float:
-        return max(self._folded_peak_s, max(self.busy.values(), default=0.0)) / self.cycle_s
+        return max(float(self.tot[1]), float(self.ring_v.max(initial=0.0))) / self.cycle_s
 
     def window(self, k0: int, k1: int) -> tuple[float, float]:
         """(mean, peak) load over cycles [k0, k1), of those still kept one by one."""
-        loads = [self.busy.get(k, 0.0) / self.cycle_s for k in range(max(k0, self._folded_below), k1)]
+        R = len(self.ring_v)
+        first = max(k0, int(self.tot[2]) - R + 1)
+        loads = [float(self.ring_v[k % R]) / self.cycle_s if self.ring_k[k % R] == k else 0.0
+                 for k in range(first, k1)]
         return sum(loads) / max(1, len(loads)), max(loads, default=0.0)
 
 
 class TimedBus:
-    """The loop's bus with timing (see the module doc). Implements the loop's Bus protocol."""
+    """The loop's bus with timing (see the module doc). Implements the loop's Bus protocol.
+
+    The arbitration, transmission, error confinement and delivery run in the compiled `bus_run` on flat
+    arrays; this class keeps the messages, inboxes, taps, watchers, fault rules and statistics by ID, and
+    handles the events each run writes, in bus order."""
 
     model = "timed"
+    _EVENTS = 256
+    _MAX_NODES = 62  # the delivery event carries the bus-off nodes as a bit mask
 
     def __init__(self, bitrate: float, data_bitrate: float | None, cycle_s: float, cyclic_ids: frozenset[int]):
         self.bitrate = float(bitrate)
@@ -232,34 +588,97 @@ class TimedBus:
         self.cycle_s = cycle_s
         self.cyclic_ids = cyclic_ids
         self.nodes: dict[str, Node] = {}
+        self._node_list: list[Node] = []
         self.taps: list[Callable[[can.Message, str], None]] = []
         self.watchers: dict[int, list[Callable[[can.Message, float], None]]] = defaultdict(list)
         self.rules: list[FrameRule] = []
         self.babblers: list[Babbler] = []
-        self.free_s = 0.0  # the bus is idle from this time
-        self._inflight: tuple[float, can.Message, str] | None = None
-        self._seq = 0
-        self._bit_s = 1.0 / self.bitrate
-        self._data_bit_s = 1.0 / self.data_bitrate
         self._receivers: dict[int, list[Node]] = {}
-        self._pending: list[_Pending] = []  # every node's queued frames, for one-pass arbitration
-        self._any_off = False  # has any node ever gone bus off (the recovery bookkeeping runs only then)
-        self._any_rec = False  # does any node have REC > 0 (the decrement on good frames runs only then)
-        self._run_start_s = 0.0  # the current run of recessive bits on the wire began here
-        self._run_credited = 0  # 11-bit sequences of that run already credited to bus-off nodes
+        self._watched_ids: set[int] = set()
+        # the compiled core's arrays
+        self._pi = np.zeros((0, PI_COLS), dtype=np.int64)
+        self._pf = np.zeros(0)
+        self._pdata = np.zeros((0, 64), dtype=np.uint8)
+        self._msgs: list[can.Message | None] = []
+        self._free: list[int] = []
+        self._grow(64)
+        self._ni = np.zeros((8, NI_COLS), dtype=np.int64)
+        self._nf = np.full((8, NF_COLS), math.nan)
+        self._bs = np.zeros(BS_LEN)
+        self._bs[B_BIT], self._bs[B_DBIT] = 1.0 / self.bitrate, 1.0 / self.data_bitrate
+        self._bi = np.zeros(BI_LEN, dtype=np.int64)
+        self._bi[B_INFL] = self._bi[B_PICK] = -1
+        self._ev = np.zeros((self._EVENTS, 3), dtype=np.int64)
+        self._evt = np.zeros((self._EVENTS, 2))
+        self._bab_synced = 0
+        self._bab = np.zeros((0, 3), dtype=np.int64)
+        self._bab_t = np.zeros((0, 2))
+        self._tpl_i = np.zeros((0, PI_COLS), dtype=np.int64)
+        self._tpl_data = np.zeros((0, 64), dtype=np.uint8)
+        self._cyclic_slot: dict[tuple[int, int], tuple[int, int]] = {}  # (node, ID) -> (slot, seq) queued
         # statistics
-        self.frames = 0
         self.load = CycleLoad(cycle_s)
-        self.count_by_id: dict[int, int] = defaultdict(int)
-        self.latency_max_by_id: dict[int, float] = defaultdict(float)
+        self._cnt = np.zeros(2048, dtype=np.int64)  # frames sent by standard ID (the kernel counts them)
+        self._latmax = np.zeros(2048)  # worst queued-to-received latency by standard ID
+        self._count_ext: dict[int, int] = defaultdict(int)
+        self._latency_ext: dict[int, float] = defaultdict(float)
         self.late_by_id: dict[int, int] = defaultdict(int)
         self.overwritten_by_id: dict[int, int] = defaultdict(int)  # cyclic frames replaced before being sent
-        self.error_frames = 0
-        self.t_end_s = 0.0
+
+    @property
+    def frames(self) -> int:
+        return int(self._bi[B_FRAMES])
+
+    @property
+    def count_by_id(self) -> dict[int, int]:
+        """Frames sent by ID."""
+        out = {int(k): int(self._cnt[k]) for k in np.flatnonzero(self._cnt)}
+        out.update(self._count_ext)
+        return out
+
+    @property
+    def latency_max_by_id(self) -> dict[int, float]:
+        """Worst latency by ID, from the frame being queued to its reception."""
+        out = {int(k): float(self._latmax[k]) for k in np.flatnonzero(self._cnt)}
+        out.update(self._latency_ext)
+        return out
+
+    @property
+    def error_frames(self) -> int:
+        return int(self._bi[B_ERRORS])
+
+    @property
+    def free_s(self) -> float:
+        """The bus is idle from this time."""
+        return float(self._bs[B_FREE])
+
+    @property
+    def t_end_s(self) -> float:
+        return float(self._bs[B_T_END])
+
+    def _grow(self, extra: int) -> None:
+        old = len(self._pf)
+        self._pi = np.concatenate([self._pi, np.zeros((extra, PI_COLS), dtype=np.int64)])
+        self._pf = np.concatenate([self._pf, np.zeros(extra)])
+        self._pdata = np.concatenate([self._pdata, np.zeros((extra, 64), dtype=np.uint8)])
+        self._msgs.extend([None] * extra)
+        self._free.extend(range(old + extra - 1, old - 1, -1))
 
     # ---- nodes
     def add_node(self, name: str, cfg: NodeConfig | None = None, accept: frozenset[int] | None = None) -> Node:
-        node = self.nodes[name] = Node(name, cfg or NodeConfig(), accept)
+        k = len(self._node_list)
+        if k >= self._MAX_NODES:
+            raise ValueError(f"node {name!r}: the bus model holds at most {self._MAX_NODES} nodes")
+        if k >= len(self._ni):
+            self._ni = np.concatenate([self._ni, np.zeros((len(self._ni), NI_COLS), dtype=np.int64)])
+            self._nf = np.concatenate([self._nf, np.full((len(self._nf), NF_COLS), math.nan)])
+        cfg = cfg or NodeConfig()
+        self._ni[k] = 0
+        self._ni[k, N_AUTO] = 1 if cfg.auto_recovery else 0
+        self._nf[k] = (0.0, math.nan, math.nan)
+        node = self.nodes[name] = Node(self, k, name, cfg, accept)
+        self._node_list.append(node)
+        self._bi[B_NNODES] = k + 1
         self._receivers.clear()
         return node
 
@@ -277,6 +696,7 @@ class TimedBus:
     def watch(self, frame_id: int, callback: Callable[[can.Message, float], None]) -> None:
         """Call back at each delivery of this ID (the joint modules sample on SYNC this way)."""
         self.watchers[frame_id].append(callback)
+        self._watched_ids.add(frame_id)
 
     # ---- sending and receiving
     def send(self, sender: str, msg: can.Message, t_s: float | None = None) -> None:
@@ -291,28 +711,49 @@ class TimedBus:
                     t += rule.delay_s
                 else:
                     msg = _flip_payload_bit(msg, rule.rng)
-        if node.state is ErrorState.BUS_OFF:
-            node.lost += 1
+        k = node.index
+        ni, pi = self._ni, self._pi
+        if ni[k, N_STATE] == S_OFF:
+            ni[k, N_LOST] += 1
             return
-        cyclic = msg.arbitration_id in self.cyclic_ids and not msg.is_extended_id
+        fid = msg.arbitration_id
+        cyclic = fid in self.cyclic_ids and not msg.is_extended_id
         if cyclic:
-            for i, p in enumerate(node.queue):
-                if p.msg.arbitration_id == msg.arbitration_id and p.cyclic:
-                    node.overwritten += 1
-                    self.overwritten_by_id[msg.arbitration_id] += 1
-                    del node.queue[i]
-                    self._pending.remove(p)
-                    break
-        if len(node.queue) >= node.cfg.tx_queue_frames:
-            node.lost += 1
+            old = self._cyclic_slot.get((k, fid))
+            if old is not None and pi[old[0], P_STATE] == QUEUED and pi[old[0], P_SEQ] == old[1]:
+                node.overwritten += 1
+                self.overwritten_by_id[fid] += 1
+                pi[old[0], P_STATE] = FREE
+                ni[k, N_QUEUED] -= 1
+                self._msgs[old[0]] = None
+                self._free.append(old[0])
+        if ni[k, N_QUEUED] >= node.cfg.tx_queue_frames:
+            ni[k, N_LOST] += 1
             return
-        self._seq += 1
-        self._enqueue(node, _Pending(t, self._seq, msg, arbitration_key(msg), cyclic))
-
-    def _enqueue(self, node: Node, p: _Pending) -> None:
-        p.node = node
-        node.queue.append(p)
-        self._pending.append(p)
+        if not self._free:
+            self._grow(len(self._pf))
+            pi = self._pi
+        slot = self._free.pop()
+        self._bi[B_SEQ] += 1
+        seq = int(self._bi[B_SEQ])
+        data = msg.data if type(msg.data) is bytearray else bytearray(msg.data or b"")
+        remote, ext = msg.is_remote_frame, msg.is_extended_id
+        n = 0 if remote else len(data)
+        if n > 64:
+            raise ValueError(f"frame 0x{fid:X}: {n} data bytes, CAN FD carries at most 64")
+        if remote:
+            dlc = msg.dlc & 0xF
+        elif n == 8 and 8 < msg.dlc <= 15 and not msg.is_fd:
+            dlc = msg.dlc  # a classic DLC of 9 to 15 still means 8 data bytes: the wire carries the DLC sent
+        else:
+            dlc = n
+        key = (fid & 0x7FF) << 21 if not (ext or remote) else arbitration_int(msg)
+        enqueue(pi, self._pf, self._pdata, ni, slot, seq, key, k, cyclic, fid, ext, msg.is_fd,
+                bool(msg.bitrate_switch), bool(msg.error_state_indicator), remote, dlc, n, fid in self._watched_ids,
+                float(t), data)
+        self._msgs[slot] = msg
+        if cyclic:
+            self._cyclic_slot[(k, fid)] = (slot, seq)
 
     def receive(self, node: str) -> list[can.Message]:
         n = self.node(node)
@@ -325,195 +766,115 @@ class TimedBus:
     # ---- time
     def run_until(self, t_end: float) -> None:
         """Arbitrate, transmit and deliver every frame that starts before t_end."""
-        if self._inflight is not None and self._inflight[0] <= t_end:
-            eof, msg, sender = self._inflight
-            self._inflight = None
-            self._deliver(msg, sender, eof)
-        while self._inflight is None:
-            self._feed_babblers()
-            pick = self._arbitrate(t_end)
-            if pick is None:
-                break
-            start, node, pending = pick
-            self._transmit(start, node, pending, t_end)
-        if self._inflight is None:
-            self._credit_recessive(t_end)  # the bus idles to the window's end
-        self.t_end_s = max(self.t_end_s, t_end)
+        if len(self.babblers) != self._bab_synced:
+            self._sync_babblers()
+        need = any(r.action == "corrupt" for r in self.rules)
+        decision = False
+        ld = self.load
+        while True:
+            status = bus_run(t_end, need, decision, self._pi, self._pf, self._pdata, self._ni, self._nf,
+                             self._bs, self._bi, self._bab, self._bab_t, self._tpl_i, self._tpl_data,
+                             self._ev, self._evt, ld.ring_v, ld.ring_k, ld.tot, ld.cycle_s, self._cnt, self._latmax)
+            watched = self._handle_events()
+            if status == RUN_DONE:
+                return
+            decision = False
+            if status == RUN_WATCH:
+                slot, eof = watched
+                msg = self._take(slot)
+                for cb in self.watchers.get(msg.arbitration_id, ()):
+                    cb(msg, eof)
+            elif status == RUN_DECIDE:
+                slot = int(self._bi[B_PICK])
+                msg = self._msgs[slot] or self._babble_msg(slot)
+                sender = self._node_list[int(self._pi[slot, P_NODE])].name
+                start = float(self._bs[B_PICK_START])
+                decision = any(r.action == "corrupt" and r.fires(msg, sender, start) for r in self.rules)
 
-    def _feed_babblers(self) -> None:
-        if not self.babblers:
-            return
-        for b in self.babblers:
+    def _take(self, slot: int) -> can.Message:
+        """The delivered frame's message; its slot is free again."""
+        msg = self._msgs[slot]
+        self._msgs[slot] = None
+        self._pi[slot, P_STATE] = FREE
+        b = int(self._pi[slot, P_BABBLE])
+        if b < 0:
+            self._free.append(slot)
+        return msg
+
+    def _handle_events(self) -> tuple[int, float] | None:
+        """The Python side of the events of the last run, in order: loads, statistics, inboxes, taps.
+        Returns (slot, eof) of a final watched delivery, whose watchers the caller runs."""
+        ev, evt, nodes = self._ev, self._evt, self._node_list
+        watched = None
+        for k in range(int(self._bi[B_NEV])):
+            kind, a, b = int(ev[k, 0]), int(ev[k, 1]), int(ev[k, 2])
+            if kind == EV_SENT:  # an extended ID's statistics
+                fid = int(self._pi[a, P_FID])
+                self._count_ext[fid] += 1
+                lat = float(evt[k, 1])
+                if lat > self._latency_ext[fid]:
+                    self._latency_ext[fid] = lat
+            elif kind == EV_DELIVER:
+                eof = float(evt[k, 0])
+                msg = self._msgs[a]
+                if msg is None:  # a babbler's frame: its message is made when it is delivered
+                    msg = self._msgs[a] = self._babble_msg(a)
+                msg.timestamp = eof
+                sender = int(self._pi[a, P_NODE])
+                fid = msg.arbitration_id
+                receivers = self._receivers.get(fid)
+                if receivers is None:
+                    receivers = self._receivers[fid] = [n for n in nodes if n.accepts(fid)]
+                for node in receivers:
+                    if node.index == sender or (b >> node.index) & 1:
+                        continue
+                    node.inbox.append(msg)
+                    node.rx_frames += 1
+                name = nodes[sender].name
+                for tap in self.taps:
+                    tap(msg, name)
+                if self._pi[a, P_WATCHED] and k == int(self._bi[B_NEV]) - 1:
+                    watched = (a, eof)  # the last event of a RUN_WATCH return
+                else:
+                    self._take(a)
+            elif kind == EV_ERROR:
+                err = can.Message(timestamp=float(evt[k, 0]), is_error_frame=True, arbitration_id=0,
+                                  is_extended_id=False, dlc=0, data=b"")
+                for tap in self.taps:
+                    tap(err, nodes[a].name)
+            elif kind == EV_BUSOFF:
+                nodes[a].inbox.clear()
+                for slot in np.flatnonzero(self._pi[:, P_STATE] == RECYCLE).tolist():
+                    self._pi[slot, P_STATE] = FREE
+                    self._msgs[slot] = None
+                    if self._pi[slot, P_BABBLE] < 0:
+                        self._free.append(slot)
+        return watched
+
+    def _sync_babblers(self) -> None:
+        """Babblers added since the last run: their template frames and reserved slots into the arrays."""
+        for b in self.babblers[self._bab_synced:]:
             node = self.node(b.node)
-            if not node.queue and node.state is not ErrorState.BUS_OFF:
-                t = max(b.start_s, self.free_s)
-                if t < b.end_s:
-                    self._seq += 1
-                    m = can.Message(arbitration_id=b.msg.arbitration_id, is_extended_id=b.msg.is_extended_id,
-                                    data=b.msg.data, timestamp=t)
-                    self._enqueue(node, _Pending(t, self._seq, m, arbitration_key(m), False))
+            if len(self._free) < 2:
+                self._grow(len(self._pf))
+            slots = [self._free.pop(), self._free.pop()]
+            m = b.msg
+            data = bytearray(m.data or b"")
+            tpl = np.zeros(PI_COLS, dtype=np.int64)
+            tpl[P_KEY], tpl[P_FID], tpl[P_EXT] = arbitration_int(m), m.arbitration_id, m.is_extended_id
+            tpl[P_DLC], tpl[P_N], tpl[P_WATCHED] = len(data), len(data), m.arbitration_id in self._watched_ids
+            tpl_data = np.zeros(64, dtype=np.uint8)
+            tpl_data[:len(data)] = data
+            self._bab = np.vstack([self._bab, [[node.index, *slots]]]).astype(np.int64)
+            self._bab_t = np.vstack([self._bab_t, [[b.start_s, b.end_s]]])
+            self._tpl_i = np.vstack([self._tpl_i, tpl[None]])
+            self._tpl_data = np.vstack([self._tpl_data, tpl_data[None]])
+        self._bab_synced = len(self.babblers)
 
-    def _arbitrate(self, t_end: float) -> tuple[float, Node, _Pending] | None:
-        """The next frame to go: at the earliest time a frame is ready on an idle bus, the lowest key wins.
-
-        One pass over all pending frames (a bus-off node has none): usually the bus is busy and frames
-        are waiting, so the winner is the lowest key among those ready when it frees."""
-        pending = self._pending
-        if not pending:
-            return None
-        free = self.free_s
-        earliest = None
-        best = None
-        for p in pending:
-            sus = p.node.suspend_until_s
-            r = p.ready_s if p.ready_s > sus else sus
-            if r <= free:
-                if best is None or (p.key, p.seq) < (best.key, best.seq):
-                    best = p
-            elif earliest is None or r < earliest:
-                earliest = r
-        if best is not None:
-            return (free, best.node, best) if free < t_end else None
-        if earliest >= t_end:
-            return None
-        for p in pending:  # the bus was idle: the frames ready at the earliest time compete
-            sus = p.node.suspend_until_s
-            r = p.ready_s if p.ready_s > sus else sus
-            if r <= earliest and (best is None or (p.key, p.seq) < (best.key, best.seq)):
-                best = p
-        return earliest, best.node, best
-
-    def _transmit(self, start: float, node: Node, p: _Pending, t_end: float) -> None:
-        msg = p.msg
-        passive = node.state is ErrorState.PASSIVE
-        nominal, data = frame_bits(msg, esi=passive and msg.is_fd)
-        bit, dbit = self._bit_s, self._data_bit_s
-        self._credit_recessive(start)  # its start of frame ends the recessive run
-        corrupt = node.transceiver_fault or (bool(self.rules) and any(
-            r.action == "corrupt" and r.fires(msg, node.name, start) for r in self.rules))
-        if corrupt:
-            if node.transceiver_fault:  # a bit error seen by the transmitter right after arbitration
-                used = (13 if not msg.is_extended_id else 33) * bit
-            else:  # a CRC error: the receivers signal it after the ACK delimiter
-                used = (nominal - (TAIL_BITS - 3)) * bit + data * dbit
-            end = start + used + (ERROR_FRAME_BITS + IFS_BITS) * bit
-            self._busy(start, end)
-            self.free_s = end
-            self._new_run(end - RECESSIVE_TAIL_BITS * bit)
-            self.error_frames += 1
-            node.tx_errors += 1
-            node.tec += 8
-            for other in self.nodes.values():
-                if other is not node and other.state is not ErrorState.BUS_OFF:
-                    other.rec += 1
-                    other.update_state()
-                    self._any_rec = True
-            if node.tec > BUS_OFF_ABOVE:
-                self._bus_off(node, end)
-            else:
-                node.update_state()
-                if node.state is ErrorState.PASSIVE:
-                    node.suspend_until_s = end + SUSPEND_BITS * bit
-            err = can.Message(timestamp=start + used, is_error_frame=True, arbitration_id=0, is_extended_id=False,
-                              dlc=0, data=b"")
-            for tap in self.taps:
-                tap(err, node.name)
-            return  # the frame stays queued: automatic retransmission
-        node.queue.remove(p)
-        self._pending.remove(p)
-        dur = nominal * bit + data * dbit
-        end = start + dur
-        eof = end - IFS_BITS * bit
-        self._busy(start, end)
-        self.free_s = end
-        self._new_run(end - RECESSIVE_TAIL_BITS * bit)
-        if passive:
-            node.suspend_until_s = end + SUSPEND_BITS * bit
-        node.tx_frames += 1
-        if node.tec > 0:
-            node.tec -= 1
-            node.update_state()
-        fid = msg.arbitration_id
-        self.frames += 1
-        self.count_by_id[fid] += 1
-        lat = eof - p.ready_s
-        if lat > self.latency_max_by_id[fid]:
-            self.latency_max_by_id[fid] = lat
-        if eof <= t_end:
-            self._deliver(msg, node.name, eof)
-        else:
-            self._inflight = (eof, msg, node.name)
-
-    def _deliver(self, msg: can.Message, sender: str, eof: float) -> None:
-        msg.timestamp = eof
-        fid = msg.arbitration_id
-        receivers = self._receivers.get(fid)
-        if receivers is None:
-            receivers = self._receivers[fid] = [n for n in self.nodes.values() if n.accepts(fid)]
-        for node in receivers:
-            if node.name == sender or node.state is ErrorState.BUS_OFF:
-                continue
-            node.inbox.append(msg)
-            node.rx_frames += 1
-        if self._any_rec:
-            # every node's controller received it without error, whatever its filter passes on
-            any_left = False
-            for node in self.nodes.values():
-                if node.rec > 0 and node.name != sender and node.state is not ErrorState.BUS_OFF:
-                    node.rec = 127 if node.rec > 127 else node.rec - 1
-                    node.update_state()
-                any_left = any_left or node.rec > 0
-            self._any_rec = any_left
-        for tap in self.taps:
-            tap(msg, sender)
-        for cb in self.watchers.get(fid, ()):
-            cb(msg, eof)
-
-    def _off_nodes(self) -> list[Node]:
-        return [n for n in self.nodes.values() if n.state is ErrorState.BUS_OFF] if self._any_off else []
-
-    def _bus_off(self, node: Node, t: float) -> None:
-        self._any_off = True
-        node.state = ErrorState.BUS_OFF
-        node.bus_off_count += 1
-        node.bus_off_at_s = t
-        node.recovery_seen = 0
-        node.lost += len(node.queue)
-        self._pending = [p for p in self._pending if p.node is not node]
-        node.queue.clear()
-        node.inbox.clear()
-
-    def _new_run(self, start_s: float) -> None:
-        """A run of recessive bits begins (the tail of a frame or error frame)."""
-        self._run_start_s = start_s
-        self._run_credited = 0
-
-    def _credit_recessive(self, until_s: float) -> None:
-        """Credit bus-off nodes with the 11-bit recessive sequences the current run completed by until_s;
-        a node that reaches 128 recovers at the end of its 128th sequence."""
-        if not self._any_off or until_s <= self._run_start_s:
-            return
-        seq_s = RECESSIVE_SEQUENCE_BITS * self._bit_s
-        total = int((until_s - self._run_start_s) / seq_s + 1e-9)
-        new = total - self._run_credited
-        if new <= 0:
-            return
-        for node in self._off_nodes():
-            if not node.cfg.auto_recovery:
-                continue
-            need = RECOVERY_SEQUENCES - node.recovery_seen
-            if new >= need:
-                t = self._run_start_s + (self._run_credited + need) * seq_s
-                node.state, node.tec, node.rec = ErrorState.ACTIVE, 0, 0
-                node.recovery_seen = RECOVERY_SEQUENCES
-                node.suspend_until_s = t
-                node.recovered_at_s = t
-            else:
-                node.recovery_seen += new
-        self._run_credited = total
-
-    def _busy(self, start: float, end: float) -> None:
-        self.load.add(start, end)
+    def _babble_msg(self, slot: int) -> can.Message:
+        b = self.babblers[int(self._pi[slot, P_BABBLE])]
+        return can.Message(arbitration_id=b.msg.arbitration_id, is_extended_id=b.msg.is_extended_id,
+                           data=b.msg.data, timestamp=float(self._pf[slot]))
 
     # ---- statistics
     def stats(self, duration_s: float | None = None) -> dict:
@@ -531,13 +892,13 @@ class TimedBus:
             "unsent_frames": sum(self.overwritten_by_id.values()),
             "unsent_by_id": {f"0x{k:03X}": v for k, v in sorted(self.overwritten_by_id.items())},
             "queued_at_end_by_id": {f"0x{k:03X}": v for k, v in sorted(self._queued_by_id().items())},
-            "nodes": [n.summary() for n in self.nodes.values()],
+            "nodes": [n.summary() for n in self._node_list],
         }
 
     def _queued_by_id(self) -> dict[int, int]:
         out: dict[int, int] = defaultdict(int)
-        for p in self._pending:
-            out[p.msg.arbitration_id] += 1
+        for slot in np.flatnonzero(self._pi[:, P_STATE] == QUEUED).tolist():
+            out[int(self._pi[slot, P_FID])] += 1
         return out
 
     def window_stats(self, k0: int, k1: int) -> dict:
@@ -546,7 +907,7 @@ class TimedBus:
         return {"load": round(mean, 4), "load_peak": round(min(peak, 1.0), 4), "frames": self.frames,
                 "late_frames": sum(self.late_by_id.values()), "error_frames": self.error_frames,
                 "nodes": [{"name": n.name, "state": n.state.value, "tec": n.tec, "rec": n.rec}
-                          for n in self.nodes.values()]}
+                          for n in self._node_list]}
 
 
 def _flip_payload_bit(msg: can.Message, rng: random.Random) -> can.Message:
