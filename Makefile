@@ -23,7 +23,7 @@ soak: $(VENV)/.installed
 	JCS_SOAK_EXAMPLES=500 $(PY) -m pytest -q tests/test_firmware_stateful.py
 
 bench: $(VENV)/.installed
-	for f in bench/bench_*.py; do echo "== $$f"; $(PY) $$f || exit 1; done
+	$(PY) bench/run_all.py > docs/BENCHMARKS.md.new; status=$$?; mv docs/BENCHMARKS.md.new docs/BENCHMARKS.md; exit $$status
 
 docs: $(VENV)/.installed
 	$(PY) -m joint_firmware.params --markdown > docs/PARAMETERS.md

@@ -1,18 +1,23 @@
 """Real-time factor of `hil-sim run` (lockstep) and tick timing of `hil-sim serve` at 1 kHz.
 
-Run: .venv/bin/python bench/bench_loop.py [--serve-seconds 60]
+Run: .venv/bin/python bench/bench_loop.py [--serve-seconds 60] [--rounds 3]
 - lockstep: simulated seconds per wall second of the whole loop (plant, electronics, firmware, bus,
-  run collector), for the 1-DoF and 7-DoF shipped scenarios, with and without the MCAP recording;
-- serve: `hil-sim serve` in a subprocess (python-can-remote server included, no client), its own
-  statistics: median and p99 lateness of tick starts against the schedule, overruns.
-Targets (issue 5): lockstep 7-DoF >= 10x real time, 1-DoF >= 50x; serve at 1 kHz with no overruns and
-p99 lateness < 200 us, on a 2-core machine.
+  run collector), for the 1-DoF and 7-DoF shipped impact scenarios, without and with the MCAP
+  recording; best of interleaved rounds;
+- serve: `hil-sim serve` in a subprocess (python-can-remote server included) for --serve-seconds of wall
+  time at 1x, once alone and once with `python -m can.logger -i remote` attached as a client writing an
+  ASC log: its own statistics, median and p99 lateness of tick starts against the schedule, overruns.
+Targets (issue 15): hand_impact >= 20x unrecorded, >= 10x with MCAP; sea_impact >= 50x / >= 25x; serve
+hand_impact at 1x for 60 s with can.logger attached: <= 60 overruns, p99 lateness <= 200 us.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -31,27 +36,54 @@ def rtf(name: str, record: bool) -> float:
         return sc.duration_s / (time.perf_counter() - t0)
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def serve(name: str, seconds: float, logger: bool) -> dict:
+    port = free_port()
+    p = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", "serve", name, "--port", str(port), "--json",
+                          "--duration", str(seconds)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = None
+    with tempfile.TemporaryDirectory() as d:
+        if logger:
+            time.sleep(3.0)  # the server is up
+            log = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "remote", "-c",
+                                    f"ws://127.0.0.1:{port}/", "-f", str(Path(d) / "x.asc")],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        out, err = p.communicate(timeout=seconds * 3 + 120)
+        if log is not None:
+            log.send_signal(signal.SIGINT)
+            log.wait(30)
+    if p.returncode != 0:
+        raise SystemExit(f"serve failed: {err.strip()[-500:]}")
+    return json.loads(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--serve-seconds", type=float, default=60.0)
+    ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args()
-    print(f"machine: {platform.machine()} python {platform.python_version()}")
-    print(f"{'scenario':<14} {'recording':<10} {'real-time factor':>16}")
-    for name in ("sea_impact", "hand_impact"):
-        for record in (False, True):
-            print(f"{name:<14} {'mcap' if record else 'none':<10} {rtf(name, record):16.2f}")
-    for sc_name, factor, low_cpu in (("sea_impact", 1.0, False), ("sea_impact", 1.0, True),
-                                     ("hand_impact", 1.0, False), ("hand_impact", 0.25, False)):
-        seconds = args.serve_seconds * factor
-        p = subprocess.run([sys.executable, "-m", "hil_sim.cli", "serve", sc_name, "--port", "0", "--json",
-                            "--realtime-factor", str(factor), "--duration", str(seconds)]
-                           + (["--low-cpu"] if low_cpu else []),
-                           capture_output=True, text=True, timeout=args.serve_seconds * 3 + 120)
-        stats = json.loads(p.stdout)
-        mode = "sleeping between ticks (--low-cpu)" if low_cpu else "busy between ticks"
-        print(f"serve {sc_name} 1 kHz x{factor:g} for {args.serve_seconds:g} s wall, {mode}: lateness median "
-              f"{stats['lateness_us']['median']:.0f} us, p99 {stats['lateness_us']['p99']:.0f} us, overruns "
-              f"{stats['overruns']} of {stats['ticks']}, tick work median {stats['tick_work_us']['median']:.0f} us")
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
+          f"{time.strftime('%Y-%m-%d')}")
+    best: dict[tuple[str, bool], float] = {}
+    for _ in range(args.rounds):
+        for name in ("sea_impact", "hand_impact"):
+            for record in (False, True):
+                best[(name, record)] = max(best.get((name, record), 0.0), rtf(name, record))
+    print(f"lockstep, best of {args.rounds} interleaved rounds")
+    print(f"{'scenario':<14} {'recording':<10} {'real-time factor':>16} {'us per tick':>12}")
+    for (name, record), f in best.items():
+        print(f"{name:<14} {'mcap' if record else 'none':<10} {f:16.2f} {1000.0 / f:12.0f}")
+    for name, logger in (("sea_impact", False), ("hand_impact", False), ("hand_impact", True)):
+        st = serve(name, args.serve_seconds, logger)
+        client = "with can.logger attached" if logger else "no client"
+        print(f"serve {name} 1 kHz x1 for {args.serve_seconds:g} s, {client}: lateness median "
+              f"{st['lateness_us']['median']:.0f} us, p99 {st['lateness_us']['p99']:.0f} us, overruns "
+              f"{st['overruns']} of {st['ticks']}, tick work median {st['tick_work_us']['median']:.0f} us")
 
 
 if __name__ == "__main__":
