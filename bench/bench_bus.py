@@ -80,10 +80,10 @@ class _Recorder(TimedBus):
         self.ops.append(("recv", node))
         return super().receive(node)
 
-    def _deliver(self, msg, sender, eof):
+    def _run_watchers(self, msg, eof):
         self._in_delivery = True
         try:
-            super()._deliver(msg, sender, eof)
+            super()._run_watchers(msg, eof)
         finally:
             self._in_delivery = False
 

@@ -781,15 +781,17 @@ class TimedBus:
             decision = False
             if status == RUN_WATCH:
                 slot, eof = watched
-                msg = self._take(slot)
-                for cb in self.watchers.get(msg.arbitration_id, ()):
-                    cb(msg, eof)
+                self._run_watchers(self._take(slot), eof)
             elif status == RUN_DECIDE:
                 slot = int(self._bi[B_PICK])
                 msg = self._msgs[slot] or self._babble_msg(slot)
                 sender = self._node_list[int(self._pi[slot, P_NODE])].name
                 start = float(self._bs[B_PICK_START])
                 decision = any(r.action == "corrupt" and r.fires(msg, sender, start) for r in self.rules)
+
+    def _run_watchers(self, msg: can.Message, eof: float) -> None:
+        for cb in self.watchers.get(msg.arbitration_id, ()):
+            cb(msg, eof)
 
     def _take(self, slot: int) -> can.Message:
         """The delivered frame's message; its slot is free again."""

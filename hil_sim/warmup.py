@@ -33,10 +33,40 @@ def warm_plant() -> None:
     plant.joint_torques_of_force(1, np.zeros(3), np.ones(3))
 
 
+def warm_bus() -> None:
+    """The timed bus through every kernel entry: classic, FD, extended and remote frames, a watched ID,
+    a fault rule's decision, a babbler, the load of both bus models."""
+    import random
+
+    import can
+
+    from .canbus import Babbler, CycleLoad, FrameRule, TimedBus
+    from .canframe import frame_bits
+
+    bus = TimedBus(1_000_000, 5_000_000, 1e-3, frozenset({0x100}))
+    for name in ("a", "b"):
+        bus.add_node(name)
+    bus.watch(0x080, lambda msg, t: None)
+    bus.rules.append(FrameRule("corrupt", frozenset({0x7FF}), 0.0, 1.0, 1.0, random.Random(0)))
+    bus.babblers.append(Babbler("c", can.Message(arbitration_id=0x7F0, is_extended_id=False, data=bytes(8)),
+                                0.0005, 0.0006))
+    frames = [can.Message(arbitration_id=0x080, is_extended_id=False, data=bytes(2)),
+              can.Message(arbitration_id=0x100, is_extended_id=False, data=bytes(20), is_fd=True, bitrate_switch=True),
+              can.Message(arbitration_id=0x1234567, is_extended_id=True, data=bytes(8)),
+              can.Message(arbitration_id=0x7FF, is_extended_id=False, is_remote_frame=True, dlc=2)]
+    for m in frames:
+        frame_bits(m)
+        bus.send("a", m, 0.0)
+    bus.run_until(0.001)
+    bus.receive("b")
+    CycleLoad(1e-3).add_demand(0.0, 1e-4)
+
+
 def warm_all() -> None:
     from joint_firmware.warmup import warm_firmware
     warm_firmware()
     warm_plant()
+    warm_bus()
 
 
 def ensure() -> float | None:

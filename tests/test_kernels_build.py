@@ -3,6 +3,7 @@ give the same bytes), a first run that says it compiles, a cache that never serv
 kernels that compile one signature each (a second one would be a silent recompile in the loop)."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -25,24 +26,26 @@ def _env(cache: Path, **extra) -> dict:
 
 
 def test_cold_compile_cache_load_and_plain_python_record_byte_identical_runs(tmp_path):
-    """GIVEN an empty kernel cache WHEN sea_impact runs (through the contact and its detection) cold,
-    again from the cache, and with NUMBA_DISABLE_JIT=1 THEN the first run says it compiles, the others
-    do not, and the MCAP and the raw log of all three are byte-identical."""
+    """GIVEN an empty kernel cache WHEN sea_impact runs on the timed bus (through the contact and its
+    detection) cold, again from the cache, and with NUMBA_DISABLE_JIT=1 THEN the first run says it
+    compiles, the others do not, and the MCAP and the raw log of all three are byte-identical."""
     cache = tmp_path / "cache"
     runs = {}
     for name, extra in (("cold", {}), ("cached", {}), ("python", {"NUMBA_DISABLE_JIT": "1"})):
         out, log = tmp_path / f"{name}.mcap", tmp_path / f"{name}.log"
-        p = subprocess.run(HIL_SIM + ["run", "sea_impact", "--duration", "1.1", "--out", str(out), "--log", str(log),
-                                      "--json"], env=_env(cache, **extra), capture_output=True, text=True,
-                           timeout=600)
+        p = subprocess.run(HIL_SIM + ["run", "sea_impact", "--duration", "1.0", "--set", "bus.model=timed",
+                                      "--out", str(out), "--log", str(log), "--json"],
+                           env=_env(cache, **extra), capture_output=True, text=True, timeout=600)
         assert p.returncode == 0, p.stderr
-        runs[name] = (p.stderr, out.read_bytes(), log.read_bytes())
+        runs[name] = (p.stderr, out.read_bytes(), log.read_bytes(), p.stdout)
     assert MESSAGE in runs["cold"][0] and " done in " in runs["cold"][0]
     assert MESSAGE not in runs["cached"][0] and MESSAGE not in runs["python"][0]
     assert b"JOINT_SENSORS" not in runs["cold"][2]  # a raw .log: frames, no names
     assert runs["cold"][1] == runs["cached"][1] == runs["python"][1]
     assert runs["cold"][2] == runs["cached"][2] == runs["python"][2]
     assert len(runs["cold"][2]) > 20_000
+    summary = json.loads(runs["cold"][3])
+    assert summary["bus"]["model"] == "timed" and summary["detections"]  # the timed bus, a detection
 
 
 PROBE = """
@@ -100,6 +103,7 @@ def test_an_edit_to_a_kernel_or_to_a_function_it_calls_in_another_module_is_comp
 def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
     """The Python side passes the same types every tick: after warm-up and a run of the 7-DoF loop with
     contacts on the timed bus, no entry kernel has a second compiled signature."""
+    from hil_sim import canbus, canframe
     from hil_sim import kernels as hk
     from hil_sim import scenario as scn
     from hil_sim.run import run_scenario
@@ -111,8 +115,9 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
     res = run_scenario(sc, None, None, None)
     contact = res.to_json()["contacts"][0]
     assert contact["onset_s"] is not None and contact["peak_force_N"] > 10.0  # the contact happened
-    entries = [hk.plant_tick, hk.truth, hk.plant_derivative, fk.observer_step, fk.observer_reset,
-               fk.estimator_step, fk.estimator_predict, fk.link_angles, fk.pd_gravity, rbd.crba, rbd.gravity,
-               rbd.placements, rbd.force_torques]
+    entries = [hk.plant_tick, hk.truth, hk.plant_derivative, hk.sample_frames, hk.apply_command, hk.end_cycle,
+               fk.observer_step, fk.observer_reset, fk.estimator_step, fk.estimator_predict, fk.link_angles,
+               fk.pd_gravity, rbd.crba, rbd.gravity, rbd.placements, rbd.force_torques, canbus.bus_run,
+               canbus.enqueue, canbus.load_at, canframe.bits_of_frame]
     for k in entries:
         assert len(k.signatures) == 1, f"{k.__name__}: {k.signatures}"
