@@ -21,6 +21,7 @@ MESSAGE = "compiling simulation kernels, first run only ..."
 def _env(cache: Path, **extra) -> dict:
     env = dict(os.environ, JCS_CACHE_DIR=str(cache), PYTHONPATH=str(ROOT))
     env.pop("NUMBA_DISABLE_JIT", None)
+    env.pop("NUMBA_BOUNDSCHECK", None)  # these runs compile everything cold; bounds checks add 20 % to that
     env.update(extra)
     return env
 
