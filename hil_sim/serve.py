@@ -3,8 +3,9 @@
 Every frame of the loop is mirrored onto a shared python-can bus, and every
 frame another process sends there (jointctl, candump-like loggers, a real
 host) enters the loop as if it came from the host node. The shared bus is:
-- by default, a python-can-remote server on 127.0.0.1:54701 in front of an
-  in-process virtual channel; the server fixes interface and channel, so a
+- by default, a python-can-remote server on 127.0.0.1:54701 in front of a
+  virtual channel, both in a child process that the loop hands each tick's
+  frames to (`ServerProcess`); the server fixes interface and channel, so a
   client's bus request cannot make it open anything else (python-can-remote's
   own server would take any key the server did not set from the client);
 - or any python-can interface the user names (`-i socketcan -c vcan0`).
@@ -16,8 +17,10 @@ after the next tick's start).
 """
 from __future__ import annotations
 
+import gc
 import json
 import logging
+import multiprocessing
 import os
 import signal
 import sys
@@ -191,11 +194,117 @@ class SharedBus:
             self.received += 1
 
 
-def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float, duration_s: float | None,
-          stop: threading.Event, recorder: McapRecorder | RecorderProcess | None = None,
+class ServerProcess:
+    """The python-can-remote server in a child process: the loop's window onto it, as SharedBus.
+
+    A client that reads every frame (a logger) costs the server about as much Python per frame as the
+    loop spends on it; in the loop's process that competes for the GIL with the ticks (with
+    `can.logger -i remote` attached, 28,190 of 30,000 ticks overran before this). Here the loop hands
+    each tick's frames to the child in one batch over a pipe; the child puts them on its virtual
+    channel for its clients and sends what clients send back the same way. The child ignores
+    SIGINT/SIGTERM (the parent stops it) and ends when the pipe does (also if the parent is killed)."""
+
+    def __init__(self, host: str, port: int):
+        ctx = multiprocessing.get_context("fork")  # no re-import; the caller forks before it has threads
+        self._conn, child = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(target=_server_child, name="hil-sim server", daemon=True,
+                                 args=(child, self._conn, host, port, f"hil-sim-{os.getpid()}"))
+        self._proc.start()
+        child.close()
+        self.sent = self.received = self.dropped = 0
+        self._batch: list[tuple] = []
+        try:
+            status = self._conn.recv()
+        except EOFError:
+            status = ("error", f"the server process ended at start (exit code {self._proc.exitcode})")
+        if status[0] != "ready":
+            self._proc.join(5)
+            raise OSError(status[1])
+        self.port = status[1]
+
+    def publish(self, msg: can.Message, sender: str) -> None:
+        if sender == "external" or msg.is_error_frame:
+            return  # it came from there / the timing model's error frames are statistics, not frames
+        self._batch.append((msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
+                            msg.is_remote_frame, msg.dlc, bytes(msg.data)))
+
+    def flush(self) -> None:
+        if self._batch:
+            try:
+                self._conn.send(self._batch)
+                self.sent += len(self._batch)
+            except (BrokenPipeError, ConnectionResetError):
+                self.dropped += len(self._batch)
+            self._batch = []
+
+    def poll(self) -> list[can.Message]:
+        out = []
+        try:
+            while self._conn.poll():
+                for fid, ext, fd, brs, remote, dlc, data in self._conn.recv():
+                    out.append(can.Message(arbitration_id=fid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs,
+                                           is_remote_frame=remote, dlc=dlc, data=data))
+        except (EOFError, OSError):
+            pass  # the server process is gone: no more outside frames
+        self.received += len(out)
+        return out
+
+    def close(self) -> None:
+        try:
+            self._conn.send(None)
+        except (BrokenPipeError, ConnectionResetError, OSError):
+            pass
+        self._proc.join(5)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(2)
+        self._conn.close()
+
+
+def _server_child(conn, parent_end, host: str, port: int, channel: str) -> None:
+    parent_end.close()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        server = make_locked_server(host, port, "virtual", channel)
+    except (OSError, OverflowError) as e:
+        conn.send(("error", f"cannot listen on {host}:{port}: {getattr(e, 'strerror', None) or e}"))
+        return
+    threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True).start()
+    bus = can.Bus(interface="virtual", channel=channel)
+    conn.send(("ready", server.server_port))
+    try:
+        while True:
+            if conn.poll(0.0005):
+                batch = conn.recv()
+                if batch is None:
+                    break
+                for fid, ext, fd, brs, remote, dlc, data in batch:
+                    bus.send(can.Message(arbitration_id=fid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs,
+                                         is_remote_frame=remote, dlc=dlc, data=data))
+            back = []
+            while True:
+                m = bus.recv(timeout=0.0)
+                if m is None:
+                    break
+                back.append((m.arbitration_id, m.is_extended_id, m.is_fd, m.bitrate_switch, m.is_remote_frame,
+                             m.dlc, bytes(m.data)))
+            if back:
+                conn.send(back)
+    except (EOFError, OSError):
+        pass  # the loop's process is gone
+    finally:
+        server.shutdown()
+        server.server_close()
+        bus.shutdown()
+
+
+def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realtime_factor: float,
+          duration_s: float | None, stop: threading.Event, recorder: McapRecorder | RecorderProcess | None = None,
           low_cpu: bool = False) -> dict:
     dt_wall = 1.0 / rate_hz / realtime_factor
     loop.bus.add_tap(shared.publish)
+    flush = getattr(shared, "flush", None)  # a server process takes each tick's frames in one batch
     if recorder is not None:
         loop.bus.add_tap(lambda m, s: recorder.frame(m))
     ticks = None if duration_s is None else int(round(duration_s * rate_hz))
@@ -226,6 +335,8 @@ def serve(loop: Loop, shared: SharedBus, rate_hz: float, realtime_factor: float,
         loop.tick()
         if recorder is not None:
             recorder.truth(loop.t_s, loop.plant.tau_ext_Nm, list(loop.plant.truth.values()))
+        if flush is not None:
+            flush()
         end = time.monotonic()
         work.add(end - start)
         if end > deadline + dt_wall:
@@ -278,20 +389,16 @@ def cmd_serve(args) -> int:
                 return give_up(f"hil-sim serve: cannot open {kw}: {e}")
             where = f"python-can interface {args.interface} channel {args.channel}"
         else:
-            channel = f"hil-sim-{os.getpid()}"
             try:
-                server = make_locked_server(args.host, args.port, "virtual", channel)
-            except (OSError, OverflowError) as e:
-                return give_up(f"hil-sim serve: cannot listen on {args.host}:{args.port}: "
-                               f"{getattr(e, 'strerror', None) or e}")
-            threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True).start()
-            bus = can.Bus(interface="virtual", channel=channel)
-            where = f"python-can-remote ws://{args.host}:{server.server_port}/ (clients: -i remote -c ws://{args.host}:{server.server_port}/)"
+                server = ServerProcess(args.host, args.port)
+            except OSError as e:
+                return give_up(f"hil-sim serve: {e}")
+            where = f"python-can-remote ws://{args.host}:{server.port}/ (clients: -i remote -c ws://{args.host}:{server.port}/)"
     except BaseException:
         if recorder is not None:
             recorder.close()
         raise
-    shared = SharedBus(bus)
+    shared = server if server is not None else SharedBus(bus)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -303,6 +410,10 @@ def cmd_serve(args) -> int:
     # thread (frames to and from clients) would wait that long for it
     switch = sys.getswitchinterval()
     sys.setswitchinterval(GIL_SWITCH_S)
+    # everything built so far (models, kernels, codecs) lives as long as the loop: out of the collector's
+    # full passes, which would otherwise walk it every few seconds in the middle of a tick
+    gc.collect()
+    gc.freeze()
     try:
         stats = serve(loop, shared, rate, args.realtime_factor, args.duration, stop, recorder, args.low_cpu)
     finally:
@@ -310,9 +421,9 @@ def cmd_serve(args) -> int:
         if recorder is not None:
             recorder.close()
         if server is not None:
-            server.shutdown()
-            server.server_close()
-        bus.shutdown()
+            server.close()
+        else:
+            bus.shutdown()
     if args.json:
         print(json.dumps(stats, indent=2))
     else:
