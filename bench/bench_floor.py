@@ -1,4 +1,5 @@
-"""The floor under the speed targets: what the calls no design can avoid cost, against each budget.
+"""The floor of the earlier design (Python around Pinocchio and the generated codecs): the peer the
+compiled path (bench_kernels.py) replaced.
 
 Run: .venv/bin/python bench/bench_floor.py
 Every tick of the loop has to make some calls whatever the Python around them does:

@@ -5,8 +5,8 @@ Per tick: the modules receive and check one command frame per joint (E2E),
 supervise and update their drivers, the plant integrates 1 ms with RK4
 substeps, and at SYNC the modules sample and emit their sensor frames (aux
 frames every 10th tick). Command frames are built before timing starts: they
-are the firmware's cost, not the plant's. Target (issue 3): <= 100 us per tick
-for the 7-DoF arm on a 2-core machine.
+are the firmware's cost, not the plant's. The plant alone against its target
+(issue 15: <= 20 us for 7 DoF without contact) is in bench_kernels.py.
 """
 from __future__ import annotations
 

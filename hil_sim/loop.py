@@ -42,6 +42,7 @@ NODE_CONTROLLER, NODE_JOINTS, NODE_HOST = "controller", "joints", "host"
 SYNC_ID = protocol.codec("SYNC").frame_id
 # the SYNC-synchronous frames, judged against the receive window (JOINT_AUX is not time-critical)
 _SENSOR_IDS = protocol.sensor_ids()
+_CMD_FD_ID = protocol.codec("JOINT_CMD_FD").frame_id
 _HOST_RX_IDS = frozenset((protocol.codec("HOST_RESP").frame_id, protocol.codec("PARAM_RESP").frame_id))
 
 
@@ -247,12 +248,21 @@ class Loop:
                 self.elec.on_frame(m)
             return self.command_delay_s
         act = 0.0
+        inboxes = []
         for j in range(1, self.n + 1):
             lag = self.cfg[j].receive_to_act_s
-            for m in self.bus.receive(joint_node(j)):
-                if m.arbitration_id != SYNC_ID:
-                    self.elec.on_frame(m, j - 1)
-                    act = max(act, m.timestamp + lag - t0)
+            box = [m for m in self.bus.receive(joint_node(j)) if m.arbitration_id != SYNC_ID]
+            for m in box:
+                act = max(act, m.timestamp + lag - t0)
+            inboxes.append(box)
+        first = inboxes[0][0] if inboxes[0] else None
+        if first is not None and first.arbitration_id == _CMD_FD_ID and all(
+                len(box) == 1 and box[0] is first for box in inboxes):
+            self.elec.on_frame(first, None)  # the one FD command every module received: decoded once
+            return act
+        for j, box in enumerate(inboxes):
+            for m in box:
+                self.elec.on_frame(m, j)
         return act
 
     def tick(self) -> None:
