@@ -8,9 +8,9 @@ Cache: numba caches each compiled function next to a key of its own file's
 timestamp, and does not see an edit in a function it calls from another
 module (numba issue #1833). So the cache directory is keyed here by a hash of
 every kernel module's source (any file of the three packages that imports this
-module), the DBC, the numba/numpy/Python versions and the compile flags: an
-edit anywhere in the compiled path gives a new, empty directory and a fresh
-compile, never stale code. The directory lives in the user's cache
+module), the DBC, the numba/numpy/Python versions, the compile flags and the
+checkout's location: an edit anywhere in the compiled path gives a new, empty
+directory and a fresh compile, never stale code. The directory lives in the user's cache
 (`$JCS_CACHE_DIR`, else `$XDG_CACHE_HOME` or `~/.cache`, then
 `joint-collision-sim/`), never in the source tree.
 
@@ -55,6 +55,10 @@ def source_hash() -> str:
     import numpy
 
     h = hashlib.sha256()
+    # the checkout's own place too: numba's cache entries are stamped with each source file's path and
+    # mtime, so another checkout of the same sources would find this directory "complete" and recompile
+    # silently; each checkout has its own directory (and a fresh clone shows its one compile)
+    h.update(str(_ROOT).encode())
     for p in _kernel_sources():
         h.update(str(p.relative_to(_ROOT)).encode())
         h.update(p.read_bytes())
@@ -116,7 +120,13 @@ def ensure_compiled(warm, stream=None) -> float | None:
         return None
     mark = CACHE_DIR / "complete"
     if mark.exists():
+        t0 = time.perf_counter()
         warm()  # loads from the cache: well under a second
+        dt = time.perf_counter() - t0
+        if dt > 3.0:  # numba found a source's timestamp changed (a checkout, a touch) and compiled again
+            print(f"compiled simulation kernels again (a source file's timestamp changed) in {dt:.0f} s",
+                  file=stream or sys.stderr, flush=True)
+            return dt
         return None
     stream = stream or sys.stderr
     print("compiling simulation kernels, first run only ...", end="", file=stream, flush=True)
