@@ -73,9 +73,8 @@ def crc15(value: int, nbits: int) -> int:
 def fd_code(n_bytes):
     """(padded FD payload length, its DLC code) for n_bytes of data; (-1, -1) beyond 64."""
     for code in range(16):
-        length = code if code <= 8 else (12, 16, 20, 24, 32, 48, 64)[code - 9]
-        if length >= n_bytes:
-            return length, code
+        if _FD_LENGTHS[code] >= n_bytes:
+            return _FD_LENGTHS[code], code
     return -1, -1
 
 
@@ -149,7 +148,7 @@ def bits_of_frame(fid, extended, remote, fd, brs, esi, dlc, data, n):
 def fd_length(n_bytes: int) -> int:
     """The FD payload length a frame of n_bytes occupies (padded up to a valid FD length)."""
     if 0 <= n_bytes <= 64:
-        return _FD_LENGTHS[next(c for c, length in enumerate(_FD_LENGTHS) if length >= n_bytes)]
+        return fd_code(n_bytes)[0]
     raise ValueError(f"{n_bytes} data bytes: CAN FD carries at most 64")
 
 

@@ -28,7 +28,7 @@ modules send the same 8-byte layouts as FD frames with bit-rate switch.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import can
 import numpy as np

@@ -1,4 +1,4 @@
-"""Flexible-joint arm plant: Spong's reduced model on a Pinocchio link chain.
+"""Flexible-joint arm plant: Spong's reduced model on a tree of links loaded with Pinocchio.
 
     M(q) q'' + C(q, q') q' + g(q) = tau_J + tau_ext + tau_stop - tau_f,link(q')
     B theta'' + tau_J            = tau_m - tau_f,motor(theta')
@@ -6,8 +6,9 @@
 
 theta is the motor angle divided by the gear ratio N (link-side units), B the
 reflected rotor inertia N^2 J_rotor, tau_m the link-side motor torque. The link
-side is Pinocchio's ABA with the contact forces passed as external spatial
-forces; the rotor side is diagonal. Friction is viscous plus Coulomb smoothed
+side is the articulated-body algorithm (arm_description/rbd.py, checked against
+Pinocchio's) with the contact forces passed as external spatial forces; the
+rotor side is diagonal. Friction is viscous plus Coulomb smoothed
 by tanh(v / v_smooth); joint limits are one-sided spring-damper end stops that
 never pull. A locked brake holds the rotor (theta' = 0).
 

@@ -20,13 +20,22 @@ class MomentumObserver:
         self.model = model
         self.flat = rbd.FlatModel.from_pinocchio(model)
         self.work = rbd.Work(model.nv)
-        self.k = np.asarray(k_obs_1_s, float)
+        self.k = k_obs_1_s
         self.dt = float(dt_s)
         n = model.nv
         self._st = np.zeros((4, n))  # p0, S, r, g
         self._ctq = np.zeros(n)
         self.M = np.eye(n)
         self.initialized = False
+
+    @property
+    def k(self) -> np.ndarray:
+        """K_O per joint, 1/s."""
+        return self._k
+
+    @k.setter
+    def k(self, k_obs_1_s) -> None:
+        self._k = np.ascontiguousarray(k_obs_1_s, dtype=float)
 
     @property
     def p0(self) -> np.ndarray:
@@ -55,8 +64,7 @@ class MomentumObserver:
         if not self.initialized:
             self.reset(q, dq)
         fm = self.flat
-        self.k = np.ascontiguousarray(self.k, dtype=float)
-        kernels.observer_step(fm.mi, fm.mf, fm.grav, self.k, self.dt, np.ascontiguousarray(q, dtype=float),
+        kernels.observer_step(fm.mi, fm.mf, fm.grav, self._k, self.dt, np.ascontiguousarray(q, dtype=float),
                               np.ascontiguousarray(dq, dtype=float), np.ascontiguousarray(tau_J_Nm, dtype=float),
                               *self.work.arrays[:3], self.M, self._st, self._ctq)
         return self._st[2].copy()

@@ -10,7 +10,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -50,7 +49,6 @@ def test_cold_compile_cache_load_and_plain_python_record_byte_identical_runs(tmp
 
 
 PROBE = """
-import numpy as np
 import pytest
 from arm_description import load_builtin, rbd
 from joint_firmware import kernels
