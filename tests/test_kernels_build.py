@@ -49,7 +49,7 @@ def test_cold_compile_cache_load_and_plain_python_record_byte_identical_runs(tmp
 
 
 PROBE = """
-import pytest
+import numpy as np
 from arm_description import load_builtin, rbd
 from joint_firmware import kernels
 fm = rbd.FlatModel.from_pinocchio(load_builtin("sea1").model)
