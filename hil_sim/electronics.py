@@ -33,8 +33,8 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from joint_firmware import protocol, wire
-from joint_firmware.e2e import E2eMonitor, E2eResult
+from joint_firmware import kernels as fk, protocol, wire
+from joint_firmware.e2e import E2eMonitor, E2eResult, monitor_bank
 
 from . import kernels as kn
 
@@ -205,8 +205,8 @@ class JointElectronics:
         self._ei[:, kn.BRAKE] = 1
         self._ef = np.zeros((n, kn.EF_COLS))
         self._ef[:, kn.TEMP] = 25.0
-        self.mods = [ModuleState(j + 1, self._ei[j], self._ef[j], E2eMonitor(s.cmd_timeout_cycles, s.cmd_max_delta))
-                     for j in range(n)]
+        self._cmd_mon, cmd_mons = monitor_bank(n, s.cmd_timeout_cycles, s.cmd_max_delta)
+        self.mods = [ModuleState(j + 1, self._ei[j], self._ef[j], cmd_mons[j]) for j in range(n)]
         self.sens_codecs = [protocol.joint_frame("JOINT_SENSORS", j + 1) for j in range(n)]
         self.aux_codecs = [protocol.joint_frame("JOINT_AUX", j + 1) for j in range(n)]
         self.cmd_codecs = [protocol.joint_frame("JOINT_CMD", j + 1) for j in range(n)]
@@ -224,9 +224,15 @@ class JointElectronics:
         self._tau = np.zeros(n)
         self._brake = np.zeros(n)
         self.cmd_ids = {c.frame_id: j for j, c in enumerate(self.cmd_codecs)}
-        self.fd_codec = protocol.codec("JOINT_CMD_FD")
-        self._fd_cache: tuple = (None, None)
-        self._fd_keys = [(f"TAU_CMD_{j}", f"ENABLE_{j}", f"BRAKE_{j}", f"FAULT_RESET_{j}") for j in range(1, n + 1)]
+        # the command decoders (kernels.receive_command): one layout per family, the CRC start per ID
+        cmd = [wire.Layout.of(c.name, fk.CMD_TX) for c in self.cmd_codecs]
+        self._cmd_li, self._cmd_lf, self._cmd_len = cmd[0].li, cmd[0].lf, cmd[0].length
+        self._cmd_crc = [x.crc_state for x in cmd]
+        fd = wire.Layout.of("JOINT_CMD_FD", fk.CMD_FD_TX)
+        self._fd = (fd.li, fd.lf, fd.length, fd.crc_state)
+        self.fd_id = fd.frame_id
+        self._cmd_phys = np.zeros(len(fk.CMD_FD_TX))
+        self._cmd_results = np.zeros(n, dtype=np.int64)
         self.sync_count = 0
         self.frames_rejected = {r: 0 for r in E2eResult}
 
@@ -273,49 +279,18 @@ class JointElectronics:
         j = self.cmd_ids.get(fid)
         if j is not None:
             if joint is None or joint == j:
-                self._on_classic_cmd(j, msg)
-        elif fid == self.fd_codec.frame_id:
-            self._on_fd_cmd(msg, range(self.n) if joint is None else (joint,))
+                self._receive(False, msg.data, j, self._cmd_li, self._cmd_lf, self._cmd_len, self._cmd_crc[j])
+        elif fid == self.fd_id:
+            self._receive(True, msg.data, -1 if joint is None else joint, *self._fd)
 
-    def _reject(self, monitor: E2eMonitor, result: E2eResult) -> None:
-        monitor.report(result)
-        self.frames_rejected[result] += 1
-
-    def _decode(self, codec, m: ModuleState, msg: can.Message) -> dict | None:
-        """Decode and E2E-check a command for module m; None (dropped and counted) when it fails."""
-        try:
-            v = self._fd_cache[1] if msg is self._fd_cache[0] else codec.decode(msg.data)
-        except protocol.ProtocolError as e:
-            m.cmd_dropped += 1
-            self._reject(m.cmd_monitor, E2eResult.CRC if isinstance(e, protocol.CrcError) else E2eResult.LENGTH)
-            return None
-        if codec is self.fd_codec:
-            self._fd_cache = (msg, v)  # the same FD frame reaches all seven modules: decode it once
-        if not m.cmd_monitor.accept_counter(int(v["ALIVE"])).accepted:
-            m.cmd_dropped += 1
-            self.frames_rejected[m.cmd_monitor.last_error] += 1
-            return None
-        return v
-
-    def _on_classic_cmd(self, j: int, msg: can.Message) -> None:
-        m = self.mods[j]
-        v = self._decode(self.cmd_codecs[j], m, msg)
-        if v is not None:
-            self._apply(m, v["TAU_CMD"], bool(v["ENABLE"]), bool(v["BRAKE"]), bool(v["FAULT_RESET"]))
-
-    def _on_fd_cmd(self, msg: can.Message, joints) -> None:
-        """One JOINT_CMD_FD frame reaching the given modules: decoded once, judged by each module."""
-        codec = self.fd_codec
-        for j in joints:
-            m = self.mods[j]
-            v = self._decode(codec, m, msg)
-            if v is not None:
-                tau_key, enable_key, brake_key, reset_key = self._fd_keys[j]
-                self._apply(m, v[tau_key], bool(v[enable_key]), bool(v[brake_key]), bool(v[reset_key]))
-
-    def _apply(self, m: ModuleState, tau_Nm: float, enable: bool, brake: bool, fault_reset: bool = False) -> None:
-        kn.apply_command(self._ei, self._ef, m.joint - 1, float(tau_Nm), bool(enable), bool(brake), bool(fault_reset),
-                         float(self.s.overtemp_C))
+    def _receive(self, fd: bool, data: bytearray, joint: int, li, lf, length: int, crc_state: int) -> None:
+        """One command frame, decoded once and judged by each module it reaches (kernels.receive_command)."""
+        data = np.frombuffer(bytes(data), dtype=np.uint8)
+        kn.receive_command(fd, data, len(data), joint, li, lf, length, crc_state, self._cmd_mon, self._ei, self._ef,
+                           float(self.s.overtemp_C), self._cmd_phys, self._cmd_results)
+        for r in self._cmd_results.tolist():
+            if r > 0 and r != E2eResult.OK_SOME_LOST:
+                self.frames_rejected[E2eResult(r)] += 1
 
     # ---- end of a cycle: command supervision and the driver's output
     def end_cycle(self, dt_s: float, act_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

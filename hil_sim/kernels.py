@@ -23,9 +23,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from arm_description import rbd
 from arm_description.jit import njit
-from joint_firmware import wire
+from joint_firmware import e2e, wire
+from joint_firmware.kernels import FD_JOINTS
 
 # pj columns
 K_, D_, B_, FVL, FCL, FVM, FCM, QMIN, QMAX = range(9)
@@ -370,6 +373,37 @@ def apply_command(ei, ef, j, tau_Nm, enable, brake, fault_reset, overtemp_C):
     # an enabled driver applies its torque also against an engaged brake (the holding torque is built
     # before the brake opens); the brake itself holds the rotor in the plant
     ef[j, TAU_CMD] = tau_Nm if en else 0.0
+
+
+@njit
+def receive_command(fd, data, n_bytes, joint, li, lf, length, crc_state, mon, ei, ef, overtemp_C, phys, results):
+    """One command frame reaching the modules: a JOINT_CMD_FD (fd; for every module when joint < 0, else
+    for module `joint`), or module `joint`'s JOINT_CMD_j. Decoded once, judged by each module's own E2E
+    monitor (row j of mon: a bad length or CRC is that module's rejected frame, its counter its own
+    stream), applied where accepted, counted as dropped where not. results[j]: the E2E outcome per
+    addressed module, -1 for the others. Layouts: kernels.CMD_FD_TX and CMD_TX of joint_firmware."""
+    n = ei.shape[0]
+    for j in range(n):
+        results[j] = -1
+    ok = wire.unpack(li, lf, length, True, crc_state, data, n_bytes, phys)
+    j0, j1 = (0, n) if joint < 0 else (joint, joint + 1)
+    for j in range(j0, j1):
+        if ok != wire.OK:
+            results[j] = e2e.monitor_report(mon, j, np.int64(e2e.R_CRC if ok == wire.BAD_CRC else e2e.R_LENGTH))
+            ei[j, DROPPED] += 1
+            continue
+        alive = phys[li.shape[0] - 1]
+        r = e2e.monitor_accept(mon, j, int(alive))
+        results[j] = r
+        if r != e2e.R_OK and r != e2e.R_OK_SOME_LOST:
+            ei[j, DROPPED] += 1
+            continue
+        if fd:
+            k = FD_JOINTS  # the FD frame carries seven joints: torques, then enables, brakes, resets
+            apply_command(ei, ef, j, phys[j], phys[k + j] != 0.0, phys[2 * k + j] != 0.0, phys[3 * k + j] != 0.0,
+                          overtemp_C)
+        else:
+            apply_command(ei, ef, j, phys[0], phys[1] != 0.0, phys[2] != 0.0, phys[3] != 0.0, overtemp_C)
 
 
 @njit

@@ -33,6 +33,22 @@ def warm_plant() -> None:
     plant.joint_torques_of_force(1, np.zeros(3), np.ones(3))
 
 
+def warm_electronics() -> None:
+    """The joint modules: sampling with and without the aux frame, a classic and an FD command, a cycle."""
+    from arm_description import load_builtin
+    from joint_firmware import protocol
+    from .electronics import JointElectronics
+
+    elec = JointElectronics(load_builtin("sea1"), seed=0)
+    z = np.zeros(1)
+    elec.on_sync(0.0, z, z, z, z)
+    elec.on_sync(0.001, z, z, z, z)
+    for name in ("JOINT_CMD_1", "JOINT_CMD_FD"):
+        c = protocol.codec(name)
+        elec.on_frame(protocol.message(c.frame_id, bytes(c.length), 0.0, c.is_fd))
+    elec.end_cycle(0.001, 0.0005)
+
+
 def warm_bus() -> None:
     """The timed bus through every kernel entry: classic, FD, extended and remote frames, a watched ID,
     a fault rule's decision, a babbler, the load of both bus models."""
@@ -66,6 +82,7 @@ def warm_all() -> None:
     from joint_firmware.warmup import warm_firmware
     warm_firmware()
     warm_plant()
+    warm_electronics()
     warm_bus()
 
 

@@ -30,8 +30,8 @@ from . import params as P
 from . import protocol
 from .config import FirmwareConfig
 from .detection import Detection, Detector
-from .e2e import AliveCounterTx, E2eMonitor, E2eResult
-from .faults import ENCODER_QUIET_TICKS, SG_PLAUSIBILITY_SAMPLES
+from . import wire
+from .e2e import E2eResult, monitor_bank
 from .estimator import VelocityEstimator
 from .observer import MomentumObserver
 from .protocol import Command, FaultCode, ParamOp, State, Status, Strategy
@@ -43,18 +43,17 @@ from .trajectory import PointToPoint
 
 DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX, DETAIL_BAD_LENGTH = 1, 2, 3, 4
 MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
-AUX_SLACK_TICKS = 2  # a JOINT_AUX frame may come this many ticks after its period before it is missing
+# the fault a stream's last E2E error stands for (an OK result has no fault: E2E_CRC keeps the table total)
 E2E_FAULT = {E2eResult.CRC: FaultCode.E2E_CRC, E2eResult.COUNTER_REPEATED: FaultCode.E2E_COUNTER,
              E2eResult.COUNTER_SKIPPED: FaultCode.E2E_COUNTER, E2eResult.LENGTH: FaultCode.E2E_LENGTH,
              E2eResult.MISSING: FaultCode.AUX_TIMEOUT}
-_FD_TAU = tuple(f"TAU_CMD_{j}" for j in range(1, 8))
-_FD_ENABLE = tuple(f"ENABLE_{j}" for j in range(1, 8))
-_FD_BRAKE = tuple(f"BRAKE_{j}" for j in range(1, 8))
-_FD_RESET = tuple(f"FAULT_RESET_{j}" for j in range(1, 8))
-# what the wire can carry, from the DBC: outgoing values are saturated to these and counted, never raised
-_TAU_RANGE = protocol.signal_range("JOINT_CMD_1", "TAU_CMD")
-_TELEM_RANGE = {s: protocol.signal_range("TELEM_JOINT_1", s) for s in ("RESIDUAL", "TAU_J", "Q", "DQ")}
-_TELEM_DIGITS = {"RESIDUAL": 2, "TAU_J": 2, "Q": 4, "DQ": 3}  # the signals' resolutions (0.01, 0.01, 0.0002, 0.001)
+_E2E_CODES = np.array([int(E2E_FAULT.get(r, FaultCode.E2E_CRC)) for r in E2eResult], dtype=np.int64)
+_FRONT_CODES = np.zeros(6, dtype=np.int64)
+for _k, _c in ((kernels.C_TIMEOUT, FaultCode.SENSOR_TIMEOUT), (kernels.C_ENCODER, FaultCode.ENCODER_ERROR),
+               (kernels.C_DRIVER, FaultCode.DRIVER_FAULT), (kernels.C_JUMP, FaultCode.ENCODER_JUMP),
+               (kernels.C_DEFLECTION, FaultCode.DEFLECTION_LIMIT),
+               (kernels.C_TORQUE, FaultCode.TORQUE_PLAUSIBILITY)):
+    _FRONT_CODES[_k] = int(_c)
 
 
 class Firmware:
@@ -78,17 +77,11 @@ class Firmware:
         self.traj = PointToPoint(n)
         self.sm = StateMachine()
         self.K = cfg.array("stiffness_Nm_rad")
-        self._K_list = self.K.tolist()
-        self.sg_gain = cfg.array("sg_gain_counts_per_Nm")
-        self.sg_offset = cfg.array("sg_offset_counts")
         self.q_min, self.q_max = cfg.array("q_min_rad"), cfg.array("q_max_rad")
         # codecs, looked up once
         self.sens_codecs = [protocol.joint_frame("JOINT_SENSORS", j + 1) for j in range(n)]
         self.aux_codecs = [protocol.joint_frame("JOINT_AUX", j + 1) for j in range(n)]
-        self.sens_codec = {c.frame_id: j for j, c in enumerate(self.sens_codecs)}
-        self.aux_codec = {c.frame_id: j for j, c in enumerate(self.aux_codecs)}
         self.cmd_codecs = [protocol.joint_frame("JOINT_CMD", j + 1) for j in range(n)]
-        self.fd_codec = protocol.codec("JOINT_CMD_FD")
         self.telem_state = protocol.codec("TELEM_STATE")
         self.telem_joint = [protocol.joint_frame("TELEM_JOINT", j + 1) for j in range(n)]
         self.sync_codec = protocol.codec("SYNC")
@@ -96,42 +89,63 @@ class Firmware:
         self.host_resp = protocol.codec("HOST_RESP")
         self.param_req = protocol.codec("PARAM_REQ")
         self.param_resp = protocol.codec("PARAM_RESP")
-        # one lookup per received frame: ID -> (handler, joint); handler None queues a host request
-        self._dispatch = {c.frame_id: (self._rx_sensor, j) for j, c in enumerate(self.sens_codecs)}
-        self._dispatch.update({c.frame_id: (self._rx_aux, j) for j, c in enumerate(self.aux_codecs)})
-        self._dispatch[self.host_req.frame_id] = (None, 0)
-        self._dispatch[self.param_req.frame_id] = (None, 0)
-        self.cmd_alive = [AliveCounterTx() for _ in range(n)]
-        self.fd_alive = AliveCounterTx()
-        limit, delta = int(self.pv["e2e_error_limit"]), int(self.pv["e2e_max_delta_counter"])
-        self.sens_mon = [E2eMonitor(limit, delta) for _ in range(n)]
-        self.aux_mon = [E2eMonitor(limit, delta) for _ in range(n)]
-        # per-tick inputs
-        self.motor_raw = [0] * n
-        self.link_raw = [0] * n
-        self.enc_err = [False] * n  # ENC_MOTOR_ERR or ENC_LINK_ERR in the joint's latest sensor frame
-        self.drv_fault = [False] * n  # the module reports a latched driver fault (sensor or aux frame)
-        self.flag_bad = [False] * n  # either of the two
-        self._rejected_since_reset = False
-        self.fresh = [False] * n
-        self.missing = [0] * n
-        self.ever_seen = [False] * n
-        self.stale = [False] * n  # no valid sensor frame this tick: the joint's estimate is predicted or held
-        self.sg_adc = [None] * n
-        self.sg_fresh = [False] * n
-        self.sg_bad = [0] * n
-        self.aux_age = [0] * n  # ticks since the joint's last JOINT_AUX frame (its stream is supervised)
-        self.last_jump_tick = [None] * n  # the tick of the joint's latest encoder jump
+        # one lookup per received frame: ID -> the receive kernel's stream (j: JOINT_SENSORS_j+1, n + j:
+        # JOINT_AUX_j+1), or -1 for a host request
+        self._stream = {c.frame_id: j for j, c in enumerate(self.sens_codecs)}
+        self._stream.update({c.frame_id: n + j for j, c in enumerate(self.aux_codecs)})
+        self._stream[self.host_req.frame_id] = -1
+        self._stream[self.param_req.frame_id] = -1
+        # the encoders (kernels.encode_commands, encode_telemetry): layouts from the DBC, alive counters
+        if self.fd_bus:
+            cmd = [wire.Layout.of("JOINT_CMD_FD", kernels.CMD_FD_TX)]
+        else:
+            cmd = [wire.Layout.of(c.name, kernels.CMD_TX) for c in self.cmd_codecs]
+        self._cmd_li, self._cmd_lf, self._cmd_len = cmd[0].li, cmd[0].lf, cmd[0].length
+        self._cmd_crc = np.array([x.crc_state for x in cmd], dtype=np.int64)
+        self._cmd_ids = [x.frame_id for x in cmd]
+        self._cmd_alive = np.zeros(len(cmd), dtype=np.int64)
+        self._cmd_phys = np.zeros(len(cmd[0].signals))
+        self._cmd_out = np.zeros((len(cmd), cmd[0].length), dtype=np.uint8)
+        tel = [wire.Layout.of(c.name, kernels.TELEM_TX) for c in self.telem_joint]
+        self._tel = tel[0]
+        self._tel_crc = np.array([x.crc_state for x in tel], dtype=np.int64)
+        self._tel_ids = [x.frame_id for x in tel]
+        self._tel_phys = np.zeros(len(kernels.TELEM_TX))
+        self._tel_out = np.zeros((n, tel[0].length), dtype=np.uint8)
+        # the compiled front end (kernels.front): layouts from the DBC, the E2E monitors of the 2n streams,
+        # the per-joint receive state and the settings it reads, in arrays made here
+        sens = [wire.Layout.of(c.name, kernels.SENSOR_RX) for c in self.sens_codecs]
+        aux = [wire.Layout.of(c.name, kernels.AUX_RX) for c in self.aux_codecs]
+        self._sens_li, self._sens_lf, self._aux_li, self._aux_lf = sens[0].li, sens[0].lf, aux[0].li, aux[0].lf
+        self._crc = np.array([x.crc_state for x in sens + aux], dtype=np.int64)
+        self._mon, mons = monitor_bank(2 * n, int(self.pv["e2e_error_limit"]), int(self.pv["e2e_max_delta_counter"]))
+        self.sens_mon, self.aux_mon = mons[:n], mons[n:]
+        self._ji = np.zeros((n, kernels.JI_COLS), dtype=np.int64)
+        self._ji[:, kernels.MOTOR_ZERO] = [j.motor_zero_counts for j in cfg.joints]
+        jf = self._jf = np.zeros((n, kernels.JF_COLS))
+        se = self.sensing
+        jf[:, kernels.JF_MOTOR_SCALE], jf[:, kernels.JF_LINK_SCALE] = se.motor_scale, se.link_scale
+        jf[:, kernels.JF_LINK_OFFSET], jf[:, kernels.JF_CENTRE] = se.link_offset, se.centre
+        jf[:, kernels.JF_SG_GAIN] = cfg.array("sg_gain_counts_per_Nm")
+        jf[:, kernels.JF_SG_OFFSET] = cfg.array("sg_offset_counts")
+        self._fs = np.zeros(kernels.FS_LEN, dtype=np.int64)
+        self._fs[kernels.FS_SENS_LEN], self._fs[kernels.FS_AUX_LEN] = sens[0].length, aux[0].length
+        self._ff = np.zeros(kernels.FF_LEN)
+        self._phys = np.zeros(max(len(kernels.SENSOR_RX), len(kernels.AUX_RX)))
+        self._q_meas, self._theta_meas = np.zeros(n), np.zeros(n)
+        self._causes = np.zeros((8 * n + 8, 2), dtype=np.int64)
+        self._load_front_settings()
+        self._restart_inputs()
         self.causes: list[tuple[FaultCode, int]] = []  # every fault cause present this tick (code, joint)
         self.module_reset = False  # send FAULT_RESET to the modules in this tick's commands
         self.pending_reset = None  # (seq, last tick) of a RESET_FAULT waiting for the modules to clear
         self.host_queue: list[can.Message] = []
         # estimates
-        self.q = np.zeros(n)
-        self.theta = np.zeros(n)
-        self.dq = np.zeros(n)
-        self.dtheta = np.zeros(n)
-        self.tau_J = np.zeros(n)
+        # the estimates, rows of one array that kernels.sense writes in place (q, dq, theta, dtheta, tau_J)
+        self._est = np.zeros((5, n))
+        self.q, self.dq, self.theta = self._est[kernels.EST_Q], self._est[kernels.EST_DQ], self._est[kernels.EST_THETA]
+        self.dtheta, self.tau_J = self._est[kernels.EST_DTHETA], self._est[kernels.EST_TAU_J]
+        self._z, self._pred = np.zeros(2 * n), np.zeros(2 * n)
         self.r = np.zeros(n)
         self.sensors_valid = False
         # control
@@ -170,14 +184,6 @@ class Firmware:
             a = self._pj_cache[base] = np.array(P.per_joint(self.pv, base, self.n))
         return a
 
-    def _pj_list(self, base: str) -> list[float]:
-        """The same as a list of floats (for the per-joint loops), cached alike."""
-        key = base + "[]"
-        a = self._pj_cache.get(key)
-        if a is None:
-            a = self._pj_cache[key] = [float(x) for x in P.per_joint(self.pv, base, self.n)]
-        return a
-
     def _ctx(self) -> Context:
         return Context(strategy=self.strategy, auto_recovery=bool(self.pv["auto_recovery"]),
                        fault_active=bool(self.causes))
@@ -204,6 +210,55 @@ class Firmware:
             "EVENT": int(kind), "STATE": int(self.sm.state), "CODE": int(code), "JOINT": joint,
             "ISOLATED_LINK": isolated, "TICK": self.tick & 0xFFFFFFFF})))
 
+    # ---- the receive state, read as lists (kernels.front keeps it in arrays)
+    def _ji_list(self, col: int, kind=int) -> list:
+        return [kind(x) for x in self._ji[:, col].tolist()]
+
+    @property
+    def fresh(self) -> list[bool]:
+        """A valid sensor frame of the joint arrived this tick."""
+        return self._ji_list(kernels.FRESH, bool)
+
+    @property
+    def stale(self) -> list[bool]:
+        """No valid sensor frame this tick: the joint's estimate is predicted or held."""
+        return [not f for f in self.fresh]
+
+    @property
+    def missing(self) -> list[int]:
+        """Consecutive ticks without a valid sensor frame of the joint."""
+        return self._ji_list(kernels.MISSING)
+
+    @property
+    def ever_seen(self) -> list[bool]:
+        return self._ji_list(kernels.EVER, bool)
+
+    @property
+    def sg_adc(self) -> list[int | None]:
+        """The joint's latest strain-gauge reading (None before the first aux frame)."""
+        return [None if x < 0 else x for x in self._ji_list(kernels.SG_ADC)]
+
+    def _load_front_settings(self) -> None:
+        """The parameters kernels.front reads, copied at configuration and at each parameter write."""
+        pv, fs, ff = self.pv, self._fs, self._ff
+        fs[kernels.FS_TIMEOUT] = int(pv["sensor_timeout_cycles"])
+        fs[kernels.FS_AUX_STREAM] = int(bool(self.cfg.aux_stream))
+        fs[kernels.FS_AUX_PERIOD] = int(pv["aux_period_ticks"])
+        fs[kernels.FS_SG_CHECK] = int(bool(pv["strain_gauge_check"]))
+        ff[kernels.FF_DT], ff[kernels.FF_JUMP] = self.dt, pv["encoder_jump_rad"]
+        ff[kernels.FF_DEFLECTION], ff[kernels.FF_PLAUSIBILITY] = pv["deflection_limit_rad"], pv["torque_plausibility_Nm"]
+
+    def _restart_inputs(self) -> None:
+        ji = self._ji
+        zero = ji[:, kernels.MOTOR_ZERO].copy()
+        ji[:] = 0
+        ji[:, kernels.MOTOR_ZERO] = zero
+        for col in kernels.JI_NONE:
+            ji[:, col] = -1
+        self._fs[kernels.FS_REJECTED] = 0
+        for mon in self.sens_mon + self.aux_mon:
+            mon.reset()
+
     @property
     def state(self) -> State:
         return self.sm.state
@@ -223,132 +278,60 @@ class Firmware:
         return protocol.message(self.sync_codec.frame_id, data, tick * self.dt, self.fd_bus)
 
     # ---- 1. receive
-    def _receive(self, msg: can.Message) -> None:
-        self.counters["frames_rx"] += 1
-        entry = self._dispatch.get(msg.arbitration_id)
-        if entry is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            self.counters["frames_foreign"] += 1  # SYNC echoes, our own frames on a shared bus, other nodes
-            return
-        handler, j = entry
-        if handler is None:
-            self.host_queue.append(msg)
-        else:
-            handler(j, msg)
-
-    def _checked(self, codec, mon: E2eMonitor, msg: can.Message) -> dict | None:
-        """Decode a protected frame and judge it (length, CRC, alive counter); None when rejected."""
-        try:
-            v = codec.decode(msg.data)
-        except protocol.CrcError:
-            self._reject(mon, E2eResult.CRC)
-            return None
-        except protocol.ProtocolError:
-            self._reject(mon, E2eResult.LENGTH)
-            return None
-        if not mon.accept_counter(v["ALIVE"]).accepted:  # the monitor has counted it already
-            self.counters["frames_bad"] += 1
-            self._rejected_since_reset = True
-            return None
-        return v
-
-    def _rx_sensor(self, j: int, msg: can.Message) -> None:
-        v = self._checked(self.sens_codecs[j], self.sens_mon[j], msg)
-        if v is None:
-            return
-        self.motor_raw[j] = v["MOTOR_COUNTS"]
-        self.link_raw[j] = v["LINK_COUNTS"]
-        # the sensor frame is the module's latest word on its latched faults (the aux frame's detail bits
-        # come at a tenth of the rate)
-        enc, drv = bool(v["ENC_MOTOR_ERR"] or v["ENC_LINK_ERR"]), bool(v["DRIVER_FAULT"])
-        self.enc_err[j], self.drv_fault[j], self.flag_bad[j] = enc, drv, enc or drv
-        self.fresh[j] = True
-
-    def _rx_aux(self, j: int, msg: can.Message) -> None:
-        self.aux_age[j] = 0  # the stream is alive (a bad frame is the monitor's business)
-        v = self._checked(self.aux_codecs[j], self.aux_mon[j], msg)
-        if v is None:
-            return
-        self.sg_adc[j] = v["STRAIN_ADC"]
-        self.sg_fresh[j] = True
-        if v["FLT_OVERTEMP"] or v["FLT_GATE_DRIVER"] or v["FLT_OVERCURRENT"] or v["FLT_CMD_TIMEOUT"]:
-            self.drv_fault[j] = self.flag_bad[j] = True
-
-    def _reject(self, mon: E2eMonitor, result: E2eResult) -> None:
-        self.counters["frames_bad"] += 1
-        self._rejected_since_reset = True
-        mon.report(result)
+    def _receive(self, rx_frames, late_frames) -> None:
+        """Sort the frames: joint streams to the compiled front end, host requests to the queue, the rest
+        counted as foreign (SYNC echoes, our own frames on a shared bus, other nodes)."""
+        meta, datas, stream_of, counters = [], [], self._stream, self.counters
+        late_base = 2 * self.n
+        for msg in late_frames:
+            counters["frames_late"] += 1
+            k = stream_of.get(msg.arbitration_id, -1)
+            if 0 <= k < self.n and not msg.is_extended_id:
+                d = msg.data
+                meta += (late_base + k, len(d))
+                datas.append(d)
+        for msg in rx_frames:
+            counters["frames_rx"] += 1
+            k = stream_of.get(msg.arbitration_id)
+            if k is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                counters["frames_foreign"] += 1
+                continue
+            if k < 0:
+                self.host_queue.append(msg)
+                continue
+            d = msg.data
+            if len(d) > 64:
+                counters["frames_foreign"] += 1  # no CAN frame carries this: not from the bus
+                continue
+            meta += (k, len(d))
+            datas.append(d)
+        fs = self._fs
+        bad_before = int(fs[kernels.FS_FRAMES_BAD])
+        fs[kernels.FS_INIT] = int(self.sm.state is State.INIT)
+        fs[kernels.FS_SENSORS_VALID] = int(self.sensors_valid)
+        fs[kernels.FS_TICK] = self.tick
+        kernels.front(np.array(meta, dtype=np.int64), np.frombuffer(b"".join(datas), dtype=np.uint8),
+                      self._sens_li, self._sens_lf, self._aux_li, self._aux_lf, self._crc, self._mon, self._ji,
+                      self._jf, fs, self._ff, _FRONT_CODES, _E2E_CODES, self.q, self.dq, self.theta, self.dtheta,
+                      self.tau_J, self._phys, self._q_meas, self._theta_meas, self._causes)
+        counters["frames_bad"] += int(fs[kernels.FS_FRAMES_BAD]) - bad_before
 
     # ---- 2. fault checks
-    def _check_faults(self, q_meas: np.ndarray | None, theta_meas: np.ndarray | None
-                      ) -> tuple[tuple[FaultCode, int] | None, list[tuple[FaultCode, int]]]:
-        """Every fault check of this tick (joint_firmware/faults.py has the table).
+    def _check_faults(self) -> tuple[tuple[FaultCode, int] | None, list[tuple[FaultCode, int]]]:
+        """Every fault check of this tick (joint_firmware/faults.py has the table; kernels.front runs the
+        checks on the joints' streams and readings, the host heartbeat is checked here).
 
         Returns (the first condition that raises a fault now, every fault cause present now). A cause
         can outlast the condition that raised it (E2E streams that are still bad, a strain gauge that
         still disagrees, an encoder that jumped within the last ENCODER_QUIET_TICKS) and RESET is
         refused while any cause remains; each check runs every tick, in FAULT too, so the causes are
         known when a RESET arrives."""
-        pv = self.pv
-        n = self.n
-        raised: tuple[FaultCode, int] | None = None
-        causes: list[tuple[FaultCode, int]] = []
-        timeout = int(pv["sensor_timeout_cycles"])
-        started = self.sm.state is not State.INIT or any(self.ever_seen)
-        if self._rejected_since_reset or any(self.flag_bad) or (started and max(self.missing) > 0) \
-                or (self.cfg.aux_stream and max(self.aux_age) > int(pv["aux_period_ticks"])):
-            for j in range(n):
-                for mon in (self.sens_mon[j], self.aux_mon[j]):
-                    if mon.consecutive_bad:
-                        code = E2E_FAULT.get(mon.last_error, FaultCode.E2E_CRC)
-                        causes.append((code, j + 1))
-                        if mon.tripped and raised is None:
-                            raised = code, j + 1
-                if started and self.missing[j] > 0:
-                    causes.append((FaultCode.SENSOR_TIMEOUT, j + 1))
-                    if self.missing[j] >= timeout and raised is None:
-                        raised = FaultCode.SENSOR_TIMEOUT, j + 1
-                if self.enc_err[j]:
-                    causes.append((FaultCode.ENCODER_ERROR, j + 1))
-                    raised = raised or (FaultCode.ENCODER_ERROR, j + 1)
-                if self.drv_fault[j]:
-                    causes.append((FaultCode.DRIVER_FAULT, j + 1))
-                    raised = raised or (FaultCode.DRIVER_FAULT, j + 1)
-        if q_meas is not None:
-            # per joint in plain floats: for 7 values cheaper than the dozen numpy calls it would take
-            qm, thm = q_meas.tolist(), theta_meas.tolist()
-            if self.sensors_valid:
-                # jump against the prediction, so fast but smooth motion is not a jump; a joint without a
-                # fresh frame holds its last reading: no jump
-                jump, dt, fresh = pv["encoder_jump_rad"], self.dt, self.fresh
-                q, dq, th, dth = self.q.tolist(), self.dq.tolist(), self.theta.tolist(), self.dtheta.tolist()
-                for j in range(n):
-                    if fresh[j] and (abs(qm[j] - (q[j] + dq[j] * dt)) > jump
-                                     or abs(thm[j] - (th[j] + dth[j] * dt)) > jump):
-                        self.last_jump_tick[j] = self.tick
-                        raised = raised or (FaultCode.ENCODER_JUMP, j + 1)
-            for j in range(n):
-                last = self.last_jump_tick[j]
-                if last is not None and self.tick - last < ENCODER_QUIET_TICKS:
-                    causes.append((FaultCode.ENCODER_JUMP, j + 1))
-            limit = pv["deflection_limit_rad"]
-            for j in range(n):
-                if abs(thm[j] - qm[j]) > limit:
-                    causes.append((FaultCode.DEFLECTION_LIMIT, j + 1))
-                    raised = raised or (FaultCode.DEFLECTION_LIMIT, j + 1)
-        if pv["strain_gauge_check"]:
-            for j in range(n):
-                if self.sg_gain[j] <= 0 or self.sg_adc[j] is None:
-                    continue
-                adc = self.sg_adc[j]
-                rail = adc <= 0 or adc >= 65535  # an ADC at a rail is a broken wire
-                if self.sg_fresh[j] and self.sensors_valid and not rail:
-                    tau_sg = (adc - self.sg_offset[j]) / self.sg_gain[j]
-                    self.sg_bad[j] = self.sg_bad[j] + 1 if abs(tau_sg - self.tau_J[j]) > pv["torque_plausibility_Nm"] else 0
-                if rail or self.sg_bad[j]:
-                    causes.append((FaultCode.TORQUE_PLAUSIBILITY, j + 1))
-                    if rail or self.sg_bad[j] >= SG_PLAUSIBILITY_SAMPLES:
-                        raised = raised or (FaultCode.TORQUE_PLAUSIBILITY, j + 1)
-        hb = pv["heartbeat_timeout_ms"]
+        fs = self._fs
+        raised = (FaultCode(int(fs[kernels.FS_RAISED])), int(fs[kernels.FS_RAISED_JOINT])) \
+            if fs[kernels.FS_RAISED] else None
+        k = int(fs[kernels.FS_N_CAUSES])
+        causes = [(FaultCode(c), j) for c, j in self._causes[:k].tolist()] if k else []
+        hb = self.pv["heartbeat_timeout_ms"]
         if hb > 0 and self.sm.state in ENABLED_STATES and (self.tick - self.last_heartbeat_tick) * self.dt * 1e3 > hb:
             causes.append((FaultCode.HEARTBEAT_TIMEOUT, 0))
             raised = raised or (FaultCode.HEARTBEAT_TIMEOUT, 0)
@@ -399,21 +382,8 @@ class Firmware:
             self._restart_sensing()
 
     def _restart_sensing(self) -> None:
-        self.sensing.reset()
+        self._restart_inputs()
         self.sensors_valid = False
-        for mon in self.sens_mon + self.aux_mon:
-            mon.reset()
-        self.missing = [0] * self.n
-        self.ever_seen = [False] * self.n
-        self.stale = [False] * self.n
-        self.sg_bad = [0] * self.n
-        self.sg_adc = [None] * self.n
-        self.aux_age = [0] * self.n
-        self.last_jump_tick = [None] * self.n
-        self.enc_err = [False] * self.n
-        self.drv_fault = [False] * self.n
-        self.flag_bad = [False] * self.n
-        self._rejected_since_reset = False
         self.observer.initialized = False
         self.detector.reset()
         self._clear_collision()
@@ -430,38 +400,14 @@ class Firmware:
         (they arrived after the deadline): E2E-checked, so the alive counter stays in step, but their
         data is not used and the joint counts as missing."""
         self.tick = tick
-        n = self.n
-        self.fresh = [False] * n
-        self.sg_fresh = [False] * n
-        for msg in late_frames:
-            entry = self._dispatch.get(msg.arbitration_id)
-            self.counters["frames_late"] += 1
-            if entry is not None and entry[0] == self._rx_sensor and not msg.is_extended_id:
-                self._checked(self.sens_codecs[entry[1]], self.sens_mon[entry[1]], msg)
-        for msg in rx_frames:
-            self._receive(msg)
-        for j in range(n):
-            if self.fresh[j]:
-                self.missing[j] = 0
-                self.ever_seen[j] = True
-        anyone = any(self.ever_seen)
-        for j in range(n):
-            if not self.fresh[j]:
-                self.missing[j] += 1
-                if not anyone and self.sm.state is State.INIT:
-                    # nothing to miss before the bus is up; once any module talks, a silent one is missing
-                    self.missing[j] = 0
-        self.stale = [not f for f in self.fresh]
-        if self.cfg.aux_stream and all(self.ever_seen):
-            self._supervise_aux()
+        # 1. receive, supervise the streams, measure and check the joints (compiled)
+        self._receive(rx_frames, late_frames)
         q_meas = theta_meas = None
-        if all(self.ever_seen):
-            motor_acc = np.array([self.sensing.unwrap(j, self.motor_raw[j]) if self.fresh[j] else self.sensing.acc[j]
-                                  for j in range(n)], dtype=float)
-            theta_meas, q_meas = self.sensing.angles(motor_acc, np.array(self.link_raw, dtype=float))
+        if self._fs[kernels.FS_MEASURED]:
+            q_meas, theta_meas = self._q_meas.copy(), self._theta_meas.copy()
         # 2. fault checks first
         self.module_reset = False
-        fault, self.causes = self._check_faults(q_meas, theta_meas)
+        fault, self.causes = self._check_faults()
         if fault:
             self._enter_fault(*fault)
         tx: list[can.Message] = []
@@ -480,7 +426,7 @@ class Firmware:
         # trusted, and a timed-out joint's extrapolated angles leak through the coupled model into
         # every residual)
         if (self.sensors_valid and self.sm.state is not State.FAULT
-                and max(self.missing) < self.pv["sensor_timeout_cycles"]):
+                and int(self._ji[:, kernels.MISSING].max()) < self.pv["sensor_timeout_cycles"]):
             self._detect()
         if self.sm.state is State.INIT and self.sensors_valid and not self.causes:
             self._fire(Event.SENSORS_READY)
@@ -512,48 +458,15 @@ class Firmware:
             return [self._response(Command.RESET_FAULT, seq, Status.NOT_ALLOWED, int(State.FAULT), float(int(code)))]
         return []
 
-    def _supervise_aux(self) -> None:
-        """A JOINT_AUX stream that falls silent is a missing frame each period it owes (one E2E outcome
-        per expected frame), so e2e_error_limit silent periods trip AUX_TIMEOUT: strain-gauge, current
-        and temperature supervision never stop quietly."""
-        period = int(self.pv["aux_period_ticks"])
-        for j in range(self.n):
-            self.aux_age[j] += 1
-            if self.aux_age[j] > period + AUX_SLACK_TICKS:
-                self.aux_mon[j].report(E2eResult.MISSING)
-                self._rejected_since_reset = True
-                self.aux_age[j] -= period
-
     def _sense(self, q_meas: np.ndarray, theta_meas: np.ndarray) -> None:
-        z = np.concatenate([q_meas, theta_meas])
-        n = self.n
-        held = []
-        if not self.sensors_valid:
-            self.estimator.reset(z)
-            self.sensors_valid = True
-        else:
-            # a joint without a fresh frame: its first missed cycle is predicted (zero innovation: one tick
-            # of the constant-acceleration model); from the second on it holds its last good reading at
-            # rest, so a joint that stays silent is never extrapolated (STALE in its telemetry either way)
-            if not all(self.fresh):
-                pred = self.estimator.predict()
-                for j in range(n):
-                    if not self.fresh[j]:
-                        if self.missing[j] <= 1:
-                            z[j], z[n + j] = pred[j], pred[n + j]
-                        else:
-                            held.append(j)
-            self.estimator.step(z)
-            for j in held:
-                for col in (j, n + j):
-                    self.estimator.x[:, col] = (z[col], 0.0, 0.0)
-        x = self.estimator.x
-        self.q, self.theta = x[0, :n].copy(), x[0, n:].copy()
-        self.dq, self.dtheta = x[1, :n].copy(), x[1, n:].copy()
-        # torque from the measured (not filtered) angles: the double-encoder measurement itself
+        """Kalman velocities, tau_J and the momentum observer (kernels.sense)."""
+        ob, fm, est = self.observer, self.observer.flat, self.estimator
+        kernels.sense(not self.sensors_valid, not ob.initialized, est.F, est.K, est.x, self._z, self._pred, q_meas,
+                      theta_meas, self._ji, self.K, self._est, fm.mi, fm.mf, fm.grav, ob.k, ob.dt, *ob.work.arrays[:3],
+                      ob.M, ob.st, ob.ctq)
+        self.sensors_valid = ob.initialized = True
         self.q_meas, self.theta_meas = q_meas, theta_meas
-        self.tau_J = self.sensing.torque_Nm(theta_meas, q_meas)
-        self.r = self.observer.step(q_meas, self.dq, self.tau_J)
+        self.r = ob.st[2].copy()
 
     def _thresholds(self) -> tuple[np.ndarray, np.ndarray]:
         if self.accelerating:
@@ -640,23 +553,13 @@ class Firmware:
                 target = self._pd(self.hold_q, np.zeros(n))
                 brake = self.brake_in_hold
         if enable and not brake:
-            # torque and torque-rate limits per joint in plain floats (7 values: cheaper than numpy calls)
-            limited = [hi if x > hi else (-hi if x < -hi else x)
-                       for x, hi in zip(target.tolist(), self._pj_list("tau_max_Nm"))]
-            if st is State.REACTION:
-                tau_l = limited  # a reflex must act at once: only the torque limit applies
-            else:
-                dt = self.dt
-                tau_l = []
-                for x, prev, rate in zip(limited, self.tau_cmd.tolist(), self._pj_list("dtau_max_Nm_s")):
-                    step, d = rate * dt, x - prev
-                    tau_l.append(prev + (step if d > step else (-step if d < -step else d)))
-            if self.brake_release_pending:
-                # keep the brake while the rate-limited torque builds up to the holding torque
-                brake = True
-                if max(abs(x - y) for x, y in zip(limited, tau_l)) < 0.5:
-                    self.brake_release_pending = False
-            tau = np.array(tau_l)
+            tau = np.empty(n)
+            pending = self.brake_release_pending
+            self.brake_release_pending = kernels.limit_torque(
+                np.ascontiguousarray(target, dtype=float), self.tau_cmd, self._pj("tau_max_Nm"),
+                self._pj("dtau_max_Nm_s"), self.dt, st is not State.REACTION, pending, tau)
+            if pending:
+                brake = True  # keep the brake while the rate-limited torque builds up to the holding torque
         else:
             tau = np.zeros(n)
         self.tau_cmd = tau
@@ -678,22 +581,14 @@ class Firmware:
         return self._pd(self.q_ref, np.zeros(n))  # NONE never reacts; kept total for safety
 
     def _encode_commands(self, tau: np.ndarray, enable: bool, brake: bool) -> list[can.Message]:
-        en, br, rs = int(enable), int(brake), int(self.module_reset)
-        tau_l, clipped = protocol.saturate(tau.round(2).tolist(), *_TAU_RANGE)
-        if clipped:
+        if kernels.encode_commands(np.ascontiguousarray(tau, dtype=float), int(enable), int(brake),
+                                   int(self.module_reset), self._cmd_alive, self.fd_bus, self._cmd_li,
+                                   self._cmd_lf, self._cmd_len, self._cmd_crc, self._cmd_phys, self._cmd_out):
             self.counters["values_saturated"] += 1
-            if any(x != x for x in tau.tolist()):
-                tau_l, enable, en = [0.0] * self.n, False, 0  # a torque that is not a number drives nothing
-        if self.cfg.command_frames == "fd":
-            v = dict(zip(_FD_TAU, tau_l))
-            v.update(dict.fromkeys(_FD_ENABLE, en))
-            v.update(dict.fromkeys(_FD_BRAKE, br))
-            v.update(dict.fromkeys(_FD_RESET, rs))
-            v["ALIVE"] = self.fd_alive.next()
-            return [self._msg(self.fd_codec, self.fd_codec.encode(v))]
-        return [self._msg(c, c.encode({"TAU_CMD": tau_l[j], "ENABLE": en, "BRAKE": br, "FAULT_RESET": rs,
-                                       "ALIVE": self.cmd_alive[j].next()}))
-                for j, c in enumerate(self.cmd_codecs)]
+        t, message, out = self.tick * self.dt, protocol.message, self._cmd_out
+        # on a CAN FD bus every controller frame goes as FD with bit-rate switch (same layouts)
+        return [message(fid, out[k], t, True) for k, fid in enumerate(self._cmd_ids)] if self.fd_bus else \
+            [message(fid, out[k], t, False) for k, fid in enumerate(self._cmd_ids)]
 
     # ---- 7. telemetry
     def _telemetry(self) -> list[can.Message]:
@@ -703,15 +598,13 @@ class Firmware:
             "COLLISION_JOINT": self.collision_joint, "CONTACT_MASK": det.contact_mask,
             "PHASE_ACCEL": int(self.accelerating), "COLLISION_MASK": self.collision_latched_mask,
             "STRATEGY": self.strategy, "ISOLATED_LINK": self.isolated_link, "TICK": self.tick & 0xFFFF}))]
-        cols = {}
-        for name, arr in (("RESIDUAL", self.r), ("TAU_J", self.tau_J), ("Q", self.q), ("DQ", self.dq)):
-            cols[name], clipped = protocol.saturate(arr.round(_TELEM_DIGITS[name]).tolist(), *_TELEM_RANGE[name])
-            if clipped:
-                self.counters["values_saturated"] += 1
-        r, tj, q, dq = cols["RESIDUAL"], cols["TAU_J"], cols["Q"], cols["DQ"]
-        for j, c in enumerate(self.telem_joint):
-            out.append(self._msg(c, c.encode({"RESIDUAL": r[j], "TAU_J": tj[j], "Q": q[j], "DQ": dq[j],
-                                              "STALE": int(self.stale[j])})))
+        tl = self._tel
+        clipped = kernels.encode_telemetry(self.r, self.tau_J, self.q, self.dq, self._ji, tl.li, tl.lf, tl.length,
+                                           tl.protected, self._tel_crc, self._tel_phys, self._tel_out)
+        if clipped:
+            self.counters["values_saturated"] += bin(clipped).count("1")  # one per signal that was clipped
+        t, fd, rows = self.tick * self.dt, self.fd_bus, self._tel_out
+        out.extend([protocol.message(fid, rows[j], t, fd) for j, fid in enumerate(self._tel_ids)])
         return out
 
     # ---- 3. host service
@@ -882,3 +775,4 @@ class Firmware:
         elif name == "e2e_max_delta_counter":
             for mon in self.sens_mon + self.aux_mon:
                 mon.max_delta = int(self.pv[name])
+        self._load_front_settings()

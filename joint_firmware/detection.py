@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from . import kernels
+
 
 @dataclass
 class Detection:
@@ -30,53 +32,26 @@ class Detection:
 
 
 class Detector:
-    """Debounced two-level detection per joint. Plain Python over the joints: for 7 values a loop of
-    comparisons costs less than the dozen small numpy calls it replaces (0.4 to 0.7 us each here)."""
+    """Debounced two-level detection per joint: the compiled kernels.detect over counters kept here."""
 
     def __init__(self, n: int):
         self.n = n
-        self.above_contact = [0] * n  # consecutive samples above the contact threshold
-        self.above_collision = [0] * n
-        self.below_contact = [0] * n
-        self.contact = [False] * n  # the debounced contact level
+        self.counters = np.zeros((4, n), dtype=np.int64)  # kernels.DET_* rows
+        self._out = np.zeros(4, dtype=np.int64)
 
     def reset(self) -> None:
-        n = self.n
-        self.above_contact, self.above_collision, self.below_contact = [0] * n, [0] * n, [0] * n
-        self.contact = [False] * n
+        self.counters[:] = 0
+
+    @property
+    def contact(self) -> list[bool]:
+        """The debounced contact level per joint."""
+        return [bool(x) for x in self.counters[kernels.DET_CONTACT].tolist()]
 
     def step(self, r: np.ndarray, contact_thr: np.ndarray, collision_thr: np.ndarray, debounce: int,
              isolation_fraction: float) -> Detection:
-        a = np.abs(r).tolist()
-        c_thr, x_thr = contact_thr.tolist(), collision_thr.tolist()
-        up_c, up_x, down_c, contact = self.above_contact, self.above_collision, self.below_contact, self.contact
-        cmask = xmask = 0
-        for j in range(self.n):
-            if a[j] > c_thr[j]:
-                up_c[j] += 1
-                down_c[j] = 0
-            else:
-                up_c[j] = 0
-                down_c[j] += 1
-            up_x[j] = up_x[j] + 1 if a[j] > x_thr[j] else 0
-            contact[j] = (contact[j] or up_c[j] >= debounce) and down_c[j] < debounce
-            if contact[j]:
-                cmask |= 1 << j
-            if up_x[j] >= debounce:
-                xmask |= 1 << j
-        isolated, first = 0, 0
-        if cmask or xmask:
-            for j in range(self.n - 1, -1, -1):
-                if a[j] > isolation_fraction * c_thr[j]:
-                    isolated = j + 1
-                    break
-        if xmask:
-            # the colliding joint with the largest residual/threshold ratio (the first on a tie)
-            best = -1.0
-            for j in range(self.n):
-                if xmask >> j & 1 and a[j] / x_thr[j] > best:
-                    best, first = a[j] / x_thr[j], j + 1
-        return Detection(cmask, xmask, isolated, first)
+        kernels.detect(r, contact_thr, collision_thr, int(debounce), float(isolation_fraction), self.counters,
+                       self._out)
+        return Detection(*self._out.tolist())
 
 
 def contact_force_estimate(model: pin.Model, data: pin.Data, q: np.ndarray, r: np.ndarray, link: int,

@@ -9,7 +9,7 @@ only remaining causes are such faults the firmware sends FAULT_RESET in its
 command frames (a CiA 402 style edge) and answers when the modules' next frames
 say whether they cleared.
 
-`core.Firmware._check_faults` implements the checks; tests/test_faults.py walks
+`kernels.front` (with `core.Firmware._check_faults` for the heartbeat) implements the checks; tests/test_faults.py walks
 this table code by code (raise, refused while the cause lasts, reset once it is
 gone). docs/FAULTS.md is generated from it: `python -m joint_firmware.faults --markdown`.
 """

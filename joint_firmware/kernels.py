@@ -1,4 +1,4 @@
-"""The firmware's compiled per-tick math: the double-encoder angles, the steady-state Kalman update,
+"""The firmware's compiled per-tick work: the receive path and the fault checks (`front`), the double-encoder angles, the steady-state Kalman update,
 the momentum observer on the firmware's own model (M, C^T q', g from arm_description/rbd.py in one
 kinematics pass), and the motor-side PD with gravity compensation. The units around them (sensing.py,
 estimator.py, observer.py, core.py) prepare the arrays once at configuration; these allocate nothing.
@@ -7,20 +7,54 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from arm_description import rbd
 from arm_description.jit import njit
 
+from . import e2e, wire
+from .faults import ENCODER_QUIET_TICKS, SG_PLAUSIBILITY_SAMPLES
+from .protocol import MOTOR_COUNTS_MODULO as MOTOR_MOD
+
 TWO_PI = 2.0 * math.pi
+MOTOR_HALF = MOTOR_MOD >> 1
+AUX_SLACK_TICKS = 2  # a JOINT_AUX frame may come this many ticks after its period before it is missing
+SG_RAIL_HIGH = 65535  # a strain-gauge ADC at a rail (0 or this) is a broken wire
+
+# the signals `front` reads, in the order of its layouts (ALIVE first)
+SENSOR_RX = ("ALIVE", "MOTOR_COUNTS", "LINK_COUNTS", "ENC_MOTOR_ERR", "ENC_LINK_ERR", "DRIVER_FAULT")
+AUX_RX = ("ALIVE", "STRAIN_ADC", "FLT_OVERTEMP", "FLT_GATE_DRIVER", "FLT_OVERCURRENT", "FLT_CMD_TIMEOUT")
+# ji: per-joint receive and supervision state (int64, a row per joint); -1 in SG_ADC, LAST_JUMP, PREV_RAW: none yet
+(MOTOR_RAW, LINK_RAW, ENC_ERR, DRV_FAULT, FRESH, MISSING, EVER, SG_ADC, SG_FRESH, SG_BAD, AUX_AGE, LAST_JUMP,
+ PREV_RAW, ACC, MOTOR_ZERO) = range(15)
+JI_COLS = 15
+JI_NONE = (SG_ADC, LAST_JUMP, PREV_RAW)
+# jf: per-joint constants (float64)
+JF_MOTOR_SCALE, JF_LINK_SCALE, JF_LINK_OFFSET, JF_CENTRE, JF_SG_GAIN, JF_SG_OFFSET = range(6)
+JF_COLS = 6
+# fs: the core's integer state and settings that `front` reads or writes
+(FS_REJECTED, FS_FRAMES_BAD, FS_INIT, FS_SENSORS_VALID, FS_TICK, FS_TIMEOUT, FS_AUX_STREAM, FS_AUX_PERIOD,
+ FS_SG_CHECK, FS_N_CAUSES, FS_RAISED, FS_RAISED_JOINT, FS_MEASURED, FS_SENS_LEN, FS_AUX_LEN) = range(15)
+FS_LEN = 15
+# ff: float settings
+FF_DT, FF_JUMP, FF_DEFLECTION, FF_PLAUSIBILITY = range(4)
+FF_LEN = 4
+# the signals the encoders write, in their layouts' order (JOINT_CMD_FD: every joint's torque, then the flags)
+CMD_TX = ("TAU_CMD", "ENABLE", "BRAKE", "FAULT_RESET", "ALIVE")
+FD_JOINTS = 7
+CMD_FD_TX = tuple(f"{s}_{j}" for s in CMD_TX[:4] for j in range(1, FD_JOINTS + 1)) + ("ALIVE",)
+TELEM_TX = ("RESIDUAL", "TAU_J", "Q", "DQ", "STALE")
+# e2e_codes: the FaultCode of each E2eResult, by its value; codes: the codes `front` raises (FaultCode values, passed in: the kernel knows no enum), by position in `codes`
+C_TIMEOUT, C_ENCODER, C_DRIVER, C_JUMP, C_DEFLECTION, C_TORQUE = range(6)
 
 
-@njit
-def link_angles(link_raw, link_scale, link_offset, centre, q_out):
-    """q from single-turn link counts, mapped into the turn centred on each joint's range."""
-    for j in range(q_out.shape[0]):
-        q_turn = link_raw[j] * link_scale[j] - link_offset[j]
-        # Python's modulo (result in [0, 2 pi)), as numpy's np.mod
-        d = (q_turn - centre[j] + math.pi) % TWO_PI
-        q_out[j] = centre[j] + d - math.pi
+@njit(inline="always")
+def link_angle(raw, scale, offset, centre):
+    """q from single-turn link counts, mapped into the turn centred on the joint's range."""
+    q_turn = raw * scale - offset
+    # Python's modulo (result in [0, 2 pi)), as numpy's np.mod
+    d = (q_turn - centre + math.pi) % TWO_PI
+    return centre + d - math.pi
 
 
 @njit
@@ -84,3 +118,346 @@ def pd_gravity(mi, mf, grav, q_ref, dq_ref, theta, dtheta, K, kp, kd, fr, vec, m
     rbd.gravity(mi, mf, grav, q_ref, fr, vec, mat, g)
     for j in range(out.shape[0]):
         out[j] = g[j] + kp[j] * ((q_ref[j] + g[j] / K[j]) - theta[j]) + kd[j] * (dq_ref[j] - dtheta[j])
+
+
+@njit
+def _cause(causes, fs, code, joint):
+    k = fs[FS_N_CAUSES]
+    if k < causes.shape[0]:
+        causes[k, 0] = code
+        causes[k, 1] = joint
+        fs[FS_N_CAUSES] = k + 1
+
+
+@njit
+def _raise(fs, code, joint):
+    if fs[FS_RAISED] == 0:
+        fs[FS_RAISED] = code
+        fs[FS_RAISED_JOINT] = joint
+
+
+@njit
+def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff, codes, e2e_codes,
+          q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes):
+    """The tick up to the fault decision: receive, supervise the streams, measure, check every fault.
+
+    meta: (stream, length) per frame in arrival order, late frames first; stream j is joint j's
+    JOINT_SENSORS, n + j its JOINT_AUX, 2n + j a late JOINT_SENSORS (E2E-checked, data unused).
+    blob: their payloads back to back. q .. tau_J: the estimates of the last tick. Writes ji, mon,
+    fs (rejected, bad frames, the causes' count, the first condition that raises a fault now) and,
+    once every joint has been heard (fs[FS_MEASURED] = 1), q_meas and theta_meas."""
+    n = ji.shape[0]
+    for j in range(n):
+        ji[j, FRESH] = 0
+        ji[j, SG_FRESH] = 0
+    off = 0
+    for i in range(meta.shape[0] // 2):
+        stream, length = meta[2 * i], meta[2 * i + 1]
+        data = blob[off:off + length]
+        off += length
+        late = stream >= 2 * n
+        row = stream - 2 * n if late else stream
+        j = row % n
+        aux = row >= n
+        if aux:
+            ji[j, AUX_AGE] = 0  # the stream is alive (a bad frame is the monitor's business)
+            ok = wire.unpack(aux_li, aux_lf, fs[FS_AUX_LEN], True, crc[row], data, length, phys)
+        else:
+            ok = wire.unpack(sens_li, sens_lf, fs[FS_SENS_LEN], True, crc[row], data, length, phys)
+        if ok != wire.OK:
+            fs[FS_FRAMES_BAD] += 1
+            fs[FS_REJECTED] = 1
+            e2e.monitor_report(mon, row, np.int64(e2e.R_CRC if ok == wire.BAD_CRC else e2e.R_LENGTH))
+            continue
+        result = e2e.monitor_accept(mon, row, int(phys[0]))
+        if result != e2e.R_OK and result != e2e.R_OK_SOME_LOST:  # counted by the monitor
+            fs[FS_FRAMES_BAD] += 1
+            fs[FS_REJECTED] = 1
+            continue
+        if late:
+            continue
+        if aux:
+            ji[j, SG_ADC] = int(phys[1])
+            ji[j, SG_FRESH] = 1
+            if phys[2] != 0.0 or phys[3] != 0.0 or phys[4] != 0.0 or phys[5] != 0.0:
+                ji[j, DRV_FAULT] = 1
+        else:
+            # the sensor frame is the module's latest word on its latched faults (the aux frame's detail
+            # bits come at a tenth of the rate)
+            ji[j, MOTOR_RAW] = int(phys[1])
+            ji[j, LINK_RAW] = int(phys[2])
+            ji[j, ENC_ERR] = 1 if (phys[3] != 0.0 or phys[4] != 0.0) else 0
+            ji[j, DRV_FAULT] = 1 if phys[5] != 0.0 else 0
+            ji[j, FRESH] = 1
+    anyone = False
+    every = True
+    for j in range(n):
+        if ji[j, FRESH]:
+            ji[j, MISSING] = 0
+            ji[j, EVER] = 1
+        anyone = anyone or ji[j, EVER] != 0
+        every = every and ji[j, EVER] != 0
+    for j in range(n):
+        if not ji[j, FRESH]:
+            ji[j, MISSING] += 1
+            if not anyone and fs[FS_INIT]:
+                ji[j, MISSING] = 0  # nothing to miss before the bus is up; once any module talks, a silent one is
+    period = fs[FS_AUX_PERIOD]
+    if fs[FS_AUX_STREAM] and every:
+        # a JOINT_AUX stream that falls silent is a missing frame each period it owes, so e2e_error_limit
+        # silent periods trip AUX_TIMEOUT: strain-gauge, current and temperature supervision never stop quietly
+        for j in range(n):
+            ji[j, AUX_AGE] += 1
+            if ji[j, AUX_AGE] > period + AUX_SLACK_TICKS:
+                e2e.monitor_report(mon, n + j, np.int64(e2e.R_MISSING))
+                fs[FS_REJECTED] = 1
+                ji[j, AUX_AGE] -= period
+    fs[FS_MEASURED] = 1 if every else 0
+    if every:
+        for j in range(n):
+            if ji[j, FRESH]:
+                raw = ji[j, MOTOR_RAW]
+                prev = ji[j, PREV_RAW]
+                if prev < 0:
+                    # first reading after start/reset: the counter is within +-2^23 of its zero reference
+                    d = (raw - ji[j, MOTOR_ZERO]) % MOTOR_MOD
+                    ji[j, ACC] = d - MOTOR_MOD if d >= MOTOR_HALF else d
+                else:
+                    d = (raw - prev) % MOTOR_MOD
+                    ji[j, ACC] += d - MOTOR_MOD if d >= MOTOR_HALF else d
+                ji[j, PREV_RAW] = raw
+            theta_meas[j] = ji[j, ACC] * jf[j, JF_MOTOR_SCALE]
+            q_meas[j] = link_angle(float(ji[j, LINK_RAW]), jf[j, JF_LINK_SCALE], jf[j, JF_LINK_OFFSET],
+                                   jf[j, JF_CENTRE])
+    # ---- the fault checks (joint_firmware/faults.py has the table); each runs every tick, in FAULT too
+    fs[FS_N_CAUSES] = 0
+    fs[FS_RAISED] = 0
+    fs[FS_RAISED_JOINT] = 0
+    timeout = fs[FS_TIMEOUT]
+    started = fs[FS_INIT] == 0 or anyone
+    suspect = fs[FS_REJECTED] != 0
+    for j in range(n):
+        if ji[j, ENC_ERR] or ji[j, DRV_FAULT] or (started and ji[j, MISSING] > 0) \
+                or (fs[FS_AUX_STREAM] and ji[j, AUX_AGE] > period):
+            suspect = True
+    if suspect:
+        for j in range(n):
+            for row in (j, n + j):
+                if mon[row, e2e.M_CBAD]:
+                    code = e2e_codes[mon[row, e2e.M_LERR]]
+                    _cause(causes, fs, code, j + 1)
+                    if mon[row, e2e.M_TRIP]:
+                        _raise(fs, code, j + 1)
+            if started and ji[j, MISSING] > 0:
+                _cause(causes, fs, codes[C_TIMEOUT], j + 1)
+                if ji[j, MISSING] >= timeout:
+                    _raise(fs, codes[C_TIMEOUT], j + 1)
+            if ji[j, ENC_ERR]:
+                _cause(causes, fs, codes[C_ENCODER], j + 1)
+                _raise(fs, codes[C_ENCODER], j + 1)
+            if ji[j, DRV_FAULT]:
+                _cause(causes, fs, codes[C_DRIVER], j + 1)
+                _raise(fs, codes[C_DRIVER], j + 1)
+    tick = fs[FS_TICK]
+    valid = fs[FS_SENSORS_VALID] != 0
+    if every:
+        if valid:
+            # jump against the prediction, so fast but smooth motion is not a jump; a joint without a
+            # fresh frame holds its last reading: no jump
+            jump, dt = ff[FF_JUMP], ff[FF_DT]
+            for j in range(n):
+                if ji[j, FRESH] and (abs(q_meas[j] - (q[j] + dq[j] * dt)) > jump
+                                     or abs(theta_meas[j] - (theta[j] + dtheta[j] * dt)) > jump):
+                    ji[j, LAST_JUMP] = tick
+                    _raise(fs, codes[C_JUMP], j + 1)
+        for j in range(n):
+            last = ji[j, LAST_JUMP]
+            if last >= 0 and tick - last < ENCODER_QUIET_TICKS:
+                _cause(causes, fs, codes[C_JUMP], j + 1)
+        for j in range(n):
+            if abs(theta_meas[j] - q_meas[j]) > ff[FF_DEFLECTION]:
+                _cause(causes, fs, codes[C_DEFLECTION], j + 1)
+                _raise(fs, codes[C_DEFLECTION], j + 1)
+    if fs[FS_SG_CHECK]:
+        for j in range(n):
+            adc = ji[j, SG_ADC]
+            if jf[j, JF_SG_GAIN] <= 0 or adc < 0:
+                continue
+            rail = adc <= 0 or adc >= SG_RAIL_HIGH
+            if ji[j, SG_FRESH] and valid and not rail:
+                tau_sg = (adc - jf[j, JF_SG_OFFSET]) / jf[j, JF_SG_GAIN]
+                ji[j, SG_BAD] = ji[j, SG_BAD] + 1 if abs(tau_sg - tau_J[j]) > ff[FF_PLAUSIBILITY] else 0
+            if rail or ji[j, SG_BAD]:
+                _cause(causes, fs, codes[C_TORQUE], j + 1)
+                if rail or ji[j, SG_BAD] >= SG_PLAUSIBILITY_SAMPLES:
+                    _raise(fs, codes[C_TORQUE], j + 1)
+
+
+@njit
+def encode_commands(tau, enable, brake, reset, alive, fd, li, lf, length, crc, phys, out):
+    """This tick's command frames into the rows of out: one JOINT_CMD_FD (fd) or a JOINT_CMD_j per joint,
+    each with its alive counter (alive[0] for FD, alive[j] per joint, advanced here) and CRC. A torque that
+    is not a number drives nothing: every joint goes disabled at zero torque. Returns the mask of the
+    torque signals sent clipped (non-zero: count one saturation)."""
+    n = tau.shape[0]
+    en = enable
+    for j in range(n):
+        if tau[j] != tau[j]:
+            en = 0
+    if fd:
+        for k in range(phys.shape[0]):
+            phys[k] = 0.0
+        for j in range(n):
+            phys[j] = tau[j] if en else 0.0
+            phys[FD_JOINTS + j] = en
+            phys[2 * FD_JOINTS + j] = brake
+            phys[3 * FD_JOINTS + j] = reset
+        phys[4 * FD_JOINTS] = alive[0]
+        alive[0] = (alive[0] + 1) % e2e.ALIVE_MODULO
+        return wire.pack(li, lf, length, True, crc[0], phys, out[0]) | (1 if en != enable else 0)
+    mask = 0 if en == enable else 1
+    for j in range(n):
+        phys[0] = tau[j] if en else 0.0
+        phys[1] = en
+        phys[2] = brake
+        phys[3] = reset
+        phys[4] = alive[j]
+        alive[j] = (alive[j] + 1) % e2e.ALIVE_MODULO
+        mask |= wire.pack(li, lf, length, True, crc[j], phys, out[j])
+    return mask
+
+
+@njit
+def encode_telemetry(r, tau_J, q, dq, ji, li, lf, length, protected, crc, phys, out):
+    """The TELEM_JOINT_j frames into the rows of out; returns the mask of the signals sent clipped."""
+    mask = 0
+    for j in range(r.shape[0]):
+        phys[0] = r[j]
+        phys[1] = tau_J[j]
+        phys[2] = q[j]
+        phys[3] = dq[j]
+        phys[4] = 0.0 if ji[j, FRESH] else 1.0
+        mask |= wire.pack(li, lf, length, protected, crc[j], phys, out[j])
+    return mask
+
+
+# est: the estimates `sense` writes, a row each
+EST_Q, EST_DQ, EST_THETA, EST_DTHETA, EST_TAU_J = range(5)
+
+
+@njit
+def sense(first, obs_reset, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffness, est,
+          mi, mf, grav, k_obs, dt_s, fr, vec, mat, M, st, ctq):
+    """Estimation and the observer for one tick, from the measured angles (kernels.front).
+
+    The Kalman filter starts at the readings (first), else predicts and corrects: a joint without a fresh
+    frame has its first missed cycle predicted (zero innovation: one tick of the constant-acceleration
+    model) and from the second on holds its last good reading at rest, so a joint that stays silent is
+    never extrapolated. tau_J comes from the measured (not filtered) angles: the double-encoder
+    measurement itself; its spring damping is not measured, an error the observer sees. The observer
+    starts over at (q, q') when obs_reset."""
+    n = q_meas.shape[0]
+    for j in range(n):
+        z[j] = q_meas[j]
+        z[n + j] = theta_meas[j]
+    if first:
+        for c in range(2 * n):
+            x[0, c] = z[c]
+            x[1, c] = 0.0
+            x[2, c] = 0.0
+    else:
+        all_fresh = True
+        for j in range(n):
+            if not ji[j, FRESH]:
+                all_fresh = False
+        if not all_fresh:
+            estimator_predict(F, x, pred)
+            for j in range(n):
+                if not ji[j, FRESH] and ji[j, MISSING] <= 1:
+                    z[j] = pred[j]
+                    z[n + j] = pred[n + j]
+        estimator_step(F, Kss, x, z)
+        if not all_fresh:
+            for j in range(n):
+                if not ji[j, FRESH] and ji[j, MISSING] > 1:
+                    for c in (j, n + j):
+                        x[0, c] = z[c]
+                        x[1, c] = 0.0
+                        x[2, c] = 0.0
+    for j in range(n):
+        est[EST_Q, j] = x[0, j]
+        est[EST_DQ, j] = x[1, j]
+        est[EST_THETA, j] = x[0, n + j]
+        est[EST_DTHETA, j] = x[1, n + j]
+        est[EST_TAU_J, j] = stiffness[j] * (theta_meas[j] - q_meas[j])
+    if obs_reset:
+        observer_reset(mi, mf, q_meas, est[EST_DQ], fr, vec, mat, M, st)
+    observer_step(mi, mf, grav, k_obs, dt_s, q_meas, est[EST_DQ], est[EST_TAU_J], fr, vec, mat, M, st, ctq)
+
+
+# det: the detector's counters per joint (int64 rows); det_out: contact mask, collision mask, isolated link,
+# first colliding joint
+DET_UP_C, DET_UP_X, DET_DOWN_C, DET_CONTACT = range(4)
+
+
+@njit
+def detect(r, c_thr, x_thr, debounce, isolation_fraction, det, det_out):
+    """Debounced two-level detection per joint and the isolation bound (joint_firmware/detection.py)."""
+    n = r.shape[0]
+    cmask = 0
+    xmask = 0
+    for j in range(n):
+        a = abs(r[j])
+        if a > c_thr[j]:
+            det[DET_UP_C, j] += 1
+            det[DET_DOWN_C, j] = 0
+        else:
+            det[DET_UP_C, j] = 0
+            det[DET_DOWN_C, j] += 1
+        det[DET_UP_X, j] = det[DET_UP_X, j] + 1 if a > x_thr[j] else 0
+        on = (det[DET_CONTACT, j] != 0 or det[DET_UP_C, j] >= debounce) and det[DET_DOWN_C, j] < debounce
+        det[DET_CONTACT, j] = 1 if on else 0
+        if on:
+            cmask |= 1 << j
+        if det[DET_UP_X, j] >= debounce:
+            xmask |= 1 << j
+    isolated = 0
+    first = 0
+    if cmask or xmask:
+        for j in range(n - 1, -1, -1):
+            if abs(r[j]) > isolation_fraction * c_thr[j]:
+                isolated = j + 1
+                break
+    if xmask:
+        # the colliding joint with the largest residual/threshold ratio (the first on a tie)
+        best = -1.0
+        for j in range(n):
+            if xmask >> j & 1 and abs(r[j]) / x_thr[j] > best:
+                best = abs(r[j]) / x_thr[j]
+                first = j + 1
+    det_out[0] = cmask
+    det_out[1] = xmask
+    det_out[2] = isolated
+    det_out[3] = first
+
+
+@njit
+def limit_torque(target, tau_prev, tau_max, dtau_max, dt_s, rate_limited, release_pending, tau_out):
+    """The torque and torque-rate limits per joint into tau_out; a reflex (not rate_limited) acts at once.
+    Returns whether the brake release still waits: while it does, the brake holds until the rate-limited
+    torque is within 0.5 Nm of the (torque-limited) target."""
+    worst = 0.0
+    for j in range(target.shape[0]):
+        hi = tau_max[j]
+        x = target[j]
+        limited = hi if x > hi else (-hi if x < -hi else x)
+        if rate_limited:
+            step = dtau_max[j] * dt_s
+            d = limited - tau_prev[j]
+            tau_out[j] = tau_prev[j] + (step if d > step else (-step if d < -step else d))
+        else:
+            tau_out[j] = limited
+        gap = abs(limited - tau_out[j])
+        if gap > worst or gap != gap:
+            worst = gap if gap == gap else math.inf
+    return release_pending and not worst < 0.5

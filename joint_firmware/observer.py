@@ -23,8 +23,8 @@ class MomentumObserver:
         self.k = k_obs_1_s
         self.dt = float(dt_s)
         n = model.nv
-        self._st = np.zeros((4, n))  # p0, S, r, g
-        self._ctq = np.zeros(n)
+        self.st = np.zeros((4, n))  # p0, S, r, g (written by the kernels, also from the core's sense step)
+        self.ctq = np.zeros(n)
         self.M = np.eye(n)
         self.initialized = False
 
@@ -39,25 +39,25 @@ class MomentumObserver:
 
     @property
     def p0(self) -> np.ndarray:
-        return self._st[0]
+        return self.st[0]
 
     @property
     def S(self) -> np.ndarray:
-        return self._st[1]
+        return self.st[1]
 
     @property
     def r(self) -> np.ndarray:
-        return self._st[2].copy()
+        return self.st[2].copy()
 
     @property
     def g(self) -> np.ndarray:
-        return self._st[3].copy()
+        return self.st[3].copy()
 
     def reset(self, q: np.ndarray, dq: np.ndarray) -> None:
         """Start over at the current state: after a gap, nothing of the old integral is valid."""
         fm = self.flat
         kernels.observer_reset(fm.mi, fm.mf, np.ascontiguousarray(q, dtype=float),
-                               np.ascontiguousarray(dq, dtype=float), *self.work.arrays[:3], self.M, self._st)
+                               np.ascontiguousarray(dq, dtype=float), *self.work.arrays[:3], self.M, self.st)
         self.initialized = True
 
     def step(self, q: np.ndarray, dq: np.ndarray, tau_J_Nm: np.ndarray) -> np.ndarray:
@@ -66,5 +66,5 @@ class MomentumObserver:
         fm = self.flat
         kernels.observer_step(fm.mi, fm.mf, fm.grav, self._k, self.dt, np.ascontiguousarray(q, dtype=float),
                               np.ascontiguousarray(dq, dtype=float), np.ascontiguousarray(tau_J_Nm, dtype=float),
-                              *self.work.arrays[:3], self.M, self._st, self._ctq)
-        return self._st[2].copy()
+                              *self.work.arrays[:3], self.M, self.st, self.ctq)
+        return self.st[2].copy()

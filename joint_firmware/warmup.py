@@ -9,14 +9,24 @@ def warm_firmware() -> None:
     from arm_description import load_builtin
     from .config import FirmwareConfig
     from .core import Firmware
+    from . import kernels
+    from .e2e import E2eResult
 
     robot = load_builtin("sea1")
     fw = Firmware(FirmwareConfig.from_description(robot))
     n = fw.n
-    theta, q = fw.sensing.angles(np.zeros(n), np.zeros(n))
+    fw.step([], 0)  # the compiled front end, with no frames
+    fw.sens_mon[0].accept_counter(0)
+    fw.sens_mon[0].report(E2eResult.CRC)
+    q = theta = np.zeros(n)
     fw.estimator.reset(np.concatenate([q, theta]))
     fw.estimator.step(np.concatenate([q, theta]))
     fw.estimator.predict()
     fw.observer.step(q, np.zeros(n), np.zeros(n))
     fw._pd(q, np.zeros(n))
     fw._gravity(q)
+    fw._sense(q, theta)
+    fw._encode_commands(np.zeros(n), True, False)
+    fw._telemetry()
+    fw.detector.step(np.zeros(n), np.ones(n), np.ones(n), 2, 0.5)
+    kernels.limit_torque(np.zeros(n), np.zeros(n), np.ones(n), np.ones(n), 0.001, True, False, np.zeros(n))

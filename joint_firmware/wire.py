@@ -71,17 +71,23 @@ def crc8(state, data, n):
 
 @njit
 def pack(li, lf, length, protected, crc_state, phys, out):
-    """Payload bytes of one frame into out[:length] (the rest of out is left alone)."""
+    """Payload bytes of one frame into out[:length] (the rest of out is left alone). A value outside its
+    signal's range goes at the bound, NaN as 0: returns the mask of the signals so clipped (bit k for
+    the k-th), for the caller to count, never to raise."""
     for i in range(length):
         out[i] = 0
+    clipped = 0
     for k in range(li.shape[0]):
         x = phys[k]
         if x != x:
             x = 0.0
+            clipped |= 1 << k
         if x < lf[k, MIN]:
             x = lf[k, MIN]
+            clipped |= 1 << k
         elif x > lf[k, MAX]:
             x = lf[k, MAX]
+            clipped |= 1 << k
         off = lf[k, OFFSET]
         raw = round((x - off) / lf[k, SCALE]) if off != 0.0 else round(x / lf[k, SCALE])
         nbits = li[k, LENGTH]
@@ -93,6 +99,7 @@ def pack(li, lf, length, protected, crc_state, phys, out):
                 out[(bit + b) >> 3] |= 1 << ((bit + b) & 7)
     if protected:
         out[length - 1] = crc8(crc_state, out, length - 1)
+    return clipped
 
 
 @njit

@@ -53,7 +53,7 @@ def test_free_motion_with_an_exact_model_and_ideal_angle_sensors_keeps_r_below_5
             started = True
             return
         est.step(np.concatenate([q, th]))
-        r = obs.step(q, est.x[1, :7].copy(), fw.sensing.torque_Nm(th, q))
+        r = obs.step(q, est.x[1, :7].copy(), fw.sensing.K * (th - q))
         if lp.t_s > 0.1:
             worst = np.maximum(worst, np.abs(r) / (ACCEL if fw.accelerating else NOMINAL))
             np.maximum(moved, np.abs(lp.plant.dq), out=moved)

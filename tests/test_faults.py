@@ -400,7 +400,7 @@ def test_telemetry_and_aux_ranges_cover_every_robot_and_the_modules(name):
 
 def test_a_value_the_wire_cannot_carry_is_saturated_and_counted_never_raised():
     rig = _operational()
-    rig.fw.observer.step = lambda *a: np.full(rig.n, np.nan)  # a residual that is not a number
+    rig.fw.observer.k = np.full(rig.n, np.nan)  # a residual that is not a number
     period = int(rig.fw.pv["telemetry_period_ticks"])
     out = []
     for _ in range(period):
@@ -412,9 +412,9 @@ def test_a_value_the_wire_cannot_carry_is_saturated_and_counted_never_raised():
 
 def test_the_rotor_counter_width_comes_from_the_dbc():
     from hil_sim import electronics
-    from joint_firmware import sensing
+    from joint_firmware import kernels
     width = protocol.codec("JOINT_SENSORS_1").signal("MOTOR_COUNTS").length
-    assert electronics.MOTOR_COUNTS_MODULO == sensing.MOTOR_MOD == 1 << width
+    assert electronics.MOTOR_COUNTS_MODULO == kernels.MOTOR_MOD == 1 << width
 
 
 def test_an_enabled_driver_builds_torque_against_an_engaged_brake():

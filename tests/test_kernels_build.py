@@ -108,15 +108,16 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
     from hil_sim.run import run_scenario
     from hil_sim.warmup import warm_all
     from arm_description import rbd
-    from joint_firmware import kernels as fk
+    from joint_firmware import e2e, kernels as fk
     warm_all()
     sc = scn.load("hand_impact", {"duration_s": "0.8"})
     res = run_scenario(sc, None, None, None)
     contact = res.to_json()["contacts"][0]
     assert contact["onset_s"] is not None and contact["peak_force_N"] > 10.0  # the contact happened
-    entries = [hk.plant_tick, hk.truth, hk.plant_derivative, hk.sample_frames, hk.apply_command, hk.end_cycle,
-               fk.observer_step, fk.observer_reset, fk.estimator_step, fk.estimator_predict, fk.link_angles,
-               fk.pd_gravity, rbd.crba, rbd.gravity, rbd.placements, rbd.force_torques, canbus.bus_run,
+    entries = [hk.plant_tick, hk.truth, hk.plant_derivative, hk.sample_frames, hk.receive_command, hk.end_cycle,
+               fk.observer_step, fk.observer_reset, fk.estimator_step, fk.estimator_predict, fk.front, fk.sense,
+               fk.detect, fk.limit_torque, fk.encode_commands, fk.encode_telemetry, e2e.monitor_accept,
+               e2e.monitor_report, fk.pd_gravity, rbd.crba, rbd.gravity, rbd.placements, rbd.force_torques, canbus.bus_run,
                canbus.enqueue, canbus.load_at]
     for k in entries:
         assert len(k.signatures) == 1, f"{k.__name__}: {k.signatures}"
