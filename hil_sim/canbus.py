@@ -367,9 +367,24 @@ def bus_run(t_end, need_decision, decision, pi, pf, pdata, ni, nf, bs, bi, bab, 
 
 
 @njit
-def enqueue(pi, pf, pdata, ni, slot, seq, key, node, cyclic, fid, ext, fd, brs, esi, remote, dlc, n, watched, t,
-            data):
-    """A frame into a free slot of the pending table, queued at its node."""
+def enqueue(pi, pf, pdata, ni, bi, slot, old_slot, old_seq, limit, key, node, cyclic, fid, ext, fd, brs, esi, remote,
+            dlc, n, watched, t, data):
+    """A frame into a free slot of the pending table, queued at its node. A cyclic frame replaces its own
+    ID's frame still queued at the node (old_slot/old_seq, -1: none); a node that is bus off, or whose
+    queue is full, loses the frame. Returns (seq << 2) | (replaced << 1) | lost."""
+    if ni[node, N_STATE] == S_OFF:
+        ni[node, N_LOST] += 1
+        return 1
+    replaced = 0
+    if old_slot >= 0 and pi[old_slot, P_STATE] == QUEUED and pi[old_slot, P_SEQ] == old_seq:
+        pi[old_slot, P_STATE] = FREE
+        ni[node, N_QUEUED] -= 1
+        replaced = 2
+    if ni[node, N_QUEUED] >= limit:
+        ni[node, N_LOST] += 1
+        return replaced | 1
+    bi[B_SEQ] += 1
+    seq = bi[B_SEQ]
     pi[slot, P_STATE], pi[slot, P_SEQ], pi[slot, P_KEY], pi[slot, P_NODE] = QUEUED, seq, key, node
     pi[slot, P_CYCLIC], pi[slot, P_FID], pi[slot, P_EXT], pi[slot, P_FD] = cyclic, fid, ext, fd
     pi[slot, P_BRS], pi[slot, P_ESI], pi[slot, P_REMOTE], pi[slot, P_DLC] = brs, esi, remote, dlc
@@ -378,6 +393,10 @@ def enqueue(pi, pf, pdata, ni, slot, seq, key, node, cyclic, fid, ext, fd, brs, 
         pdata[slot, i] = data[i]
     pf[slot] = t
     ni[node, N_QUEUED] += 1
+    return (seq << 2) | replaced
+
+
+_NONE = (-1, -1)  # no cyclic frame of the ID queued at the node
 
 
 class _IntField:
@@ -701,7 +720,7 @@ class TimedBus:
     # ---- sending and receiving
     def send(self, sender: str, msg: can.Message, t_s: float | None = None) -> None:
         """Queue a frame at `sender`, ready at t_s (default: its timestamp)."""
-        node = self.node(sender)
+        node = self.nodes.get(sender) or self.node(sender)
         t = msg.timestamp if t_s is None else t_s
         for rule in self.rules:
             if rule.action in ("drop", "delay", "payload") and rule.fires(msg, sender, t):
@@ -712,32 +731,11 @@ class TimedBus:
                 else:
                     msg = _flip_payload_bit(msg, rule.rng)
         k = node.index
-        ni, pi = self._ni, self._pi
-        if ni[k, N_STATE] == S_OFF:
-            ni[k, N_LOST] += 1
-            return
         fid = msg.arbitration_id
-        cyclic = fid in self.cyclic_ids and not msg.is_extended_id
-        if cyclic:
-            old = self._cyclic_slot.get((k, fid))
-            if old is not None and pi[old[0], P_STATE] == QUEUED and pi[old[0], P_SEQ] == old[1]:
-                node.overwritten += 1
-                self.overwritten_by_id[fid] += 1
-                pi[old[0], P_STATE] = FREE
-                ni[k, N_QUEUED] -= 1
-                self._msgs[old[0]] = None
-                self._free.append(old[0])
-        if ni[k, N_QUEUED] >= node.cfg.tx_queue_frames:
-            ni[k, N_LOST] += 1
-            return
-        if not self._free:
-            self._grow(len(self._pf))
-            pi = self._pi
-        slot = self._free.pop()
-        self._bi[B_SEQ] += 1
-        seq = int(self._bi[B_SEQ])
-        data = msg.data if type(msg.data) is bytearray else bytearray(msg.data or b"")
         remote, ext = msg.is_remote_frame, msg.is_extended_id
+        cyclic = not ext and fid in self.cyclic_ids
+        old_slot, old_seq = self._cyclic_slot.get((k, fid), _NONE) if cyclic else _NONE
+        data = msg.data if type(msg.data) is bytearray else bytearray(msg.data or b"")
         n = 0 if remote else len(data)
         if n > 64:
             raise ValueError(f"frame 0x{fid:X}: {n} data bytes, CAN FD carries at most 64")
@@ -748,12 +746,23 @@ class TimedBus:
         else:
             dlc = n
         key = (fid & 0x7FF) << 21 if not (ext or remote) else arbitration_int(msg)
-        enqueue(pi, self._pf, self._pdata, ni, slot, seq, key, k, cyclic, fid, ext, msg.is_fd,
-                bool(msg.bitrate_switch), bool(msg.error_state_indicator), remote, dlc, n, fid in self._watched_ids,
-                float(t), data)
+        if not self._free:
+            self._grow(len(self._pf))
+        slot = self._free.pop()
+        r = enqueue(self._pi, self._pf, self._pdata, self._ni, self._bi, slot, old_slot, old_seq,
+                    node.cfg.tx_queue_frames, key, k, cyclic, fid, ext, bool(msg.is_fd), bool(msg.bitrate_switch),
+                    bool(msg.error_state_indicator), remote, dlc, n, fid in self._watched_ids, float(t), data)
+        if r & 2:  # the cyclic frame queued before it was replaced: its slot is free again
+            node.overwritten += 1
+            self.overwritten_by_id[fid] += 1
+            self._msgs[old_slot] = None
+            self._free.append(old_slot)
+        if r & 1:  # lost: the node is bus off or its queue is full
+            self._free.append(slot)
+            return
         self._msgs[slot] = msg
         if cyclic:
-            self._cyclic_slot[(k, fid)] = (slot, seq)
+            self._cyclic_slot[(k, fid)] = (slot, r >> 2)
 
     def receive(self, node: str) -> list[can.Message]:
         n = self.node(node)
