@@ -4,8 +4,9 @@ Run: .venv/bin/python bench/bench_firmware.py
 The per-tick input frames (sensor, aux, host) are recorded from a lockstep run
 of a shipped scenario first, then replayed into a fresh firmware core: only
 `Firmware.step` is timed. Target (issue 15): 7 joints <= 25 us on this 2-core
-machine (the observer, estimator and PD math are compiled; frame handling, fault
-checks and the state machine are Python).
+machine (receive, fault checks, estimation, observer, detection, control law and
+frame packing are compiled; sorting frames by ID, the state machine, the host
+service and the python-can Messages are Python).
 """
 from __future__ import annotations
 
