@@ -249,10 +249,12 @@ class Firmware:
         ff[kernels.FF_DEFLECTION], ff[kernels.FF_PLAUSIBILITY] = pv["deflection_limit_rad"], pv["torque_plausibility_Nm"]
 
     def _restart_inputs(self) -> None:
+        """Forget every stream's history (this tick's freshness stays: it is what arrived)."""
         ji = self._ji
-        zero = ji[:, kernels.MOTOR_ZERO].copy()
+        keep = (kernels.MOTOR_ZERO, kernels.FRESH, kernels.SG_FRESH)
+        kept = ji[:, keep].copy()
         ji[:] = 0
-        ji[:, kernels.MOTOR_ZERO] = zero
+        ji[:, keep] = kept
         for col in kernels.JI_NONE:
             ji[:, col] = -1
         self._fs[kernels.FS_REJECTED] = 0
