@@ -46,6 +46,7 @@ import can
 import numpy as np
 
 from arm_description.jit import njit
+from joint_firmware import protocol, wire
 
 from .canframe import ERROR_FRAME_BITS, IFS_BITS, TAIL_BITS, bits_of_frame
 
@@ -84,22 +85,34 @@ class NodeConfig:
 (P_STATE, P_SEQ, P_KEY, P_NODE, P_CYCLIC, P_FID, P_EXT, P_FD, P_BRS, P_ESI, P_REMOTE, P_DLC, P_N, P_WATCHED,
  P_BABBLE) = range(15)
 PI_COLS = 15
-FREE, QUEUED, SENT, RECYCLE = range(4)  # a slot: free; queued; sent (its message still Python's); to recycle
+# a slot: free; queued; sent (delivered, waiting for the Python side); a babbler's, idle
+FREE, QUEUED, SENT, RESERVED = range(4)
 # nodes: ni (NN, NI_COLS) int64, nf (NN, NF_COLS)
-N_STATE, N_TEC, N_REC, N_TXF, N_AUTO, N_RSEEN, N_TXN, N_TXERR, N_LOST, N_OFFN, N_QUEUED = range(11)
-NI_COLS = 11
+(N_STATE, N_TEC, N_REC, N_TXF, N_AUTO, N_RSEEN, N_TXN, N_TXERR, N_LOST, N_OFFN, N_QUEUED, N_LIMIT, N_OVW, N_RXN,
+ N_ROWS, N_ACCALL, N_RBN, N_RXOVR) = range(18)
+NI_COLS = 18
 N_SUSPEND, N_OFF_AT, N_REC_AT = range(3)
 NF_COLS = 3
 S_ACTIVE, S_PASSIVE, S_OFF = range(3)
+# a row node's inbox (the kernel delivers into it): rbi (NN, CAP, RB_COLS) int64, rbt (NN, CAP), rbd (NN, CAP, 64)
+RB_FID, RB_EXT, RB_FD, RB_BRS, RB_ESI, RB_REMOTE, RB_DLC, RB_N, RB_SEQ = (
+    wire.ROW_FID, wire.ROW_EXT, wire.ROW_FD, wire.ROW_BRS, wire.ROW_ESI, wire.ROW_REMOTE, wire.ROW_DLC, wire.ROW_N,
+    wire.ROW_SEQ)  # the firmware's frame rows (joint_firmware/wire.py)
+RB_COLS = wire.ROW_COLS
+RB_CAP = 256  # frames a row node can hold between two reads (a receive FIFO); beyond: counted, lost
 # bus scalars: bs float64, bi int64
 B_FREE, B_RUN_START, B_T_END, B_BIT, B_DBIT, B_INFL_EOF, B_PICK_START = range(7)
 BS_LEN = 7
-B_INFL, B_RUN_CRED, B_ANY_OFF, B_ANY_REC, B_ERRORS, B_FRAMES, B_NNODES, B_SEQ, B_PICK, B_NEV = range(10)
-BI_LEN = 10
+B_INFL, B_RUN_CRED, B_ANY_OFF, B_ANY_REC, B_ERRORS, B_FRAMES, B_NNODES, B_SEQ, B_PICK, B_NEV, B_TAPS, B_DELIVERED = \
+    range(12)
+BI_LEN = 12
+N_STD_IDS = 2048
 # events for the Python side, in bus order: ev (E, 3) int64 kind, slot or node, node; evt (E, 2) times
 EV_SENT, EV_DELIVER, EV_ERROR, EV_BUSOFF = range(4)
 # what a run returned for
 RUN_DONE, RUN_WATCH, RUN_DECIDE, RUN_FULL = range(4)
+# what enqueue returned besides a slot
+ENQ_LOST, ENQ_NO_SLOT = -1, -2
 _STATE_OF = {S_ACTIVE: ErrorState.ACTIVE, S_PASSIVE: ErrorState.PASSIVE, S_OFF: ErrorState.BUS_OFF}
 
 
@@ -168,8 +181,9 @@ def _bus_off(node, t, pi, ni, nf, bi, ev, evt):
     ni[node, N_LOST] += ni[node, N_QUEUED]
     for s in range(pi.shape[0]):
         if pi[s, P_STATE] == QUEUED and pi[s, P_NODE] == node:
-            pi[s, P_STATE] = RECYCLE
+            pi[s, P_STATE] = RESERVED if pi[s, P_BABBLE] >= 0 else FREE
     ni[node, N_QUEUED] = 0
+    ni[node, N_RBN] = 0  # what it had received is gone with its controller's state
     _emit(bi, ev, evt, EV_BUSOFF, node, node, t, t)
 
 
@@ -207,14 +221,37 @@ def _arbitrate(t_end, pi, pf, nf, bs):
 
 
 @njit
-def _deliver(slot, eof, pi, ni, bi, ev, evt):
-    """The frame reaches the other nodes at its end of frame; True when someone watches its ID."""
+def _deliver(slot, eof, pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd):
+    """The frame reaches the other nodes at its end of frame: the row nodes that accept it get it in their
+    inboxes here; the Python side gets an event when a tap, a Python node or a watcher wants the frame
+    (else the slot is free at once). True when someone watches its ID."""
     sender = pi[slot, P_NODE]
+    fid = pi[slot, P_FID]
+    std = fid < N_STD_IDS
     off = 0
     for node in range(bi[B_NNODES]):
         if ni[node, N_STATE] == S_OFF:
             off |= 1 << node
-    _emit(bi, ev, evt, EV_DELIVER, slot, off, eof, eof)
+        elif node != sender and ni[node, N_ROWS] != 0 and (ni[node, N_ACCALL] != 0 or (std and acc[node, fid] != 0)):
+            k = ni[node, N_RBN]
+            if k >= rbi.shape[1]:
+                ni[node, N_RXOVR] += 1  # its receive FIFO is full: the frame is lost to it
+                continue
+            rbi[node, k, RB_FID], rbi[node, k, RB_EXT], rbi[node, k, RB_FD] = fid, pi[slot, P_EXT], pi[slot, P_FD]
+            rbi[node, k, RB_BRS], rbi[node, k, RB_ESI] = pi[slot, P_BRS], pi[slot, P_ESI]
+            rbi[node, k, RB_REMOTE], rbi[node, k, RB_DLC] = pi[slot, P_REMOTE], pi[slot, P_DLC]
+            n = pi[slot, P_N]
+            rbi[node, k, RB_N], rbi[node, k, RB_SEQ] = n, pi[slot, P_SEQ]
+            rbt[node, k] = eof
+            for i in range(n):
+                rbd[node, k, i] = pdata[slot, i]
+            ni[node, N_RBN] = k + 1
+            ni[node, N_RXN] += 1
+    bi[B_DELIVERED] += 1
+    if bi[B_TAPS] != 0 or not std or pyn[fid] != 0 or pi[slot, P_WATCHED] != 0:
+        _emit(bi, ev, evt, EV_DELIVER, slot, off, eof, eof)
+    else:
+        pi[slot, P_STATE] = RESERVED if pi[slot, P_BABBLE] >= 0 else FREE
     if bi[B_ANY_REC] != 0:
         # every node's controller received it without error, whatever its filter passes on
         left = 0
@@ -230,7 +267,7 @@ def _deliver(slot, eof, pi, ni, bi, ev, evt):
 
 @njit
 def _transmit(start, slot, rule_corrupt, t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k, ld_tot, cycle_s,
-              cnt, latmax):
+              cnt, latmax, acc, pyn, rbi, rbt, rbd):
     """One transmission attempt from start; RUN_WATCH when it delivered a watched frame."""
     node = pi[slot, P_NODE]
     passive = ni[node, N_STATE] == S_PASSIVE
@@ -287,7 +324,7 @@ def _transmit(start, slot, rule_corrupt, t_end, pi, pf, pdata, ni, nf, bs, bi, e
     else:
         _emit(bi, ev, evt, EV_SENT, slot, node, eof, lat)
     if eof <= t_end:
-        if _deliver(slot, eof, pi, ni, bi, ev, evt):
+        if _deliver(slot, eof, pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd):
             return RUN_WATCH
     else:
         bi[B_INFL] = slot
@@ -307,7 +344,8 @@ def _feed_babblers(pi, pf, pdata, ni, bs, bi, bab, bab_t, tpl_i, tpl_data):
         t = bab_t[b, 0] if bab_t[b, 0] > bs[B_FREE] else bs[B_FREE]
         if t >= bab_t[b, 1]:
             continue
-        slot = bab[b, 1] if pi[bab[b, 1], P_STATE] == FREE else (bab[b, 2] if pi[bab[b, 2], P_STATE] == FREE else -1)
+        slot = bab[b, 1] if pi[bab[b, 1], P_STATE] == RESERVED else (
+            bab[b, 2] if pi[bab[b, 2], P_STATE] == RESERVED else -1)
         if slot < 0:
             return False
         for c in range(PI_COLS):
@@ -326,7 +364,7 @@ def _feed_babblers(pi, pf, pdata, ni, bs, bi, bab, bab_t, tpl_i, tpl_data):
 
 @njit
 def bus_run(t_end, need_decision, decision, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data, ev, evt,
-            ld_v, ld_k, ld_tot, cycle_s, cnt, latmax):
+            ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd):
     """Arbitrate, transmit and deliver every frame that starts before t_end, writing events for the Python
     side. Returns RUN_DONE when the window is done; RUN_WATCH after a delivery someone watches (it may
     queue new frames), RUN_DECIDE when a transmission needs Python's fault rules (pick in bi[B_PICK]),
@@ -337,12 +375,12 @@ def bus_run(t_end, need_decision, decision, pi, pf, pdata, ni, nf, bs, bi, bab, 
         slot = bi[B_PICK]
         bi[B_PICK] = -1
         if _transmit(bs[B_PICK_START], slot, decision, t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k,
-                     ld_tot, cycle_s, cnt, latmax) == RUN_WATCH:
+                     ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd) == RUN_WATCH:
             return RUN_WATCH
     elif bi[B_INFL] >= 0 and bs[B_INFL_EOF] <= t_end:
         slot = bi[B_INFL]
         bi[B_INFL] = -1
-        if _deliver(slot, bs[B_INFL_EOF], pi, ni, bi, ev, evt):
+        if _deliver(slot, bs[B_INFL_EOF], pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd):
             return RUN_WATCH
     while bi[B_INFL] < 0:
         if bi[B_NEV] >= room:
@@ -357,7 +395,7 @@ def bus_run(t_end, need_decision, decision, pi, pf, pdata, ni, nf, bs, bi, bab, 
             bs[B_PICK_START] = start
             return RUN_DECIDE
         if _transmit(start, slot, False, t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k, ld_tot, cycle_s,
-                     cnt, latmax) == RUN_WATCH:
+                     cnt, latmax, acc, pyn, rbi, rbt, rbd) == RUN_WATCH:
             return RUN_WATCH
     if bi[B_INFL] < 0:
         _credit_recessive(t_end, ni, nf, bs, bi)  # the bus idles to the window's end
@@ -366,26 +404,38 @@ def bus_run(t_end, need_decision, decision, pi, pf, pdata, ni, nf, bs, bi, bab, 
     return RUN_DONE
 
 
-@njit
-def enqueue(pi, pf, pdata, ni, bi, slot, old_slot, old_seq, limit, key, node, cyclic, fid, ext, fd, brs, esi, remote,
-            dlc, n, watched, t, data):
-    """A frame into a free slot of the pending table, queued at its node. A cyclic frame replaces its own
-    ID's frame still queued at the node (old_slot/old_seq, -1: none); a node that is bus off, or whose
-    queue is full, loses the frame. Returns (seq << 2) | (replaced << 1) | lost."""
+@njit(inline="always")
+def _free_slot(pi):
+    for s in range(pi.shape[0]):
+        if pi[s, P_STATE] == FREE:
+            return s
+    return -1
+
+
+@njit(inline="always")
+def _enqueue(pi, pf, pdata, ni, bi, ovw, key, node, cyclic, fid, ext, fd, brs, esi, remote, dlc, n, watched, t, data):
+    """A frame into a free slot of the pending table, queued at its node. A cyclic frame replaces the frame of
+    its ID still queued at the node; a node that is bus off, or whose queue is full, loses the frame.
+    Returns the slot, ENQ_LOST, or ENQ_NO_SLOT (nothing changed: grow the table and call again)."""
+    slot = _free_slot(pi)
+    if slot < 0:
+        return ENQ_NO_SLOT
     if ni[node, N_STATE] == S_OFF:
         ni[node, N_LOST] += 1
-        return 1
-    replaced = 0
-    if old_slot >= 0 and pi[old_slot, P_STATE] == QUEUED and pi[old_slot, P_SEQ] == old_seq:
-        pi[old_slot, P_STATE] = FREE
-        ni[node, N_QUEUED] -= 1
-        replaced = 2
-    if ni[node, N_QUEUED] >= limit:
+        return ENQ_LOST
+    if cyclic:
+        for s in range(pi.shape[0]):
+            if pi[s, P_STATE] == QUEUED and pi[s, P_NODE] == node and pi[s, P_FID] == fid and pi[s, P_CYCLIC] != 0:
+                pi[s, P_STATE] = FREE  # the stale sample is never sent
+                ni[node, N_QUEUED] -= 1
+                ni[node, N_OVW] += 1
+                ovw[fid] += 1
+                break
+    if ni[node, N_QUEUED] >= ni[node, N_LIMIT]:
         ni[node, N_LOST] += 1
-        return replaced | 1
+        return ENQ_LOST
     bi[B_SEQ] += 1
-    seq = bi[B_SEQ]
-    pi[slot, P_STATE], pi[slot, P_SEQ], pi[slot, P_KEY], pi[slot, P_NODE] = QUEUED, seq, key, node
+    pi[slot, P_STATE], pi[slot, P_SEQ], pi[slot, P_KEY], pi[slot, P_NODE] = QUEUED, bi[B_SEQ], key, node
     pi[slot, P_CYCLIC], pi[slot, P_FID], pi[slot, P_EXT], pi[slot, P_FD] = cyclic, fid, ext, fd
     pi[slot, P_BRS], pi[slot, P_ESI], pi[slot, P_REMOTE], pi[slot, P_DLC] = brs, esi, remote, dlc
     pi[slot, P_N], pi[slot, P_WATCHED], pi[slot, P_BABBLE] = n, watched, -1
@@ -393,10 +443,59 @@ def enqueue(pi, pf, pdata, ni, bi, slot, old_slot, old_seq, limit, key, node, cy
         pdata[slot, i] = data[i]
     pf[slot] = t
     ni[node, N_QUEUED] += 1
-    return (seq << 2) | replaced
+    return slot
 
 
-_NONE = (-1, -1)  # no cyclic frame of the ID queued at the node
+@njit
+def enqueue(pi, pf, pdata, ni, bi, ovw, key, node, cyclic, fid, ext, fd, brs, esi, remote, dlc, n, watched, t, data):
+    """One frame from the Python side (see _enqueue)."""
+    return _enqueue(pi, pf, pdata, ni, bi, ovw, key, node, cyclic, fid, ext, fd, brs, esi, remote, dlc, n, watched,
+                    t, data)
+
+
+@njit
+def enqueue_rows(pi, pf, pdata, ni, bi, ovw, cyc, wat, first, count, nodes, fids, fd, brs, lens, data, t):
+    """Standard data frames from rows (node, ID, FD and BRS flags, length, payload row, ready time), rows
+    first..count-1 in order. Returns the row it stopped at: count when done, or the first row that found no
+    free slot (grow the table and call again from there)."""
+    for r in range(first, count):
+        fid = fids[r]
+        slot = _enqueue(pi, pf, pdata, ni, bi, ovw, (fid & 0x7FF) << 21, nodes[r], cyc[fid], fid, 0, fd[r], brs[r],
+                        0, 0, lens[r], lens[r], wat[fid], t[r], data[r])
+        if slot == ENQ_NO_SLOT:
+            return r
+    return count
+
+
+@njit
+def take_inboxes(ni, idx, rbi, rbt, lag, t0, skip_id, common_id, todo):
+    """Empty the row inboxes of nodes idx (the joint modules at the end of a cycle): todo gets (node's
+    position in idx, row) of every frame but skip_id's (SYNC); returns (the latest receive time + the
+    node's lag, relative to t0, 0 for none; the count in todo; 1 when each node got exactly one frame and
+    it is the same common_id frame, so that one decoding serves them all)."""
+    act = 0.0
+    n = 0
+    common = 1
+    seq = -1
+    for p in range(idx.shape[0]):
+        node = idx[p]
+        got = 0
+        for i in range(ni[node, N_RBN]):
+            if rbi[node, i, RB_FID] == skip_id and rbi[node, i, RB_EXT] == 0:
+                continue
+            a = rbt[node, i] + lag[p] - t0
+            if a > act:
+                act = a
+            todo[n, 0], todo[n, 1] = p, i
+            n += 1
+            got += 1
+            if rbi[node, i, RB_FID] != common_id or rbi[node, i, RB_EXT] != 0 or (seq >= 0 and rbi[node, i, RB_SEQ] != seq):
+                common = 0
+            seq = rbi[node, i, RB_SEQ]
+        if got != 1:
+            common = 0
+        ni[node, N_RBN] = 0
+    return act, n, common
 
 
 class _IntField:
@@ -434,15 +533,17 @@ class Node:
     tx_errors = _IntField(N_TXERR)
     lost = _IntField(N_LOST)  # frames refused: queue full or the node bus off
     bus_off_count = _IntField(N_OFFN)
+    rx_frames = _IntField(N_RXN)  # frames its acceptance filter passed on
+    overwritten = _IntField(N_OVW)  # cyclic frames replaced in the queue by a newer one before they were sent
+    rx_overflow = _IntField(N_RXOVR)  # a row node's receive FIFO was full: frames lost to it
     suspend_until_s = _TimeField(N_SUSPEND, none_if_nan=False)
     bus_off_at_s = _TimeField(N_OFF_AT)
     recovered_at_s = _TimeField(N_REC_AT)
 
-    def __init__(self, bus: "TimedBus", index: int, name: str, cfg: NodeConfig, accept: frozenset[int] | None):
-        self._bus, self.index, self.name, self.cfg, self.accept = bus, index, name, cfg, accept
-        self.inbox: list[can.Message] = []
-        self.rx_frames = 0
-        self.overwritten = 0  # cyclic frames replaced in the queue by a newer one before they were sent
+    def __init__(self, bus: "TimedBus", index: int, name: str, cfg: NodeConfig, accept: frozenset[int] | None,
+                 rows: bool = False):
+        self._bus, self.index, self.name, self.cfg, self.accept, self.rows = bus, index, name, cfg, accept, rows
+        self.inbox: list[can.Message] = []  # a Python node's (a row node's inbox is in the bus's arrays)
 
     def accepts(self, fid: int) -> bool:
         return self.accept is None or fid in self.accept
@@ -466,7 +567,8 @@ class Node:
     def summary(self) -> dict:
         return {"name": self.name, "state": self.state.value, "tec": self.tec, "rec": self.rec,
                 "tx_frames": self.tx_frames, "rx_frames": self.rx_frames, "tx_errors": self.tx_errors,
-                "overwritten": self.overwritten, "lost": self.lost, "bus_off_count": self.bus_off_count,
+                "overwritten": self.overwritten, "lost": self.lost, "rx_overflow": self.rx_overflow,
+                "bus_off_count": self.bus_off_count,
                 "bus_off_at_s": None if self.bus_off_at_s is None else round(self.bus_off_at_s, 6)}
 
 
@@ -594,8 +696,11 @@ class TimedBus:
     """The loop's bus with timing (see the module doc). Implements the loop's Bus protocol.
 
     The arbitration, transmission, error confinement and delivery run in the compiled `bus_run` on flat
-    arrays; this class keeps the messages, inboxes, taps, watchers, fault rules and statistics by ID, and
-    handles the events each run writes, in bus order."""
+    arrays. A row node (`add_node(..., rows=True)`) receives into arrays that the kernel fills
+    (`receive_rows`); frames can be queued from rows (`send_rows`) without a python-can message: one is
+    made only when a tap, a Python node or a watcher wants the frame. This class keeps the messages,
+    the Python nodes' inboxes, taps, watchers, fault rules and statistics by ID, and handles the events
+    each run writes, in bus order."""
 
     model = "timed"
     _EVENTS = 256
@@ -609,6 +714,7 @@ class TimedBus:
         self.nodes: dict[str, Node] = {}
         self._node_list: list[Node] = []
         self.taps: list[Callable[[can.Message, str], None]] = []
+        self._tap_ids: list[frozenset[int] | None] = []
         self.watchers: dict[int, list[Callable[[can.Message, float], None]]] = defaultdict(list)
         self.rules: list[FrameRule] = []
         self.babblers: list[Babbler] = []
@@ -618,11 +724,16 @@ class TimedBus:
         self._pi = np.zeros((0, PI_COLS), dtype=np.int64)
         self._pf = np.zeros(0)
         self._pdata = np.zeros((0, 64), dtype=np.uint8)
-        self._msgs: list[can.Message | None] = []
-        self._free: list[int] = []
+        self._msgs: list[can.Message | None] = []  # the message of a frame queued from Python, by slot
+        self._mseq: list[int] = []  # ... and the sequence number it was queued with (a row frame has none)
         self._grow(64)
-        self._ni = np.zeros((8, NI_COLS), dtype=np.int64)
-        self._nf = np.full((8, NF_COLS), math.nan)
+        self._ni = np.zeros((0, NI_COLS), dtype=np.int64)
+        self._nf = np.full((0, NF_COLS), math.nan)
+        self._acc = np.zeros((0, N_STD_IDS), dtype=np.uint8)
+        self._rbi = np.zeros((0, RB_CAP, RB_COLS), dtype=np.int64)
+        self._rbt = np.zeros((0, RB_CAP))
+        self._rbd = np.zeros((0, RB_CAP, 64), dtype=np.uint8)
+        self._grow_nodes(8)
         self._bs = np.zeros(BS_LEN)
         self._bs[B_BIT], self._bs[B_DBIT] = 1.0 / self.bitrate, 1.0 / self.data_bitrate
         self._bi = np.zeros(BI_LEN, dtype=np.int64)
@@ -634,19 +745,31 @@ class TimedBus:
         self._bab_t = np.zeros((0, 2))
         self._tpl_i = np.zeros((0, PI_COLS), dtype=np.int64)
         self._tpl_data = np.zeros((0, 64), dtype=np.uint8)
-        self._cyclic_slot: dict[tuple[int, int], tuple[int, int]] = {}  # (node, ID) -> (slot, seq) queued
+        # by standard ID: cyclic, watched, wanted by the Python side (a Python node, a watcher or a filtered tap)
+        self._cyc = np.zeros(N_STD_IDS, dtype=np.uint8)
+        for fid in cyclic_ids:
+            if 0 <= fid < N_STD_IDS:
+                self._cyc[fid] = 1
+        self._wat = np.zeros(N_STD_IDS, dtype=np.uint8)
+        self._pyn = np.zeros(N_STD_IDS, dtype=np.uint8)
+        self._pyn_dirty = False
         # statistics
         self.load = CycleLoad(cycle_s)
-        self._cnt = np.zeros(2048, dtype=np.int64)  # frames sent by standard ID (the kernel counts them)
-        self._latmax = np.zeros(2048)  # worst queued-to-received latency by standard ID
+        self._cnt = np.zeros(N_STD_IDS, dtype=np.int64)  # frames sent by standard ID (the kernel counts them)
+        self._latmax = np.zeros(N_STD_IDS)  # worst queued-to-received latency by standard ID
+        self._ovw = np.zeros(N_STD_IDS, dtype=np.int64)  # cyclic frames replaced before being sent, by ID
         self._count_ext: dict[int, int] = defaultdict(int)
         self._latency_ext: dict[int, float] = defaultdict(float)
         self.late_by_id: dict[int, int] = defaultdict(int)
-        self.overwritten_by_id: dict[int, int] = defaultdict(int)  # cyclic frames replaced before being sent
 
     @property
     def frames(self) -> int:
         return int(self._bi[B_FRAMES])
+
+    @property
+    def delivered(self) -> int:
+        """Frames that reached the other nodes (a frame still on the wire at the end is sent, not delivered)."""
+        return int(self._bi[B_DELIVERED])
 
     @property
     def count_by_id(self) -> dict[int, int]:
@@ -663,6 +786,11 @@ class TimedBus:
         return out
 
     @property
+    def overwritten_by_id(self) -> dict[int, int]:
+        """Cyclic frames replaced in their node's queue before they were sent, by ID."""
+        return {int(k): int(self._ovw[k]) for k in np.flatnonzero(self._ovw)}
+
+    @property
     def error_frames(self) -> int:
         return int(self._bi[B_ERRORS])
 
@@ -676,29 +804,48 @@ class TimedBus:
         return float(self._bs[B_T_END])
 
     def _grow(self, extra: int) -> None:
-        old = len(self._pf)
         self._pi = np.concatenate([self._pi, np.zeros((extra, PI_COLS), dtype=np.int64)])
         self._pf = np.concatenate([self._pf, np.zeros(extra)])
         self._pdata = np.concatenate([self._pdata, np.zeros((extra, 64), dtype=np.uint8)])
         self._msgs.extend([None] * extra)
-        self._free.extend(range(old + extra - 1, old - 1, -1))
+        self._mseq.extend([-1] * extra)
+
+    def _grow_nodes(self, extra: int) -> None:
+        self._ni = np.concatenate([self._ni, np.zeros((extra, NI_COLS), dtype=np.int64)])
+        self._nf = np.concatenate([self._nf, np.full((extra, NF_COLS), math.nan)])
+        self._acc = np.concatenate([self._acc, np.zeros((extra, N_STD_IDS), dtype=np.uint8)])
+        self._rbi = np.concatenate([self._rbi, np.zeros((extra, RB_CAP, RB_COLS), dtype=np.int64)])
+        self._rbt = np.concatenate([self._rbt, np.zeros((extra, RB_CAP))])
+        self._rbd = np.concatenate([self._rbd, np.zeros((extra, RB_CAP, 64), dtype=np.uint8)])
 
     # ---- nodes
-    def add_node(self, name: str, cfg: NodeConfig | None = None, accept: frozenset[int] | None = None) -> Node:
+    def add_node(self, name: str, cfg: NodeConfig | None = None, accept: frozenset[int] | None = None,
+                 rows: bool = False) -> Node:
+        """A node with its acceptance filter (None: every frame). rows: it receives into the bus's arrays
+        (receive_rows; receive() still makes messages of them), which needs a filter of standard IDs."""
         k = len(self._node_list)
         if k >= self._MAX_NODES:
             raise ValueError(f"node {name!r}: the bus model holds at most {self._MAX_NODES} nodes")
+        if rows and accept is not None and any(not 0 <= fid < N_STD_IDS for fid in accept):
+            raise ValueError(f"node {name!r}: a row node's acceptance filter takes standard IDs only (0 to 0x7FF)")
         if k >= len(self._ni):
-            self._ni = np.concatenate([self._ni, np.zeros((len(self._ni), NI_COLS), dtype=np.int64)])
-            self._nf = np.concatenate([self._nf, np.full((len(self._nf), NF_COLS), math.nan)])
+            self._grow_nodes(len(self._ni))
         cfg = cfg or NodeConfig()
         self._ni[k] = 0
         self._ni[k, N_AUTO] = 1 if cfg.auto_recovery else 0
+        self._ni[k, N_LIMIT] = cfg.tx_queue_frames
+        self._ni[k, N_ROWS] = 1 if rows else 0
+        self._ni[k, N_ACCALL] = 1 if accept is None else 0
+        self._acc[k] = 0
+        for fid in accept or ():
+            if 0 <= fid < N_STD_IDS:
+                self._acc[k, fid] = 1
         self._nf[k] = (0.0, math.nan, math.nan)
-        node = self.nodes[name] = Node(self, k, name, cfg, accept)
+        node = self.nodes[name] = Node(self, k, name, cfg, accept, rows)
         self._node_list.append(node)
         self._bi[B_NNODES] = k + 1
         self._receivers.clear()
+        self._pyn_dirty = True
         return node
 
     def node(self, name: str) -> Node:
@@ -709,13 +856,43 @@ class TimedBus:
             n = self.add_node(name, accept=frozenset())
         return n
 
-    def add_tap(self, tap: Callable[[can.Message, str], None]) -> None:
+    def add_tap(self, tap: Callable[[can.Message, str], None], ids: frozenset[int] | None = None) -> None:
+        """Call tap(msg, sender) at each delivery, in bus order (and for each error frame, with a message
+        flagged as one); ids: only the deliveries of these standard IDs (no error frames)."""
         self.taps.append(tap)
+        self._tap_ids.append(ids)
+        self._pyn_dirty = True
 
     def watch(self, frame_id: int, callback: Callable[[can.Message, float], None]) -> None:
         """Call back at each delivery of this ID (the joint modules sample on SYNC this way)."""
         self.watchers[frame_id].append(callback)
         self._watched_ids.add(frame_id)
+        if 0 <= frame_id < N_STD_IDS:
+            self._wat[frame_id] = 1
+        self._pyn_dirty = True
+
+    def _update_python_wants(self) -> None:
+        """Which standard IDs the Python side must see (for the kernel's delivery)."""
+        pyn = self._pyn
+        pyn[:] = 0
+        for n in self._node_list:
+            if n.rows:
+                continue
+            if n.accept is None:
+                pyn[:] = 1
+                break
+            for fid in n.accept:
+                if 0 <= fid < N_STD_IDS:
+                    pyn[fid] = 1
+        for fid in self._watched_ids:
+            if 0 <= fid < N_STD_IDS:
+                pyn[fid] = 1
+        for ids in self._tap_ids:
+            for fid in ids or ():
+                if 0 <= fid < N_STD_IDS:
+                    pyn[fid] = 1
+        self._bi[B_TAPS] = 1 if any(ids is None for ids in self._tap_ids) else 0
+        self._pyn_dirty = False
 
     # ---- sending and receiving
     def send(self, sender: str, msg: can.Message, t_s: float | None = None) -> None:
@@ -730,11 +907,9 @@ class TimedBus:
                     t += rule.delay_s
                 else:
                     msg = _flip_payload_bit(msg, rule.rng)
-        k = node.index
         fid = msg.arbitration_id
         remote, ext = msg.is_remote_frame, msg.is_extended_id
         cyclic = not ext and fid in self.cyclic_ids
-        old_slot, old_seq = self._cyclic_slot.get((k, fid), _NONE) if cyclic else _NONE
         data = msg.data if type(msg.data) is bytearray else bytearray(msg.data or b"")
         n = 0 if remote else len(data)
         if n > 64:
@@ -746,28 +921,87 @@ class TimedBus:
         else:
             dlc = n
         key = (fid & 0x7FF) << 21 if not (ext or remote) else arbitration_int(msg)
-        if not self._free:
+        while True:
+            slot = enqueue(self._pi, self._pf, self._pdata, self._ni, self._bi, self._ovw, key, node.index, cyclic,
+                           fid, ext, bool(msg.is_fd), bool(msg.bitrate_switch), bool(msg.error_state_indicator),
+                           remote, dlc, n, fid in self._watched_ids, float(t), data)
+            if slot != ENQ_NO_SLOT:
+                break
             self._grow(len(self._pf))
-        slot = self._free.pop()
-        r = enqueue(self._pi, self._pf, self._pdata, self._ni, self._bi, slot, old_slot, old_seq,
-                    node.cfg.tx_queue_frames, key, k, cyclic, fid, ext, bool(msg.is_fd), bool(msg.bitrate_switch),
-                    bool(msg.error_state_indicator), remote, dlc, n, fid in self._watched_ids, float(t), data)
-        if r & 2:  # the cyclic frame queued before it was replaced: its slot is free again
-            node.overwritten += 1
-            self.overwritten_by_id[fid] += 1
-            self._msgs[old_slot] = None
-            self._free.append(old_slot)
-        if r & 1:  # lost: the node is bus off or its queue is full
-            self._free.append(slot)
+        if slot >= 0:
+            self._msgs[slot] = msg
+            self._mseq[slot] = int(self._pi[slot, P_SEQ])
+
+    def send_rows(self, count: int, nodes: np.ndarray, fids: np.ndarray, fd: np.ndarray, brs: np.ndarray,
+                  lens: np.ndarray, data: np.ndarray, t_s: np.ndarray) -> None:
+        """Queue `count` standard data frames from rows (int64 node indices, IDs, FD and BRS flags and
+        lengths, a uint8 payload row each, float ready times), in row order: no python-can message is made
+        unless a tap, a Python node or a watcher wants the frame, or a fault rule may act on it."""
+        if self.rules:
+            names = self._node_list
+            for r in range(count):
+                self.send(names[int(nodes[r])].name, can.Message(
+                    arbitration_id=int(fids[r]), is_extended_id=False, data=bytes(data[r, :int(lens[r])]),
+                    is_fd=bool(fd[r]), bitrate_switch=bool(brs[r]), timestamp=float(t_s[r])), float(t_s[r]))
             return
-        self._msgs[slot] = msg
-        if cyclic:
-            self._cyclic_slot[(k, fid)] = (slot, r >> 2)
+        r = 0
+        while True:
+            r = enqueue_rows(self._pi, self._pf, self._pdata, self._ni, self._bi, self._ovw, self._cyc, self._wat, r,
+                             count, nodes, fids, fd, brs, lens, data, t_s)
+            if r >= count:
+                return
+            self._grow(len(self._pf))
 
     def receive(self, node: str) -> list[can.Message]:
         n = self.node(node)
+        if n.rows:
+            return [self._row_message(n.index, i) for i in range(self.take_rows(node)[0])]
         box, n.inbox = n.inbox, []
         return box
+
+    def take_rows(self, node: str) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """Empty a row node's inbox: (count, int64 rows of RB_COLS, receive times, payloads), the first
+        `count` rows of each being the frames in arrival order (valid until the next run)."""
+        k = self.nodes[node].index
+        count = int(self._ni[k, N_RBN])
+        self._ni[k, N_RBN] = 0
+        return count, self._rbi[k], self._rbt[k], self._rbd[k]
+
+    def take_inboxes(self, idx: np.ndarray, lag_s: np.ndarray, t0: float, skip_id: int, common_id: int,
+                     todo: np.ndarray) -> tuple[float, int, int]:
+        """Empty several row inboxes at once (see the kernel take_inboxes); the frames are then in
+        rbi, rbt, rbd (row_arrays) until the next run."""
+        return take_inboxes(self._ni, idx, self._rbi, self._rbt, lag_s, t0, skip_id, common_id, todo)
+
+    @property
+    def row_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every row node's inbox: rbi (nodes, RB_CAP, RB_COLS), rbt, rbd, by node index."""
+        return self._rbi, self._rbt, self._rbd
+
+    def _row_message(self, k: int, i: int) -> can.Message:
+        r = self._rbi[k, i].tolist()
+        if _plain(r[RB_EXT], r[RB_REMOTE], r[RB_ESI], r[RB_FD], r[RB_BRS], r[RB_DLC], r[RB_N]):
+            return protocol.message(r[RB_FID], bytes(self._rbd[k, i, :r[RB_N]]), float(self._rbt[k, i]), bool(r[RB_FD]))
+        return can.Message(timestamp=float(self._rbt[k, i]), arbitration_id=r[RB_FID], is_extended_id=bool(r[RB_EXT]),
+                           is_remote_frame=bool(r[RB_REMOTE]), dlc=r[RB_DLC], data=bytes(self._rbd[k, i, :r[RB_N]]),
+                           is_fd=bool(r[RB_FD]), bitrate_switch=bool(r[RB_BRS]), error_state_indicator=bool(r[RB_ESI]))
+
+    def _message(self, slot: int) -> can.Message:
+        """The message of a pending frame: the one it was queued with, or made from its row."""
+        pi = self._pi[slot].tolist()
+        if pi[P_BABBLE] >= 0:
+            return self._babble_msg(slot)
+        if self._mseq[slot] == pi[P_SEQ]:
+            return self._msgs[slot]
+        if _plain(pi[P_EXT], pi[P_REMOTE], pi[P_ESI], pi[P_FD], pi[P_BRS], pi[P_DLC], pi[P_N]):
+            msg = protocol.message(pi[P_FID], bytes(self._pdata[slot, :pi[P_N]]), float(self._pf[slot]), bool(pi[P_FD]))
+        else:
+            msg = can.Message(timestamp=float(self._pf[slot]), arbitration_id=pi[P_FID], is_extended_id=bool(pi[P_EXT]),
+                              is_remote_frame=bool(pi[P_REMOTE]), dlc=pi[P_DLC],
+                              data=bytes(self._pdata[slot, :pi[P_N]]), is_fd=bool(pi[P_FD]),
+                              bitrate_switch=bool(pi[P_BRS]), error_state_indicator=bool(pi[P_ESI]))
+        self._msgs[slot], self._mseq[slot] = msg, pi[P_SEQ]
+        return msg
 
     def count_late(self, frame_id: int) -> None:
         self.late_by_id[frame_id] += 1
@@ -777,14 +1011,17 @@ class TimedBus:
         """Arbitrate, transmit and deliver every frame that starts before t_end."""
         if len(self.babblers) != self._bab_synced:
             self._sync_babblers()
+        if self._pyn_dirty:
+            self._update_python_wants()
         need = any(r.action == "corrupt" for r in self.rules)
         decision = False
         ld = self.load
         while True:
             status = bus_run(t_end, need, decision, self._pi, self._pf, self._pdata, self._ni, self._nf,
                              self._bs, self._bi, self._bab, self._bab_t, self._tpl_i, self._tpl_data,
-                             self._ev, self._evt, ld.ring_v, ld.ring_k, ld.tot, ld.cycle_s, self._cnt, self._latmax)
-            watched = self._handle_events()
+                             self._ev, self._evt, ld.ring_v, ld.ring_k, ld.tot, ld.cycle_s, self._cnt, self._latmax,
+                             self._acc, self._pyn, self._rbi, self._rbt, self._rbd)
+            watched = self._handle_events() if self._bi[B_NEV] else None
             if status == RUN_DONE:
                 return
             decision = False
@@ -793,7 +1030,7 @@ class TimedBus:
                 self._run_watchers(self._take(slot), eof)
             elif status == RUN_DECIDE:
                 slot = int(self._bi[B_PICK])
-                msg = self._msgs[slot] or self._babble_msg(slot)
+                msg = self._message(slot)
                 sender = self._node_list[int(self._pi[slot, P_NODE])].name
                 start = float(self._bs[B_PICK_START])
                 decision = any(r.action == "corrupt" and r.fires(msg, sender, start) for r in self.rules)
@@ -804,21 +1041,18 @@ class TimedBus:
 
     def _take(self, slot: int) -> can.Message:
         """The delivered frame's message; its slot is free again."""
-        msg = self._msgs[slot]
-        self._msgs[slot] = None
-        self._pi[slot, P_STATE] = FREE
-        b = int(self._pi[slot, P_BABBLE])
-        if b < 0:
-            self._free.append(slot)
+        msg = self._message(slot)
+        self._msgs[slot], self._mseq[slot] = None, -1
+        self._pi[slot, P_STATE] = RESERVED if self._pi[slot, P_BABBLE] >= 0 else FREE
         return msg
 
     def _handle_events(self) -> tuple[int, float] | None:
-        """The Python side of the events of the last run, in order: loads, statistics, inboxes, taps.
+        """The Python side of the events of the last run, in order: statistics, Python inboxes, taps.
         Returns (slot, eof) of a final watched delivery, whose watchers the caller runs."""
         ev, evt, nodes = self._ev, self._evt, self._node_list
         watched = None
-        for k in range(int(self._bi[B_NEV])):
-            kind, a, b = int(ev[k, 0]), int(ev[k, 1]), int(ev[k, 2])
+        n_ev = int(self._bi[B_NEV])
+        for k, (kind, a, b) in enumerate(ev[:n_ev].tolist()):
             if kind == EV_SENT:  # an extended ID's statistics
                 fid = int(self._pi[a, P_FID])
                 self._count_ext[fid] += 1
@@ -827,48 +1061,47 @@ class TimedBus:
                     self._latency_ext[fid] = lat
             elif kind == EV_DELIVER:
                 eof = float(evt[k, 0])
-                msg = self._msgs[a]
-                if msg is None:  # a babbler's frame: its message is made when it is delivered
-                    msg = self._msgs[a] = self._babble_msg(a)
+                msg = self._message(a)
                 msg.timestamp = eof
                 sender = int(self._pi[a, P_NODE])
                 fid = msg.arbitration_id
                 receivers = self._receivers.get(fid)
                 if receivers is None:
-                    receivers = self._receivers[fid] = [n for n in nodes if n.accepts(fid)]
+                    receivers = self._receivers[fid] = [n for n in nodes if not n.rows and n.accepts(fid)]
                 for node in receivers:
                     if node.index == sender or (b >> node.index) & 1:
                         continue
                     node.inbox.append(msg)
-                    node.rx_frames += 1
+                    self._ni[node.index, N_RXN] += 1
                 name = nodes[sender].name
-                for tap in self.taps:
-                    tap(msg, name)
-                if self._pi[a, P_WATCHED] and k == int(self._bi[B_NEV]) - 1:
+                for tap, ids in zip(self.taps, self._tap_ids):
+                    if ids is None or fid in ids:
+                        tap(msg, name)
+                if self._pi[a, P_WATCHED] and k == n_ev - 1:
                     watched = (a, eof)  # the last event of a RUN_WATCH return
                 else:
                     self._take(a)
             elif kind == EV_ERROR:
                 err = can.Message(timestamp=float(evt[k, 0]), is_error_frame=True, arbitration_id=0,
                                   is_extended_id=False, dlc=0, data=b"")
-                for tap in self.taps:
-                    tap(err, nodes[a].name)
+                for tap, ids in zip(self.taps, self._tap_ids):
+                    if ids is None:
+                        tap(err, nodes[a].name)
             elif kind == EV_BUSOFF:
                 nodes[a].inbox.clear()
-                for slot in np.flatnonzero(self._pi[:, P_STATE] == RECYCLE).tolist():
-                    self._pi[slot, P_STATE] = FREE
-                    self._msgs[slot] = None
-                    if self._pi[slot, P_BABBLE] < 0:
-                        self._free.append(slot)
         return watched
 
     def _sync_babblers(self) -> None:
         """Babblers added since the last run: their template frames and reserved slots into the arrays."""
         for b in self.babblers[self._bab_synced:]:
             node = self.node(b.node)
-            if len(self._free) < 2:
+            free = np.flatnonzero(self._pi[:, P_STATE] == FREE)
+            if len(free) < 2:
                 self._grow(len(self._pf))
-            slots = [self._free.pop(), self._free.pop()]
+                free = np.flatnonzero(self._pi[:, P_STATE] == FREE)
+            slots = [int(free[0]), int(free[1])]
+            for slot in slots:
+                self._pi[slot, P_STATE], self._pi[slot, P_BABBLE] = RESERVED, len(self._bab)
             m = b.msg
             data = bytearray(m.data or b"")
             tpl = np.zeros(PI_COLS, dtype=np.int64)
@@ -919,6 +1152,11 @@ class TimedBus:
                 "late_frames": sum(self.late_by_id.values()), "error_frames": self.error_frames,
                 "nodes": [{"name": n.name, "state": n.state.value, "tec": n.tec, "rec": n.rec}
                           for n in self._node_list]}
+
+
+def _plain(ext: int, remote: int, esi: int, fd: int, brs: int, dlc: int, n: int) -> bool:
+    """A standard data frame that protocol.message makes exactly (FD with BRS, or classic; DLC = length)."""
+    return not (ext or remote or esi) and fd == brs and dlc == n
 
 
 def _flip_payload_bit(msg: can.Message, rng: random.Random) -> can.Message:

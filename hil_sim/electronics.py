@@ -254,6 +254,16 @@ class JointElectronics:
     def on_sync(self, t_s: float, q_rad: np.ndarray, theta_rad: np.ndarray, dq_rad_s: np.ndarray,
                 dtheta_rad_s: np.ndarray) -> list[can.Message]:
         """Sample and send: one JOINT_SENSORS_j per joint, and JOINT_AUX_j every aux period."""
+        rows, send_aux = self.sample(q_rad, theta_rad, dq_rad_s, dtheta_rad_s)
+        ids = self._ids_both if send_aux else self._ids_sens
+        fd = self.use_fd  # on an FD bus the modules send FD frames with bit-rate switch (same 8-byte layout)
+        message, out = protocol.message, self._out
+        return [message(ids[k], out[k], t_s, fd) for k in range(rows)]
+
+    def sample(self, q_rad: np.ndarray, theta_rad: np.ndarray, dq_rad_s: np.ndarray,
+               dtheta_rad_s: np.ndarray) -> tuple[int, bool]:
+        """Sample at SYNC into frame rows: (rows written to frame_rows, with the aux frames). The rows are
+        JOINT_SENSORS_1..n, or with aux each joint's JOINT_SENSORS_j then JOINT_AUX_j (frame_ids)."""
         self.sync_count += 1
         send_aux = bool(self.s.aux_period_ticks) and (self.sync_count - 1) % self.s.aux_period_ticks == 0
         enc = self._enc_noise.next() if self.s.encoder_noise_counts > 0 else self._no_noise
@@ -261,10 +271,23 @@ class JointElectronics:
         rows = kn.sample_frames(q_rad, theta_rad, dq_rad_s, dtheta_rad_s, self._ec, self._es, self._ei, self._ef,
                                 enc, sg, send_aux, self._sens_li, self._sens_lf, self._aux_li, self._aux_lf,
                                 self._crc_sens, self._crc_aux, self._phys, self._out)
-        ids = self._ids_both if send_aux else self._ids_sens
-        fd = self.use_fd  # on an FD bus the modules send FD frames with bit-rate switch (same 8-byte layout)
-        message, out = protocol.message, self._out
-        return [message(ids[k], out[k], t_s, fd) for k in range(rows)]
+        return rows, send_aux
+
+    @property
+    def frame_rows(self) -> np.ndarray:
+        return self._out
+
+    def frame_ids(self, with_aux: bool) -> list[int]:
+        return self._ids_both if with_aux else self._ids_sens
+
+    def on_command_row(self, fid: int, data: np.ndarray, length: int, joint: int | None = None) -> None:
+        """on_frame for a frame given as a payload row (a standard data frame): the same decoding."""
+        j = self.cmd_ids.get(fid)
+        if j is not None:
+            if joint is None or joint == j:
+                self._receive(False, data[:length], j, self._cmd_li, self._cmd_lf, self._cmd_len, self._cmd_crc[j])
+        elif fid == self.fd_id:
+            self._receive(True, data[:length], -1 if joint is None else joint, *self._fd)
 
     # ---- commands in
     def on_frame(self, msg: can.Message, joint: int | None = None) -> None:
@@ -285,7 +308,8 @@ class JointElectronics:
 
     def _receive(self, fd: bool, data: bytearray, joint: int, li, lf, length: int, crc_state: int) -> None:
         """One command frame, decoded once and judged by each module it reaches (kernels.receive_command)."""
-        data = np.frombuffer(bytes(data), dtype=np.uint8)
+        if not isinstance(data, np.ndarray):
+            data = np.frombuffer(bytearray(data), dtype=np.uint8)  # writable: one compiled signature with rows
         kn.receive_command(fd, data, len(data), joint, li, lf, length, crc_state, self._cmd_mon, self._ei, self._ef,
                            float(self.s.overtemp_C), self._cmd_phys, self._cmd_results)
         for r in self._cmd_results.tolist():

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
 import can
+import numpy as np
 
 from host_tools import builders
 from joint_firmware import params as fw_params
@@ -32,6 +33,7 @@ from joint_firmware.config import FirmwareConfig
 from joint_firmware.core import Firmware
 from joint_firmware import protocol
 
+from . import canbus
 from .canbus import NodeConfig, TimedBus
 from .electronics import JointElectronics
 from .errors import ConfigError
@@ -57,7 +59,7 @@ class Bus(Protocol):
 
     def receive(self, node: str) -> list[can.Message]: ...
 
-    def add_tap(self, tap: Callable[[can.Message, str], None]) -> None: ...
+    def add_tap(self, tap: Callable[[can.Message, str], None], ids: frozenset[int] | None = None) -> None: ...
 
     def watch(self, frame_id: int, callback: Callable[[can.Message, float], None]) -> None: ...
 
@@ -70,11 +72,20 @@ class IdealBus:
     def __init__(self, nodes=(NODE_CONTROLLER, NODE_JOINTS, NODE_HOST)):
         self.inbox: dict[str, list[can.Message]] = {n: [] for n in nodes}
         self.taps: list[Callable[[can.Message, str], None]] = []
+        self._filtered: list[tuple[frozenset[int], Callable[[can.Message, str], None]]] = []
         self.watchers: dict[int, list[Callable[[can.Message, float], None]]] = {}
         self.frames = 0
 
-    def add_tap(self, tap) -> None:
-        self.taps.append(tap)
+    @property
+    def delivered(self) -> int:
+        return self.frames
+
+    def add_tap(self, tap, ids: frozenset[int] | None = None) -> None:
+        """Call tap(msg, sender) for every frame sent (ids: only for these IDs)."""
+        if ids is None:
+            self.taps.append(tap)
+        else:
+            self._filtered.append((ids, tap))
 
     def watch(self, frame_id: int, callback) -> None:
         self.watchers.setdefault(frame_id, []).append(callback)
@@ -88,6 +99,9 @@ class IdealBus:
                 box.append(msg)
         for tap in self.taps:
             tap(msg, sender)
+        for ids, tap in self._filtered:
+            if msg.arbitration_id in ids:
+                tap(msg, sender)
         for cb in self.watchers.get(msg.arbitration_id, ()):
             cb(msg, msg.timestamp)
 
@@ -166,10 +180,11 @@ def make_bus(sc: Scenario, n_joints: int) -> Bus:
         return IdealBus()
     bus = TimedBus(b.bitrate, b.data_bitrate, sc.dt_s, protocol.cyclic_ids())
     cmd_fd = protocol.codec("JOINT_CMD_FD").frame_id
-    bus.add_node(NODE_CONTROLLER, b.node(NODE_CONTROLLER))  # receives everything (a monitor, too)
+    # the controller and the joint modules receive into the bus's arrays (the loop reads them as rows)
+    bus.add_node(NODE_CONTROLLER, b.node(NODE_CONTROLLER), rows=True)  # receives everything (a monitor, too)
     for j in range(1, n_joints + 1):
         accept = frozenset((SYNC_ID, protocol.joint_frame("JOINT_CMD", j).frame_id, cmd_fd))
-        bus.add_node(joint_node(j), b.node(joint_node(j)), accept)  # acceptance filter: SYNC, its commands
+        bus.add_node(joint_node(j), b.node(joint_node(j)), accept, rows=True)  # acceptance filter: SYNC, its commands
     bus.add_node(NODE_HOST, b.node(NODE_HOST), _HOST_RX_IDS)  # the scripted host reads only its answers
     return bus
 
@@ -200,10 +215,38 @@ class Loop:
             self.ctrl_cfg: NodeConfig = sc.bus.node(NODE_CONTROLLER)
             self._sender = {protocol.joint_frame(f, j).frame_id: joint_node(j)
                             for f in ("JOINT_SENSORS", "JOINT_AUX") for j in range(1, n + 1)}
+            self._rows = isinstance(self.bus, TimedBus) and all(
+                self.bus.nodes[name].rows for name in [NODE_CONTROLLER, *map(joint_node, range(1, n + 1))]
+                if name in self.bus.nodes)
+            self._joint_names = [joint_node(j) for j in range(1, n + 1)]
+            if self._rows:
+                self._setup_rows()
         self.bus.watch(SYNC_ID, self._on_sync)
         self.k = 0
         self.sync_rx_s: float | None = None  # when this cycle's SYNC reached the joint modules
         self.late_frames = 0
+
+    def _setup_rows(self) -> None:
+        """The timed bus's row path: frames go between the bus's arrays and the participants' without a
+        python-can message (the bus makes one only for a tap, e.g. the recorder)."""
+        bus, n, elec = self.bus, self.n, self.elec
+        self._ctl = bus.nodes[NODE_CONTROLLER].index
+        self._is_sensor = np.zeros(canbus.N_STD_IDS, dtype=bool)
+        self._is_sensor[list(_SENSOR_IDS)] = True
+        self._joint_idx = np.array([bus.nodes[joint_node(j)].index for j in range(1, n + 1)], dtype=np.int64)
+        self._joint_lag = np.array([self.cfg[j].receive_to_act_s for j in range(1, n + 1)])
+        self._todo = np.zeros((n * canbus.RB_CAP, 2), dtype=np.int64)
+        fd = np.full(2 * n, 1 if elec.use_fd else 0, dtype=np.uint8)
+        self._sample_rows = {}
+        for aux in (False, True):
+            ids = elec.frame_ids(aux)
+            nodes = np.array([bus.nodes[self._sender[f]].index for f in ids], dtype=np.int64)
+            lag = np.array([self.cfg[int(self._sender[f][5:])].sample_to_send_s for f in ids])
+            self._sample_rows[aux] = (len(ids), nodes, np.array(ids, dtype=np.int64), fd, fd,
+                                      np.full(len(ids), elec.frame_rows.shape[1], dtype=np.int64), lag)
+        self._sample_t = np.zeros(2 * n)
+        self._tx_nodes = np.full(len(self.fw.tx_ids), self._ctl, dtype=np.int64)
+        self._tx_t = np.zeros(len(self.fw.tx_ids))
 
     @property
     def t_s(self) -> float:
@@ -215,6 +258,12 @@ class Loop:
             return  # one sample per SYNC, however many module nodes received it
         self.sync_rx_s = t_rx
         p = self.plant
+        if self.timed and self._rows:
+            rows, aux = self.elec.sample(p.q, p.theta, p.dq, p.dtheta)
+            count, nodes, ids, fd, brs, lens, lag = self._sample_rows[aux]
+            np.add(lag, t_rx, out=self._sample_t[:count])
+            self.bus.send_rows(count, nodes, ids, fd, brs, lens, self.elec.frame_rows, self._sample_t)
+            return
         frames = self.elec.on_sync(t_rx, p.q, p.theta, p.dq, p.dtheta)
         if not self.timed:
             for m in frames:
@@ -240,6 +289,42 @@ class Loop:
                 out.append(m)
         self.late_frames += len(late)
         return out, late
+
+    def _step_rows(self, k: int, t_tx: float) -> None:
+        """The firmware's step on the controller's row inbox; its frames back onto the bus as rows. A sensor
+        frame received before this cycle's SYNC (or with no SYNC received) is late."""
+        bus, fw = self.bus, self.fw
+        count, rbi, rbt, rbd = bus.take_rows(NODE_CONTROLLER)
+        opened = math.inf if self.sync_rx_s is None else self.sync_rx_s
+        late = self._is_sensor[rbi[:count, canbus.RB_FID]] & (rbt[:count] < opened)
+        if late.any():
+            for fid in rbi[:count, canbus.RB_FID][late].tolist():
+                bus.count_late(fid)
+            self.late_frames += int(late.sum())
+        fw.step_rows(count, rbi, rbd, late.view(np.uint8), k)  # the flags as the firmware's uint8 rows
+        m = fw.tx_count
+        if m:
+            self._tx_t[:m] = t_tx
+            bus.send_rows(m, self._tx_nodes, fw.tx_ids, fw.tx_fd, fw.tx_fd, fw.tx_len, fw.tx_data, self._tx_t)
+
+    def _joints_rx_rows(self, t0: float) -> float:
+        """_joints_rx on the modules' row inboxes."""
+        bus, elec, todo = self.bus, self.elec, self._todo
+        act, count, common = bus.take_inboxes(self._joint_idx, self._joint_lag, t0, SYNC_ID, _CMD_FD_ID, todo)
+        if not count:
+            return act
+        rbi, _, rbd = bus.row_arrays
+        idx = self._joint_idx
+        if common:  # the one FD command every module received: decoded once
+            node, i = int(idx[0]), int(todo[0, 1])
+            elec.on_command_row(_CMD_FD_ID, rbd[node, i], int(rbi[node, i, canbus.RB_N]), None)
+            return act
+        for p, i in todo[:count].tolist():
+            node = int(idx[p])
+            if rbi[node, i, canbus.RB_EXT] or rbi[node, i, canbus.RB_REMOTE]:
+                continue
+            elec.on_command_row(int(rbi[node, i, canbus.RB_FID]), rbd[node, i], int(rbi[node, i, canbus.RB_N]), p)
+        return act
 
     def _joints_rx(self, t0: float) -> float:
         """Hand the commands to the modules; return when the last of them acts, relative to t0."""
@@ -274,13 +359,16 @@ class Loop:
             bus.send(NODE_HOST, m, t0)
         t_step = t0 + (self.fw.pv["sensor_deadline_us"] * 1e-6 if self.timed else 0.0)
         bus.run_until(t_step)
-        rx, late = self._controller_rx()
-        tx = self.fw.step(rx, k, late)
         t_tx = t_step + self.ctrl_cfg.compute_s if self.timed else t0
-        for m in tx:
-            bus.send(NODE_CONTROLLER, m, t_tx)
+        rows = self.timed and self._rows
+        if rows:
+            self._step_rows(k, t_tx)
+        else:
+            rx, late = self._controller_rx()
+            for m in self.fw.step(rx, k, late):
+                bus.send(NODE_CONTROLLER, m, t_tx)
         bus.run_until(t0 + dt)
-        delay = self._joints_rx(t0)
+        delay = self._joints_rx_rows(t0) if rows else self._joints_rx(t0)
         bus.receive(NODE_HOST)  # the scripted host sends on time and reads no answer: drain its inbox
         tau, brake = self.elec.end_cycle(dt, self.plant.effective_delay_s(dt, delay))
         self.plant.step(dt, tau, brake, delay_s=delay)

@@ -138,11 +138,15 @@ class RunCollector:
         self._row: dict[int, float] = {}
         self._accel = False
 
+    @property
+    def ids(self) -> frozenset[int]:
+        """The frames it reads (the bus calls it for these only; the frame count comes from the bus)."""
+        return frozenset((self.ev_id, self.ts_id, *self.tj))
+
     def __call__(self, msg: can.Message, sender: str) -> None:
         res = self.res
         if msg.is_error_frame:
             return
-        res.frames += 1
         fid = msg.arbitration_id
         try:
             if fid == self.ev_id:
@@ -186,7 +190,8 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
     """Run lockstep to the end; write the MCAP (and a python-can log) and return the summary."""
     loop = Loop(sc)
     res = RunResult(sc.name, sc.seed, sc.duration_s)
-    loop.bus.add_tap(RunCollector(sc, res))
+    collector = RunCollector(sc, res)
+    loop.bus.add_tap(collector, collector.ids)
     meter = loop.bus
     if loop.bus.model == "ideal":
         meter = IdealBusMeter(sc.bus.bitrate, sc.bus.data_bitrate, sc.dt_s)
@@ -222,6 +227,7 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
             if progress is not None and k % 100 == 0:
                 progress(k, ticks)
         res.ticks = ticks
+        res.frames = loop.bus.delivered
         res.series["t_f"] = [(k + 1) * sc.dt_s for k in range(ticks)]
         res.series["force"] = forces
     finally:

@@ -46,6 +46,7 @@ def warm_electronics() -> None:
     for name in ("JOINT_CMD_1", "JOINT_CMD_FD"):
         c = protocol.codec(name)
         elec.on_frame(protocol.message(c.frame_id, bytes(c.length), 0.0, c.is_fd))
+        elec.on_command_row(c.frame_id, np.zeros(64, dtype=np.uint8), c.length)
     elec.end_cycle(0.001, 0.0005)
 
 
@@ -75,6 +76,15 @@ def warm_bus() -> None:
         bus.send("a", m, 0.0)
     bus.run_until(0.001)
     bus.receive("b")
+    # the row path: frames queued from rows, received into a row node's arrays
+    rows = bus.add_node("r", accept=frozenset({0x100, 0x080}), rows=True)
+    one = np.ones(1, dtype=np.int64)
+    bus.send_rows(1, one * bus.nodes["a"].index, one * 0x100, np.ones(1, dtype=np.uint8), np.ones(1, dtype=np.uint8),
+                  one * 8, np.zeros((1, 8), dtype=np.uint8), np.full(1, 0.0011))
+    bus.run_until(0.002)
+    bus.take_inboxes(np.array([rows.index], dtype=np.int64), np.zeros(1), 0.001, 0x080, 0x100,
+                     np.zeros((4, 2), dtype=np.int64))
+    bus.receive("r")
     CycleLoad(1e-3).add_demand(0.0, 1e-4)
 
 

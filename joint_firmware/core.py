@@ -41,6 +41,7 @@ from .sensing import EncoderSensing
 from .statemachine import ENABLED_STATES, Context, Event, StateMachine
 from .trajectory import PointToPoint
 
+TX_ROWS = 64  # frames one tick can send: commands (1 or n), n + 1 telemetry, responses and events
 DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX, DETAIL_BAD_LENGTH = 1, 2, 3, 4
 MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
 # the fault a stream's last E2E error stands for (an OK result has no fault: E2E_CRC keeps the table total)
@@ -95,6 +96,19 @@ class Firmware:
         self._stream.update({c.frame_id: n + j for j, c in enumerate(self.aux_codecs)})
         self._stream[self.host_req.frame_id] = -1
         self._stream[self.param_req.frame_id] = -1
+        self._stream_of = np.full(2048, kernels.STREAM_NONE, dtype=np.int64)  # the same, by standard ID
+        for fid, k in self._stream.items():
+            self._stream_of[fid] = k
+        # a tick's frames as rows (wire.ROW_*): those received (step makes them of messages; step_rows gets
+        # them from the bus), what gather sorts them into, and those sent (tx_*, read by tx_messages or the bus)
+        self._rx_cap = 0
+        self._grow_rx(64)
+        self._g = np.zeros(kernels.G_LEN, dtype=np.int64)
+        self.tx_count = 0
+        self.tx_ids = np.zeros(TX_ROWS, dtype=np.int64)
+        self.tx_len = np.zeros(TX_ROWS, dtype=np.int64)
+        self.tx_fd = np.zeros(TX_ROWS, dtype=np.uint8)
+        self.tx_data = np.zeros((TX_ROWS, 64), dtype=np.uint8)
         # the encoders (kernels.encode_commands, encode_telemetry): layouts from the DBC, alive counters
         if self.fd_bus:
             cmd = [wire.Layout.of("JOINT_CMD_FD", kernels.CMD_FD_TX)]
@@ -102,14 +116,14 @@ class Firmware:
             cmd = [wire.Layout.of(c.name, kernels.CMD_TX) for c in self.cmd_codecs]
         self._cmd_li, self._cmd_lf, self._cmd_len = cmd[0].li, cmd[0].lf, cmd[0].length
         self._cmd_crc = np.array([x.crc_state for x in cmd], dtype=np.int64)
-        self._cmd_ids = [x.frame_id for x in cmd]
+        self._cmd_ids = np.array([x.frame_id for x in cmd], dtype=np.int64)
         self._cmd_alive = np.zeros(len(cmd), dtype=np.int64)
         self._cmd_phys = np.zeros(len(cmd[0].signals))
         self._cmd_out = np.zeros((len(cmd), cmd[0].length), dtype=np.uint8)
         tel = [wire.Layout.of(c.name, kernels.TELEM_TX) for c in self.telem_joint]
         self._tel = tel[0]
         self._tel_crc = np.array([x.crc_state for x in tel], dtype=np.int64)
-        self._tel_ids = [x.frame_id for x in tel]
+        self._tel_ids = np.array([x.frame_id for x in tel], dtype=np.int64)
         self._tel_phys = np.zeros(len(kernels.TELEM_TX))
         self._tel_out = np.zeros((n, tel[0].length), dtype=np.uint8)
         # the compiled front end (kernels.front): layouts from the DBC, the E2E monitors of the 2n streams,
@@ -280,39 +294,66 @@ class Firmware:
         return protocol.message(self.sync_codec.frame_id, data, tick * self.dt, self.fd_bus)
 
     # ---- 1. receive
-    def _receive(self, rx_frames, late_frames) -> None:
-        """Sort the frames: joint streams to the compiled front end, host requests to the queue, the rest
-        counted as foreign (SYNC echoes, our own frames on a shared bus, other nodes)."""
-        meta, datas, stream_of, counters = [], [], self._stream, self.counters
-        late_base = 2 * self.n
-        for msg in late_frames:
-            counters["frames_late"] += 1
-            k = stream_of.get(msg.arbitration_id, -1)
-            if 0 <= k < self.n and not msg.is_extended_id:
-                d = msg.data
-                meta += (late_base + k, len(d))
-                datas.append(d)
-        for msg in rx_frames:
-            counters["frames_rx"] += 1
-            k = stream_of.get(msg.arbitration_id)
-            if k is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-                counters["frames_foreign"] += 1
+    def _grow_rx(self, count: int) -> None:
+        cap = max(count, 2 * self._rx_cap)
+        self._rx_cap = cap
+        self._rx_rows = np.zeros((cap, wire.ROW_COLS), dtype=np.int64)
+        self._rx_data = np.zeros((cap, 64), dtype=np.uint8)
+        self._rx_late = np.zeros(cap, dtype=np.uint8)
+        self._meta = np.zeros(2 * cap, dtype=np.int64)
+        self._blob = np.zeros(64 * cap, dtype=np.uint8)
+        self._host_rows = np.zeros(cap, dtype=np.int64)
+
+    def _rows_of_messages(self, rx_frames, late_frames) -> tuple[int, list[can.Message]]:
+        """The messages as rows (late ones first); an error frame, or one longer than any CAN frame, gets
+        no ID (counted foreign)."""
+        msgs = [*late_frames, *rx_frames]
+        count = len(msgs)
+        if count > self._rx_cap:
+            self._grow_rx(count)
+        if not count:
+            return 0, msgs
+        ints, datas = [], []
+        for m in msgs:
+            d = m.data or b""
+            n = len(d)
+            if m.is_error_frame or n > 64:
+                ints += (-1, 0, 0, 0, 0, 0, 0, 0, 0)
                 continue
-            if k < 0:
-                self.host_queue.append(msg)
-                continue
-            d = msg.data
-            if len(d) > 64:
-                counters["frames_foreign"] += 1  # no CAN frame carries this: not from the bus
-                continue
-            meta += (k, len(d))
-            datas.append(d)
+            ints += (m.arbitration_id, m.is_extended_id, m.is_fd, m.bitrate_switch, m.error_state_indicator,
+                     m.is_remote_frame, m.dlc, n, 0)
+            datas.append(bytes(d).ljust(64, b"\0"))
+        self._rx_rows[:count] = np.array(ints, dtype=np.int64).reshape(count, wire.ROW_COLS)
+        if datas:
+            ok = self._rx_rows[:count, wire.ROW_FID] >= 0
+            self._rx_data[:count][ok] = np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(-1, 64)
+        self._rx_late[:count] = 0
+        self._rx_late[:len(late_frames)] = 1
+        return count, msgs
+
+    def _receive(self, count: int, rows: np.ndarray, data: np.ndarray, late: np.ndarray,
+                 msgs: list[can.Message] | None) -> None:
+        """Sort the frames (kernels.gather): joint streams to the compiled front end, host requests to the
+        queue, the rest counted as foreign (SYNC echoes, our own frames on a shared bus, other nodes)."""
+        if count > self._rx_cap:
+            self._grow_rx(count)
+        g = self._g
+        kernels.gather(count, rows, data, late, self._stream_of, self.n, self._meta, self._blob, self._host_rows, g)
+        n_meta, n_blob, n_host, rx, n_late, foreign = g.tolist()
+        counters = self.counters
+        counters["frames_rx"] += rx
+        counters["frames_late"] += n_late
+        counters["frames_foreign"] += foreign
+        for i in self._host_rows[:n_host].tolist():
+            self.host_queue.append(msgs[i] if msgs is not None else protocol.message(
+                int(rows[i, wire.ROW_FID]), bytes(data[i, :rows[i, wire.ROW_N]]), self.tick * self.dt,
+                bool(rows[i, wire.ROW_FD])))
         fs = self._fs
         bad_before = int(fs[kernels.FS_FRAMES_BAD])
         fs[kernels.FS_INIT] = int(self.sm.state is State.INIT)
         fs[kernels.FS_SENSORS_VALID] = int(self.sensors_valid)
         fs[kernels.FS_TICK] = self.tick
-        kernels.front(np.array(meta, dtype=np.int64), np.frombuffer(b"".join(datas), dtype=np.uint8),
+        kernels.front(self._meta[:2 * n_meta], self._blob[:n_blob],
                       self._sens_li, self._sens_lf, self._aux_li, self._aux_lf, self._crc, self._mon, self._ji,
                       self._jf, fs, self._ff, _FRONT_CODES, _E2E_CODES, self.q, self.dq, self.theta, self.dtheta,
                       self.tau_J, self._phys, self._q_meas, self._theta_meas, self._causes)
@@ -402,8 +443,46 @@ class Firmware:
         (they arrived after the deadline): E2E-checked, so the alive counter stays in step, but their
         data is not used and the joint counts as missing."""
         self.tick = tick
-        # 1. receive, supervise the streams, measure and check the joints (compiled)
-        self._receive(rx_frames, late_frames)
+        count, msgs = self._rows_of_messages(rx_frames, late_frames)
+        self._receive(count, self._rx_rows, self._rx_data, self._rx_late, msgs)
+        self._tick()
+        return self.tx_messages()
+
+    def step_rows(self, count: int, rows: np.ndarray, data: np.ndarray, late: np.ndarray, tick: int) -> None:
+        """`step` on frames given as rows (int64 rows of wire.ROW_* columns, uint8 payload rows, late flags,
+        the first `count` of each: a bus that keeps its frames in arrays); what it sends is left in tx_count,
+        tx_ids, tx_len, tx_fd and tx_data."""
+        self.tick = tick
+        self._receive(count, rows, data, late, None)
+        self._tick()
+
+    def tx_messages(self) -> list[can.Message]:
+        """This tick's frames as python-can messages (on an FD bus each goes as FD with bit-rate switch)."""
+        t, ids, lens, fd, data = self.tick * self.dt, self.tx_ids.tolist(), self.tx_len.tolist(), self.tx_fd, \
+            self.tx_data
+        return [protocol.message(ids[i], data[i, :lens[i]], t, bool(fd[i])) for i in range(self.tx_count)]
+
+    def _tx(self, msgs) -> None:
+        """Frames made by the codecs (responses, events, the state telemetry) into the tick's rows."""
+        for m in msgs:
+            i = self.tx_count
+            d = m.data
+            self.tx_ids[i], self.tx_len[i], self.tx_fd[i] = m.arbitration_id, len(d), m.is_fd
+            self.tx_data[i, :len(d)] = np.frombuffer(bytes(d), dtype=np.uint8)
+            self.tx_count = i + 1
+
+    def _tx_block(self, ids: np.ndarray, rows: np.ndarray, fd: bool) -> None:
+        """Frames packed by a kernel (one row each) into the tick's rows."""
+        i, k = self.tx_count, len(ids)
+        self.tx_ids[i:i + k] = ids
+        self.tx_len[i:i + k] = rows.shape[1]
+        self.tx_fd[i:i + k] = fd
+        self.tx_data[i:i + k, :rows.shape[1]] = rows
+        self.tx_count = i + k
+
+    def _tick(self) -> None:
+        """The tick after the receive, its frames into tx_*."""
+        self.tx_count = 0
         q_meas = theta_meas = None
         if self._fs[kernels.FS_MEASURED]:
             q_meas, theta_meas = self._q_meas.copy(), self._theta_meas.copy()
@@ -412,14 +491,13 @@ class Firmware:
         fault, self.causes = self._check_faults()
         if fault:
             self._enter_fault(*fault)
-        tx: list[can.Message] = []
         if self.pending_reset is not None:
-            tx.extend(self._resolve_reset())
+            self._tx(self._resolve_reset())
         # 3. host requests
         for msg in self.host_queue:
             resp = self._host(msg)
             if resp is not None:
-                tx.append(resp)
+                self._tx((resp,))
         self.host_queue.clear()
         # 4. sensing, estimation, observer
         if q_meas is not None:
@@ -434,13 +512,12 @@ class Firmware:
             self._fire(Event.SENSORS_READY)
         self._timers()
         # 6./7. control and commands
-        tx.extend(self._control())
+        self._control()
         if self.event_tx:
-            tx.extend(self.event_tx)
+            self._tx(self.event_tx)
             self.event_tx = []
-        if tick % int(self.pv["telemetry_period_ticks"]) == 0:
-            tx.extend(self._telemetry())
-        return tx
+        if self.tick % int(self.pv["telemetry_period_ticks"]) == 0:
+            self._telemetry()
 
     def _resolve_reset(self) -> list[can.Message]:
         """The answer to a RESET_FAULT that waits for the modules (see _command): OK once no cause is left,
@@ -537,7 +614,7 @@ class Firmware:
                            self._ctl_g, out)
         return out
 
-    def _control(self) -> list[can.Message]:
+    def _control(self) -> None:
         st = self.sm.state
         n = self.n
         enable, brake = False, True
@@ -565,7 +642,7 @@ class Firmware:
         else:
             tau = np.zeros(n)
         self.tau_cmd = tau
-        return self._encode_commands(tau, enable, brake)
+        self._encode_commands(tau, enable, brake)
 
     def _reaction(self) -> np.ndarray:
         s = self.strategy
@@ -582,32 +659,34 @@ class Firmware:
             return self._pd(self.q_ref, self.pv["k_admittance_rad_Nms"] * self.r)
         return self._pd(self.q_ref, np.zeros(n))  # NONE never reacts; kept total for safety
 
-    def _encode_commands(self, tau: np.ndarray, enable: bool, brake: bool) -> list[can.Message]:
+    def _encode_commands(self, tau: np.ndarray, enable: bool, brake: bool) -> None:
         if kernels.encode_commands(np.ascontiguousarray(tau, dtype=float), int(enable), int(brake),
                                    int(self.module_reset), self._cmd_alive, self.fd_bus, self._cmd_li,
                                    self._cmd_lf, self._cmd_len, self._cmd_crc, self._cmd_phys, self._cmd_out):
             self.counters["values_saturated"] += 1
-        t, message, out = self.tick * self.dt, protocol.message, self._cmd_out
         # on a CAN FD bus every controller frame goes as FD with bit-rate switch (same layouts)
-        return [message(fid, out[k], t, True) for k, fid in enumerate(self._cmd_ids)] if self.fd_bus else \
-            [message(fid, out[k], t, False) for k, fid in enumerate(self._cmd_ids)]
+        self._tx_block(self._cmd_ids, self._cmd_out, self.fd_bus)
+
+    def shutdown_frames(self) -> list[can.Message]:
+        """Commands that leave every joint disabled and braked, whatever state the core is in."""
+        self.tx_count = 0
+        self._encode_commands(np.zeros(self.n), False, True)
+        return self.tx_messages()
 
     # ---- 7. telemetry
-    def _telemetry(self) -> list[can.Message]:
+    def _telemetry(self) -> None:
         det = self.det
-        out = [self._msg(self.telem_state, self.telem_state.encode({
+        self._tx((self._msg(self.telem_state, self.telem_state.encode({
             "STATE": int(self.sm.state), "FAULT_CODE": int(self.fault_code), "FAULT_JOINT": self.fault_joint,
             "COLLISION_JOINT": self.collision_joint, "CONTACT_MASK": det.contact_mask,
             "PHASE_ACCEL": int(self.accelerating), "COLLISION_MASK": self.collision_latched_mask,
-            "STRATEGY": self.strategy, "ISOLATED_LINK": self.isolated_link, "TICK": self.tick & 0xFFFF}))]
+            "STRATEGY": self.strategy, "ISOLATED_LINK": self.isolated_link, "TICK": self.tick & 0xFFFF})),))
         tl = self._tel
         clipped = kernels.encode_telemetry(self.r, self.tau_J, self.q, self.dq, self._ji, tl.li, tl.lf, tl.length,
                                            tl.protected, self._tel_crc, self._tel_phys, self._tel_out)
         if clipped:
             self.counters["values_saturated"] += bin(clipped).count("1")  # one per signal that was clipped
-        t, fd, rows = self.tick * self.dt, self.fd_bus, self._tel_out
-        out.extend([protocol.message(fid, rows[j], t, fd) for j, fid in enumerate(self._tel_ids)])
-        return out
+        self._tx_block(self._tel_ids, self._tel_out, self.fd_bus)
 
     # ---- 3. host service
     def _host(self, msg: can.Message) -> can.Message | None:

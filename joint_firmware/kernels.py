@@ -136,6 +136,57 @@ def _raise(fs, code, joint):
         fs[FS_RAISED_JOINT] = joint
 
 
+# gather's counts (g)
+G_META, G_BLOB, G_HOST, G_RX, G_LATE, G_FOREIGN = range(6)
+G_LEN = 6
+STREAM_HOST, STREAM_NONE = -1, -2  # stream_of: a host request; a frame the core does not take
+
+
+@njit
+def gather(count, rows, data, late, stream_of, n, meta, blob, host, g):
+    """Sort a tick's received frames (rows of wire.ROW_*, payload rows, late flags) for `front`: the late
+    ones first, each joint stream's frame as (stream, length) in meta with its payload appended to blob;
+    a late sensor frame as stream 2n + j; host requests' row indices into host; the rest counted as
+    foreign (error, remote and extended frames, IDs the core does not take). g: the counts."""
+    nm = 0
+    off = 0
+    nh = 0
+    rx = 0
+    n_late = 0
+    foreign = 0
+    for p in range(2):
+        for i in range(count):
+            is_late = late[i] != 0
+            if is_late != (p == 0):
+                continue
+            fid = rows[i, wire.ROW_FID]
+            k = STREAM_NONE
+            if 0 <= fid < stream_of.shape[0] and rows[i, wire.ROW_EXT] == 0 and rows[i, wire.ROW_REMOTE] == 0:
+                k = stream_of[fid]
+            length = rows[i, wire.ROW_N]
+            if is_late:
+                n_late += 1
+                if not 0 <= k < n:
+                    continue
+                k += 2 * n
+            else:
+                rx += 1
+                if k == STREAM_NONE:
+                    foreign += 1
+                    continue
+                if k == STREAM_HOST:
+                    host[nh] = i
+                    nh += 1
+                    continue
+            meta[2 * nm] = k
+            meta[2 * nm + 1] = length
+            nm += 1
+            for b in range(length):
+                blob[off + b] = data[i, b]
+            off += length
+    g[G_META], g[G_BLOB], g[G_HOST], g[G_RX], g[G_LATE], g[G_FOREIGN] = nm, off, nh, rx, n_late, foreign
+
+
 @njit
 def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff, codes, e2e_codes,
           q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes):

@@ -31,7 +31,6 @@ import threading
 import time
 
 import can
-import numpy as np
 
 from . import protocol
 from .config import FirmwareConfig
@@ -122,8 +121,7 @@ class Runtime:
 
     def _shutdown(self) -> None:
         # leave the joints disabled and braked whatever state the core was in
-        n = self.fw.n
-        for msg in self.fw._encode_commands(np.zeros(n), enable=False, brake=True):
+        for msg in self.fw.shutdown_frames():
             self._send(msg)
 
 

@@ -16,6 +16,7 @@ def warm_firmware() -> None:
     fw = Firmware(FirmwareConfig.from_description(robot))
     n = fw.n
     fw.step([], 0)  # the compiled front end, with no frames
+    fw.step_rows(0, fw._rx_rows, fw._rx_data, fw._rx_late, 1)  # ... and on rows
     fw.sens_mon[0].accept_counter(0)
     fw.sens_mon[0].report(E2eResult.CRC)
     q = theta = np.zeros(n)

@@ -26,6 +26,11 @@ START, LENGTH, SIGNED = range(3)
 SCALE, OFFSET, MIN, MAX = range(4)
 # unpack results
 OK, BAD_LENGTH, BAD_CRC = range(3)
+# a frame as an array row (the lockstep loop's bus hands frames over this way, no python-can message in
+# between): int64 columns ID (-1: not a data frame, e.g. an error frame), extended, FD, bit-rate switch,
+# error-state indicator, remote, DLC, data length, the bus's sequence number; the payload in a uint8 row
+ROW_FID, ROW_EXT, ROW_FD, ROW_BRS, ROW_ESI, ROW_REMOTE, ROW_DLC, ROW_N, ROW_SEQ = range(9)
+ROW_COLS = 9
 
 
 @dataclass(frozen=True)

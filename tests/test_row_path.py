@@ -1,0 +1,156 @@
+"""The timed bus's row path (frames between the bus's arrays and the participants' without python-can
+messages) is the message path in other clothes: same deliveries, same firmware output, same loop."""
+from __future__ import annotations
+
+import random
+
+import can
+import numpy as np
+
+from hil_sim import canbus, scenario
+from hil_sim.canbus import TimedBus
+from hil_sim.loop import Loop, make_bus
+from joint_firmware import wire
+
+CYCLIC = frozenset({0x101, 0x102})
+
+
+def _frames(rng: random.Random, n: int) -> list[tuple[str, can.Message, float]]:
+    out = []
+    for _ in range(n):
+        fd = rng.random() < 0.5
+        length = rng.choice([0, 1, 8, 12, 20, 64] if fd else [0, 1, 5, 8])
+        fid = rng.choice([0x080, 0x101, 0x102, 0x200, 0x300, 0x7FF])
+        out.append((rng.choice("ab"), can.Message(arbitration_id=fid, is_extended_id=False, is_fd=fd, bitrate_switch=fd,
+                                                  data=bytes(rng.randrange(256) for _ in range(length))),
+                    rng.uniform(0.0, 0.03)))
+    return sorted(out, key=lambda x: x[2])
+
+
+def _bus(rows: bool) -> TimedBus:
+    bus = TimedBus(1_000_000, 2_000_000, 1e-3, CYCLIC)
+    bus.add_node("a", canbus.NodeConfig(tx_queue_frames=1000))
+    bus.add_node("b", canbus.NodeConfig(tx_queue_frames=1000))
+    bus.add_node("all", rows=rows)
+    bus.add_node("some", accept=frozenset({0x080, 0x102, 0x7FF}), rows=rows)
+    return bus
+
+
+def _key(m: can.Message) -> tuple:
+    return (m.timestamp, m.arbitration_id, m.is_fd, m.bitrate_switch, bytes(m.data), m.dlc)
+
+
+def test_a_row_node_receives_what_a_python_node_with_the_same_filter_receives():
+    """Random traffic, queues and cyclic replacement on a slow bus: the row nodes' inboxes (read as
+    messages and as rows) equal the Python nodes' of a second bus, frame by frame, at every window."""
+    frames = _frames(random.Random(3), 300)
+    py, rw = _bus(False), _bus(True)
+    rows_seen, py_seen = [], []
+    i = 0
+    for w in range(1, 81):
+        t_end = w * 0.0005
+        while i < len(frames) and frames[i][2] < t_end:
+            sender, m, t = frames[i]
+            for bus in (py, rw):
+                bus.send(sender, can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, is_fd=m.is_fd,
+                                             bitrate_switch=m.bitrate_switch, data=m.data), t)
+            i += 1
+        py.run_until(t_end)
+        rw.run_until(t_end)
+        py_seen += [(n, _key(m)) for n in ("all", "some") for m in py.receive(n)]
+        got = [("all", _key(m)) for m in rw.receive("all")]
+        count, rbi, rbt, rbd = rw.take_rows("some")
+        got += [("some", (float(rbt[k]), int(rbi[k, canbus.RB_FID]), bool(rbi[k, canbus.RB_FD]),
+                          bool(rbi[k, canbus.RB_BRS]), bytes(rbd[k, :rbi[k, canbus.RB_N]]), int(rbi[k, canbus.RB_DLC])))
+                for k in range(count)]
+        rows_seen += got
+    assert len(py_seen) > 100 and rows_seen == py_seen
+    assert py.overwritten_by_id == rw.overwritten_by_id and sum(py.overwritten_by_id.values()) > 0
+    for n in ("all", "some"):
+        assert py.nodes[n].rx_frames == rw.nodes[n].rx_frames
+    assert py.stats(0.04) == rw.stats(0.04)
+
+
+def test_frames_sent_as_rows_go_out_as_the_same_frames_as_messages():
+    """send_rows and send give the same bus: same order, times, statistics, and taps see equal messages."""
+    frames = _frames(random.Random(5), 300)
+    by_msg, by_row = _bus(True), _bus(True)
+    seen = {id(by_msg): [], id(by_row): []}
+    for bus in (by_msg, by_row):
+        bus.add_tap(lambda m, s, out=seen[id(bus)]: out.append((s, _key(m), m.is_rx, m.is_extended_id)))
+    for sender, m, t in frames:
+        by_msg.send(sender, m, t)
+        one = np.ones(1, dtype=np.int64)
+        data = np.zeros((1, 64), dtype=np.uint8)
+        data[0, :len(m.data)] = np.frombuffer(bytes(m.data), dtype=np.uint8)
+        fd = np.array([m.is_fd], dtype=np.uint8)
+        by_row.send_rows(1, one * by_row.nodes[sender].index, one * m.arbitration_id, fd, fd, one * len(m.data), data,
+                         np.full(1, t))
+    for bus in (by_msg, by_row):
+        bus.run_until(0.05)
+    assert len(seen[id(by_msg)]) > 200 and seen[id(by_msg)] == seen[id(by_row)]
+    assert by_msg.stats(0.05) == by_row.stats(0.05)
+
+
+def test_a_full_receive_fifo_loses_frames_and_counts_them():
+    bus = TimedBus(1_000_000, None, 1e-3, frozenset())
+    bus.add_node("a", canbus.NodeConfig(tx_queue_frames=1000))
+    bus.add_node("r", rows=True)
+    for k in range(canbus.RB_CAP + 10):
+        bus.send("a", can.Message(arbitration_id=0x100, is_extended_id=False, data=bytes([k & 0xFF])), 0.0)
+    bus.run_until(1.0)
+    count, rbi, _, rbd = bus.take_rows("r")
+    assert count == canbus.RB_CAP and bus.nodes["r"].rx_overflow == 10 and bus.nodes["r"].rx_frames == canbus.RB_CAP
+    assert [int(rbd[k, 0]) for k in range(3)] == [0, 1, 2]  # the oldest are kept, in order
+    assert bus.stats(1.0)["nodes"][1]["rx_overflow"] == 10
+
+
+def test_the_firmware_steps_the_same_on_rows_as_on_messages():
+    """Two cores on one closed loop's controller frames, one through step, one through step_rows:
+    identical frames out, tick by tick, through enable, a move and an impact."""
+    from joint_firmware.core import Firmware
+    from hil_sim.loop import firmware_config
+    sc = scenario.load("hand_impact", {"duration_s": "0.8"})
+    loop = Loop(sc)
+    twin = Firmware(firmware_config(sc))
+    compared = 0
+    orig = loop.fw.step_rows
+
+    def both(count, rows, data, late, tick):
+        msgs = [can.Message(arbitration_id=int(rows[i, wire.ROW_FID]), is_extended_id=False,
+                            is_fd=bool(rows[i, wire.ROW_FD]), bitrate_switch=bool(rows[i, wire.ROW_BRS]),
+                            data=bytes(data[i, :rows[i, wire.ROW_N]])) for i in range(count)]
+        late_msgs = [m for m, x in zip(msgs, late[:count]) if x]
+        on_time = [m for m, x in zip(msgs, late[:count]) if not x]
+        out = [(m.arbitration_id, bytes(m.data), m.is_fd) for m in twin.step(on_time, tick, late_msgs)]
+        orig(count, rows, data, late, tick)
+        mine = [(m.arbitration_id, bytes(m.data), m.is_fd) for m in loop.fw.tx_messages()]
+        assert mine == out, tick
+        nonlocal compared
+        compared += len(out)
+
+    loop.fw.step_rows = both
+    loop.run()
+    assert compared > 1000 and twin.state == loop.fw.state and twin.counters == loop.fw.counters
+    assert any(e[1].startswith("collision") for e in twin.events)
+
+
+def test_the_loop_runs_the_same_on_row_nodes_as_on_python_nodes():
+    """hand_impact for 0.5 s on the default bus (row nodes: the row path) and on a bus whose nodes are
+    Python nodes (the message path): the same frames, at the same times, and the same plant."""
+    sc = scenario.load("hand_impact", {"duration_s": "0.5"})
+    rows = Loop(sc)
+    real = make_bus(sc, sc.robot.n)
+    plain = TimedBus(real.bitrate, real.data_bitrate, real.cycle_s, real.cyclic_ids)
+    for name, node in real.nodes.items():
+        plain.add_node(name, node.cfg, node.accept)
+    msgs = Loop(sc, bus=plain)
+    assert rows._rows and not msgs._rows
+    seen = {}
+    for lp in (rows, msgs):
+        out = seen[id(lp)] = []
+        lp.bus.add_tap(lambda m, s, out=out: out.append((s, _key(m))))
+        lp.run()
+    assert len(seen[id(rows)]) > 5000 and seen[id(rows)] == seen[id(msgs)]
+    assert np.array_equal(rows.plant.x, msgs.plant.x)
+    assert rows.bus.stats(0.5) == msgs.bus.stats(0.5)
