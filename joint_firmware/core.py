@@ -313,50 +313,47 @@ class Firmware:
             self._grow_rx(count)
         if not count:
             return 0, msgs
-        ints, datas = [], []
-        for m in msgs:
+        rows, data = self._rx_rows, self._rx_data
+        for i, m in enumerate(msgs):
             d = m.data or b""
             n = len(d)
             if m.is_error_frame or n > 64:
-                ints += (-1, 0, 0, 0, 0, 0, 0, 0, 0)
+                rows[i, wire.ROW_FID], rows[i, wire.ROW_N] = -1, 0
                 continue
-            ints += (m.arbitration_id, m.is_extended_id, m.is_fd, m.bitrate_switch, m.error_state_indicator,
-                     m.is_remote_frame, m.dlc, n, 0)
-            datas.append(bytes(d).ljust(64, b"\0"))
-        self._rx_rows[:count] = np.array(ints, dtype=np.int64).reshape(count, wire.ROW_COLS)
-        if datas:
-            ok = self._rx_rows[:count, wire.ROW_FID] >= 0
-            self._rx_data[:count][ok] = np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(-1, 64)
-        self._rx_late[:count] = 0
-        self._rx_late[:len(late_frames)] = 1
+            rows[i] = (m.arbitration_id, m.is_extended_id, m.is_fd, m.bitrate_switch, m.error_state_indicator,
+                       m.is_remote_frame, m.dlc, n, 0)
+            if n:
+                data[i, :n] = np.frombuffer(d, dtype=np.uint8)
+        late = self._rx_late
+        late[:count] = 0
+        if late_frames:
+            late[:len(late_frames)] = 1
         return count, msgs
 
     def _receive(self, count: int, rows: np.ndarray, data: np.ndarray, late: np.ndarray,
                  msgs: list[can.Message] | None) -> None:
-        """Sort the frames (kernels.gather): joint streams to the compiled front end, host requests to the
+        """Sort the frames (kernels.front_rows: gather, then front): joint streams to the compiled front end, host requests to the
         queue, the rest counted as foreign (SYNC echoes, our own frames on a shared bus, other nodes)."""
         if count > self._rx_cap:
             self._grow_rx(count)
-        g = self._g
-        kernels.gather(count, rows, data, late, self._stream_of, self.n, self._meta, self._blob, self._host_rows, g)
-        n_meta, n_blob, n_host, rx, n_late, foreign = g.tolist()
-        counters = self.counters
-        counters["frames_rx"] += rx
-        counters["frames_late"] += n_late
-        counters["frames_foreign"] += foreign
-        for i in self._host_rows[:n_host].tolist():
-            self.host_queue.append(msgs[i] if msgs is not None else protocol.message(
-                int(rows[i, wire.ROW_FID]), bytes(data[i, :rows[i, wire.ROW_N]]), self.tick * self.dt,
-                bool(rows[i, wire.ROW_FD])))
-        fs = self._fs
+        g, fs = self._g, self._fs
         bad_before = int(fs[kernels.FS_FRAMES_BAD])
         fs[kernels.FS_INIT] = int(self.sm.state is State.INIT)
         fs[kernels.FS_SENSORS_VALID] = int(self.sensors_valid)
         fs[kernels.FS_TICK] = self.tick
-        kernels.front(self._meta[:2 * n_meta], self._blob[:n_blob],
-                      self._sens_li, self._sens_lf, self._aux_li, self._aux_lf, self._crc, self._mon, self._ji,
-                      self._jf, fs, self._ff, _FRONT_CODES, _E2E_CODES, self.q, self.dq, self.theta, self.dtheta,
-                      self.tau_J, self._phys, self._q_meas, self._theta_meas, self._causes)
+        kernels.front_rows(count, rows, data, late, self._stream_of, self._meta, self._blob, self._host_rows, g,
+                           self._sens_li, self._sens_lf, self._aux_li, self._aux_lf, self._crc, self._mon, self._ji,
+                           self._jf, fs, self._ff, _FRONT_CODES, _E2E_CODES, self.q, self.dq, self.theta,
+                           self.dtheta, self.tau_J, self._phys, self._q_meas, self._theta_meas, self._causes)
+        _, _, n_host, rx, n_late, foreign = g.tolist()
+        counters = self.counters
+        counters["frames_rx"] += rx
+        counters["frames_late"] += n_late
+        counters["frames_foreign"] += foreign
+        for i in self._host_rows[:n_host].tolist() if n_host else ():
+            self.host_queue.append(msgs[i] if msgs is not None else protocol.message(
+                int(rows[i, wire.ROW_FID]), bytes(data[i, :rows[i, wire.ROW_N]]), self.tick * self.dt,
+                bool(rows[i, wire.ROW_FD])))
         counters["frames_bad"] += int(fs[kernels.FS_FRAMES_BAD]) - bad_before
 
     # ---- 2. fault checks
@@ -458,9 +455,10 @@ class Firmware:
 
     def tx_messages(self) -> list[can.Message]:
         """This tick's frames as python-can messages (on an FD bus each goes as FD with bit-rate switch)."""
-        t, ids, lens, fd, data = self.tick * self.dt, self.tx_ids.tolist(), self.tx_len.tolist(), self.tx_fd, \
-            self.tx_data
-        return [protocol.message(ids[i], data[i, :lens[i]], t, bool(fd[i])) for i in range(self.tx_count)]
+        c = self.tx_count
+        t, ids, lens, fd, data = self.tick * self.dt, self.tx_ids[:c].tolist(), self.tx_len[:c].tolist(), \
+            self.tx_fd[:c].tolist(), self.tx_data
+        return [protocol.message(ids[i], data[i, :lens[i]].tobytes(), t, fd[i] != 0) for i in range(c)]
 
     def _tx(self, msgs) -> None:
         """Frames made by the codecs (responses, events, the state telemetry) into the tick's rows."""

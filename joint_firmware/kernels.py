@@ -188,6 +188,16 @@ def gather(count, rows, data, late, stream_of, n, meta, blob, host, g):
 
 
 @njit
+def front_rows(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
+               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes):
+    """gather, then front on what it sorted: the receive of a tick in one call."""
+    n = ji.shape[0]
+    gather(count, rows, data, late, stream_of, n, meta, blob, host, g)
+    front(meta[:2 * g[G_META]], blob[:g[G_BLOB]], sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff, codes,
+          e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes)
+
+
+@njit
 def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff, codes, e2e_codes,
           q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes):
     """The tick up to the fault decision: receive, supervise the streams, measure, check every fault.
