@@ -989,11 +989,11 @@ class TimedBus:
     def _message(self, slot: int) -> can.Message:
         """The message of a pending frame: the one it was queued with, or made from its row."""
         pi = self._pi[slot].tolist()
-        if pi[P_BABBLE] >= 0:
-            return self._babble_msg(slot)
         if self._mseq[slot] == pi[P_SEQ]:
             return self._msgs[slot]
-        if _plain(pi[P_EXT], pi[P_REMOTE], pi[P_ESI], pi[P_FD], pi[P_BRS], pi[P_DLC], pi[P_N]):
+        if pi[P_BABBLE] >= 0:  # a copy of the babbler's frame, made when first wanted
+            msg = self._babble_msg(slot)
+        elif _plain(pi[P_EXT], pi[P_REMOTE], pi[P_ESI], pi[P_FD], pi[P_BRS], pi[P_DLC], pi[P_N]):
             msg = protocol.message(pi[P_FID], bytes(self._pdata[slot, :pi[P_N]]), float(self._pf[slot]), bool(pi[P_FD]))
         else:
             msg = can.Message(timestamp=float(self._pf[slot]), arbitration_id=pi[P_FID], is_extended_id=bool(pi[P_EXT]),

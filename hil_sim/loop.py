@@ -296,9 +296,11 @@ class Loop:
         bus, fw = self.bus, self.fw
         count, rbi, rbt, rbd = bus.take_rows(NODE_CONTROLLER)
         opened = math.inf if self.sync_rx_s is None else self.sync_rx_s
-        late = self._is_sensor[rbi[:count, canbus.RB_FID]] & (rbt[:count] < opened)
+        fids = rbi[:count, canbus.RB_FID]
+        # an extended ID is never a sensor frame (masked so that it indexes the table of standard IDs)
+        late = self._is_sensor[fids & 0x7FF] & (rbi[:count, canbus.RB_EXT] == 0) & (rbt[:count] < opened)
         if late.any():
-            for fid in rbi[:count, canbus.RB_FID][late].tolist():
+            for fid in fids[late].tolist():
                 bus.count_late(fid)
             self.late_frames += int(late.sum())
         fw.step_rows(count, rbi, rbd, late.view(np.uint8), k)  # the flags as the firmware's uint8 rows

@@ -154,3 +154,24 @@ def test_the_loop_runs_the_same_on_row_nodes_as_on_python_nodes():
     assert len(seen[id(rows)]) > 5000 and seen[id(rows)] == seen[id(msgs)]
     assert np.array_equal(rows.plant.x, msgs.plant.x)
     assert rows.bus.stats(0.5) == msgs.bus.stats(0.5)
+
+
+def test_extended_and_remote_frames_reach_the_row_controller_as_foreign_never_as_sensor_frames():
+    """An outside node sends extended frames (one with a sensor frame's number as its ID) and a remote
+    frame during a run: the controller takes them as foreign, none counts as a late sensor frame, and
+    the run goes on as without them."""
+    from joint_firmware import protocol
+    sc = scenario.load("hand_impact", {"duration_s": "0.05"})
+    lp, ref = Loop(sc), Loop(sc)
+    sensor = protocol.joint_frame("JOINT_SENSORS", 1).frame_id
+    for k in range(10):
+        t = 0.0007 + k * 0.004  # after the sensor deadline, at the lowest priorities: they delay nothing that counts
+        alias = (0x7FF << 18) | sensor  # its low 11 bits are JOINT_SENSORS_1's ID
+        lp.bus.send("outside", can.Message(arbitration_id=alias, is_extended_id=True, data=bytes(8)), t)
+        lp.bus.send("outside", can.Message(arbitration_id=0x1FFFFF0 + k, is_extended_id=True, data=bytes(4)), t)
+        lp.bus.send("outside", can.Message(arbitration_id=0x7F0, is_extended_id=False, is_remote_frame=True, dlc=2), t)
+    lp.run()
+    ref.run()
+    assert lp.fw.counters["frames_foreign"] - ref.fw.counters["frames_foreign"] == 30
+    assert lp.fw.counters["frames_late"] == ref.fw.counters["frames_late"] and lp.late_frames == ref.late_frames
+    assert lp.fw.state == ref.fw.state and lp.fw.counters["frames_bad"] == ref.fw.counters["frames_bad"]
