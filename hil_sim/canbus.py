@@ -103,12 +103,23 @@ RB_CAP = 256  # frames a row node can hold between two reads (a receive FIFO); b
 # bus scalars: bs float64, bi int64
 B_FREE, B_RUN_START, B_T_END, B_BIT, B_DBIT, B_INFL_EOF, B_PICK_START = range(7)
 BS_LEN = 7
-B_INFL, B_RUN_CRED, B_ANY_OFF, B_ANY_REC, B_ERRORS, B_FRAMES, B_NNODES, B_SEQ, B_PICK, B_NEV, B_TAPS, B_DELIVERED = \
-    range(12)
-BI_LEN = 12
+B_INFL, B_RUN_CRED, B_ANY_OFF, B_ANY_REC, B_ERRORS, B_FRAMES, B_NNODES, B_SEQ, B_PICK, B_NEV, B_TAPS, B_DELIVERED, \
+    B_LOG, B_NLOG = range(14)
+BI_LEN = 14
 N_STD_IDS = 2048
-# events for the Python side, in bus order: ev (E, 3) int64 kind, slot or node, node; evt (E, 2) times
+# events for the Python side, in bus order: ev (E, EV_COLS) int64: kind, slot or node, node or the bus-off
+# mask; for a frame also its sequence number, sender, ID, flags (EF_*), DLC << 8 | length; evt (E, 2) times
 EV_SENT, EV_DELIVER, EV_ERROR, EV_BUSOFF = range(4)
+EV_KIND, EV_A, EV_B, EV_SEQ, EV_SENDER, EV_FID, EV_FLAGS, EV_LEN = range(8)
+EV_COLS = 8
+EF_EXT, EF_FD, EF_BRS, EF_ESI, EF_REMOTE, EF_WATCHED = 1, 2, 4, 8, 16, 32
+EF_ERROR = 64  # in the frame log: an error frame
+EF_BABBLE_SHIFT = 8  # flags >> 8: the babbler's index + 1 (0: not a babbler's frame)
+# the frame log (row taps): every delivery and error frame in bus order; lgi (L, LG_COLS) int64, lgt (L,),
+# lgd (L, 64) payloads
+LG_FID, LG_FLAGS, LG_DLC, LG_N, LG_SENDER = range(5)
+LG_COLS = 5
+LG_CAP = 512
 # what a run returned for
 RUN_DONE, RUN_WATCH, RUN_DECIDE, RUN_FULL = range(4)
 # what enqueue returned besides a slot
@@ -125,9 +136,42 @@ def arbitration_int(msg: can.Message) -> int:
 @njit(inline="always")
 def _emit(bi, ev, evt, kind, a, b, t0, t1):
     k = bi[B_NEV]
-    ev[k, 0], ev[k, 1], ev[k, 2] = kind, a, b
+    ev[k, EV_KIND], ev[k, EV_A], ev[k, EV_B] = kind, a, b
     evt[k, 0], evt[k, 1] = t0, t1
     bi[B_NEV] = k + 1
+
+
+@njit
+def _log(bi, lgi, lgt, lgd, pi, pdata, slot, t, error_node):
+    """Append a delivered frame (error_node < 0) or an error frame (seen by error_node) to the frame log."""
+    k = bi[B_NLOG]
+    lgt[k] = t
+    if error_node >= 0:
+        lgi[k, LG_FID], lgi[k, LG_FLAGS], lgi[k, LG_DLC], lgi[k, LG_N], lgi[k, LG_SENDER] = 0, EF_ERROR, 0, 0, error_node
+    else:
+        lgi[k, LG_FID], lgi[k, LG_DLC], lgi[k, LG_N], lgi[k, LG_SENDER] = pi[slot, P_FID], pi[slot, P_DLC], \
+            pi[slot, P_N], pi[slot, P_NODE]
+        lgi[k, LG_FLAGS] = (EF_EXT if pi[slot, P_EXT] else 0) | (EF_FD if pi[slot, P_FD] else 0) | (
+            EF_BRS if pi[slot, P_BRS] else 0) | (EF_ESI if pi[slot, P_ESI] else 0) | (
+            EF_REMOTE if pi[slot, P_REMOTE] else 0)
+        for i in range(pi[slot, P_N]):
+            lgd[k, i] = pdata[slot, i]
+    bi[B_NLOG] = k + 1
+
+
+@njit(inline="always")
+def _emit_frame(bi, ev, evt, kind, slot, b, t0, t1, pi):
+    """An event about the frame in slot, with what the Python side needs to make its message."""
+    k = bi[B_NEV]
+    _emit(bi, ev, evt, kind, slot, b, t0, t1)
+    ev[k, EV_SEQ], ev[k, EV_SENDER], ev[k, EV_FID] = pi[slot, P_SEQ], pi[slot, P_NODE], pi[slot, P_FID]
+    flags = (EF_EXT if pi[slot, P_EXT] else 0) | (EF_FD if pi[slot, P_FD] else 0) | (
+        EF_BRS if pi[slot, P_BRS] else 0) | (EF_ESI if pi[slot, P_ESI] else 0) | (
+        EF_REMOTE if pi[slot, P_REMOTE] else 0) | (EF_WATCHED if pi[slot, P_WATCHED] else 0)
+    if pi[slot, P_BABBLE] >= 0:
+        flags |= (pi[slot, P_BABBLE] + 1) << EF_BABBLE_SHIFT
+    ev[k, EV_FLAGS] = flags
+    ev[k, EV_LEN] = (pi[slot, P_DLC] << 8) | pi[slot, P_N]
 
 
 @njit(inline="always")
@@ -221,10 +265,12 @@ def _arbitrate(t_end, pi, pf, nf, bs):
 
 
 @njit
-def _deliver(slot, eof, pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd):
+def _deliver(slot, eof, pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd):
     """The frame reaches the other nodes at its end of frame: the row nodes that accept it get it in their
-    inboxes here; the Python side gets an event when a tap, a Python node or a watcher wants the frame
-    (else the slot is free at once). True when someone watches its ID."""
+    inboxes here; the Python side gets an event when a tap, a Python node or a watcher wants the frame.
+    The slot is free at once (its payload stays until Python next queues a frame, after it has handled
+    the events; a babbler's payload is its template), but a watched frame's, which the watchers get.
+    True when someone watches its ID."""
     sender = pi[slot, P_NODE]
     fid = pi[slot, P_FID]
     std = fid < N_STD_IDS
@@ -248,9 +294,11 @@ def _deliver(slot, eof, pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd):
             ni[node, N_RBN] = k + 1
             ni[node, N_RXN] += 1
     bi[B_DELIVERED] += 1
+    if bi[B_LOG] != 0:
+        _log(bi, lgi, lgt, lgd, pi, pdata, slot, eof, -1)
     if bi[B_TAPS] != 0 or not std or pyn[fid] != 0 or pi[slot, P_WATCHED] != 0:
-        _emit(bi, ev, evt, EV_DELIVER, slot, off, eof, eof)
-    else:
+        _emit_frame(bi, ev, evt, EV_DELIVER, slot, off, eof, eof, pi)
+    if pi[slot, P_WATCHED] == 0:
         pi[slot, P_STATE] = RESERVED if pi[slot, P_BABBLE] >= 0 else FREE
     if bi[B_ANY_REC] != 0:
         # every node's controller received it without error, whatever its filter passes on
@@ -267,7 +315,7 @@ def _deliver(slot, eof, pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd):
 
 @njit
 def _transmit(start, slot, rule_corrupt, t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k, ld_tot, cycle_s,
-              cnt, latmax, acc, pyn, rbi, rbt, rbd):
+              cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd):
     """One transmission attempt from start; RUN_WATCH when it delivered a watched frame."""
     node = pi[slot, P_NODE]
     passive = ni[node, N_STATE] == S_PASSIVE
@@ -301,6 +349,8 @@ def _transmit(start, slot, rule_corrupt, t_end, pi, pf, pdata, ni, nf, bs, bi, e
             if ni[node, N_STATE] == S_PASSIVE:
                 nf[node, N_SUSPEND] = end + SUSPEND_BITS * bit
         _emit(bi, ev, evt, EV_ERROR, node, node, start + used, start + used)
+        if bi[B_LOG] != 0:
+            _log(bi, lgi, lgt, lgd, pi, pdata, slot, start + used, node)
         return RUN_DONE  # the frame stays queued (unless bus off): automatic retransmission
     pi[slot, P_STATE] = SENT
     ni[node, N_QUEUED] -= 1
@@ -322,9 +372,9 @@ def _transmit(start, slot, rule_corrupt, t_end, pi, pf, pdata, ni, nf, bs, bi, e
         if lat > latmax[fid]:
             latmax[fid] = lat
     else:
-        _emit(bi, ev, evt, EV_SENT, slot, node, eof, lat)
+        _emit_frame(bi, ev, evt, EV_SENT, slot, node, eof, lat, pi)
     if eof <= t_end:
-        if _deliver(slot, eof, pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd):
+        if _deliver(slot, eof, pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd):
             return RUN_WATCH
     else:
         bi[B_INFL] = slot
@@ -364,7 +414,7 @@ def _feed_babblers(pi, pf, pdata, ni, bs, bi, bab, bab_t, tpl_i, tpl_data):
 
 @njit
 def bus_run(t_end, need_decision, decision, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data, ev, evt,
-            ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd):
+            ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd):
     """Arbitrate, transmit and deliver every frame that starts before t_end, writing events for the Python
     side. Returns RUN_DONE when the window is done; RUN_WATCH after a delivery someone watches (it may
     queue new frames), RUN_DECIDE when a transmission needs Python's fault rules (pick in bi[B_PICK]),
@@ -375,15 +425,15 @@ def bus_run(t_end, need_decision, decision, pi, pf, pdata, ni, nf, bs, bi, bab, 
         slot = bi[B_PICK]
         bi[B_PICK] = -1
         if _transmit(bs[B_PICK_START], slot, decision, t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k,
-                     ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd) == RUN_WATCH:
+                     ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd) == RUN_WATCH:
             return RUN_WATCH
     elif bi[B_INFL] >= 0 and bs[B_INFL_EOF] <= t_end:
         slot = bi[B_INFL]
         bi[B_INFL] = -1
-        if _deliver(slot, bs[B_INFL_EOF], pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd):
+        if _deliver(slot, bs[B_INFL_EOF], pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd):
             return RUN_WATCH
     while bi[B_INFL] < 0:
-        if bi[B_NEV] >= room:
+        if bi[B_NEV] >= room or bi[B_NLOG] >= lgi.shape[0] - 4:
             return RUN_FULL
         if bab.shape[0] and not _feed_babblers(pi, pf, pdata, ni, bs, bi, bab, bab_t, tpl_i, tpl_data):
             return RUN_FULL
@@ -395,7 +445,7 @@ def bus_run(t_end, need_decision, decision, pi, pf, pdata, ni, nf, bs, bi, bab, 
             bs[B_PICK_START] = start
             return RUN_DECIDE
         if _transmit(start, slot, False, t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k, ld_tot, cycle_s,
-                     cnt, latmax, acc, pyn, rbi, rbt, rbd) == RUN_WATCH:
+                     cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd) == RUN_WATCH:
             return RUN_WATCH
     if bi[B_INFL] < 0:
         _credit_recessive(t_end, ni, nf, bs, bi)  # the bus idles to the window's end
@@ -738,7 +788,11 @@ class TimedBus:
         self._bs[B_BIT], self._bs[B_DBIT] = 1.0 / self.bitrate, 1.0 / self.data_bitrate
         self._bi = np.zeros(BI_LEN, dtype=np.int64)
         self._bi[B_INFL] = self._bi[B_PICK] = -1
-        self._ev = np.zeros((self._EVENTS, 3), dtype=np.int64)
+        self._ev = np.zeros((self._EVENTS, EV_COLS), dtype=np.int64)
+        self._lgi = np.zeros((LG_CAP, LG_COLS), dtype=np.int64)
+        self._lgt = np.zeros(LG_CAP)
+        self._lgd = np.zeros((LG_CAP, 64), dtype=np.uint8)
+        self.row_taps: list[Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]] = []
         self._evt = np.zeros((self._EVENTS, 2))
         self._bab_synced = 0
         self._bab = np.zeros((0, 3), dtype=np.int64)
@@ -862,6 +916,13 @@ class TimedBus:
         self.taps.append(tap)
         self._tap_ids.append(ids)
         self._pyn_dirty = True
+
+    def add_row_tap(self, tap: Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]) -> None:
+        """Call tap(count, rows, times, payloads) with every delivered frame and error frame in bus order, in
+        batches (rows of LG_* columns, flags EF_*; valid during the call): a recorder that needs no
+        python-can message per frame."""
+        self.row_taps.append(tap)
+        self._bi[B_LOG] = 1
 
     def watch(self, frame_id: int, callback: Callable[[can.Message, float], None]) -> None:
         """Call back at each delivery of this ID (the joint modules sample on SYNC this way)."""
@@ -1020,8 +1081,13 @@ class TimedBus:
             status = bus_run(t_end, need, decision, self._pi, self._pf, self._pdata, self._ni, self._nf,
                              self._bs, self._bi, self._bab, self._bab_t, self._tpl_i, self._tpl_data,
                              self._ev, self._evt, ld.ring_v, ld.ring_k, ld.tot, ld.cycle_s, self._cnt, self._latmax,
-                             self._acc, self._pyn, self._rbi, self._rbt, self._rbd)
+                             self._acc, self._pyn, self._rbi, self._rbt, self._rbd, self._lgi, self._lgt, self._lgd)
             watched = self._handle_events() if self._bi[B_NEV] else None
+            if self._bi[B_NLOG]:
+                count = int(self._bi[B_NLOG])
+                self._bi[B_NLOG] = 0
+                for tap in self.row_taps:
+                    tap(count, self._lgi, self._lgt, self._lgd)
             if status == RUN_DONE:
                 return
             decision = False
@@ -1049,40 +1115,45 @@ class TimedBus:
     def _handle_events(self) -> tuple[int, float] | None:
         """The Python side of the events of the last run, in order: statistics, Python inboxes, taps.
         Returns (slot, eof) of a final watched delivery, whose watchers the caller runs."""
-        ev, evt, nodes = self._ev, self._evt, self._node_list
+        nodes, msgs, mseq, ni = self._node_list, self._msgs, self._mseq, self._ni
         watched = None
         n_ev = int(self._bi[B_NEV])
-        for k, (kind, a, b) in enumerate(ev[:n_ev].tolist()):
-            if kind == EV_SENT:  # an extended ID's statistics
-                fid = int(self._pi[a, P_FID])
-                self._count_ext[fid] += 1
-                lat = float(evt[k, 1])
-                if lat > self._latency_ext[fid]:
-                    self._latency_ext[fid] = lat
-            elif kind == EV_DELIVER:
-                eof = float(evt[k, 0])
-                msg = self._message(a)
-                msg.timestamp = eof
-                sender = int(self._pi[a, P_NODE])
-                fid = msg.arbitration_id
-                receivers = self._receivers.get(fid)
+        times = self._evt[:n_ev].tolist()
+        for k, (kind, a, b, seq, sender, fid, flags, lens) in enumerate(self._ev[:n_ev].tolist()):
+            if kind == EV_DELIVER:
+                eof = times[k][0]
+                if mseq[a] == seq:
+                    msg = msgs[a]
+                    msg.timestamp = eof
+                else:
+                    msg = self._event_message(a, fid, flags, lens, eof)
+                receivers = self._receivers.get(fid if not flags & EF_EXT else -1 - fid)
                 if receivers is None:
-                    receivers = self._receivers[fid] = [n for n in nodes if not n.rows and n.accepts(fid)]
+                    receivers = self._receivers[fid if not flags & EF_EXT else -1 - fid] = [
+                        n for n in nodes if not n.rows and n.accepts(fid)]
                 for node in receivers:
                     if node.index == sender or (b >> node.index) & 1:
                         continue
                     node.inbox.append(msg)
-                    self._ni[node.index, N_RXN] += 1
-                name = nodes[sender].name
-                for tap, ids in zip(self.taps, self._tap_ids):
-                    if ids is None or fid in ids:
-                        tap(msg, name)
-                if self._pi[a, P_WATCHED] and k == n_ev - 1:
-                    watched = (a, eof)  # the last event of a RUN_WATCH return
-                else:
-                    self._take(a)
+                    ni[node.index, N_RXN] += 1
+                if self.taps:
+                    name = nodes[sender].name
+                    for tap, ids in zip(self.taps, self._tap_ids):
+                        if ids is None or fid in ids:
+                            tap(msg, name)
+                if flags & EF_WATCHED:
+                    msgs[a], mseq[a] = msg, seq
+                    if k == n_ev - 1:
+                        watched = (a, eof)  # the last event of a RUN_WATCH return
+                    else:
+                        self._take(a)
+            elif kind == EV_SENT:  # an extended ID's statistics
+                self._count_ext[fid] += 1
+                lat = times[k][1]
+                if lat > self._latency_ext[fid]:
+                    self._latency_ext[fid] = lat
             elif kind == EV_ERROR:
-                err = can.Message(timestamp=float(evt[k, 0]), is_error_frame=True, arbitration_id=0,
+                err = can.Message(timestamp=times[k][0], is_error_frame=True, arbitration_id=0,
                                   is_extended_id=False, dlc=0, data=b"")
                 for tap, ids in zip(self.taps, self._tap_ids):
                     if ids is None:
@@ -1090,6 +1161,20 @@ class TimedBus:
             elif kind == EV_BUSOFF:
                 nodes[a].inbox.clear()
         return watched
+
+    def _event_message(self, slot: int, fid: int, flags: int, lens: int, eof: float) -> can.Message:
+        """The message of a delivered frame queued as a row or a babbler's, from its event and payload."""
+        b = flags >> EF_BABBLE_SHIFT
+        if b:
+            m = self.babblers[b - 1].msg
+            return can.Message(arbitration_id=m.arbitration_id, is_extended_id=m.is_extended_id, data=m.data,
+                               timestamp=eof)
+        n, dlc, fd = lens & 0xFF, lens >> 8, bool(flags & EF_FD)
+        if not flags & (EF_EXT | EF_REMOTE | EF_ESI) and fd == bool(flags & EF_BRS) and dlc == n:
+            return protocol.message(fid, self._pdata[slot, :n].tobytes(), eof, fd)
+        return can.Message(timestamp=eof, arbitration_id=fid, is_extended_id=bool(flags & EF_EXT),
+                           is_remote_frame=bool(flags & EF_REMOTE), dlc=dlc, data=self._pdata[slot, :n].tobytes(),
+                           is_fd=fd, bitrate_switch=bool(flags & EF_BRS), error_state_indicator=bool(flags & EF_ESI))
 
     def _sync_babblers(self) -> None:
         """Babblers added since the last run: their template frames and reserved slots into the arrays."""
@@ -1152,6 +1237,22 @@ class TimedBus:
                 "late_frames": sum(self.late_by_id.values()), "error_frames": self.error_frames,
                 "nodes": [{"name": n.name, "state": n.state.value, "tec": n.tec, "rec": n.rec}
                           for n in self._node_list]}
+
+
+def log_messages(count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> list[can.Message]:
+    """A row tap's batch as python-can messages (an error frame as python-can flags one)."""
+    out = []
+    for k, (fid, flags, dlc, n, _) in enumerate(lgi[:count].tolist()):
+        t = float(lgt[k])
+        if flags & EF_ERROR:
+            out.append(can.Message(timestamp=t, is_error_frame=True, arbitration_id=0, is_extended_id=False, dlc=0,
+                                   data=b""))
+        else:
+            out.append(can.Message(timestamp=t, arbitration_id=fid, is_extended_id=bool(flags & EF_EXT),
+                                   is_remote_frame=bool(flags & EF_REMOTE), dlc=dlc, data=lgd[k, :n].tobytes(),
+                                   is_fd=bool(flags & EF_FD), bitrate_switch=bool(flags & EF_BRS),
+                                   error_state_indicator=bool(flags & EF_ESI)))
+    return out
 
 
 def _plain(ext: int, remote: int, esi: int, fd: int, brs: int, dlc: int, n: int) -> bool:

@@ -30,11 +30,14 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import can
+import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from host_tools.mcap_io import CAN_SCHEMA, frame_json
 from joint_firmware import params as P
 from joint_firmware import protocol
+
+from .canbus import LG_COLS, log_messages
 
 LIBRARY = "joint-collision-sim hil_sim.recorder"
 CHUNK_BYTES = 32 * 1024
@@ -150,6 +153,11 @@ class McapRecorder:
         self.messages += 1
 
     # ---- the bus tap
+    def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
+        """A timed bus's row-tap batch (TimedBus.add_row_tap): each frame as `frame` records it."""
+        for msg in log_messages(count, lgi, lgt, lgd):
+            self.frame(msg)
+
     def frame(self, msg: can.Message, channel: str = "hil") -> None:
         t = msg.timestamp
         data = bytes(msg.data)
@@ -245,7 +253,7 @@ def read_messages(path: str | Path):
 
 
 # ---- the same recorder on the second core
-_FRAME, _TRUTH, _STATS, _FAULT_ENTRY = range(4)
+_FRAME, _TRUTH, _STATS, _FAULT_ENTRY, _FRAMES = range(5)
 _BATCH_ITEMS = 256  # about 20 ticks of a 7-joint loop per pipe write
 
 
@@ -306,6 +314,10 @@ class RecorderProcess:
         self._add((_FRAME, msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
                    msg.is_remote_frame, msg.is_error_frame, msg.dlc, bytes(msg.data), channel))
 
+    def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
+        """A row-tap batch (TimedBus.add_row_tap), sent as its arrays' bytes: no message per frame here."""
+        self._add((_FRAMES, count, lgi[:count].tobytes(), lgt[:count].tobytes(), lgd[:count].tobytes()))
+
     def truth(self, t_s: float, tau_ext_Nm, contacts) -> None:
         self._add((_TRUTH, t_s, [float(x) for x in tau_ext_Nm], [
             (c.name, c.link, [float(x) for x in c.force_N], c.force_mag_N, c.in_contact) for c in contacts]))
@@ -346,6 +358,10 @@ def _apply(rec: McapRecorder, item: tuple) -> None:
         _, t, fid, ext, fd, brs, rtr, err, dlc, data, channel = item
         rec.frame(can.Message(timestamp=t, arbitration_id=fid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs,
                               is_remote_frame=rtr, is_error_frame=err, dlc=dlc, data=data), channel)
+    elif kind == _FRAMES:
+        _, count, lgi, lgt, lgd = item
+        rec.frame_rows(count, np.frombuffer(lgi, dtype=np.int64).reshape(count, LG_COLS), np.frombuffer(lgt),
+                       np.frombuffer(lgd, dtype=np.uint8).reshape(count, 64))
     elif kind == _TRUTH:
         _, t, tau_ext, contacts = item
         rec.truth(t, tau_ext, [SimpleNamespace(name=name, link=link, force_N=force, force_mag_N=mag, in_contact=on)

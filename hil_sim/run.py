@@ -204,7 +204,10 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
     try:
         if out is not None:
             rec = RecorderProcess(out, sc.robot.n, sc.firmware_params, metadata=run_metadata(sc))
-            loop.bus.add_tap(lambda m, s: rec.frame(m))
+            if hasattr(loop.bus, "add_row_tap"):
+                loop.bus.add_row_tap(rec.frame_rows)  # no python-can message per frame in this process
+            else:
+                loop.bus.add_tap(lambda m, s: rec.frame(m))
         if log is not None:
             writer = can.Logger(str(log))
             loop.bus.add_tap(lambda m, s: writer.on_message_received(m))

@@ -161,6 +161,10 @@ def test_the_recorder_process_writes_the_same_bytes_as_the_in_process_recorder(t
     calls = []
 
     class Spy(RecorderProcess):
+        def frame_rows(self, count, lgi, lgt, lgd):
+            calls.append(("frame_rows", count, lgi[:count].copy(), lgt[:count].copy(), lgd[:count].copy()))
+            super().frame_rows(count, lgi, lgt, lgd)
+
         def frame(self, msg, channel="hil"):
             calls.append(("frame", can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
                                                is_extended_id=msg.is_extended_id, is_fd=msg.is_fd,
@@ -190,7 +194,7 @@ def test_the_recorder_process_writes_the_same_bytes_as_the_in_process_recorder(t
     finally:
         run_mod.RecorderProcess = orig
     kinds = {c[0] for c in calls}
-    assert len(calls) > 1000 and kinds == {"frame", "truth", "bus_stats", "injected_fault"}
+    assert len(calls) > 1000 and kinds == {"frame_rows", "truth", "bus_stats", "injected_fault"}  # a timed bus
     # WHEN the same calls go to the recorder in this process
     from types import SimpleNamespace
     rec = McapRecorder(tmp_path / "inproc.mcap", sc.robot.n, sc.firmware_params, metadata=run_mod.run_metadata(sc))
@@ -202,6 +206,28 @@ def test_the_recorder_process_writes_the_same_bytes_as_the_in_process_recorder(t
     rec.close()
     # THEN the two files are the same bytes
     assert (tmp_path / "child.mcap").read_bytes() == (tmp_path / "inproc.mcap").read_bytes()
+
+
+def test_the_row_tap_records_the_same_bytes_as_a_tap_of_messages(tmp_path):
+    """A faulted run (CRC errors: error frames in the log) recorded through the timed bus's row tap and,
+    in the same run, through a tap of python-can messages: the two MCAP files are the same bytes."""
+    from hil_sim.loop import Loop
+    from hil_sim.recorder import McapRecorder
+    from hil_sim.faults import FaultInjector
+    sc = scenario.load("bus_off_joint", {"duration_s": "0.4"})
+    loop = Loop(sc)
+    injector = FaultInjector(loop, sc.faults)
+    by_rows = McapRecorder(tmp_path / "rows.mcap", sc.robot.n, sc.firmware_params)
+    by_msgs = McapRecorder(tmp_path / "msgs.mcap", sc.robot.n, sc.firmware_params)
+    loop.bus.add_row_tap(by_rows.frame_rows)
+    loop.bus.add_tap(lambda m, s: by_msgs.frame(m))
+    for k in range(int(round(sc.duration_s / sc.dt_s))):
+        injector.before_tick(k * sc.dt_s)
+        loop.tick()
+    by_rows.close()
+    by_msgs.close()
+    assert loop.bus.error_frames > 0 and by_rows.messages > 4000
+    assert (tmp_path / "rows.mcap").read_bytes() == (tmp_path / "msgs.mcap").read_bytes()
 
 
 def test_a_recording_that_cannot_be_opened_fails_at_once_with_the_path_named(tmp_path):
