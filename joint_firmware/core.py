@@ -41,6 +41,8 @@ from .sensing import EncoderSensing
 from .statemachine import ENABLED_STATES, Context, Event, StateMachine
 from .trajectory import PointToPoint
 
+_NO_FRAME = (-1,) + (0,) * (wire.ROW_COLS - 1)  # the row of an error frame, or of one longer than CAN carries
+_NO_DATA = bytes(64)
 TX_ROWS = 64  # frames one tick can send: commands (1 or n), n + 1 telemetry, responses and events
 DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX, DETAIL_BAD_LENGTH = 1, 2, 3, 4
 MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
@@ -313,17 +315,19 @@ class Firmware:
             self._grow_rx(count)
         if not count:
             return 0, msgs
-        rows, data = self._rx_rows, self._rx_data
-        for i, m in enumerate(msgs):
+        ints, datas = [], []  # built as Python lists, then two array copies (a numpy write per field costs more)
+        for m in msgs:
             d = m.data or b""
             n = len(d)
             if m.is_error_frame or n > 64:
-                rows[i, wire.ROW_FID], rows[i, wire.ROW_N] = -1, 0
+                ints += _NO_FRAME
+                datas.append(_NO_DATA)
                 continue
-            rows[i] = (m.arbitration_id, m.is_extended_id, m.is_fd, m.bitrate_switch, m.error_state_indicator,
-                       m.is_remote_frame, m.dlc, n, 0)
-            if n:
-                data[i, :n] = np.frombuffer(d, dtype=np.uint8)
+            ints += (m.arbitration_id, m.is_extended_id, m.is_fd, m.bitrate_switch, m.error_state_indicator,
+                     m.is_remote_frame, m.dlc, n, 0)
+            datas.append(bytes(d).ljust(64, b"\0"))
+        self._rx_rows[:count] = np.array(ints, dtype=np.int64).reshape(count, wire.ROW_COLS)
+        self._rx_data[:count] = np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(count, 64)
         late = self._rx_late
         late[:count] = 0
         if late_frames:
@@ -456,9 +460,9 @@ class Firmware:
     def tx_messages(self) -> list[can.Message]:
         """This tick's frames as python-can messages (on an FD bus each goes as FD with bit-rate switch)."""
         c = self.tx_count
-        t, ids, lens, fd, data = self.tick * self.dt, self.tx_ids[:c].tolist(), self.tx_len[:c].tolist(), \
-            self.tx_fd[:c].tolist(), self.tx_data
-        return [protocol.message(ids[i], data[i, :lens[i]].tobytes(), t, fd[i] != 0) for i in range(c)]
+        t, data, message = self.tick * self.dt, self.tx_data, protocol.message
+        return [message(fid, data[i, :n].tobytes(), t, fd != 0) for i, (fid, n, fd) in
+                enumerate(zip(self.tx_ids[:c].tolist(), self.tx_len[:c].tolist(), self.tx_fd[:c].tolist()))]
 
     def _tx(self, msgs) -> None:
         """Frames made by the codecs (responses, events, the state telemetry) into the tick's rows."""
@@ -471,12 +475,8 @@ class Firmware:
 
     def _tx_block(self, ids: np.ndarray, rows: np.ndarray, fd: bool) -> None:
         """Frames packed by a kernel (one row each) into the tick's rows."""
-        i, k = self.tx_count, len(ids)
-        self.tx_ids[i:i + k] = ids
-        self.tx_len[i:i + k] = rows.shape[1]
-        self.tx_fd[i:i + k] = fd
-        self.tx_data[i:i + k, :rows.shape[1]] = rows
-        self.tx_count = i + k
+        self.tx_count = wire.put_rows(self.tx_ids, self.tx_len, self.tx_fd, self.tx_data, self.tx_count, ids, rows,
+                                      1 if fd else 0)
 
     def _tick(self) -> None:
         """The tick after the receive, its frames into tx_*."""

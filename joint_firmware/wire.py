@@ -125,3 +125,18 @@ def unpack(li, lf, length, protected, crc_state, data, n, phys):
             raw -= 1 << nbits
         phys[k] = raw * lf[k, SCALE] + lf[k, OFFSET]
     return OK
+
+
+@njit
+def put_rows(ids_out, len_out, fd_out, data_out, start, ids, rows, fd):
+    """Append packed frames (one payload row each, IDs ids) to a tick's frame rows from row start on;
+    returns the new count."""
+    k = rows.shape[0]
+    w = rows.shape[1]
+    for r in range(k):
+        ids_out[start + r] = ids[r]
+        len_out[start + r] = w
+        fd_out[start + r] = fd
+        for b in range(w):
+            data_out[start + r, b] = rows[r, b]
+    return start + k
