@@ -548,6 +548,20 @@ def take_inboxes(ni, idx, rbi, rbt, lag, t0, skip_id, common_id, todo):
     return act, n, common
 
 
+@njit
+def late_flags(count, rbi, rbt, is_sensor, opened_s, late):
+    """late[i] = 1 for each received standard sensor frame (is_sensor by ID) that arrived before opened_s
+    (this cycle's SYNC reception, inf when none came); returns how many."""
+    n = 0
+    for i in range(count):
+        fid = rbi[i, RB_FID]
+        x = 1 if (rbi[i, RB_EXT] == 0 and 0 <= fid < is_sensor.shape[0] and is_sensor[fid] != 0
+                  and rbt[i] < opened_s) else 0
+        late[i] = x
+        n += x
+    return n
+
+
 class _IntField:
     def __init__(self, col: int):
         self.col = col

@@ -231,8 +231,9 @@ class Loop:
         python-can message (the bus makes one only for a tap, e.g. the recorder)."""
         bus, n, elec = self.bus, self.n, self.elec
         self._ctl = bus.nodes[NODE_CONTROLLER].index
-        self._is_sensor = np.zeros(canbus.N_STD_IDS, dtype=bool)
-        self._is_sensor[list(_SENSOR_IDS)] = True
+        self._is_sensor = np.zeros(canbus.N_STD_IDS, dtype=np.uint8)
+        self._is_sensor[list(_SENSOR_IDS)] = 1
+        self._late = np.zeros(canbus.RB_CAP, dtype=np.uint8)
         self._joint_idx = np.array([bus.nodes[joint_node(j)].index for j in range(1, n + 1)], dtype=np.int64)
         self._joint_lag = np.array([self.cfg[j].receive_to_act_s for j in range(1, n + 1)])
         self._todo = np.zeros((n * canbus.RB_CAP, 2), dtype=np.int64)
@@ -296,14 +297,13 @@ class Loop:
         bus, fw = self.bus, self.fw
         count, rbi, rbt, rbd = bus.take_rows(NODE_CONTROLLER)
         opened = math.inf if self.sync_rx_s is None else self.sync_rx_s
-        fids = rbi[:count, canbus.RB_FID]
-        # an extended ID is never a sensor frame (masked so that it indexes the table of standard IDs)
-        late = self._is_sensor[fids & 0x7FF] & (rbi[:count, canbus.RB_EXT] == 0) & (rbt[:count] < opened)
-        if late.any():
-            for fid in fids[late].tolist():
+        late = self._late
+        n_late = canbus.late_flags(count, rbi, rbt, self._is_sensor, opened, late)
+        if n_late:
+            for fid in rbi[:count, canbus.RB_FID][late[:count] != 0].tolist():
                 bus.count_late(fid)
-            self.late_frames += int(late.sum())
-        fw.step_rows(count, rbi, rbd, late.view(np.uint8), k)  # the flags as the firmware's uint8 rows
+            self.late_frames += n_late
+        fw.step_rows(count, rbi, rbd, late, k)
         m = fw.tx_count
         if m:
             self._tx_t[:m] = t_tx

@@ -57,7 +57,7 @@ def warm_bus() -> None:
 
     import can
 
-    from .canbus import Babbler, CycleLoad, FrameRule, TimedBus
+    from .canbus import Babbler, CycleLoad, FrameRule, TimedBus, late_flags
     from .canframe import frame_bits
 
     bus = TimedBus(1_000_000, 5_000_000, 1e-3, frozenset({0x100}))
@@ -85,6 +85,8 @@ def warm_bus() -> None:
     bus.take_inboxes(np.array([rows.index], dtype=np.int64), np.zeros(1), 0.001, 0x080, 0x100,
                      np.zeros((4, 2), dtype=np.int64))
     bus.receive("r")
+    count, rbi, rbt, _ = bus.take_rows("r")
+    late_flags(count, rbi, rbt, np.zeros(2048, dtype=np.uint8), 0.0, np.zeros(4, dtype=np.uint8))
     CycleLoad(1e-3).add_demand(0.0, 1e-4)
 
 
