@@ -12,11 +12,11 @@ import os
 import can
 import numpy as np
 from hypothesis import settings, strategies as st
-from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
+from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
 from host_tools import builders
 from joint_firmware import faults, protocol
-from joint_firmware.protocol import FaultCode, State, Status, Strategy
+from joint_firmware.protocol import State, Status, Strategy
 from rig import READY_Q, Rig
 
 EXAMPLES = int(os.environ.get("JCS_SOAK_EXAMPLES", "12"))
