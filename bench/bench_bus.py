@@ -8,7 +8,8 @@ Printed: both real-time factors and the wall time per tick of each (noisy: the p
 dominate and drift with the VM), then the bus on its own: the exact sequence of one run's bus
 operations (sends, SYNC-triggered sends, time steps, receives) replayed through a fresh timed and a
 fresh ideal bus, whose difference per tick is the timing model's overhead without the noise of the
-rest; and the cost of one frame-length computation.
+rest; and the cost of one frame-length computation. The loop runs the timed bus on its row path (frames
+as arrays, hil_sim/loop.py) and the ideal bus on messages; the replay is of the message API on both.
 """
 from __future__ import annotations
 
@@ -159,8 +160,13 @@ def main() -> None:
     ticks = int(round(args.seconds / sc.dt_s))
 
     def timed():
+        # the recorded operations are the message API's (record_ops's nodes are Python nodes): replay them
+        # on the same nodes (the loop's row path is in the real-time factors above)
         real = make_bus(sc, sc.robot.n)
-        return real
+        bus = TimedBus(real.bitrate, real.data_bitrate, real.cycle_s, real.cyclic_ids)
+        for name, node in real.nodes.items():
+            bus.add_node(name, node.cfg, node.accept)
+        return bus
 
     def ideal():
         return IdealBus(nodes=("controller", "host") + tuple(f"joint{j}" for j in range(1, 8)))
@@ -169,7 +175,7 @@ def main() -> None:
         walls["timed"].append(replay_ops(ops, timed))
         walls["ideal"].append(replay_ops(ops, ideal))
     t_timed, t_ideal = min(walls["timed"]) / ticks * 1e6, min(walls["ideal"]) / ticks * 1e6
-    print(f"  the bus alone, one run's {len(ops)} operations replayed (best of {len(walls['timed'])}): timed "
+    print(f"  the bus alone (message API), one run's {len(ops)} operations replayed (best of {len(walls['timed'])}): timed "
           f"{t_timed:.1f} us per tick, ideal {t_ideal:.1f} us per tick: overhead {t_timed - t_ideal:.1f} us per tick")
     bits_us, bus_us = per_frame_costs()
     print(f"  one FD frame's exact bit count: {bits_us:.2f} us; one frame through the timed bus (queue, "
