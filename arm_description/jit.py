@@ -25,6 +25,7 @@ import hashlib
 import os
 import platform
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -111,10 +112,14 @@ def _prune_old() -> None:
         shutil.rmtree(p, ignore_errors=True)
 
 
-def ensure_compiled(warm, stream=None) -> float | None:
+def ensure_compiled(warm, stream=None, split=None) -> float | None:
     """Compile (or load) every kernel before the first tick; say so when it is a compile.
 
-    Returns the seconds the compile took, or None when the cache was complete (or the JIT is off).
+    split: (warm_here, child_code) to compile on two cores: a child process runs child_code (warming the
+    other part into the same cache) while this one runs warm_here; then warm() loads it all (and compiles
+    whatever the child did not, if it failed). numba writes each cache file to a temporary name first, so
+    two processes may write the same one. Returns the seconds the compile took, or None when the cache was
+    complete (or the JIT is off).
     """
     if DISABLED:
         return None
@@ -131,6 +136,20 @@ def ensure_compiled(warm, stream=None) -> float | None:
     stream = stream or sys.stderr
     print("compiling simulation kernels, first run only ...", end="", file=stream, flush=True)
     t0 = time.perf_counter()
+    if split is not None and (os.cpu_count() or 1) > 1:
+        warm_here, child_code = split
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+            [str(Path(__file__).resolve().parent.parent), *filter(None, [os.environ.get("PYTHONPATH")])]))
+        child = subprocess.Popen([sys.executable, "-c", child_code], env=env, stdin=subprocess.DEVNULL,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            warm_here()
+        finally:
+            try:
+                child.wait(timeout=600)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
     warm()
     dt = time.perf_counter() - t0
     print(f" done in {dt:.0f} s", file=stream, flush=True)

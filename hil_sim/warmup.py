@@ -98,5 +98,15 @@ def warm_all() -> None:
     warm_bus()
 
 
+def _warm_here() -> None:
+    """The half of a cold compile this process does (the other: _CHILD, in a second process)."""
+    from joint_firmware.warmup import warm_firmware
+    warm_firmware()
+    warm_bus()
+
+
+_CHILD = "from hil_sim.warmup import warm_plant, warm_electronics; warm_plant(); warm_electronics()"
+
+
 def ensure() -> float | None:
-    return jit.ensure_compiled(warm_all)
+    return jit.ensure_compiled(warm_all, split=(_warm_here, _CHILD))
