@@ -1,6 +1,6 @@
 # Two commands on a fresh machine with only Python 3.11+ and make:
 #   make demo   creates .venv, installs the project, runs the main job (hil-sim run)
-#   make test   creates .venv if needed, installs with test extras, runs the whole suite
+#   make test   creates .venv if needed, installs with test extras, runs the whole suite on every core
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -17,7 +17,7 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/hil-sim run
 
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto
 
 soak: $(VENV)/.installed
 	JCS_SOAK_EXAMPLES=500 $(PY) -m pytest -q tests/test_firmware_stateful.py
