@@ -29,7 +29,9 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 
+from .canbus import EF_ERROR, LG_COLS, LG_SENDER, log_messages
 from .errors import ConfigError
 from .loop import Loop
 from .recorder import McapRecorder, RecorderProcess
@@ -213,6 +215,7 @@ class ServerProcess:
         child.close()
         self.sent = self.received = self.dropped = 0
         self._batch: list[tuple] = []
+        self._rows: list[tuple] = []  # row-tap batches: (count, rows bytes, times bytes, payloads bytes)
         try:
             status = self._conn.recv()
         except EOFError:
@@ -228,14 +231,24 @@ class ServerProcess:
         self._batch.append((msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
                             msg.is_remote_frame, msg.dlc, bytes(msg.data)))
 
+    def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray, skip_sender: int) -> None:
+        """A timed bus's row-tap batch (TimedBus.add_row_tap), as `publish` takes frames: without error frames
+        and without what came from the shared bus (sender index skip_sender); no python-can message here."""
+        rows = lgi[:count]
+        keep = ((rows[:, 1] & EF_ERROR) == 0) & (rows[:, LG_SENDER] != skip_sender)
+        k = int(keep.sum())
+        if k:
+            self._rows.append((k, rows[keep].tobytes(), lgt[:count][keep].tobytes(), lgd[:count][keep].tobytes()))
+
     def flush(self) -> None:
-        if self._batch:
+        if self._batch or self._rows:
+            n = len(self._batch) + sum(r[0] for r in self._rows)
             try:
-                self._conn.send(self._batch)
-                self.sent += len(self._batch)
+                self._conn.send((self._batch, self._rows))
+                self.sent += n
             except (BrokenPipeError, ConnectionResetError):
-                self.dropped += len(self._batch)
-            self._batch = []
+                self.dropped += n
+            self._batch, self._rows = [], []
 
     def poll(self) -> list[can.Message]:
         out = []
@@ -279,9 +292,14 @@ def _server_child(conn, parent_end, host: str, port: int, channel: str) -> None:
                 batch = conn.recv()
                 if batch is None:
                     break
-                for fid, ext, fd, brs, remote, dlc, data in batch:
+                frames, row_batches = batch
+                for fid, ext, fd, brs, remote, dlc, data in frames:
                     bus.send(can.Message(arbitration_id=fid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs,
                                          is_remote_frame=remote, dlc=dlc, data=data))
+                for count, lgi, lgt, lgd in row_batches:
+                    for m in log_messages(count, np.frombuffer(lgi, dtype=np.int64).reshape(count, LG_COLS),
+                                          np.frombuffer(lgt), np.frombuffer(lgd, dtype=np.uint8).reshape(count, 64)):
+                        bus.send(m)
             back = []
             while True:
                 m = bus.recv(timeout=0.0)
@@ -299,14 +317,43 @@ def _server_child(conn, parent_end, host: str, port: int, channel: str) -> None:
         bus.shutdown()
 
 
+def wait_until(deadline: float, low_cpu: bool) -> float:
+    """Wait for a tick's deadline (time.monotonic) and return the time it starts.
+
+    Between ticks the core stays busy by default: a core that sleeps goes cold on this kind of VM and the
+    next tick's work doubles (sea_impact: median 754 against 414 us). sleep(0) still lets the
+    python-can-remote server thread take the GIL; the last 200 us spin. low_cpu: sleep until
+    SLEEP_MARGIN_S before the deadline first."""
+    if low_cpu:
+        ahead = deadline - time.monotonic() - SLEEP_MARGIN_S
+        if ahead > 0.0:
+            time.sleep(ahead)
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0.0:
+            return time.monotonic()
+        if remaining > YIELD_ABOVE_S:
+            time.sleep(0)
+
+
 def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realtime_factor: float,
           duration_s: float | None, stop: threading.Event, recorder: McapRecorder | RecorderProcess | None = None,
           low_cpu: bool = False) -> dict:
     dt_wall = 1.0 / rate_hz / realtime_factor
-    loop.bus.add_tap(shared.publish)
+    # a timed bus hands every tick's frames over as arrays (its row tap): no python-can message per frame
+    # in the paced process, for the server process and for the recorder
+    rows = hasattr(loop.bus, "add_row_tap")
+    if rows and isinstance(shared, ServerProcess):
+        external = loop.bus.node("external").index  # what clients send enters here
+        loop.bus.add_row_tap(lambda count, lgi, lgt, lgd: shared.frame_rows(count, lgi, lgt, lgd, external))
+    else:
+        loop.bus.add_tap(shared.publish)
     flush = getattr(shared, "flush", None)  # a server process takes each tick's frames in one batch
     if recorder is not None:
-        loop.bus.add_tap(lambda m, s: recorder.frame(m))
+        if rows:
+            loop.bus.add_row_tap(recorder.frame_rows)
+        else:
+            loop.bus.add_tap(lambda m, s: recorder.frame(m))
     ticks = None if duration_s is None else int(round(duration_s * rate_hz))
     lateness, work = Durations(), Durations()
     overruns = 0
@@ -314,20 +361,7 @@ def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realt
     k = 0
     while not stop.is_set() and (ticks is None or k < ticks):
         deadline = t0 + k * dt_wall
-        # Between ticks the core stays busy by default: a core that sleeps goes cold on this kind of VM
-        # and the next tick's work doubles (sea_impact: median 754 against 414 us, README "Benchmarks").
-        # sleep(0) still lets the python-can-remote server thread take the GIL; the last 200 us spin.
-        if low_cpu:
-            ahead = deadline - time.monotonic() - SLEEP_MARGIN_S
-            if ahead > 0.0:
-                time.sleep(ahead)
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0.0:
-                break
-            if remaining > YIELD_ABOVE_S:
-                time.sleep(0)
-        start = time.monotonic()
+        start = wait_until(deadline, low_cpu)
         lateness.add(start - deadline)
         for m in shared.poll():
             m.timestamp = loop.t_s

@@ -266,6 +266,51 @@ def test_serve_runs_the_timed_fd_bus_for_clients_in_other_processes(tmp_path):
         proc.wait(30)
 
 
+ECHO_CLIENT = """
+import can, sys, time
+bus = can.Bus(interface="remote", channel=sys.argv[1])
+time.sleep(0.3)
+bus.send(can.Message(arbitration_id=0x7AB, is_extended_id=False, data=bytes([1, 2, 3])))
+ids = {}
+t0 = time.time()
+while time.time() - t0 < 1.5:
+    m = bus.recv(0.2)
+    if m is not None:
+        ids[m.arbitration_id] = ids.get(m.arbitration_id, 0) + 1
+bus.shutdown()
+print(__import__("json").dumps(ids))
+"""
+
+
+def test_serve_on_the_timed_bus_gives_clients_and_the_recording_every_frame_once(tmp_path):
+    """GIVEN serve on the timed FD bus (frames leave the loop as its row tap's arrays) with a recording
+    WHEN a client sends one foreign frame and listens THEN the client gets the loop's frames but not its
+    own frame back, the recording holds that frame once among all the others, and what serve says it
+    sent to the shared bus is what the recording holds, less the client's frame."""
+    port, out = free_port(), tmp_path / "serve.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", "serve", "hand_impact", "--port", str(port),
+                             "--realtime-factor", "0.5", "--duration", "3", "--json", "--out", str(out)],
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_for_port(port), proc.stderr.read() if proc.poll() is not None else "no server"
+        p = subprocess.run([sys.executable, "-c", ECHO_CLIENT, f"ws://127.0.0.1:{port}/"], capture_output=True,
+                           text=True, timeout=60)
+        assert p.returncode == 0, p.stderr
+        seen = {int(k): v for k, v in json.loads(p.stdout).items()}
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0, stderr
+    stats = json.loads(stdout)
+    assert 0x7AB not in seen  # what a client sends is not echoed back to it by the simulation
+    assert seen[0x080] > 100 and seen[0x100] > 100 and seen[0x117] > 100  # SYNC, JOINT_CMD_FD, JOINT_SENSORS_7
+    recorded = [m for m in can.LogReader(str(out)) if not m.is_error_frame]
+    assert sum(m.arbitration_id == 0x7AB for m in recorded) == 1 and stats["frames_from_shared_bus"] == 1
+    assert stats["frames_to_shared_bus"] == len(recorded) - 1 > 10_000
+
+
 def test_a_controller_gone_bus_off_leaves_every_module_braked_on_its_own_command_timeout():
     sc = scenario.parse(BASE.format(kind="bus_off") + 'node = "controller"\n')
     res = run_scenario(sc)
