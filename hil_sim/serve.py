@@ -31,7 +31,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from .canbus import EF_ERROR, LG_COLS, LG_SENDER, log_messages
+from .canbus import EF_ERROR, LG_COLS, LG_FLAGS, LG_SENDER, log_messages
 from .errors import ConfigError
 from .loop import Loop
 from .recorder import McapRecorder, RecorderProcess
@@ -232,22 +232,18 @@ class ServerProcess:
                             msg.is_remote_frame, msg.dlc, bytes(msg.data)))
 
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray, skip_sender: int) -> None:
-        """A timed bus's row-tap batch (TimedBus.add_row_tap), as `publish` takes frames: without error frames
-        and without what came from the shared bus (sender index skip_sender); no python-can message here."""
-        rows = lgi[:count]
-        keep = ((rows[:, 1] & EF_ERROR) == 0) & (rows[:, LG_SENDER] != skip_sender)
-        k = int(keep.sum())
-        if k:
-            self._rows.append((k, rows[keep].tobytes(), lgt[:count][keep].tobytes(), lgd[:count][keep].tobytes()))
+        """A timed bus's row-tap batch (TimedBus.add_row_tap), as its arrays' bytes: the child drops the error
+        frames and what came from the shared bus (sender index skip_sender), and counts what it puts on
+        the shared bus (`sent`, final after close); no python-can message and no filtering here."""
+        self._rows.append((count, lgi[:count].tobytes(), lgt[:count].tobytes(), lgd[:count].tobytes(), skip_sender))
 
     def flush(self) -> None:
         if self._batch or self._rows:
-            n = len(self._batch) + sum(r[0] for r in self._rows)
             try:
                 self._conn.send((self._batch, self._rows))
-                self.sent += n
+                self.sent += len(self._batch)
             except (BrokenPipeError, ConnectionResetError):
-                self.dropped += n
+                self.dropped += len(self._batch) + sum(r[0] for r in self._rows)
             self._batch, self._rows = [], []
 
     def poll(self) -> list[can.Message]:
@@ -265,7 +261,13 @@ class ServerProcess:
     def close(self) -> None:
         try:
             self._conn.send(None)
-        except (BrokenPipeError, ConnectionResetError, OSError):
+            # the child's last word: how many row-tap frames it put on the shared bus
+            while self._conn.poll(5):
+                got = self._conn.recv()
+                if isinstance(got, tuple) and got[0] == "closed":
+                    self.sent += got[1]
+                    break
+        except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
             pass
         self._proc.join(5)
         if self._proc.is_alive():
@@ -286,20 +288,26 @@ def _server_child(conn, parent_end, host: str, port: int, channel: str) -> None:
     threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True).start()
     bus = can.Bus(interface="virtual", channel=channel)
     conn.send(("ready", server.server_port))
+    rows_sent = 0
     try:
         while True:
             if conn.poll(0.0005):
                 batch = conn.recv()
                 if batch is None:
+                    conn.send(("closed", rows_sent))
                     break
                 frames, row_batches = batch
                 for fid, ext, fd, brs, remote, dlc, data in frames:
                     bus.send(can.Message(arbitration_id=fid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs,
                                          is_remote_frame=remote, dlc=dlc, data=data))
-                for count, lgi, lgt, lgd in row_batches:
-                    for m in log_messages(count, np.frombuffer(lgi, dtype=np.int64).reshape(count, LG_COLS),
-                                          np.frombuffer(lgt), np.frombuffer(lgd, dtype=np.uint8).reshape(count, 64)):
+                for count, lgi, lgt, lgd, skip in row_batches:
+                    rows = np.frombuffer(lgi, dtype=np.int64).reshape(count, LG_COLS)
+                    keep = ((rows[:, LG_FLAGS] & EF_ERROR) == 0) & (rows[:, LG_SENDER] != skip)
+                    k = int(keep.sum())
+                    for m in log_messages(k, rows[keep], np.frombuffer(lgt)[keep],
+                                          np.frombuffer(lgd, dtype=np.uint8).reshape(count, 64)[keep]):
                         bus.send(m)
+                    rows_sent += k
             back = []
             while True:
                 m = bus.recv(timeout=0.0)
@@ -458,6 +466,8 @@ def cmd_serve(args) -> int:
             server.close()
         else:
             bus.shutdown()
+    if server is not None:
+        stats["frames_to_shared_bus"] = server.sent  # with the row-tap frames, which the server process counts
     if args.json:
         print(json.dumps(stats, indent=2))
     else:
