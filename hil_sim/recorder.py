@@ -15,14 +15,18 @@ Topics:
 - /sim/faults: each injected fault as it starts and ends (kind, target).
 
 Everything is decoded from the bus with the DBC codecs: the recorder knows the
-firmware only through its frames. Chunks are small (32 KiB) and the file is
-written unbuffered, so a recorder killed with SIGKILL leaves a file from which
-every completed chunk reads back with a non-seeking reader.
+firmware only through its frames. The MCAP is written by foxglove-sdk's writer
+(compiled: 1.1 us a message against 4.9 us for the pure-Python mcap writer,
+which made it the recorder's largest cost), in small zstd chunks (32 KiB) that
+reach the file as they complete (through an 8 KiB buffer), so a recorder killed
+with SIGKILL leaves a file from which every chunk on disk reads back with a
+non-seeking reader.
 """
 from __future__ import annotations
 
 import atexit
 import json
+import logging
 import multiprocessing
 import signal
 import sys
@@ -31,15 +35,12 @@ from types import SimpleNamespace
 
 import can
 import numpy as np
-from mcap.writer import CompressionType, Writer
-
-from host_tools.mcap_io import CAN_SCHEMA, frame_json
+from host_tools.mcap_io import CAN_SCHEMA, fields_json
 from joint_firmware import params as P
 from joint_firmware import protocol
 
-from .canbus import LG_COLS, log_messages
+from .canbus import EF_BRS, EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_COLS
 
-LIBRARY = "joint-collision-sim hil_sim.recorder"
 CHUNK_BYTES = 32 * 1024
 
 SCHEMAS = {
@@ -108,12 +109,37 @@ class _WriteThrough:
     def flush(self) -> None:
         pass
 
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self._f.seek(offset, whence)
+
     def close(self) -> None:
         self._f.close()
 
 
-def _ns(t_s: float) -> int:
-    return int(round(t_s * 1e9))
+class _Checked(_WriteThrough):
+    """The file as foxglove-sdk's writer sees it: the first OSError (a full disk) is kept, so the recorder
+    raises it with its cause and path (the writer itself would log a line per message and raise a bare
+    'attempted another write after a write method failed' at close)."""
+
+    def __init__(self, path: Path):
+        super().__init__(path)
+        self.error: OSError | None = None
+
+    def write(self, data) -> int:
+        try:
+            return super().write(data)
+        except OSError as e:
+            self.error = self.error or e
+            raise
+
+
+def _logger(channel):
+    """log(payload bytes, log_time ns) on a foxglove-sdk channel: its compiled base channel's where the
+    SDK has one (0.30), else the public method."""
+    base = getattr(channel, "base", None)
+    if base is not None and callable(getattr(base, "log", None)):
+        return base.log  # (data, log_time[, sink_id])
+    return lambda data, t: channel.log(data, log_time=t)
 
 
 class McapRecorder:
@@ -124,18 +150,26 @@ class McapRecorder:
         self.names = [f"joint{j}" for j in range(1, n_joints + 1)]
         self.pv = P.defaults(n_joints)
         self.pv.update(param_values or {})
-        self._file = _WriteThrough(self.path)  # a completed chunk is on disk at once
-        self.w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self.w.start(profile="", library=LIBRARY)
+        import foxglove  # here, not at import: a process that only forks a recorder never loads it
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        self._file = _Checked(self.path)  # opened here: a bad path is an OSError that names it
+        # a failed write is raised here with its cause (_Checked); the SDK would also log each message it
+        # then drops, with a Python traceback in the line
+        logging.getLogger("foxglove.log_sink_set").setLevel(logging.ERROR)
+        # a context of its own: no other sink (a live server) sees these channels, none of its sees ours;
+        # zstd on this thread only (the loop has the other core)
+        self._ctx = foxglove.Context()
+        self.w = foxglove.open_mcap(self._file, context=self._ctx, writer_options=MCAPWriteOptions(
+            compression=MCAPCompression.Zstd, chunk_size=chunk_size, compression_threads=0, profile=""))
         if metadata:
             # how to rebuild this run (jointctl replay --offline reads it): before any chunk
-            self.w.add_metadata("hil_sim.run", {k: str(v) for k, v in metadata.items()})
+            self.w.write_metadata("hil_sim.run", {k: str(v) for k, v in metadata.items()})
         self.ch = {}
         for topic, schema in SCHEMAS.items():
-            sid = self.w.register_schema(name=schema["title"], encoding="jsonschema",
-                                         data=json.dumps(schema, sort_keys=True).encode())
-            self.ch[topic] = self.w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        self.seq = {t: 0 for t in SCHEMAS}
+            self.ch[topic] = foxglove.Channel(topic, message_encoding="json", context=self._ctx, schema=foxglove.Schema(
+                name=schema["title"], encoding="jsonschema", data=json.dumps(schema, sort_keys=True).encode()))
+        self._log = {topic: _logger(ch) for topic, ch in self.ch.items()}
         self.closed = False
         self._telem: dict[int, dict] = {}
         self._phase_accel = False
@@ -146,24 +180,33 @@ class McapRecorder:
         self.messages = 0
 
     def _put(self, topic: str, t_s: float, payload: str) -> None:
-        t = _ns(t_s)
-        self.w.add_message(self.ch[topic], log_time=t, publish_time=t, data=payload.encode(),
-                           sequence=self.seq[topic])
-        self.seq[topic] += 1
+        # sequence: per channel, from 1; publish time = log time. The channel's compiled `base.log` takes
+        # bytes as they are (Channel.log only checks the type first: 1 us of each of 12k messages a second)
+        self._log[topic](payload.encode(), int(round(t_s * 1e9)))
+        if self._file.error is not None:
+            raise self._file.error
         self.messages += 1
 
     # ---- the bus tap
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
-        """A timed bus's row-tap batch (TimedBus.add_row_tap): each frame as `frame` records it."""
-        for msg in log_messages(count, lgi, lgt, lgd):
-            self.frame(msg)
+        """A timed bus's row-tap batch (TimedBus.add_row_tap): each frame as `frame` records it (the same
+        bytes; no python-can message made)."""
+        payloads, width = lgd[:count].tobytes(), lgd.shape[1]  # one copy, sliced per frame
+        for k, ((fid, flags, dlc, n, _), t) in enumerate(zip(lgi[:count].tolist(), lgt[:count].tolist())):
+            if flags & EF_ERROR:  # as python-can flags an error frame: ID 0, no data
+                self._record(t, 0, False, False, False, False, True, 0, b"", "hil")
+            else:
+                self._record(t, fid, bool(flags & EF_EXT), bool(flags & EF_FD), bool(flags & EF_BRS),
+                             bool(flags & EF_REMOTE), False, dlc, payloads[k * width:k * width + n], "hil")
 
     def frame(self, msg: can.Message, channel: str = "hil") -> None:
-        t = msg.timestamp
-        data = bytes(msg.data)
-        self._put("/can", t, frame_json(msg, channel))
-        fid = msg.arbitration_id
-        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+        self._record(msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_fd, bool(msg.bitrate_switch),
+                     msg.is_remote_frame, msg.is_error_frame, msg.dlc, bytes(msg.data), channel)
+
+    def _record(self, t: float, fid: int, ext: bool, fd: bool, brs: bool, remote: bool, error: bool, dlc: int,
+                data: bytes, channel: str) -> None:
+        self._put("/can", t, fields_json(float(t), fid, ext, fd, brs, remote, error, dlc, data, channel))
+        if ext or error or remote:
             return
         try:
             if fid in self.telem_joint:
@@ -233,8 +276,15 @@ class McapRecorder:
     def close(self) -> None:
         if not self.closed:
             self.closed = True
-            self.w.finish()
-            self._file.close()
+            try:
+                self.w.close()
+            except RuntimeError:
+                if self._file.error is None:
+                    raise
+            finally:
+                self._file.close()
+            if self._file.error is not None:
+                raise self._file.error
 
 
 def read_messages(path: str | Path):

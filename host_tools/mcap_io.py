@@ -13,6 +13,7 @@ data ended, so a tool can report both what was read and where it stopped.
 from __future__ import annotations
 
 import base64
+import binascii
 import json
 from pathlib import Path
 from typing import Any, Iterator
@@ -38,11 +39,23 @@ class McapLogError(ValueError):
 def frame_json(msg: can.Message, channel: str | None = None) -> str:
     """The /can JSON of a frame (hand-formatted: it runs for every frame of a recording)."""
     ch = channel if channel is not None else (msg.channel if msg.channel is not None else "")
+    return fields_json(float(msg.timestamp), msg.arbitration_id, msg.is_extended_id, msg.is_fd,
+                       bool(msg.bitrate_switch), msg.is_remote_frame, msg.is_error_frame, msg.dlc, bytes(msg.data), ch)
+
+
+def fields_json(t_s: float, arbitration_id: int, ext: bool, fd: bool, brs: bool, remote: bool, error: bool, dlc: int,
+                data: bytes, channel: str) -> str:
+    """frame_json of a frame given as its fields (a recorder that keeps frames as rows)."""
+    ch = _CHANNEL_JSON.get(channel)
+    if ch is None:
+        ch = _CHANNEL_JSON[channel] = json.dumps(str(channel))
     return ('{"timestamp":%r,"arbitration_id":%d,"is_extended_id":%s,"is_fd":%s,"bitrate_switch":%s,'
             '"is_remote_frame":%s,"is_error_frame":%s,"dlc":%d,"data":"%s","channel":%s}' % (
-                float(msg.timestamp), msg.arbitration_id, _B[msg.is_extended_id], _B[msg.is_fd],
-                _B[bool(msg.bitrate_switch)], _B[msg.is_remote_frame], _B[msg.is_error_frame], msg.dlc,
-                base64.b64encode(bytes(msg.data)).decode(), json.dumps(str(ch))))
+                t_s, arbitration_id, _B[ext], _B[fd], _B[brs], _B[remote], _B[error], dlc,
+                binascii.b2a_base64(data, newline=False).decode(), ch))
+
+
+_CHANNEL_JSON: dict[str, str] = {}  # a channel name as JSON, made once per name
 
 
 def json_frame(data: bytes) -> can.Message:

@@ -144,6 +144,44 @@ def _recording_run_then(sig: int, out) -> None:
     assert not _processes_with(str(out))
 
 
+FULL_DISK = """
+import errno, sys
+from pathlib import Path
+import can
+from hil_sim.recorder import McapRecorder, RecorderProcess
+frame = can.Message(timestamp=0.001, arbitration_id=0x111, data=bytes(range(8)))
+seen = []
+rec = McapRecorder(Path("/dev/full"), 7)
+try:
+    for _ in range(5000):
+        rec.frame(frame)
+except OSError as e:
+    seen.append(e.errno)
+try:
+    rec.close()
+except OSError as e:
+    seen.append(e.errno)
+child = RecorderProcess(Path("/dev/full"), 7)
+for _ in range(5000):
+    child.frame(frame)  # the parent only hands frames over; the child meets the full disk
+try:
+    child.close()
+except OSError as e:
+    seen.append(e.errno)
+print(seen == [errno.ENOSPC] * 3)
+"""
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (every write: no space left)")
+def test_a_full_disk_is_raised_with_its_cause_in_process_and_from_the_recording_process():
+    """GIVEN a recording to /dev/full WHEN frames are recorded THEN the in-process recorder raises ENOSPC at
+    once and again at close, the recording process hands the same error to its parent at close, and
+    nothing else (no log line per dropped message, no traceback) reaches stderr."""
+    p = subprocess.run([sys.executable, "-c", FULL_DISK], capture_output=True, text=True, timeout=120, env=ENV)
+    assert p.returncode == 0 and p.stdout.strip() == "True", p.stderr
+    assert p.stderr == ""
+
+
 def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
     out = tmp_path / "killed.mcap"
     _recording_run_then(signal.SIGKILL, out)
