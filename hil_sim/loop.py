@@ -247,6 +247,10 @@ class Loop:
                                       np.full(len(ids), elec.frame_rows.shape[1], dtype=np.int64), lag)
         self._sample_t = np.zeros(2 * n)
         self._tx_nodes = np.full(len(self.fw.tx_ids), self._ctl, dtype=np.int64)
+        one_fd = np.full(1, 1 if self.fw.fd_bus else 0, dtype=np.uint8)  # SYNC goes as the controller's frames go
+        self._sync_send = (np.full(1, self._ctl, dtype=np.int64), np.full(1, SYNC_ID, dtype=np.int64), one_fd, one_fd,
+                           np.full(1, self.fw.sync_len, dtype=np.int64))
+        self._sync_t = np.zeros(1)
         self._tx_t = np.zeros(len(self.fw.tx_ids))
 
     @property
@@ -356,13 +360,19 @@ class Loop:
         k, dt, bus = self.k, self.dt, self.bus
         t0 = k * dt
         self.sync_rx_s = None
-        bus.send(NODE_CONTROLLER, self.fw.sync(k), t0)
+        rows = self.timed and self._rows
+        if rows:
+            self.fw.sync_row(k)
+            self._sync_t[0] = t0
+            nodes, ids, fd, brs, lens = self._sync_send
+            bus.send_rows(1, nodes, ids, fd, brs, lens, self.fw.sync_rows, self._sync_t)
+        else:
+            bus.send(NODE_CONTROLLER, self.fw.sync(k), t0)
         for m in self.host.due(t0):
             bus.send(NODE_HOST, m, t0)
         t_step = t0 + (self.fw.pv["sensor_deadline_us"] * 1e-6 if self.timed else 0.0)
         bus.run_until(t_step)
         t_tx = t_step + self.ctrl_cfg.compute_s if self.timed else t0
-        rows = self.timed and self._rows
         if rows:
             self._step_rows(k, t_tx)
         else:

@@ -88,6 +88,11 @@ class Firmware:
         self.telem_state = protocol.codec("TELEM_STATE")
         self.telem_joint = [protocol.joint_frame("TELEM_JOINT", j + 1) for j in range(n)]
         self.sync_codec = protocol.codec("SYNC")
+        self._sync = wire.Layout.of("SYNC", ("SYNC_TICK", "PROTOCOL_VERSION"))
+        self._sync_phys = np.array([0.0, float(protocol.PROTOCOL_VERSION)])
+        self.sync_len = self._sync.length
+        self.sync_rows = np.zeros((1, 64), dtype=np.uint8)  # one row, as a bus's send_rows takes frames
+        self.sync_out = self.sync_rows[0]
         self.host_req = protocol.codec("HOST_REQ")
         self.host_resp = protocol.codec("HOST_RESP")
         self.param_req = protocol.codec("PARAM_REQ")
@@ -290,9 +295,16 @@ class Firmware:
         return protocol.message(codec.frame_id, data, self.tick * self.dt, codec.is_fd or self.fd_bus)
 
     # ---- SYNC
+    def sync_row(self, tick: int) -> np.ndarray:
+        """The SYNC payload opening cycle `tick` (wire.pack from the DBC's layout), in sync_out[:sync_len]."""
+        self._sync_phys[0] = tick & 0xFFFF
+        sl = self._sync
+        wire.pack(sl.li, sl.lf, sl.length, sl.protected, sl.crc_state, self._sync_phys, self.sync_out)
+        return self.sync_out
+
     def sync(self, tick: int) -> can.Message:
         """The SYNC frame opening cycle `tick`."""
-        data = self.sync_codec.encode({"SYNC_TICK": tick & 0xFFFF, "PROTOCOL_VERSION": protocol.PROTOCOL_VERSION})
+        data = self.sync_row(tick)[:self.sync_len].tobytes()
         return protocol.message(self.sync_codec.frame_id, data, tick * self.dt, self.fd_bus)
 
     # ---- 1. receive

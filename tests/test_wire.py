@@ -63,3 +63,19 @@ def test_values_outside_a_signal_are_sent_at_its_bound():
     wire.pack(lay.li, lay.lf, lay.length, lay.protected, lay.crc_state, np.array([7.0e4, -99.0, 900.0, 3.0]), out)
     v = protocol.codec("JOINT_AUX_1").decode(bytes(out))
     assert (v["STRAIN_ADC"], v["MOTOR_CURRENT"], v["TEMPERATURE"], v["ALIVE"]) == (65535, -32.768, 215, 3)
+
+
+def test_the_firmware_sync_frame_is_the_dbc_codec_s_bytes_through_the_tick_counter_s_wrap():
+    """SYNC is packed by wire.pack every tick (sync_row) and made a message from the same bytes (sync):
+    both are the DBC codec's encoding of SYNC_TICK = tick mod 2^16 and the protocol version."""
+    from hil_sim import scenario
+    from hil_sim.loop import firmware_config
+    from joint_firmware.core import Firmware
+    fw = Firmware(firmware_config(scenario.load("hand_impact")))
+    c = protocol.codec("SYNC")
+    for tick in (0, 1, 255, 256, 65535, 65536, 65537, 1_000_000):
+        want = c.encode({"SYNC_TICK": tick % 65536, "PROTOCOL_VERSION": protocol.PROTOCOL_VERSION})
+        msg = fw.sync(tick)
+        assert bytes(msg.data) == want and fw.sync_row(tick)[:fw.sync_len].tobytes() == want
+        assert msg.arbitration_id == c.frame_id and msg.is_fd == fw.fd_bus == msg.bitrate_switch
+        assert c.decode(want)["SYNC_TICK"] == tick % 65536
