@@ -127,6 +127,7 @@ class Firmware:
         self._cmd_alive = np.zeros(len(cmd), dtype=np.int64)
         self._cmd_phys = np.zeros(len(cmd[0].signals))
         self._cmd_out = np.zeros((len(cmd), cmd[0].length), dtype=np.uint8)
+        self._cmd_flags = np.zeros(2, dtype=np.int64)  # kernels.command_tick: release pending, torque clipped
         tel = [wire.Layout.of(c.name, kernels.TELEM_TX) for c in self.telem_joint]
         self._tel = tel[0]
         self._tel_crc = np.array([x.crc_state for x in tel], dtype=np.int64)
@@ -641,18 +642,20 @@ class Firmware:
             elif st is State.HOLD:
                 target = self._pd(self.hold_q, np.zeros(n))
                 brake = self.brake_in_hold
+        # limits, command frames and their rows in one call (kernels.command_tick); the brake holds while a
+        # release waits for the rate-limited torque to build up to the holding torque
+        tau, fl = np.empty(n), self._cmd_flags
+        self.tx_count = kernels.command_tick(
+            np.ascontiguousarray(target, dtype=float), int(enable), int(brake), int(self.module_reset), self.tau_cmd,
+            self._pj("tau_max_Nm"), self._pj("dtau_max_Nm_s"), self.dt, st is not State.REACTION,
+            self.brake_release_pending, tau, self._cmd_alive, self.fd_bus, self._cmd_li, self._cmd_lf, self._cmd_len,
+            self._cmd_crc, self._cmd_phys, self._cmd_out, self._cmd_ids, self.tx_ids, self.tx_len, self.tx_fd,
+            self.tx_data, self.tx_count, fl)
         if enable and not brake:
-            tau = np.empty(n)
-            pending = self.brake_release_pending
-            self.brake_release_pending = kernels.limit_torque(
-                np.ascontiguousarray(target, dtype=float), self.tau_cmd, self._pj("tau_max_Nm"),
-                self._pj("dtau_max_Nm_s"), self.dt, st is not State.REACTION, pending, tau)
-            if pending:
-                brake = True  # keep the brake while the rate-limited torque builds up to the holding torque
-        else:
-            tau = np.zeros(n)
+            self.brake_release_pending = bool(fl[0])
+        if fl[1]:
+            self.counters["values_saturated"] += 1
         self.tau_cmd = tau
-        self._encode_commands(tau, enable, brake)
 
     def _reaction(self) -> np.ndarray:
         s = self.strategy

@@ -389,6 +389,25 @@ def encode_commands(tau, enable, brake, reset, alive, fd, li, lf, length, crc, p
 
 
 @njit
+def command_tick(target, enable, brake, reset, tau_prev, tau_max, dtau_max, dt_s, rate_limited, pending, tau_out,
+                 alive, fd, li, lf, length, crc, phys, out, ids, tx_ids, tx_len, tx_fd, tx_data, tx_count, flags):
+    """The end of a control tick in one call: the torque and rate limits (limit_torque, when the drives are
+    enabled and the brake released; else zero torque), the command frames (encode_commands) and their rows
+    after the tick's others (wire.put_rows). flags[0] <- whether the brake release still waits, flags[1]
+    <- whether a torque was sent clipped. Returns the new frame count."""
+    if enable and not brake:
+        flags[0] = 1 if limit_torque(target, tau_prev, tau_max, dtau_max, dt_s, rate_limited, pending, tau_out) else 0
+        if pending:
+            brake = 1  # the brake holds while the rate-limited torque builds up to the holding torque
+    else:
+        flags[0] = 1 if pending else 0
+        for j in range(tau_out.shape[0]):
+            tau_out[j] = 0.0
+    flags[1] = 1 if encode_commands(tau_out, enable, brake, reset, alive, fd, li, lf, length, crc, phys, out) else 0
+    return wire.put_rows(tx_ids, tx_len, tx_fd, tx_data, tx_count, ids, out, 1 if fd else 0)
+
+
+@njit
 def encode_telemetry(r, tau_J, q, dq, ji, li, lf, length, protected, crc, phys, out):
     """The TELEM_JOINT_j frames into the rows of out; returns the mask of the signals sent clipped."""
     mask = 0
