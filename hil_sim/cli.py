@@ -32,6 +32,18 @@ def _port(text: str) -> int:
     return port
 
 
+def log_suffixes() -> tuple[str, ...]:
+    """The --log formats python-can can write here (.mf4 only with asammdf installed)."""
+    import importlib.util
+    base = (".log", ".asc", ".blf", ".csv", ".trc", ".db")
+    return base + ((".mf4",) if importlib.util.find_spec("asammdf") is not None else ())
+
+
+def _carries_fd(sc) -> bool:
+    """Whether the scenario's bus carries CAN FD frames (its FD command frame, or controller frames on FD)."""
+    return sc.command_frames == "fd"
+
+
 def _seconds(text: str) -> float:
     try:
         s = float(text)
@@ -246,10 +258,15 @@ def cmd_run(args) -> int:
     sc = scn.load(args.scenario, over)
     out = Path(args.out) if args.out else None
     log = Path(args.log) if args.log else None
-    for p, allowed in ((out, (".mcap",)), (log, (".log", ".asc", ".blf", ".csv", ".trc", ".db", ".mf4")),
+    for p, allowed in ((out, (".mcap",)), (log, log_suffixes()),
                        (Path(args.plot) if args.plot else None, (".png", ".pdf", ".svg"))):
         if p is not None and p.suffix.lower() not in allowed:
-            raise ConfigError(str(p), "", None, f"a file ending in {', '.join(allowed)}")
+            hint = " (.mf4 needs asammdf: pip install 'python-can[mf4]')" if p.suffix.lower() == ".mf4" else ""
+            raise ConfigError(str(p), "", None, f"a file ending in {', '.join(allowed)}{hint}")
+    if log is not None and log.suffix.lower() == ".trc" and _carries_fd(sc):
+        # python-can's TRC writer logs no FD frame (one warning per frame, then a log of the classic ones)
+        raise ConfigError(str(log), "", None, "a format that carries CAN FD frames (.log, .asc, .blf, .csv, .db) "
+                                              "for this scenario's FD frames; .trc is classic CAN only here")
     from .warmup import ensure
     ensure()  # compiles on the first run after an install, saying so on stderr
     progress = None

@@ -428,12 +428,13 @@ def parse(text: str, path: Path | None = None, overrides: dict[str, str] | None 
     for k, f in fields.items():
         if not sen.has(k):
             continue
-        if f.type in ("bool", bool):
+        kind, lo, hi = _sensor_bounds(f)
+        if kind is bool:
             kw[k] = sen.boolean(k, f.default)
-        elif f.type in ("int", int):
-            kw[k] = sen.integer(k, lo=0 if k != "motor_zero_counts" else 0, hi=2 ** 24 - 1)
+        elif kind is int:
+            kw[k] = sen.integer(k, lo=lo, hi=hi)
         else:
-            kw[k] = sen.num(k, lo=-1.0 if k in ("stiffness_cal_error", "link_offset_rad") else 0.0, hi=1e6)
+            kw[k] = sen.num(k, lo=lo, hi=hi)
     sc.sensors = SensorSettings(**kw)
     fw = _Reader(path, r.table("firmware"), "firmware.")
     for k, v in fw.t.items():
@@ -470,6 +471,23 @@ def parse(text: str, path: Path | None = None, overrides: dict[str, str] | None 
     return sc
 
 
+def _sensor_bounds(f: dataclasses.Field) -> tuple[type, float, float]:
+    """(kind, low, high) of a [sensors] key, in a file and with --set."""
+    if f.type in ("bool", bool):
+        return bool, 0, 1
+    if f.type in ("int", int):
+        return int, 0, 2 ** 24 - 1
+    return float, (-1.0 if f.name in ("stiffness_cal_error", "link_offset_rad") else 0.0), 1e6
+
+
+# --set bounds of the top-level numbers, as parse() reads them from a file: (low, high, whole number)
+SET_BOUNDS = {"duration_s": (0.0, 3600.0, False), "dt_s": (1e-4, 0.01, False), "seed": (0, 2 ** 32 - 1, True),
+              "substeps": (1, 64, True)}
+
+
+_SENSOR_FIELDS = {f.name: f for f in dataclasses.fields(SensorSettings)}
+
+
 def apply_overrides(sc: Scenario, overrides: dict[str, str]) -> None:
     """--set KEY=VALUE: a top-level scenario number (duration_s, seed, ...) or a firmware parameter."""
     for key, raw in overrides.items():
@@ -482,14 +500,14 @@ def apply_overrides(sc: Scenario, overrides: dict[str, str]) -> None:
             value = float(raw)
         except ValueError:
             raise ConfigError("--set", key, raw, "a number") from None
-        if key in ("duration_s", "dt_s"):
-            if not value > 0:
-                raise ConfigError("--set", key, raw, "a number > 0")
-            setattr(sc, key, value)
-        elif key in ("seed", "substeps"):
-            if value != int(value) or value < (0 if key == "seed" else 1):
-                raise ConfigError("--set", key, raw, "a whole number" + (" >= 1" if key == "substeps" else " >= 0"))
-            setattr(sc, key, int(value))
+        if key in SET_BOUNDS:  # the bounds a scenario file has for the same key
+            lo, hi, whole = SET_BOUNDS[key]
+            ok = lo < value <= hi if key == "duration_s" else lo <= value <= hi
+            if not ok or (whole and value != int(value)):
+                kind, f = ("a whole number", "d") if whole else ("a number", "g")
+                span = f"in ({lo:{f}}, {hi:{f}}]" if key == "duration_s" else f"in [{lo:{f}}, {hi:{f}}]"
+                raise ConfigError("--set", key, raw, f"{kind} {span}")
+            setattr(sc, key, int(value) if whole else value)
         elif key == "firmware_model.mass_scale":
             if not 0.5 <= value <= 2.0:
                 raise ConfigError("--set", key, raw, "a number in [0.5, 2]")
@@ -499,8 +517,12 @@ def apply_overrides(sc: Scenario, overrides: dict[str, str]) -> None:
             if value != int(value) or not lo <= value <= hi:
                 raise ConfigError("--set", key, raw, f"a whole number of bit/s in [{lo}, {hi}]")
             setattr(sc.bus, key[4:], int(value))
-        elif key.startswith("sensors.") and hasattr(sc.sensors, key[8:]):
-            setattr(sc.sensors, key[8:], type(getattr(sc.sensors, key[8:]))(value))
+        elif key.startswith("sensors.") and key[8:] in _SENSOR_FIELDS:
+            kind, lo, hi = _sensor_bounds(_SENSOR_FIELDS[key[8:]])
+            if not lo <= value <= hi or (kind is not float and value != int(value)):
+                what = {bool: "0 or 1", int: f"a whole number in [{lo}, {hi}]"}.get(kind, f"a number in [{lo:g}, {hi:g}]")
+                raise ConfigError("--set", key, raw, what)
+            setattr(sc.sensors, key[8:], kind(value))
         elif key in fw_params.BY_NAME:
             reason = fw_params.BY_NAME[key].check(value)
             if reason:

@@ -25,7 +25,7 @@ from joint_firmware.protocol import Status, Strategy
 from . import builders
 from .client import HostClient, NoAnswer, is_ok, status_text
 
-EXIT_OK, EXIT_REJECTED, EXIT_USAGE, EXIT_NO_ANSWER, EXIT_BAD_LOG = 0, 1, 2, 3, 4
+EXIT_OK, EXIT_REJECTED, EXIT_USAGE, EXIT_NO_ANSWER, EXIT_BAD_LOG, EXIT_BUS_LOST = 0, 1, 2, 3, 4, 5
 DEFAULT_REMOTE = "ws://127.0.0.1:54701/"
 STATES = protocol.choices("TELEM_STATE", "STATE")
 FAULTS = protocol.choices("TELEM_STATE", "FAULT_CODE")
@@ -44,6 +44,40 @@ class Rejected(Exception):
     pass
 
 
+class BusLost(Exception):
+    """The bus went away under a running command (a served bus stopped, a network link dropped)."""
+
+
+def _bus_errors() -> tuple[type[BaseException], ...]:
+    """What python-can's interfaces raise when their bus goes away."""
+    errors: list[type[BaseException]] = [can.CanError, OSError]
+    try:
+        from can_remote.websocket import WebsocketClosed
+        errors.append(WebsocketClosed)
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+BUS_ERRORS = _bus_errors()
+
+
+def recv(bus: can.BusABC, timeout: float) -> can.Message | None:
+    """bus.recv, with the bus going away raised as BusLost (its cause named)."""
+    try:
+        return bus.recv(timeout=timeout)
+    except BUS_ERRORS as e:
+        raise BusLost(f"{type(e).__name__}: {e}") from None
+
+
+def shutdown(bus: can.BusABC) -> None:
+    """bus.shutdown that a bus already gone cannot turn into a traceback (now or at interpreter exit)."""
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001 (a remote whose socket is gone raises from its close)
+        bus._is_shutdown = True  # python-can's flag: its __del__ would try (and print) again
+
+
 def bus_config(args) -> dict:
     given = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("bitrate", args.bitrate),
                                ("data_bitrate", args.data_bitrate)) if v is not None}
@@ -52,6 +86,9 @@ def bus_config(args) -> dict:
     try:
         cfg = can.util.load_config(config=given)  # CAN_INTERFACE, CAN_CHANNEL, ~/.canrc fill the rest
     except can.exceptions.CanInterfaceNotImplementedError:
+        if "interface" in given:  # typed by the user: a typo must not quietly become the remote default
+            names = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+            raise Usage(f"-i {given['interface']}: not a python-can interface here (allowed: {names})") from None
         cfg = dict(given, interface="remote")
         cfg.setdefault("channel", DEFAULT_REMOTE)
     if cfg.get("interface") == "remote" and not cfg.get("channel"):
@@ -176,10 +213,7 @@ def cmd_param(client: HostClient, args) -> dict | list:
         rows = [{"index": f"0x{p.index:04X}", "name": p.name, "unit": p.unit, "default": p.default, "min": p.minimum,
                  "max": p.maximum, "write": p.write.value, "doc": p.doc} for p in P.TABLE]
         return rows
-    try:
-        p = P.lookup(args.name)
-    except KeyError:
-        raise Usage(f"unknown parameter {args.name!r} (see `jointctl param list`)") from None
+    p = _lookup_param(args.name)
     if args.param_verb == "get":
         return _param(client, p.name)
     try:
@@ -196,6 +230,16 @@ def cmd_param(client: HostClient, args) -> dict | list:
     return {"name": p.name, "value": resp["VALUE"]}
 
 
+def _lookup_param(name: str) -> P.Param:
+    """The parameter named or indexed, or Usage saying what is allowed."""
+    try:
+        return P.lookup(name)
+    except KeyError:
+        lo, hi = min(P.BY_INDEX), max(P.BY_INDEX)
+        raise Usage(f"unknown parameter {name!r}: give a name or an index 0x{lo:04X} to 0x{hi:04X} of the "
+                    f"table (see `jointctl param list`)") from None
+
+
 def parse_cansend(text: str) -> can.Message:
     """can-utils' cansend syntax: 123#DEADBEEF, 12345678#00 (extended), 123#R (remote), 123##1AABB (FD, flags)."""
     ident, sep, rest = text.partition("#")
@@ -208,8 +252,9 @@ def parse_cansend(text: str) -> can.Message:
     extended = len(ident) == 8
     fd = brs = False
     if rest.startswith("#"):
-        if len(rest) < 2:
-            raise Usage(f"{text!r}: FD frames need a flags digit after ##")
+        if len(rest) < 2 or rest[1] not in "0123456789abcdefABCDEF":
+            raise Usage(f"{text!r}: an FD frame needs one hex flags digit after ## (1: bit-rate switch), "
+                        f"e.g. 601##1AABB")
         flags = int(rest[1], 16)
         fd, brs, rest = True, bool(flags & 1), rest[2:]
     if rest.upper().startswith("R") and not fd:
@@ -248,7 +293,7 @@ def cmd_dump(bus: can.BusABC, args) -> int:
     n = 0
     try:
         while (args.count is None or n < args.count) and (deadline is None or time.monotonic() < deadline):
-            msg = bus.recv(timeout=0.2)
+            msg = recv(bus, 0.2)
             if msg is None:
                 continue
             if args.ids and msg.arbitration_id not in args.ids:
@@ -284,7 +329,7 @@ def _count_joints(bus: can.BusABC, seconds: float) -> tuple[int | None, list[can
     seen: set[int] | None = None
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
-        msg = bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+        msg = recv(bus, max(0.0, deadline - time.monotonic()))
         if msg is None:
             break
         heard.append(msg)
@@ -332,12 +377,17 @@ def cmd_record(bus: can.BusABC, args) -> int:
         signal.signal(signal.SIGTERM, old)
         print(f"jointctl: {args.out}: cannot write ({e.strerror or e})", file=sys.stderr)
         return EXIT_BAD_LOG
+    lost = None
     try:
         pending = iter(first)
         while not stop and (args.count is None or n < args.count) and (deadline is None or time.monotonic() < deadline):
             msg = next(pending, None)  # the frames heard while counting joints come first
             if msg is None:
-                msg = bus.recv(timeout=0.2)  # (not `or`: a can.Message of no data bytes is falsy)
+                try:
+                    msg = recv(bus, 0.2)  # (not `or`: a can.Message of no data bytes is falsy)
+                except BusLost as e:
+                    lost = e
+                    break
             if msg is None or (args.ids and msg.arbitration_id not in args.ids):
                 continue
             write(msg)
@@ -351,6 +401,10 @@ def cmd_record(bus: can.BusABC, args) -> int:
     finally:
         signal.signal(signal.SIGTERM, old)
     close()
+    if lost is not None:  # the file is finished: it reads back whole
+        print(f"jointctl record: the bus went away ({lost}); {n} frames recorded to {args.out}, which is complete",
+              file=sys.stderr)
+        return EXIT_BUS_LOST
     doc = {"file": args.out, "frames": n, "seconds": round(time.monotonic() - t_start, 3), "joints": joints}
     if args.json:
         print(json.dumps(doc, indent=2))
@@ -392,7 +446,7 @@ def cmd_monitor(client: HostClient, args) -> int:
     try:
         with Live(table(), refresh_per_second=5) as live:
             while deadline is None or time.monotonic() < deadline:
-                msg = client.bus.recv(timeout=0.1)
+                msg = recv(client.bus, 0.1)
                 if msg is not None:
                     tel.take(msg)
                     counts[msg.arbitration_id] = counts.get(msg.arbitration_id, 0) + 1
@@ -480,10 +534,13 @@ def cmd_replay_bus(args, cfg) -> int:
         return EXIT_NO_ANSWER
     try:
         stats = play(bus, frames, args.speed, args.loop, args.skip_gaps, args.fast)
+    except BUS_ERRORS as e:
+        print(f"jointctl: the bus went away during the replay: {type(e).__name__}: {e}", file=sys.stderr)
+        return EXIT_BUS_LOST
     except KeyboardInterrupt:
         return 130
     finally:
-        bus.shutdown()
+        shutdown(bus)
     doc = {"frames_read": len(got.frames), "frames_selected": len(frames), **stats.summary()}
     if got.error:
         doc["error"] = got.error
@@ -492,6 +549,22 @@ def cmd_replay_bus(args, cfg) -> int:
         print(f"jointctl: {got.error}", file=sys.stderr)
         return EXIT_BAD_LOG
     return EXIT_OK
+
+
+def joints_in_log(frames) -> int | None:
+    """The joint count of a log's arm: the highest j of its JOINT_SENSORS_j data frames (None: none in it; a
+    remote or error frame with such an ID is no joint's)."""
+    ids = {protocol.joint_frame("JOINT_SENSORS", j).frame_id: j for j in range(1, protocol.MAX_JOINTS + 1)}
+    seen = {ids[m.arbitration_id] for m in frames
+            if not (m.is_extended_id or m.is_remote_frame or m.is_error_frame) and m.arbitration_id in ids}
+    return max(seen) if seen else None
+
+
+def _shipped_joints(scn, name: str) -> int | None:
+    try:
+        return scn.load(name).robot.n
+    except Exception:  # noqa: BLE001 (a shipped scenario that does not load is not offered)
+        return None
 
 
 def cmd_replay_offline(args) -> int:
@@ -520,11 +593,21 @@ def cmd_replay_offline(args) -> int:
             return EXIT_USAGE
         overrides[key] = value
     name = args.scenario or (meta or {}).get("scenario") or "hand_impact"
+    source = "--scenario" if args.scenario else ("the log's metadata" if (meta or {}).get("scenario") else "the default")
     try:
         sc = scn.load(name, overrides)
     except ConfigError as e:
         print(f"jointctl: {e}", file=sys.stderr)
         return EXIT_USAGE
+    joints = joints_in_log(frames)
+    if joints is not None and joints != sc.robot.n:
+        same = [n for n in scn.shipped_names() if _shipped_joints(scn, n) == joints]
+        print(f"jointctl: {args.log}: the log's controller drives {joints} joint{'s' if joints > 1 else ''} (its "
+              f"sensor frames' IDs), scenario {sc.name} ({source}) has {sc.robot.n}: name one with --scenario"
+              + (f" (shipped with {joints}: {', '.join(same)})" if same else ""), file=sys.stderr)
+        return EXIT_USAGE
+    print(f"jointctl: re-running {args.log} with scenario {sc.name} ({source}; --scenario NAME|FILE for another)",
+          file=sys.stderr)
     rec = None
     if args.out:
         from hil_sim.recorder import McapRecorder
@@ -551,8 +634,9 @@ def cmd_replay_offline(args) -> int:
             print("outputs identical to the log's controller frames")
         else:
             d = report["first_difference"]
-            print(f"first difference at t = {d['t_s']:.4f} s, ID 0x{d['arbitration_id']:03X}: log {d['expected']}, "
-                  f"re-run {d['got']}" + (f" ({d.get('frame')}: {d.get('signals')})" if d.get("frame") else ""))
+            what = d["note"] if "expected" not in d else f"log {d['expected']}, re-run {d['got']}"
+            print(f"first difference at t = {d['t_s']:.4f} s, ID 0x{d['arbitration_id']:03X}: {what}"
+                  + (f" ({d.get('frame')}: {d.get('signals')})" if d.get("frame") else ""))
         for line in describe_changes(report):
             print(line)
     if got.error:
@@ -562,6 +646,25 @@ def cmd_replay_offline(args) -> int:
         print(f"jointctl: {args.log}: {report['note']}", file=sys.stderr)
         return EXIT_BAD_LOG
     return EXIT_OK if report["identical"] else EXIT_REJECTED
+
+
+def _number(kind, what: str, ok, allowed: str):
+    """An argparse type: `kind` (float or int) accepted by ok(value), else a message naming what is allowed."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"{text}: expected {allowed}")
+        return v
+    return parse
+
+
+_SECONDS = _number(float, "a number of seconds", lambda v: 0.0 < v < float("inf"), "a finite time > 0 s")
+_TIMEOUT = _number(float, "a number of seconds", lambda v: 0.0 < v <= 60.0, "a timeout in (0, 60] s")
+_RETRIES = _number(int, "a whole number", lambda v: 0 <= v <= 100, "a retry count in [0, 100]")
+_COUNT = _number(int, "a whole number", lambda v: v >= 1, "a frame count >= 1")
 
 
 def _hex_ids(text: str) -> list[int]:
@@ -585,8 +688,8 @@ def _bus_options(ap: argparse.ArgumentParser, defaults: bool = True) -> None:
     ap.add_argument("-b", "--bitrate", type=int, default=d(None))
     ap.add_argument("--fd", action="store_true", default=d(False), help="CAN FD")
     ap.add_argument("--data-bitrate", type=int, default=d(None))
-    ap.add_argument("--timeout", type=float, default=d(0.5), help="seconds to wait for each answer (default 0.5)")
-    ap.add_argument("--retries", type=int, default=d(2), help="resends before giving up (default 2)")
+    ap.add_argument("--timeout", type=_TIMEOUT, default=d(0.5), help="seconds to wait for each answer (default 0.5)")
+    ap.add_argument("--retries", type=_RETRIES, default=d(2), help="resends before giving up (default 2)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -607,7 +710,7 @@ def build_parser() -> argparse.ArgumentParser:
     unit.add_argument("--deg", action="store_true", help="targets (and --speed) in degrees")
     unit.add_argument("--rad", action="store_true", help="targets in radians (default)")
     timing = m.add_mutually_exclusive_group()
-    timing.add_argument("--duration", type=float, help="seconds (default: as fast as the limits allow)")
+    timing.add_argument("--duration", type=_SECONDS, help="seconds (default: as fast as the limits allow)")
     timing.add_argument("--speed", type=float, help="peak speed of the farthest joint (rad/s, or deg/s with --deg)")
     s = sub.add_parser("strategy", help="choose the reflex strategy")
     s.add_argument("name", choices=[x.name.lower() for x in Strategy])
@@ -620,7 +723,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("name")
     st.add_argument("value")
     mon = sub.add_parser("monitor", help="live table: state, residual bars, frame rates, E2E errors")
-    mon.add_argument("--duration", type=float, default=None)
+    mon.add_argument("--duration", type=_SECONDS, default=None)
     snd = sub.add_parser("send", help="send one frame, can-utils cansend syntax (123#DEADBEEF)")
     snd.add_argument("frame")
     r = sub.add_parser("replay", help="play a captured log onto the bus, or re-run it offline through a fresh "
@@ -646,14 +749,14 @@ def build_parser() -> argparse.ArgumentParser:
     rec = sub.add_parser("record", help="record the bus to MCAP (raw frames plus decoded telemetry topics) or a "
                          "python-can format, until Ctrl-C/SIGTERM, --duration or --count")
     rec.add_argument("out", metavar="FILE", help="FILE.mcap, or .asc, .blf, .log (candump -L), .csv, .trc, .db, .mf4")
-    rec.add_argument("--duration", type=float, default=None, metavar="S")
-    rec.add_argument("--count", type=int, default=None, metavar="N")
+    rec.add_argument("--duration", type=_SECONDS, default=None, metavar="S")
+    rec.add_argument("--count", type=_COUNT, default=None, metavar="N")
     rec.add_argument("--ids", type=lambda x: set(_hex_ids(x)), default=None, help="comma-separated hex IDs to keep")
     rec.add_argument("--joints", type=int, default=None, metavar="N", help="MCAP: joints of the decoded topics "
                      "(default: counted from the controller's telemetry)")
     d = sub.add_parser("dump", help="print frames decoded with the DBC, like candump with names")
-    d.add_argument("--count", type=int, default=None)
-    d.add_argument("--duration", type=float, default=None)
+    d.add_argument("--count", type=_COUNT, default=None)
+    d.add_argument("--duration", type=_SECONDS, default=None)
     d.add_argument("--ids", type=_hex_ids, default=None,
                    help="comma-separated hex IDs to show")
     return ap
@@ -678,6 +781,8 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into head & co.: stop quietly
         sys.stderr.close()
         return EXIT_OK
+    except KeyboardInterrupt:  # Ctrl-C at any point, also while the bus is still being opened
+        return 130
 
 
 def _main(args, ap) -> int:
@@ -696,7 +801,11 @@ def _main(args, ap) -> int:
         return EXIT_OK
     if args.verb == "replay" and args.offline:
         return cmd_replay_offline(args)
-    cfg = bus_config(args)
+    try:
+        cfg = bus_config(args)
+    except Usage as e:
+        print(f"jointctl: {e}", file=sys.stderr)
+        return EXIT_USAGE
     try:
         if args.verb == "replay":
             return cmd_replay_bus(args, cfg)
@@ -706,10 +815,9 @@ def _main(args, ap) -> int:
             check_record_target(args.out)
             if args.joints is not None and not 1 <= args.joints <= protocol.MAX_JOINTS:
                 raise Usage(f"--joints {args.joints}: expected 1 to {protocol.MAX_JOINTS}")
+        if args.verb == "param":  # a name is checked before the bus is opened
+            p = _lookup_param(args.name)
         if args.verb == "param" and args.param_verb == "set":
-            p = P.lookup(args.name) if args.name in P.BY_NAME or args.name.lower().startswith("0x") else None
-            if p is None:
-                raise Usage(f"unknown parameter {args.name!r} (see `jointctl param list`)")
             try:
                 reason = p.check(float(args.value))
             except ValueError:
@@ -770,10 +878,16 @@ def _main(args, ap) -> int:
               f"{args.timeout:g} s x {args.retries + 1} tries\n  is a controller on that bus? start a simulated "
               f"one with: hil-sim serve", file=sys.stderr)
         return EXIT_NO_ANSWER
+    except BusLost as e:
+        print(f"jointctl: the bus went away: {e}", file=sys.stderr)
+        return EXIT_BUS_LOST
+    except BUS_ERRORS as e:  # from a send, or a receive in the host client
+        print(f"jointctl: the bus went away: {type(e).__name__}: {e}", file=sys.stderr)
+        return EXIT_BUS_LOST
     except KeyboardInterrupt:
         return 130
     finally:
-        bus.shutdown()
+        shutdown(bus)
 
 
 if __name__ == "__main__":

@@ -228,7 +228,7 @@ class Firmware:
                  EventKind.CONTACT: "contact", EventKind.COLLISION: "collision",
                  EventKind.ISOLATION: "isolation"}[kind]
         self.events.append((self.tick, label, joint, isolated))
-        self.event_tx.append(self._msg(self.telem_event, self.telem_event.encode({
+        self.event_tx.append(self._msg(self.telem_event, self._encode(self.telem_event, {
             "EVENT": int(kind), "STATE": int(self.sm.state), "CODE": int(code), "JOINT": joint,
             "ISOLATED_LINK": isolated, "TICK": self.tick & 0xFFFFFFFF})))
 
@@ -289,6 +289,23 @@ class Firmware:
 
     def t_s(self) -> float:
         return self.tick * self.dt
+
+    def _encode(self, codec, values: dict) -> bytes:
+        """codec.encode, never raising on a value: one outside its signal's DBC range goes at the bound, NaN
+        as 0, each counted in values_saturated (as the compiled encoders do for telemetry and commands)."""
+        try:
+            return codec.encode(values)
+        except protocol.SignalRangeError:
+            fixed = dict(values)
+            for sig in codec.signals:
+                x = fixed.get(sig.name)
+                if x is None:
+                    continue
+                y = 0.0 if x != x else min(max(x, sig.minimum), sig.maximum)
+                if y != x:
+                    fixed[sig.name] = y
+                    self.counters["values_saturated"] += 1
+            return codec.encode(fixed)
 
     def _msg(self, codec, data: bytes) -> can.Message:
         # on a CAN FD bus every controller frame goes as FD with bit-rate switch (same layouts): a
@@ -689,7 +706,7 @@ class Firmware:
     # ---- 7. telemetry
     def _telemetry(self) -> None:
         det = self.det
-        self._tx((self._msg(self.telem_state, self.telem_state.encode({
+        self._tx((self._msg(self.telem_state, self._encode(self.telem_state, {
             "STATE": int(self.sm.state), "FAULT_CODE": int(self.fault_code), "FAULT_JOINT": self.fault_joint,
             "COLLISION_JOINT": self.collision_joint, "CONTACT_MASK": det.contact_mask,
             "PHASE_ACCEL": int(self.accelerating), "COLLISION_MASK": self.collision_latched_mask,
@@ -723,12 +740,12 @@ class Firmware:
         return self._command(v)
 
     def _response(self, cmd: int, seq: int, status: Status, detail: int = 0, value: float = 0.0) -> can.Message:
-        return self._msg(self.host_resp, self.host_resp.encode(
-            {"CMD_ID": cmd, "SEQ": seq, "STATUS": int(status), "DETAIL": detail, "VALUE": float(value)}))
+        return self._msg(self.host_resp, self._encode(
+            self.host_resp, {"CMD_ID": cmd, "SEQ": seq, "STATUS": int(status), "DETAIL": detail, "VALUE": float(value)}))
 
     def _param_response(self, op: int, seq: int, index: int, status: Status, value: float = 0.0) -> can.Message:
-        return self._msg(self.param_resp, self.param_resp.encode(
-            {"OP": op, "STATUS": int(status), "SEQ": seq, "INDEX": index, "VALUE": float(value)}))
+        return self._msg(self.param_resp, self._encode(
+            self.param_resp, {"OP": op, "STATUS": int(status), "SEQ": seq, "INDEX": index, "VALUE": float(value)}))
 
     def _command(self, v: dict) -> can.Message:
         cmd, seq, arg_u, arg_f = v["CMD_ID"], v["SEQ"], v["ARG_U16"], v["ARG_F32"]

@@ -186,13 +186,21 @@ def sensor_deadline_default_us(dt_s: float) -> float:
 
 
 def lookup(key: str | int) -> Param:
-    """By name, by index (int), or by hex index string ('0x0130')."""
+    """By name, by index (int), or by hex index string ('0x0130'); KeyError(key) for anything else (a
+    malformed hex index too)."""
     if isinstance(key, int):
-        return BY_INDEX[key]
+        if key in BY_INDEX:
+            return BY_INDEX[key]
+        raise KeyError(key)
     if key in BY_NAME:
         return BY_NAME[key]
     if key.lower().startswith("0x"):
-        return BY_INDEX[int(key, 16)]
+        try:
+            index = int(key, 16)
+        except ValueError:
+            raise KeyError(key) from None
+        if index in BY_INDEX:
+            return BY_INDEX[index]
     raise KeyError(key)
 
 

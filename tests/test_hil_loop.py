@@ -444,3 +444,21 @@ def test_bus_off_joint_holds_the_silent_joint_at_its_last_reading():
     assert loop.fw.fault_code.name == "SENSOR_TIMEOUT" and loop.fw.fault_joint == 3
     # the braked joint stands still; the firmware's estimate is held (it was extrapolated to 0.68 rad)
     assert abs(loop.fw.q[2] - loop.plant.q[2]) < 0.01 and loop.fw.dq[2] == 0.0 and loop.fw.stale[2]
+
+
+def test_a_value_outside_its_dbc_range_is_saturated_and_counted_never_raised_inside_step():
+    """GIVEN encoder noise of NaN inside the joint modules (past every scenario check) WHEN free motion runs
+    with its scripted host THEN no step raises, the firmware's answers carry finite values at the DBC bounds
+    (NaN as 0) and every such value is counted in values_saturated."""
+    import math
+
+    from hil_sim.loop import Loop
+    sc = scenario.load("free_motion", {"duration_s": "0.6"})
+    sc.sensors.encoder_noise_counts = math.nan
+    loop = Loop(sc)
+    answers = []
+    resp = protocol.codec("HOST_RESP")
+    loop.bus.add_tap(lambda m, s: answers.append(resp.decode(bytes(m.data))), frozenset({resp.frame_id}))
+    loop.run()
+    assert answers and all(math.isfinite(a["VALUE"]) for a in answers)
+    assert loop.fw.counters["values_saturated"] > 0

@@ -213,3 +213,128 @@ def test_usage_errors_exit_2_without_touching_the_bus():
         assert p.returncode == 2 and says in p.stderr and "Traceback" not in p.stderr, p.stderr
     p = _run(["param", "list", "--json"])
     assert p.returncode == 0 and any(r["name"] == "k_obs_1_s_j1" for r in json.loads(p.stdout))
+
+
+# ---- bad input: a message that names it and what is allowed, a documented exit code, never a traceback
+NO_BUS = ["-c", "ws://127.0.0.1:9/"]  # nothing listens there: a command that needs the bus says so (exit 3)
+JOINTCTL_BAD = [
+    (["status", "--bogus"], 2, "unrecognized arguments: --bogus"),
+    (["move"], 2, "required: targets"),
+    (["move", "abc"], 2, "invalid float value: 'abc'"),
+    (["move", "1", "--duration", "-1"], 2, "--duration: -1: expected a finite time > 0 s"),
+    (["strategy", "bogus"], 2, "invalid choice: 'bogus'"),
+    (["param", "set", "k_obs_1_s_j1", "abc"], 2, "'abc' is not a number"),
+    (["param", "set", "k_obs_1_s_j1", "nan"], 2, "NaN is not a value; allowed [1, 500]"),
+    (["param", "set", "k_obs_1_s_j1", "1e9"], 2, "outside the allowed range [1, 500]"),
+    (["param", "get", "0xZZ"], 2, "unknown parameter '0xZZ': give a name or an index 0x0100 to 0x0401"),
+    (["param", "set", "0x", "1"], 2, "unknown parameter '0x'"),
+    (["param", "set", "0x9999", "1"], 2, "unknown parameter '0x9999'"),
+    (["send", "601##Z00"], 2, "needs one hex flags digit after ##"),
+    (["send", "601##."], 2, "needs one hex flags digit after ##"),
+    (["send", "XYZ#00"], 2, "'XYZ' is not hex"),
+    (["send", "601#0"], 2, "whole bytes"),
+    (["send", "601#" + "00" * 9], 2, "9 bytes, at most 8"),
+    (["replay", "/no/such.log"], 4, "no such file"),
+    (["replay", "x.log", "--speed", "-1"], 2, "--speed -1: expected a factor > 0"),
+    (["replay", "x.log", "--ids", "ZZ"], 2, "expected comma-separated hex IDs"),
+    (["record", "x.txt"], 2, "expected a file ending in .mcap"),
+    (["record", "x.mcap", "--joints", "0"], 2, "--joints 0: expected 1 to 7"),
+    (["record", "x.mcap", "--duration", "-5"], 2, "--duration: -5: expected a finite time > 0 s"),
+    (["dump", "--count", "-1"], 2, "--count: -1: expected a frame count >= 1"),
+    (["dump", "--ids", "Q"], 2, "expected comma-separated hex IDs"),
+    (["--timeout", "-1", "status"], 2, "--timeout: -1: expected a timeout in (0, 60] s"),
+    (["--retries", "x", "status"], 2, "--retries: 'x' is not a whole number"),
+    (["status"], 3, "start a simulated controller with: hil-sim serve"),
+    (["dump", "--duration", "1"], 3, "cannot open remote channel ws://127.0.0.1:9/"),
+    (["-i", "nosuchinterface", "status"], 2, "-i nosuchinterface: not a python-can interface here (allowed: "),
+]
+HIL_SIM_BAD = [
+    (["run", "nosuch"], 3, "expected an existing scenario file or one of: bus_classic_overload"),
+    (["run", "--set", "x"], 3, "expected KEY=VALUE"),
+    (["run", "--set", "duration_s=inf"], 3, "duration_s = 'inf': expected a number in (0, 3600]"),
+    (["run", "--set", "dt_s=inf"], 3, "dt_s = 'inf': expected a number in [0.0001, 0.01]"),
+    (["run", "--set", "seed=4294967296"], 3, "expected a whole number in [0, 4294967295]"),
+    (["run", "--set", "sensors.encoder_noise_counts=nan"], 3, "expected a number in [0, 1e+06]"),
+    (["run", "--set", "sensors.encoder_noise_counts=-1"], 3, "expected a number in [0, 1e+06]"),
+    (["run", "--seed", "x"], 2, "invalid int value: 'x'"),
+    (["run", "--duration", "0"], 2, "expected a finite duration > 0 s"),
+    (["run", "--out", "x.txt"], 3, "expected a file ending in .mcap"),
+    (["run", "--plot", "x.jpg"], 3, "expected a file ending in .png, .pdf, .svg"),
+    (["run", "/etc/hostname"], 3, "expected valid TOML"),
+    (["serve", "nosuch"], 3, "expected an existing scenario file"),
+    (["serve", "--port", "99999"], 2, "99999 outside 0..65535"),
+    (["serve", "--rate-hz", "1"], 3, "expected a rate in [10, 10000] Hz"),
+    (["serve", "--realtime-factor", "0"], 3, "expected a factor in [0.01, 100]"),
+    (["scenarios", "extra"], 2, "unrecognized arguments: extra"),
+    (["bogus"], 2, "invalid choice: 'bogus'"),
+]
+
+
+def _in_process(main, argv, capsys) -> tuple[int, str]:
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's usage errors
+        rc = e.code
+    return rc, capsys.readouterr().err
+
+
+def test_every_subcommand_answers_malformed_arguments_with_a_message_and_its_exit_code(capsys, tmp_path,
+                                                                                       monkeypatch):
+    """GIVEN malformed arguments to every subcommand of both CLIs WHEN each runs THEN it exits with its
+    documented non-zero code and a message naming the bad input and what is allowed; nothing raises."""
+    from hil_sim.cli import main as hil_sim_main
+    monkeypatch.chdir(tmp_path)
+    for argv, code, says in JOINTCTL_BAD:
+        rc, err = _in_process(jointctl_main, NO_BUS + argv, capsys)
+        assert rc == code and says in err, (argv, rc, err)
+    for argv, code, says in HIL_SIM_BAD:
+        rc, err = _in_process(hil_sim_main, argv, capsys)
+        assert rc == code and says in err, (argv, rc, err)
+    # and through the installed entry points, as a user meets them: the same answers, no traceback
+    for cmd, argv, code, says in ((JOINTCTL, JOINTCTL_BAD[11][0], 2, JOINTCTL_BAD[11][2]),
+                                  ([sys.executable, "-m", "hil_sim.cli"], HIL_SIM_BAD[2][0], 3, HIL_SIM_BAD[2][2])):
+        p = subprocess.run(cmd + argv, capture_output=True, text=True, timeout=60, env=ENV, cwd=tmp_path)
+        assert p.returncode == code and says in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_dump_record_and_monitor_say_the_bus_went_away_and_record_finishes_its_file(tmp_path):
+    """GIVEN dump, record (MCAP) and monitor on a served bus WHEN the server stops THEN each says the bus went
+    away, exits 5 without a traceback, and the recording reads back whole (its summary is written)."""
+    from mcap.reader import make_reader
+    port = free_port()
+    server = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", "serve", "sea_impact", "--port", str(port),
+                               "--duration", "5", "--realtime-factor", "0.5", "--low-cpu"], env=ENV, cwd=tmp_path,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        assert wait_for_port(port)
+        bus = ["-c", f"ws://127.0.0.1:{port}/"]
+        out = tmp_path / "gone.mcap"
+        clients = [subprocess.Popen(JOINTCTL + bus + verb, env=ENV, cwd=tmp_path, stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.PIPE, text=True)
+                   for verb in (["dump"], ["record", str(out)], ["monitor"])]
+        errs = [c.communicate(timeout=60)[1] for c in clients]
+    finally:
+        server.kill()
+        server.wait(10)
+    for c, err in zip(clients, errs):
+        assert c.returncode == 5 and "the bus went away" in err and "Traceback" not in err, err
+    assert "recorded to" in errs[1] and "which is complete" in errs[1]
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > 1000
+
+
+def test_an_offline_rerun_of_a_log_without_metadata_checks_the_joint_count_and_names_its_scenario(tmp_path):
+    """GIVEN a 1-DoF run's raw .log (no metadata) WHEN it is re-run offline THEN the 7-DoF default is refused
+    with the log's joint count and the shipped scenarios that match it; with --scenario sea_impact it re-runs
+    identical and says which scenario it used and how to choose another."""
+    log = tmp_path / "sea.log"
+    p = subprocess.run([sys.executable, "-m", "hil_sim.cli", "run", "sea_impact", "--duration", "0.5", "--out", "",
+                        "--log", str(log)], capture_output=True, text=True, timeout=120, env=ENV)
+    assert p.returncode == 0, p.stderr
+    p = _run(["replay", str(log), "--offline"])
+    assert p.returncode == 2 and "drives 1 joint" in p.stderr and "hand_impact (the default) has 7" in p.stderr
+    assert "shipped with 1: sea_impact" in p.stderr and "Traceback" not in p.stderr
+    p = _run(["replay", str(log), "--offline", "--scenario", "sea_impact"])
+    assert p.returncode == 0 and "outputs identical" in p.stdout, p.stderr
+    assert "with scenario sea_impact (--scenario; --scenario NAME|FILE for another)" in p.stderr
