@@ -8,10 +8,11 @@ PY := $(VENV)/bin/python
 .PHONY: demo test soak bench docs clean
 
 $(VENV)/.installed: pyproject.toml
+	@echo "make: installing into $(VENV): numpy, Pinocchio, numba, python-can, foxglove-sdk and the rest (about a minute, 0.5 GB)"
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
-	touch $@
+	$(PY) -m pip install --progress-bar off -e '.[test]' | grep -E '^(Collecting|Successfully)' || true
+	@$(PY) -c "import joint_firmware, hil_sim, host_tools" && touch $@
 
 demo: $(VENV)/.installed
 	$(VENV)/bin/hil-sim run
