@@ -398,10 +398,14 @@ def test_telemetry_comes_at_the_rate_the_parameter_sets():
     counts = 0
     for _ in range(40):
         rig.tick()
-        counts += len(Rig.decoded(rig.last_tx, "TELEM_STATE"))
+        states = Rig.decoded(rig.last_tx, "TELEM_STATE")
+        joints = sorted(m.arbitration_id for m in rig.last_tx if 0x311 <= m.arbitration_id <= 0x317)
+        if rig.fw.tick % 4 == 0:  # a telemetry tick: the state and one TELEM_JOINT_j per joint, once each
+            assert len(states) == 1 and joints == list(range(0x311, 0x318))
+        else:  # no telemetry at all in between
+            assert not states and not joints
+        counts += len(states)
     assert counts == 10
-    rig.tick()
-    assert len([m for m in rig.last_tx if 0x311 <= m.arbitration_id <= 0x317]) in (0, 7)
 
 
 def test_a_late_sensor_frame_keeps_the_alive_counter_in_step_but_its_data_is_not_used():
@@ -447,6 +451,54 @@ def test_no_late_frame_ever_crashes_the_firmware_either(frames):
 
 
 _FUZZ_RIG = Rig()
+
+_TAKEN_IDS = {protocol.joint_frame(f, j).frame_id for f in ("JOINT_SENSORS", "JOINT_AUX") for j in range(1, 8)}
+_HOST_IDS = {protocol.codec("HOST_REQ").frame_id, protocol.codec("PARAM_REQ").frame_id}
+_INPUT_FAULTS = {FaultCode.E2E_CRC, FaultCode.E2E_COUNTER, FaultCode.E2E_LENGTH, FaultCode.SENSOR_TIMEOUT,
+                 FaultCode.ENCODER_JUMP, FaultCode.ENCODER_ERROR, FaultCode.DEFLECTION_LIMIT,
+                 FaultCode.TORQUE_PLAUSIBILITY, FaultCode.AUX_TIMEOUT}  # a bad frame on a joint's stream
+_fuzz_op: list[Rig] = []
+
+
+def _fuzz_frame():
+    # half of them on the joints' own stream IDs: bad CRCs, counters and lengths reach the E2E checks
+    ids = st.one_of(st.sampled_from(sorted(_TAKEN_IDS)), st.integers(0, 0x7FF).filter(lambda i: i not in _HOST_IDS))
+    std = st.tuples(st.just(False), ids)
+    ext = st.tuples(st.just(True), st.integers(0, 0x1FFFFFFF))
+    return st.tuples(st.one_of(std, ext), st.binary(max_size=64), st.booleans(), st.booleans())
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(_fuzz_frame(), max_size=10))
+def test_an_operational_core_accounts_for_every_bad_or_foreign_frame_and_never_commands_unsafely(frames):
+    """GIVEN an enabled arm holding its pose WHEN any frames (classic and FD lengths, standard and extended IDs,
+    remote) arrive beside its sensor frames THEN every frame is counted, those the core does not take as
+    foreign, no command is acted on (it never leaves the enabled states but for an input fault), the torque
+    sent is finite and within its limit, and a fault means every joint disabled and braked."""
+    if not _fuzz_op or _fuzz_op[0].fw.state is not State.OPERATIONAL:
+        _fuzz_op[:] = [_operational_rig()]
+    rig = _fuzz_op[0]
+    msgs = []
+    for (extended, fid), data, remote, fd in frames:
+        fd = fd and not remote
+        data = b"" if remote else (data if fd else data[:8])
+        msgs.append(can.Message(arbitration_id=fid, is_extended_id=extended, is_remote_frame=remote, is_fd=fd,
+                                bitrate_switch=fd, data=data, dlc=len(data) if not remote else 0, check=False))
+    c0 = dict(rig.fw.counters)
+    own = rig.sensor_frames()  # the modules' sensor (and on some ticks aux) frames of this cycle
+    rig.tick(frames=own + msgs)
+    c1 = rig.fw.counters
+    assert c1["frames_rx"] - c0["frames_rx"] == len(own) + len(msgs)
+    foreign = sum(1 for m in msgs if m.is_extended_id or m.arbitration_id not in _TAKEN_IDS)
+    assert c1["frames_foreign"] - c0["frames_foreign"] >= foreign  # (a frame on a stream's ID may be foreign too)
+    assert c1["host_requests"] == c0["host_requests"]  # nothing of this reached the host service
+    tau, en, br = rig.commands()
+    assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= rig.fw._pj("tau_max_Nm") + 1e-3)
+    st_ = rig.fw.state
+    assert st_ in (State.OPERATIONAL, State.CONTACT, State.REACTION, State.HOLD, State.FAULT), st_
+    if st_ is State.FAULT:
+        assert rig.fw.fault_code in _INPUT_FAULTS, rig.fw.fault_code
+        assert en == [0] * rig.n and br == [1] * rig.n and np.all(tau == 0)
 
 
 def test_torque_commands_respect_the_rate_limit_outside_a_reaction():

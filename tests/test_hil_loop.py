@@ -187,7 +187,11 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
     _recording_run_then(signal.SIGKILL, out)
     msgs = read_messages(out)
     assert len(msgs) > 1000
-    assert all(json.loads(data) is not None for _, _, data in msgs)  # every recovered message is complete
+    # every recovered message is complete: a JSON object with its topic's fields
+    fields = {"/can": "arbitration_id", "/sim/truth": "tau_ext_Nm", "/joint_states": "position",
+              "/firmware/residuals": "r_Nm", "/firmware/state": "state", "/firmware/events": "event",
+              "/bus/stats": "load", "/sim/faults": "kind"}
+    assert all(fields[topic] in json.loads(data) for topic, _, data in msgs)
     times = [t for topic, t, _ in msgs if topic == "/sim/truth"]
     assert times == sorted(times) and len(times) > 100
 
