@@ -32,6 +32,9 @@ def _port(text: str) -> int:
     return port
 
 
+SUMMARY_DETECTIONS = 6  # detections listed in the run summary table; --json has all
+
+
 def log_suffixes() -> tuple[str, ...]:
     """The --log formats python-can can write here (.mf4 only with asammdf installed)."""
     import importlib.util
@@ -118,9 +121,12 @@ def _print_summary(res, sc, console) -> None:
             t.add_row("  peak force", f"{c.peak_force_N:.1f} N")
     if not res.detections:
         t.add_row("detection", "none")
-    for d in res.detections[:6]:
+    shown = SUMMARY_DETECTIONS
+    for d in res.detections[:shown]:
         t.add_row(f"{d['kind']} detected", f"{d['t_s']:.4f} s, joint {d['joint']}, isolated: link >= "
                   f"{d['isolated_link']}")
+    if len(res.detections) > shown:
+        t.add_row("", f"... and {len(res.detections) - shown} more (all of them: --json)")
     delay = res.detection_delay_ms
     t.add_row("detection delay", "-" if delay is None else f"{delay:.1f} ms (first collision - first onset)")
     true_links = sorted({c.link for c in res.contacts if c.onset_s is not None})

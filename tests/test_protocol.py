@@ -226,3 +226,13 @@ def test_fast_message_equals_python_cans_constructor_in_every_slot(fd):
         if slot != "__weakref__":
             assert getattr(fast, slot) == getattr(ref, slot), slot  # a slot python-can adds fails here
     assert isinstance(fast.data, bytearray) and fast.equals(ref, timestamp_delta=0.0)
+
+
+def test_cantools_decodes_telem_event_state_and_code_to_the_names_telem_state_uses():
+    from pathlib import Path
+    db = cantools.database.load_file(str(Path(protocol.__file__).with_name("protocol.dbc")))
+    ev, st = db.get_message_by_name("TELEM_EVENT"), db.get_message_by_name("TELEM_STATE")
+    assert ev.get_signal_by_name("STATE").choices == st.get_signal_by_name("STATE").choices
+    assert ev.get_signal_by_name("CODE").choices == st.get_signal_by_name("FAULT_CODE").choices
+    d = ev.decode(ev.encode({"EVENT": 5, "STATE": 6, "CODE": 2, "JOINT": 3, "ISOLATED_LINK": 0, "TICK": 7}))
+    assert (str(d["EVENT"]), str(d["STATE"]), str(d["CODE"])) == ("FAULT", "FAULT", "E2E_CRC")
