@@ -107,23 +107,30 @@ class RunResult:
         return self.bus.get("load_mean", 0.0)
 
     def to_json(self) -> dict:
+        """The summary as JSON: times to the microsecond (the bus model's bit time at 1 Mbit/s), forces to the
+        millinewton, so no float noise of the tick arithmetic (0.7210000000000005) reaches a reader."""
         return {
             "scenario": self.scenario, "seed": self.seed, "duration_s": self.duration_s, "ticks": self.ticks,
             "frames": self.frames,
-            "contacts": [{"link": c.link, "region": c.region, "onset_s": c.onset_s, "release_s": c.release_s,
+            "contacts": [{"link": c.link, "region": c.region, "onset_s": _us(c.onset_s), "release_s": _us(c.release_s),
                           "peak_force_N": round(c.peak_force_N, 3),
                           "quasi_static_force_N": round(c.quasi_static_force_N, 3),
                           "limit_transient_N": c.limit_transient_N, "limit_quasi_static_N": c.limit_quasi_static_N,
                           "in_contact_at_end": c.in_contact_at_end, "name": c.name} for c in self.contacts],
-            "detections": self.detections,
+            "detections": [dict(d, t_s=_us(d["t_s"])) for d in self.detections],
             "detection_delay_ms": self.detection_delay_ms,
-            "reflex": self.reflex,
-            "faults": self.faults,
+            "reflex": [[_us(t), state] for t, state in self.reflex],
+            "faults": [dict(f, t_s=_us(f["t_s"])) for f in self.faults],
             "injected_faults": self.injected,
             "firmware_internal": self.internal,
             "bus_load": round(self.bus_load, 4),
             "bus": self.bus,
         }
+
+
+def _us(t_s: float | None) -> float | None:
+    """A time in seconds rounded to the microsecond (None stays None)."""
+    return None if t_s is None else round(t_s, 6)
 
 
 class RunCollector:

@@ -35,6 +35,16 @@ def default_run(tmp_path_factory):
     return d, json.loads(p.stdout)
 
 
+def test_run_json_times_carry_no_float_noise(default_run):
+    """Every time in the summary is whole microseconds (0.721, not 0.7210000000000005), forces whole mN."""
+    _, doc = default_run
+    times = [c[k] for c in doc["contacts"] for k in ("onset_s", "release_s") if c[k] is not None]
+    times += [d["t_s"] for d in doc["detections"]] + [t for t, _ in doc["reflex"]] + [f["t_s"] for f in doc["faults"]]
+    assert len(times) >= 5 and all(t == round(t, 6) and len(repr(t)) <= 10 for t in times), times
+    forces = [c[k] for c in doc["contacts"] for k in ("peak_force_N", "quasi_static_force_N")]
+    assert all(f == round(f, 3) for f in forces)
+
+
 def test_run_json_summary_has_the_stable_keys_and_the_facts_of_the_default_scenario(default_run):
     _, doc = default_run
     for key in ("scenario", "seed", "duration_s", "ticks", "frames", "contacts", "detections", "detection_delay_ms",
