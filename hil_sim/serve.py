@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import gc
 import json
+import math
 import logging
 import multiprocessing
 import os
@@ -344,6 +345,23 @@ def wait_until(deadline: float, low_cpu: bool) -> float:
             time.sleep(0)
 
 
+OVERRUN_WARN_FRACTION = 0.01  # a one-second window with more overrunning ticks than this gets a live warning
+OVERRUN_WARN_EVERY_S = 10.0  # at most one such warning per this many wall seconds
+
+
+def overrun_advice(work_median_us: float, rate_hz: float, realtime_factor: float) -> str:
+    """What to do about overruns, from the median tick work against the wall period of the factor in use."""
+    wall_us = 1e6 / (rate_hz * realtime_factor)
+    if work_median_us <= 0.7 * wall_us:
+        # the typical tick fits: the overruns are stalls (this machine, other processes), not the loop's work
+        return (f"the median tick ({work_median_us:.0f} us) fits the {wall_us:.0f} us wall period at "
+                f"x{realtime_factor:g}: the overruns are stalls of the machine or other processes; "
+                f"--realtime-factor {max(0.01, round(realtime_factor / 2, 2)):g} leaves them more margin")
+    fit = max(0.01, round(0.7e6 / (work_median_us * rate_hz), 2))  # median work at 70 % of the wall period
+    return (f"median work {work_median_us:.0f} us per {wall_us:.0f} us wall period at x{realtime_factor:g}: "
+            f"try --realtime-factor {fit:g}")
+
+
 def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realtime_factor: float,
           duration_s: float | None, stop: threading.Event, recorder: McapRecorder | RecorderProcess | None = None,
           low_cpu: bool = False) -> dict:
@@ -366,6 +384,8 @@ def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realt
     lateness, work = Durations(), Durations()
     overruns = 0
     t0 = time.monotonic() + 0.01
+    # the live warning's window: one wall second (its ticks, its overruns)
+    window_t, window_k, window_overruns, last_warning = t0, 0, 0, -math.inf
     k = 0
     while not stop.is_set() and (ticks is None or k < ticks):
         deadline = t0 + k * dt_wall
@@ -384,6 +404,14 @@ def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realt
         if end > deadline + dt_wall:
             overruns += 1
         k += 1
+        if end - window_t >= 1.0:  # once a wall second: warn while it happens, not only at stop
+            late, n = overruns - window_overruns, k - window_k
+            if late > OVERRUN_WARN_FRACTION * n and end - last_warning >= OVERRUN_WARN_EVERY_S:
+                print(f"hil-sim serve: {late} of the last {n} ticks overran (at t = {k / rate_hz:.1f} s simulated); "
+                      f"{overrun_advice(work.percentile_us(0.5), rate_hz, realtime_factor)}",
+                      file=sys.stderr, flush=True)
+                last_warning = end
+            window_t, window_k, window_overruns = end, k, overruns
     return {"ticks": k, "simulated_s": round(k / rate_hz, 6), "rate_hz": rate_hz, "low_cpu": low_cpu,
             "realtime_factor": realtime_factor, "overruns": overruns,
             "lateness_us": {"median": lateness.percentile_us(0.5), "p99": lateness.percentile_us(0.99),
@@ -476,9 +504,6 @@ def cmd_serve(args) -> int:
               f"{stats['tick_work_us']['median']:.0f} us, p99 {stats['tick_work_us']['p99']:.0f} us; "
               f"{stats['overruns']} overruns", file=sys.stderr)
     if stats["ticks"] and stats["overruns"] > 0.01 * stats["ticks"]:
-        # tick work beyond the period: this machine cannot hold this rate in real time
-        need = stats["tick_work_us"]["median"] * 1e-6 * rate
-        print(f"hil-sim serve: the loop could not keep up ({stats['overruns']} of {stats['ticks']} ticks overran; "
-              f"median work {stats['tick_work_us']['median']:.0f} us per {1e6 / rate:.0f} us tick): try "
-              f"--realtime-factor {max(0.01, round(0.7 / need, 2)):g}", file=sys.stderr)
+        print(f"hil-sim serve: the loop could not keep up ({stats['overruns']} of {stats['ticks']} ticks overran); "
+              f"{overrun_advice(stats['tick_work_us']['median'], rate, args.realtime_factor)}", file=sys.stderr)
     return 0

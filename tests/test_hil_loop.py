@@ -489,3 +489,26 @@ def test_the_run_summary_says_how_many_detections_it_does_not_list():
     table = hil(*base).stdout
     assert table.count("contact detected") + table.count("collision detected") == 6
     assert f"... and {n - 6} more (all of them: --json)" in table
+
+
+def test_serve_overrun_advice_follows_the_wall_period_of_the_factor_in_use():
+    from hil_sim.serve import overrun_advice
+    # 770 us of work at 1 kHz: x1 cannot hold it (0.7 / 0.77 = 0.91); at x0.5 it fits its 2000 us period, so the
+    # overruns there are stalls and the advice is a factor below the one in use, never above it
+    assert "try --realtime-factor 0.91" in overrun_advice(770.0, 1000.0, 1.0)
+    at_half = overrun_advice(770.0, 1000.0, 0.5)
+    assert "fits the 2000 us wall period at x0.5" in at_half and "--realtime-factor 0.25" in at_half
+    assert "try --realtime-factor 0.42" in overrun_advice(168.0, 10000.0, 1.0)
+
+
+def test_serve_warns_while_it_overruns_and_advises_a_factor_from_its_own_figures():
+    """GIVEN serve at 10 kHz, more than this machine holds WHEN it runs THEN it warns while it runs, and the
+    closing advice is the factor at which the median tick work fills 70 % of the wall period."""
+    p = hil("serve", "sea_impact", "--port", "0", "--rate-hz", "10000", "--duration", "0.6", "--json", timeout=120)
+    assert p.returncode == 0, p.stderr
+    stats = json.loads(p.stdout)
+    assert stats["overruns"] > 0.5 * stats["ticks"]
+    assert "ticks overran (at t = " in p.stderr  # the live warning, before the stop
+    fit = max(0.01, round(0.7e6 / (stats["tick_work_us"]["median"] * 10000.0), 2))
+    assert f"could not keep up ({stats['overruns']} of {stats['ticks']} ticks overran)" in p.stderr
+    assert f"try --realtime-factor {fit:g}" in p.stderr and fit < 1.0
