@@ -107,6 +107,25 @@ class Robot:
         return Robot(self.name + f"*{factor:g}", model, list(self.drives), list(self.link_frames), self.description)
 
 
+def _known(table, allowed, where: str, path: Path) -> None:
+    """Refuse a key the file format does not have, naming the nearest one it does (a typo would otherwise
+    leave its value at the default: friction 0 for `friction_coulomb_link_N`)."""
+    import difflib
+    if not isinstance(table, dict):
+        raise ConfigError(path, where, table, "a table")
+    for key in table:
+        if key not in allowed:
+            near = difflib.get_close_matches(key, list(allowed), n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise ConfigError(path, f"{where}.{key}" if where else key, table[key],
+                              f"one of the keys {', '.join(sorted(allowed))}{hint}")
+
+
+_ROBOT_KEYS = {"name", "description", "gravity_m_s2", "flange_m", "joint"}
+_DH_KEYS = {"alpha_rad", "a_m", "d_m"}
+_LINK_KEYS = {"mass_kg", "com_m", "inertia_kgm2"}
+
+
 def _need(table: dict, key: str, where: str, path: Path):
     if key not in table:
         raise ConfigError(path, f"{where}.{key}", None, "a value is required")
@@ -181,6 +200,7 @@ def load_robot_file(path: Path) -> Robot:
         raise ConfigError(path, "", None, f"a readable robot file ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(path, "", None, f"valid TOML ({e})") from None
+    _known(data, _ROBOT_KEYS, "", path)
     joints = data.get("joint")
     if not isinstance(joints, list) or not 1 <= len(joints) <= 7:
         raise ConfigError(path, "joint", joints, "1 to 7 [[joint]] tables")
@@ -191,9 +211,11 @@ def load_robot_file(path: Path) -> Robot:
     drives, frames = [], []
     parent = 0
     for k, jt in enumerate(joints):
-        where = f"joint[{k}]"
+        where = f"joint[{k + 1}]"  # counted as the file counts its [[joint]] tables, from 1
+        _known(jt, {"name", "dh", "link", *DRIVE_FIELDS}, where, path)
         name = str(jt.get("name", f"joint{k + 1}"))
         dh = _need(jt, "dh", where, path)
+        _known(dh, _DH_KEYS, where + ".dh", path)
         place = _dh_placement(_num(dh, "alpha_rad", where + ".dh", path), _num(dh, "a_m", where + ".dh", path),
                               _num(dh, "d_m", where + ".dh", path))
         drive = _drive(name, jt, where, path)
@@ -201,6 +223,7 @@ def load_robot_file(path: Path) -> Robot:
                              np.array([drive.tau_max_Nm]), np.array([10.0]),
                              np.array([drive.q_min_rad]), np.array([drive.q_max_rad]))
         link = _need(jt, "link", where, path)
+        _known(link, _LINK_KEYS, where + ".link", path)
         inertia = _inertia(link, where + ".link", path)
         model.appendBodyToJoint(jid, inertia, pin.SE3.Identity())
         frames.append(model.addFrame(pin.Frame(f"link{k + 1}", jid, 0, pin.SE3.Identity(), pin.FrameType.BODY)))
@@ -239,7 +262,9 @@ def load_urdf_robot(urdf_path: Path, params_path: Path) -> Robot:
         raise ConfigError(params_path, "", None, f"valid TOML ({e})") from None
     if model.nq != model.nv or not 1 <= model.nv <= 7:
         raise ConfigError(urdf_path, "", model.nv, "1 to 7 revolute (1-DoF) joints")
+    _known(params, {"joint"}, "", params_path)
     jtables = params.get("joint", {})
+    _known(jtables, set(model.names[1:]), "joint", params_path)  # a table for a joint the URDF lacks
     drives, frames = [], []
     for jid in range(1, model.njoints):
         name = model.names[jid]
@@ -250,6 +275,7 @@ def load_urdf_robot(urdf_path: Path, params_path: Path) -> Robot:
         if name not in jtables:
             raise ConfigError(params_path, f"joint.{name}", None,
                               f"a [joint.{name}] table (joints in the URDF: {', '.join(model.names[1:])})")
+        _known(jtables[name], set(DRIVE_FIELDS), f"joint.{name}", params_path)
         table = dict(jtables[name])
         table.setdefault("q_min_rad", float(model.lowerPositionLimit[jid - 1]))
         table.setdefault("q_max_rad", float(model.upperPositionLimit[jid - 1]))

@@ -138,3 +138,39 @@ def test_builtin_robot_numbers_are_what_the_data_file_says():
     assert r.n == 7 and r.drives[0].gear_ratio == 160 and r.drives[6].gear_ratio == 100
     assert r.model.inertias[1].mass == pytest.approx(4.970684)
     assert all(1e3 <= d.stiffness_Nm_rad <= 1e4 * 1.5 for d in r.drives)
+
+
+def _robot_variant(tmp_path, old: str, new: str):
+    from arm_description import ROBOTS_DIR, load_robot_file
+    text = (ROBOTS_DIR / "lwr7.toml").read_text()
+    assert old in text
+    p = tmp_path / "r.toml"
+    p.write_text(text.replace(old, new, 1))
+    return load_robot_file, p
+
+
+@pytest.mark.parametrize("old,new,says", [
+    ("stiffness_Nm_rad", "stifness_Nm_rad", r"joint\[1\]\.stifness_Nm_rad = .*did you mean 'stiffness_Nm_rad'"),
+    ("friction_coulomb_link_Nm", "friction_coulomb_link_N", "did you mean 'friction_coulomb_link_Nm'"),
+    ("mass_kg", "mas_kg", r"joint\[1\]\.link\.mas_kg = .*did you mean 'mass_kg'"),
+    ("alpha_rad", "alpha_deg", r"joint\[1\]\.dh\.alpha_deg = .*did you mean 'alpha_rad'"),
+])
+def test_a_robot_file_refuses_an_unknown_key_and_names_the_near_one(tmp_path, old, new, says):
+    """A typo must not leave its value at the default (friction 0); entries are counted from 1, as the
+    file's [[joint]] tables are."""
+    load_robot_file, p = _robot_variant(tmp_path, old, new)
+    with pytest.raises(ConfigError, match=says):
+        load_robot_file(p)
+
+
+def test_a_joint_parameter_file_refuses_unknown_keys_and_joints_the_urdf_lacks(tmp_path):
+    from pathlib import Path
+    data = Path(__file__).parent / "data"
+    text = (data / "tree_arm_joints.toml").read_text()
+    key = next(k for k in ("stiffness_Nm_rad", "gear_ratio") if k in text)
+    (tmp_path / "typo.toml").write_text(text.replace(key, key[:-1], 1))
+    with pytest.raises(ConfigError, match=f"did you mean '{key}'"):
+        load_urdf_robot(data / "tree_arm.urdf", tmp_path / "typo.toml")
+    (tmp_path / "extra.toml").write_text(text + "\n[joint.no_such_joint]\ngear_ratio = 100\n")
+    with pytest.raises(ConfigError, match="joint.no_such_joint = .*one of the keys"):
+        load_urdf_robot(data / "tree_arm.urdf", tmp_path / "extra.toml")
