@@ -450,21 +450,21 @@ def parse(text: str, path: Path | None = None, overrides: dict[str, str] | None 
     fm.unknown({"mass_scale"})
     sc.firmware_mass_scale = fm.num("mass_scale", 1.0, lo=0.5, hi=2.0)
     for k, t in enumerate(r.tables("obstacle")):
-        sc.obstacles.append(_obstacle(_Reader(path, t, f"obstacle[{k}]."), robot, k))
+        sc.obstacles.append(_obstacle(_Reader(path, t, f"obstacle[{k + 1}]."), robot, k))
     for k, t in enumerate(r.tables("force")):
-        sc.forces.append(_force(_Reader(path, t, f"force[{k}]."), n, k))
+        sc.forces.append(_force(_Reader(path, t, f"force[{k + 1}]."), n, k))
     names = [o.name for o in sc.obstacles] + [f.name for f in sc.forces]
     if len(set(names)) != len(names):
         raise ConfigError(path, "obstacle/force name", names, "unique names")
     for k, t in enumerate(r.tables("command")):
-        sc.commands.append(_command(_Reader(path, t, f"command[{k}]."), robot))
+        sc.commands.append(_command(_Reader(path, t, f"command[{k + 1}]."), robot))
     sc.commands.sort(key=lambda c: c.t_s)
     host = _Reader(path, r.table("host"), "host.")
     host.unknown({"heartbeat_period_ms"})
     sc.host_heartbeat_period_s = host.num("heartbeat_period_ms", 0.0, lo=0.0, hi=10000.0) * 1e-3
     sc.bus = _bus(_Reader(path, r.table("bus"), "bus."), n)
     for k, t in enumerate(r.tables("fault")):
-        sc.faults.append(_fault(_Reader(path, t, f"fault[{k}]."), sc, k))
+        sc.faults.append(_fault(_Reader(path, t, f"fault[{k + 1}]."), sc, k))
     if overrides:
         apply_overrides(sc, overrides)
         sc.overrides = dict(overrides)

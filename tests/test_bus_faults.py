@@ -159,13 +159,13 @@ def test_a_timed_run_with_random_faults_is_deterministic(tmp_path):
 
 
 @pytest.mark.parametrize("text, key, allowed", [
-    ('[[fault]]\nkind = "frame_drop"\nt_s = 0.1\n', "fault[0].kind", 'model = "timed"'),
-    ('[bus]\nmodel = "timed"\n[[fault]]\nkind = "melt"\nt_s = 0.1\n', "fault[0].kind", "frame_drop"),
-    ('[bus]\nmodel = "timed"\n[[fault]]\nkind = "frame_drop"\nt_s = 0.1\nframe = "NOPE"\n', "fault[0].frame",
+    ('[[fault]]\nkind = "frame_drop"\nt_s = 0.1\n', "fault[1].kind", 'model = "timed"'),
+    ('[bus]\nmodel = "timed"\n[[fault]]\nkind = "melt"\nt_s = 0.1\n', "fault[1].kind", "frame_drop"),
+    ('[bus]\nmodel = "timed"\n[[fault]]\nkind = "frame_drop"\nt_s = 0.1\nframe = "NOPE"\n', "fault[1].frame",
      "JOINT_SENSORS_1"),
-    ('[bus]\nmodel = "timed"\n[[fault]]\nkind = "bus_off"\nt_s = 0.1\nnode = "joint9"\n', "fault[0].node",
+    ('[bus]\nmodel = "timed"\n[[fault]]\nkind = "bus_off"\nt_s = 0.1\nnode = "joint9"\n', "fault[1].node",
      "joint7"),
-    ('[[fault]]\nkind = "heartbeat_stop"\nt_s = 0.1\n', "fault[0].kind", "heartbeat_period_ms"),
+    ('[[fault]]\nkind = "heartbeat_stop"\nt_s = 0.1\n', "fault[1].kind", "heartbeat_period_ms"),
     ('[bus]\nmodel = "timed"\nbitrate = 2000000\n', "bus.bitrate", "[10000, 1000000]"),
     ('[bus]\nmodel = "wireless"\n', "bus.model", "'timed'"),
     ('[bus.nodes.joint3]\nlatency = 3\n', "bus.nodes.joint3.latency", "receive_to_act_us"),
