@@ -25,7 +25,8 @@ import can
 from hil_sim import scenario
 from hil_sim.loop import firmware_config
 from hil_sim.run import run_scenario
-from host_tools.replay import read_log, rerun, schedule
+from host_tools.replay import read_log, schedule
+from hil_sim.rerun import rerun
 from joint_firmware.core import Firmware
 
 

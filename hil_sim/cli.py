@@ -7,19 +7,11 @@ import sys
 import time
 from pathlib import Path
 
+from host_tools.cli import hex_ids
+
 from .errors import ConfigError
 
 EXIT_OK, EXIT_USAGE, EXIT_CONFIG, EXIT_IO = 0, 2, 3, 4
-
-
-def _overrides(items: list[str]) -> dict[str, str]:
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ConfigError("--set", item, None, "KEY=VALUE (a scenario number or a firmware parameter)")
-        out[key.strip()] = value.strip()
-    return out
 
 
 def _port(text: str) -> int:
@@ -94,7 +86,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--low-cpu", action="store_true", help="sleep between ticks instead of keeping the core busy "
                    "(less CPU, later and slower ticks)")
     sub.add_parser("scenarios", help="list the shipped scenarios")
+    rr = sub.add_parser("rerun", help="re-run a captured log offline through a fresh firmware core and compare its "
+                        "outputs with the log's (also `jointctl replay LOG --offline`)")
+    rr.add_argument("log", help="ASC, BLF, candump .log, TRC, CSV, .db, .gz variants, or MCAP")
+    rr.add_argument("--scenario", default=None, help="the scenario that configures the firmware (default: the one "
+                    "recorded in an MCAP from hil-sim run, else hand_impact)")
+    rr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="change a firmware parameter or scenario number")
+    rr.add_argument("--out", default=None, metavar="FILE.mcap", help="record the re-run")
+    rr.add_argument("--start", type=float, default=None, metavar="S", help="log time (s from its first frame) to "
+                    "start at")
+    rr.add_argument("--stop", type=float, default=None, metavar="S", help="log time to stop at")
+    rr.add_argument("--ids", type=lambda x: set(hex_ids(x)), default=None, help="comma-separated hex IDs to keep")
+    rr.add_argument("--channel", dest="log_channel", default=None, help="channel of a multi-channel log to use")
+    rr.add_argument("--json", action="store_true", help="the report as JSON")
     return ap
+
 
 
 def _print_summary(res, sc, console) -> None:
@@ -256,7 +263,7 @@ def cmd_run(args) -> int:
     from . import scenario as scn
     from .run import run_scenario
     console = Console(stderr=args.json)
-    over = _overrides(args.set)
+    over = scn.parse_set(args.set)
     if args.seed is not None:
         over["seed"] = str(args.seed)
     if args.duration is not None:
@@ -327,6 +334,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.verb == "serve":
             from .serve import cmd_serve
             return cmd_serve(args)
+        if args.verb == "rerun":
+            from .rerun import cmd_rerun
+            return cmd_rerun(args)
         return cmd_scenarios(args)
     except ConfigError as e:
         print(f"hil-sim: {e}", file=sys.stderr)

@@ -1,32 +1,10 @@
-"""MCAP recording of a run (Foxglove opens it): raw frames plus decoded JSON-schema topics.
-
-Topics:
-- /can: every raw frame (timestamp, arbitration_id, is_extended_id, is_fd, dlc, data as base64, channel);
-- /joint_states: name, position, velocity, effort per joint (Foxglove's JointStates shape), decoded
-  from the firmware's TELEM_JOINT_j frames;
-- /firmware/residuals: per-joint residual r and the active contact/collision thresholds (from the
-  parameter values, tracked through acknowledged PARAM_REQ writes, and TELEM_STATE's phase bit);
-- /firmware/state: reflex state, fault code and joint, collision joint, isolated link, strategy (TELEM_STATE);
-- /firmware/events: TELEM_EVENT frames as they happen;
-- /sim/truth: the plant's ground truth each tick: true external joint torque, each contact's force
-  vector, magnitude and link;
-- /bus/stats: every stats period, the bus load over that window (mean and peak cycle), frames,
-  late and error frames so far, and each node's error counters and state (timed bus);
-- /sim/faults: each injected fault as it starts and ends (kind, target).
-
-Everything is decoded from the bus with the DBC codecs: the recorder knows the
-firmware only through its frames. The MCAP is written by foxglove-sdk's writer
-(compiled: 1.1 us a message against 4.9 us for the pure-Python mcap writer,
-which made it the recorder's largest cost), in small zstd chunks (32 KiB) that
-reach the file as they complete (through an 8 KiB buffer), so a recorder killed
-with SIGKILL leaves a file from which every chunk on disk reads back with a
-non-seeking reader.
+"""The simulator's MCAP recording: host_tools.recorder's McapRecorder (topics, encoding, SIGKILL safety are
+documented there) plus what only the simulator has: the timed bus's row tap (frames as array rows, no
+python-can message made) and the recorder process on the second core.
 """
 from __future__ import annotations
 
 import atexit
-import json
-import logging
 import multiprocessing
 import signal
 import sys
@@ -35,159 +13,13 @@ from types import SimpleNamespace
 
 import can
 import numpy as np
-from host_tools.mcap_io import CAN_SCHEMA, fields_json
-from joint_firmware import params as P
-from joint_firmware import protocol
+from host_tools import recorder as base
+from host_tools.recorder import CHUNK_BYTES, SCHEMAS, read_messages  # noqa: F401 (the simulator's recorder API)
 
 from .canbus import EF_BRS, EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_COLS
 
-CHUNK_BYTES = 32 * 1024
 
-SCHEMAS = {
-    "/can": CAN_SCHEMA,
-    "/joint_states": {"type": "object", "title": "JointStates", "properties": {
-        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
-        "name": {"type": "array", "items": {"type": "string"}},
-        "position": {"type": "array", "items": {"type": "number"}, "description": "rad"},
-        "velocity": {"type": "array", "items": {"type": "number"}, "description": "rad/s"},
-        "effort": {"type": "array", "items": {"type": "number"}, "description": "Nm (tau_J)"}}},
-    "/firmware/residuals": {"type": "object", "title": "Residuals", "properties": {
-        "t_s": {"type": "number"}, "r_Nm": {"type": "array", "items": {"type": "number"}},
-        "contact_threshold_Nm": {"type": "array", "items": {"type": "number"}},
-        "collision_threshold_Nm": {"type": "array", "items": {"type": "number"}},
-        "phase": {"type": "string", "enum": ["accelerating", "nominal"]}}},
-    "/firmware/state": {"type": "object", "title": "FirmwareState", "properties": {
-        "t_s": {"type": "number"}, "state": {"type": "string"}, "fault_code": {"type": "string"},
-        "fault_joint": {"type": "integer"}, "collision_joint": {"type": "integer"},
-        "contact_mask": {"type": "integer"}, "collision_mask": {"type": "integer"},
-        "isolated_link": {"type": "integer"}, "strategy": {"type": "string"}}},
-    "/firmware/events": {"type": "object", "title": "FirmwareEvent", "properties": {
-        "t_s": {"type": "number"}, "tick": {"type": "integer"}, "event": {"type": "string"},
-        "state": {"type": "string"}, "code": {"type": "string"}, "joint": {"type": "integer"},
-        "isolated_link": {"type": "integer"}}},
-    "/sim/truth": {"type": "object", "title": "SimTruth", "properties": {
-        "t_s": {"type": "number"}, "tau_ext_Nm": {"type": "array", "items": {"type": "number"}},
-        "contacts": {"type": "array", "items": {"type": "object", "properties": {
-            "name": {"type": "string"}, "link": {"type": "integer"},
-            "force_N": {"type": "array", "items": {"type": "number"}}, "force_mag_N": {"type": "number"},
-            "in_contact": {"type": "boolean"}}}}}},
-    "/bus/stats": {"type": "object", "title": "BusStats", "properties": {
-        "t_s": {"type": "number"}, "model": {"type": "string"}, "load": {"type": "number"},
-        "load_peak": {"type": "number"}, "frames": {"type": "integer"}, "late_frames": {"type": "integer"},
-        "error_frames": {"type": "integer"},
-        "nodes": {"type": "array", "items": {"type": "object", "properties": {
-            "name": {"type": "string"}, "state": {"type": "string"}, "tec": {"type": "integer"},
-            "rec": {"type": "integer"}}}}}},
-    "/sim/faults": {"type": "object", "title": "InjectedFault", "properties": {
-        "t_s": {"type": "number"}, "kind": {"type": "string"}, "target": {"type": "string"},
-        "event": {"type": "string", "enum": ["start", "end"]}}},
-}
-
-_STATE = protocol.choices("TELEM_STATE", "STATE")
-_FAULT = protocol.choices("TELEM_STATE", "FAULT_CODE")
-_STRATEGY = protocol.choices("TELEM_STATE", "STRATEGY")
-_EVENT = protocol.choices("TELEM_EVENT", "EVENT")
-
-
-class _WriteThrough:
-    """A file object that hands every write straight to the OS. mcap's Writer wraps a raw file in its
-    own BufferedWriter (whose tail a SIGKILL would lose); an object that is not a RawIOBase it uses as is."""
-
-    def __init__(self, path: Path):
-        self._f = open(path, "wb", buffering=0)
-
-    def write(self, data) -> int:
-        view = memoryview(data)
-        while view:
-            n = self._f.write(view)
-            view = view[n:]
-        return len(data)
-
-    def tell(self) -> int:
-        return self._f.tell()
-
-    def flush(self) -> None:
-        pass
-
-    def seek(self, offset: int, whence: int = 0) -> int:
-        return self._f.seek(offset, whence)
-
-    def close(self) -> None:
-        self._f.close()
-
-
-class _Checked(_WriteThrough):
-    """The file as foxglove-sdk's writer sees it: the first OSError (a full disk) is kept, so the recorder
-    raises it with its cause and path (the writer itself would log a line per message and raise a bare
-    'attempted another write after a write method failed' at close)."""
-
-    def __init__(self, path: Path):
-        super().__init__(path)
-        self.error: OSError | None = None
-
-    def write(self, data) -> int:
-        try:
-            return super().write(data)
-        except OSError as e:
-            self.error = self.error or e
-            raise
-
-
-def _logger(channel):
-    """log(payload bytes, log_time ns) on a foxglove-sdk channel: its compiled base channel's where the
-    SDK has one (0.30), else the public method."""
-    base = getattr(channel, "base", None)
-    if base is not None and callable(getattr(base, "log", None)):
-        return base.log  # (data, log_time[, sink_id])
-    return lambda data, t: channel.log(data, log_time=t)
-
-
-class McapRecorder:
-    def __init__(self, path: str | Path, n_joints: int, param_values: dict[str, float] | None = None,
-                 chunk_size: int = CHUNK_BYTES, metadata: dict[str, str] | None = None):
-        self.path = Path(path)
-        self.n = n_joints
-        self.names = [f"joint{j}" for j in range(1, n_joints + 1)]
-        self.pv = P.defaults(n_joints)
-        self.pv.update(param_values or {})
-        import foxglove  # here, not at import: a process that only forks a recorder never loads it
-        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-
-        self._file = _Checked(self.path)  # opened here: a bad path is an OSError that names it
-        # a failed write is raised here with its cause (_Checked); the SDK would also log each message it
-        # then drops, with a Python traceback in the line
-        logging.getLogger("foxglove.log_sink_set").setLevel(logging.ERROR)
-        # a context of its own: no other sink (a live server) sees these channels, none of its sees ours;
-        # zstd on this thread only (the loop has the other core)
-        self._ctx = foxglove.Context()
-        self.w = foxglove.open_mcap(self._file, context=self._ctx, writer_options=MCAPWriteOptions(
-            compression=MCAPCompression.Zstd, chunk_size=chunk_size, compression_threads=0, profile=""))
-        if metadata:
-            # how to rebuild this run (jointctl replay --offline reads it): before any chunk
-            self.w.write_metadata("hil_sim.run", {k: str(v) for k, v in metadata.items()})
-        self.ch = {}
-        for topic, schema in SCHEMAS.items():
-            self.ch[topic] = foxglove.Channel(topic, message_encoding="json", context=self._ctx, schema=foxglove.Schema(
-                name=schema["title"], encoding="jsonschema", data=json.dumps(schema, sort_keys=True).encode()))
-        self._log = {topic: _logger(ch) for topic, ch in self.ch.items()}
-        self.closed = False
-        self._telem: dict[int, dict] = {}
-        self._phase_accel = False
-        self._pending_writes: dict[int, tuple[str, float]] = {}
-        self.ids = {name: protocol.codec(name).frame_id for name in ("TELEM_STATE", "TELEM_EVENT", "PARAM_REQ",
-                                                                     "PARAM_RESP")}
-        self.telem_joint = {protocol.joint_frame("TELEM_JOINT", j).frame_id: j - 1 for j in range(1, n_joints + 1)}
-        self.messages = 0
-
-    def _put(self, topic: str, t_s: float, payload: str) -> None:
-        # sequence: per channel, from 1; publish time = log time. The channel's compiled `base.log` takes
-        # bytes as they are (Channel.log only checks the type first: 1 us of each of 12k messages a second)
-        self._log[topic](payload.encode(), int(round(t_s * 1e9)))
-        if self._file.error is not None:
-            raise self._file.error
-        self.messages += 1
-
-    # ---- the bus tap
+class McapRecorder(base.McapRecorder):
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
         """A timed bus's row-tap batch (TimedBus.add_row_tap): each frame as `frame` records it (the same
         bytes; no python-can message made)."""
@@ -198,108 +30,6 @@ class McapRecorder:
             else:
                 self._record(t, fid, bool(flags & EF_EXT), bool(flags & EF_FD), bool(flags & EF_BRS),
                              bool(flags & EF_REMOTE), False, dlc, payloads[k * width:k * width + n], "hil")
-
-    def frame(self, msg: can.Message, channel: str = "hil") -> None:
-        self._record(msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_fd, bool(msg.bitrate_switch),
-                     msg.is_remote_frame, msg.is_error_frame, msg.dlc, bytes(msg.data), channel)
-
-    def _record(self, t: float, fid: int, ext: bool, fd: bool, brs: bool, remote: bool, error: bool, dlc: int,
-                data: bytes, channel: str) -> None:
-        self._put("/can", t, fields_json(float(t), fid, ext, fd, brs, remote, error, dlc, data, channel))
-        if ext or error or remote:
-            return
-        try:
-            if fid in self.telem_joint:
-                self._on_telem_joint(t, self.telem_joint[fid], protocol.codec_for_id(fid).decode(data))
-            elif fid == self.ids["TELEM_STATE"]:
-                self._on_telem_state(t, protocol.codec_for_id(fid).decode(data))
-            elif fid == self.ids["TELEM_EVENT"]:
-                self._on_event(t, protocol.codec_for_id(fid).decode(data))
-            elif fid == self.ids["PARAM_REQ"]:
-                v = protocol.codec_for_id(fid).decode(data)
-                if v["OP"] == protocol.ParamOp.WRITE and v["INDEX"] in P.BY_INDEX:
-                    self._pending_writes[v["SEQ"]] = (P.BY_INDEX[v["INDEX"]].name, v["VALUE"])
-            elif fid == self.ids["PARAM_RESP"]:
-                v = protocol.codec_for_id(fid).decode(data)
-                w = self._pending_writes.pop(v["SEQ"], None)
-                if w and v["STATUS"] == protocol.Status.OK and v["OP"] == protocol.ParamOp.WRITE:
-                    self.pv[w[0]] = w[1]
-        except protocol.ProtocolError:
-            pass  # a bad frame is still in /can, raw; it just has no decoded view
-
-    def _on_telem_state(self, t: float, v: dict) -> None:
-        self._phase_accel = bool(v["PHASE_ACCEL"])
-        self._put("/firmware/state", t, json.dumps({
-            "t_s": t, "state": _STATE.get(v["STATE"], str(v["STATE"])),
-            "fault_code": _FAULT.get(v["FAULT_CODE"], str(v["FAULT_CODE"])), "fault_joint": v["FAULT_JOINT"],
-            "collision_joint": v["COLLISION_JOINT"], "contact_mask": v["CONTACT_MASK"],
-            "collision_mask": v["COLLISION_MASK"], "isolated_link": v["ISOLATED_LINK"],
-            "strategy": _STRATEGY.get(v["STRATEGY"], str(v["STRATEGY"]))}))
-
-    def _on_event(self, t: float, v: dict) -> None:
-        self._put("/firmware/events", t, json.dumps({
-            "t_s": t, "tick": v["TICK"], "event": _EVENT.get(v["EVENT"], str(v["EVENT"])),
-            "state": _STATE.get(v["STATE"], str(v["STATE"])), "code": _FAULT.get(v["CODE"], str(v["CODE"])),
-            "joint": v["JOINT"], "isolated_link": v["ISOLATED_LINK"]}))
-
-    def _on_telem_joint(self, t: float, j: int, v: dict) -> None:
-        self._telem[j] = v
-        if len(self._telem) < self.n:
-            return
-        rows = [self._telem[k] for k in range(self.n)]
-        self._telem = {}
-        sec = int(t)
-        self._put("/joint_states", t, json.dumps({
-            "timestamp": {"sec": sec, "nsec": int(round((t - sec) * 1e9))}, "name": self.names,
-            "position": [r["Q"] for r in rows], "velocity": [r["DQ"] for r in rows],
-            "effort": [r["TAU_J"] for r in rows]}))
-        phase = "accel" if self._phase_accel else "nominal"
-        self._put("/firmware/residuals", t, json.dumps({
-            "t_s": t, "r_Nm": [r["RESIDUAL"] for r in rows],
-            "contact_threshold_Nm": P.per_joint(self.pv, f"contact_{phase}_Nm", self.n),
-            "collision_threshold_Nm": P.per_joint(self.pv, f"collision_{phase}_Nm", self.n),
-            "phase": "accelerating" if self._phase_accel else "nominal"}))
-
-    # ---- ground truth from the plant
-    def truth(self, t_s: float, tau_ext_Nm, contacts) -> None:
-        self._put("/sim/truth", t_s, json.dumps({
-            "t_s": t_s, "tau_ext_Nm": [round(float(x), 6) for x in tau_ext_Nm],
-            "contacts": [{"name": c.name, "link": c.link, "force_N": [round(float(x), 6) for x in c.force_N],
-                          "force_mag_N": round(c.force_mag_N, 6), "in_contact": c.in_contact} for c in contacts]}))
-
-    def bus_stats(self, t_s: float, stats: dict) -> None:
-        self._put("/bus/stats", t_s, json.dumps(dict(t_s=t_s, **stats)))
-
-    def injected_fault(self, entry: dict) -> None:
-        self._put("/sim/faults", entry["t_s"], json.dumps(entry))
-
-    def close(self) -> None:
-        if not self.closed:
-            self.closed = True
-            try:
-                self.w.close()
-            except RuntimeError:
-                if self._file.error is None:
-                    raise
-            finally:
-                self._file.close()
-            if self._file.error is not None:
-                raise self._file.error
-
-
-def read_messages(path: str | Path):
-    """Every complete message of a recording, also of one whose writer was killed (no footer)."""
-    from mcap.exceptions import McapError
-    from mcap.reader import NonSeekingReader
-    out = []
-    with open(path, "rb") as f:
-        reader = NonSeekingReader(f)
-        try:
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                out.append((channel.topic, message.log_time, message.data))
-        except (McapError, EOFError):  # a truncated tail (no footer, a partial chunk) ends the iteration
-            pass
-    return out
 
 
 # ---- the same recorder on the second core

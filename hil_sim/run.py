@@ -8,6 +8,7 @@ still present after that (0 when the contact ended sooner).
 """
 from __future__ import annotations
 
+import copy
 import math
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from host_tools.replay import log_epoch_s, log_writer
 from joint_firmware import protocol
 
 from .canbus import CycleLoad
@@ -93,6 +95,7 @@ class RunResult:
     reflex: list[list] = field(default_factory=list)
     faults: list[dict] = field(default_factory=list)
     series: dict[str, list] = field(default_factory=dict)
+    log_epoch_s: int | None = None  # the --log's tick 0 in wall-clock seconds (None: no --log)
 
     @property
     def detection_delay_ms(self) -> float | None:
@@ -125,6 +128,7 @@ class RunResult:
             "firmware_internal": self.internal,
             "bus_load": round(self.bus_load, 4),
             "bus": self.bus,
+            **({"log_epoch_s": self.log_epoch_s} if self.log_epoch_s is not None else {}),
         }
 
 
@@ -192,6 +196,12 @@ def run_metadata(sc: Scenario) -> dict[str, str]:
             "overrides": json.dumps(sc.overrides, sort_keys=True), "dt_s": repr(sc.dt_s)}
 
 
+def _stamped(msg: can.Message, epoch_s: float) -> can.Message:
+    m = copy.copy(msg)
+    m.timestamp = epoch_s + msg.timestamp
+    return m
+
+
 def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
                  progress=None) -> RunResult:
     """Run lockstep to the end; write the MCAP (and a python-can log) and return the summary."""
@@ -216,8 +226,10 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
             else:
                 loop.bus.add_tap(lambda m, s: rec.frame(m))
         if log is not None:
-            writer = can.Logger(str(log))
-            loop.bus.add_tap(lambda m, s: writer.on_message_received(m))
+            # stamped from the wall clock, as a capture is (can-utils' log2asc and friends expect epochs)
+            res.log_epoch_s = log_epoch_s()
+            writer = log_writer(log, res.log_epoch_s)
+            loop.bus.add_tap(lambda m, s: writer.on_message_received(_stamped(m, res.log_epoch_s)))
         ticks = int(math.floor(sc.duration_s / sc.dt_s + 1e-9))
         truths = list(loop.plant.truth.values())
         forces = {c.name: [] for c in truths}

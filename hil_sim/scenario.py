@@ -488,6 +488,17 @@ SET_BOUNDS = {"duration_s": (0.0, 3600.0, False), "dt_s": (1e-4, 0.01, False), "
 _SENSOR_FIELDS = {f.name: f for f in dataclasses.fields(SensorSettings)}
 
 
+def parse_set(items: list[str]) -> dict[str, str]:
+    """`--set KEY=VALUE` items as the overrides load() takes."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError("--set", item, None, "KEY=VALUE (a scenario number or a firmware parameter)")
+        out[key.strip()] = value.strip()
+    return out
+
+
 def apply_overrides(sc: Scenario, overrides: dict[str, str]) -> None:
     """--set KEY=VALUE: a top-level scenario number (duration_s, seed, ...) or a firmware parameter."""
     for key, raw in overrides.items():

@@ -423,8 +423,7 @@ def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realt
 
 def cmd_serve(args) -> int:
     from . import scenario as scn
-    from .cli import _overrides
-    over = _overrides(args.set)
+    over = scn.parse_set(args.set)
     sc = scn.load(args.scenario, over)
     if args.rate_hz is not None:
         if not 10.0 <= args.rate_hz <= 10000.0:

@@ -361,7 +361,7 @@ def cmd_record(bus: can.BusABC, args) -> int:
     joints = None
     try:
         if args.out.lower().endswith(".mcap"):
-            from hil_sim.recorder import McapRecorder
+            from .recorder import McapRecorder
             joints, first = (args.joints, []) if args.joints else _count_joints(bus, JOINT_COUNT_WINDOW_S)
             if joints is None:
                 joints = protocol.MAX_JOINTS
@@ -480,33 +480,13 @@ def cmd_monitor(client: HostClient, args) -> int:
 
 
 def _load_selected(args):
-    from .replay import LogError, Selection, read_log
+    from .replay import LogError, NothingSelected, select_frames
     try:
-        got = read_log(args.log)
+        return select_frames(args.log, args.start, args.stop, args.ids, args.log_channel)
+    except NothingSelected as e:
+        raise EmptySelection(str(e)) from None
     except LogError as e:
         raise Usage(str(e)) from None
-    frames = got.frames
-    if frames:
-        sel = Selection(args.start, args.stop, args.ids, args.log_channel)
-        t0 = frames[0].timestamp
-        frames = [m for m in frames if sel.keep(m, t0)]
-        if not frames:
-            raise EmptySelection(_nothing_selected(args, got.frames))
-    return got, frames
-
-
-def _nothing_selected(args, frames) -> str:
-    """What the log holds against what the selection asked for."""
-    span = frames[-1].timestamp - frames[0].timestamp
-    channels = sorted({str(m.channel) for m in frames})
-    asked = [f"{flag} {value}" for flag, value in (("--start", args.start), ("--stop", args.stop),
-                                                   ("--channel", args.log_channel)) if value is not None]
-    if args.ids is not None:
-        asked.append("--ids " + ",".join(f"{i:X}" for i in sorted(args.ids)))
-    ids = sorted({m.arbitration_id for m in frames})
-    shown = ",".join(f"{i:X}" for i in ids[:12]) + (",..." if len(ids) > 12 else "")
-    return (f"{args.log}: {' '.join(asked)} selects none of its {len(frames)} frames (log time 0 to {span:.6f} s, "
-            f"channels {', '.join(channels)}, IDs {shown})")
 
 
 def cmd_replay_bus(args, cfg) -> int:
@@ -551,101 +531,24 @@ def cmd_replay_bus(args, cfg) -> int:
     return EXIT_OK
 
 
-def joints_in_log(frames) -> int | None:
-    """The joint count of a log's arm: the highest j of its JOINT_SENSORS_j data frames (None: none in it; a
-    remote or error frame with such an ID is no joint's)."""
-    ids = {protocol.joint_frame("JOINT_SENSORS", j).frame_id: j for j in range(1, protocol.MAX_JOINTS + 1)}
-    seen = {ids[m.arbitration_id] for m in frames
-            if not (m.is_extended_id or m.is_remote_frame or m.is_error_frame) and m.arbitration_id in ids}
-    return max(seen) if seen else None
-
-
-def _shipped_joints(scn, name: str) -> int | None:
-    try:
-        return scn.load(name).robot.n
-    except Exception:  # noqa: BLE001 (a shipped scenario that does not load is not offered)
-        return None
-
-
 def cmd_replay_offline(args) -> int:
-    from hil_sim import scenario as scn
-    from hil_sim.errors import ConfigError
-    from hil_sim.loop import firmware_config
-    from joint_firmware.core import Firmware
-    from .mcap_io import read_metadata
-    from .replay import describe_changes, rerun
-    from hil_sim.warmup import ensure
-    ensure()
-    try:
-        got, frames = _load_selected(args)
-    except EmptySelection as e:
-        print(f"jointctl: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    except Usage as e:
-        print(f"jointctl: {e}", file=sys.stderr)
-        return EXIT_BAD_LOG
-    meta = read_metadata(args.log, "hil_sim.run") if str(args.log).lower().endswith(".mcap") else None
-    overrides = json.loads(meta["overrides"]) if meta and "overrides" in meta else {}
+    """Hand over to `hil-sim rerun` (the simulator's side: a re-run needs its scenarios); this process
+    becomes that one, with the same arguments, output and exit codes."""
+    import os
+    argv = [sys.executable, "-m", "hil_sim.cli", "rerun", str(args.log)]
+    for flag, value in (("--scenario", args.scenario), ("--out", args.out), ("--start", args.start),
+                        ("--stop", args.stop), ("--channel", args.log_channel)):
+        if value is not None:
+            argv += [flag, str(value)]
+    if args.ids is not None:
+        argv += ["--ids", ",".join(f"{i:X}" for i in sorted(args.ids))]
     for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            print(f"jointctl: --set {item!r}: expected KEY=VALUE", file=sys.stderr)
-            return EXIT_USAGE
-        overrides[key] = value
-    name = args.scenario or (meta or {}).get("scenario") or "hand_impact"
-    source = "--scenario" if args.scenario else ("the log's metadata" if (meta or {}).get("scenario") else "the default")
-    try:
-        sc = scn.load(name, overrides)
-    except ConfigError as e:
-        print(f"jointctl: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    joints = joints_in_log(frames)
-    if joints is not None and joints != sc.robot.n:
-        same = [n for n in scn.shipped_names() if _shipped_joints(scn, n) == joints]
-        print(f"jointctl: {args.log}: the log's controller drives {joints} joint{'s' if joints > 1 else ''} (its "
-              f"sensor frames' IDs), scenario {sc.name} ({source}) has {sc.robot.n}: name one with --scenario"
-              + (f" (shipped with {joints}: {', '.join(same)})" if same else ""), file=sys.stderr)
-        return EXIT_USAGE
-    print(f"jointctl: re-running {args.log} with scenario {sc.name} ({source}; --scenario NAME|FILE for another)",
-          file=sys.stderr)
-    rec = None
-    if args.out:
-        from hil_sim.recorder import McapRecorder
-        rec = McapRecorder(args.out, sc.robot.n, sc.firmware_params)
-    try:
-        deadline = None
-        if sc.bus.model == "timed":  # the firmware stepped at its sensor deadline on what had arrived
-            deadline = Firmware(firmware_config(sc)).pv["sensor_deadline_us"] * 1e-6
-        report = rerun(frames, lambda: Firmware(firmware_config(sc)), args.log_channel, rec, deadline)
-    finally:
-        if rec is not None:
-            rec.close()
-    report["scenario"] = sc.name
-    if got.error:
-        report["error"] = got.error
+        argv += ["--set", item]
     if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        print(f"{report['frames_read']} frames read, {report['frames_used']} used, {report['frames_ignored']} "
-              f"ignored; {report['ticks']} ticks re-run with scenario {sc.name}")
-        if report["identical"] is None:
-            pass  # nothing to compare: said once, on stderr with the file's name, below
-        elif report["identical"]:
-            print("outputs identical to the log's controller frames")
-        else:
-            d = report["first_difference"]
-            what = d["note"] if "expected" not in d else f"log {d['expected']}, re-run {d['got']}"
-            print(f"first difference at t = {d['t_s']:.4f} s, ID 0x{d['arbitration_id']:03X}: {what}"
-                  + (f" ({d.get('frame')}: {d.get('signals')})" if d.get("frame") else ""))
-        for line in describe_changes(report):
-            print(line)
-    if got.error:
-        print(f"jointctl: {got.error}", file=sys.stderr)
-        return EXIT_BAD_LOG
-    if report["identical"] is None:
-        print(f"jointctl: {args.log}: {report['note']}", file=sys.stderr)
-        return EXIT_BAD_LOG
-    return EXIT_OK if report["identical"] else EXIT_REJECTED
+        argv.append("--json")
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, argv)
 
 
 def _number(kind, what: str, ok, allowed: str):
@@ -667,7 +570,7 @@ _RETRIES = _number(int, "a whole number", lambda v: 0 <= v <= 100, "a retry coun
 _COUNT = _number(int, "a whole number", lambda v: v >= 1, "a frame count >= 1")
 
 
-def _hex_ids(text: str) -> list[int]:
+def hex_ids(text: str) -> list[int]:
     try:
         ids = [int(x, 16) for x in text.split(",")]
     except ValueError:
@@ -735,7 +638,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--start", type=float, default=None, metavar="S", help="log time (s from its first frame) to "
                    "start at")
     r.add_argument("--stop", type=float, default=None, metavar="S", help="log time to stop at")
-    r.add_argument("--ids", type=lambda x: set(_hex_ids(x)), default=None,
+    r.add_argument("--ids", type=lambda x: set(hex_ids(x)), default=None,
                    help="comma-separated hex IDs to keep")
     r.add_argument("--channel", dest="log_channel", default=None, help="channel of a multi-channel log to use")
     r.add_argument("--fast", action="store_true", help="ignore the log's timing: as fast as possible")
@@ -751,13 +654,13 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("out", metavar="FILE", help="FILE.mcap, or .asc, .blf, .log (candump -L), .csv, .trc, .db, .mf4")
     rec.add_argument("--duration", type=_SECONDS, default=None, metavar="S")
     rec.add_argument("--count", type=_COUNT, default=None, metavar="N")
-    rec.add_argument("--ids", type=lambda x: set(_hex_ids(x)), default=None, help="comma-separated hex IDs to keep")
+    rec.add_argument("--ids", type=lambda x: set(hex_ids(x)), default=None, help="comma-separated hex IDs to keep")
     rec.add_argument("--joints", type=int, default=None, metavar="N", help="MCAP: joints of the decoded topics "
                      "(default: counted from the controller's telemetry)")
     d = sub.add_parser("dump", help="print frames decoded with the DBC, like candump with names")
     d.add_argument("--count", type=_COUNT, default=None)
     d.add_argument("--duration", type=_SECONDS, default=None)
-    d.add_argument("--ids", type=_hex_ids, default=None,
+    d.add_argument("--ids", type=hex_ids, default=None,
                    help="comma-separated hex IDs to show")
     return ap
 

@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 
 import can
@@ -113,6 +115,39 @@ def read_log(path: str | Path) -> LogRead:
     return LogRead(frames, "; ".join(problems) if problems else None)
 
 
+def log_epoch_s() -> int:
+    """The wall-clock time a simulated run's log is stamped from (its tick 0), as a capture is: now in whole
+    seconds, or SOURCE_DATE_EPOCH when set (the reproducible-builds convention: byte-identical logs)."""
+    pinned = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    if pinned:
+        try:
+            return int(pinned)
+        except ValueError:
+            raise LogError(f"SOURCE_DATE_EPOCH={pinned!r}: expected whole seconds since 1970") from None
+    return int(time.time())
+
+
+def log_writer(path: str | Path, start_s: float):
+    """python-can's writer for the file's suffix, for frames stamped from start_s (epoch seconds). An ASC's
+    header date is start_s too (python-can writes the time the file was opened there, and its first
+    frame's time in "Begin Triggerblock": two dates for one start)."""
+    if _suffix(Path(path)) == ".asc":
+        return _AscWriter(str(path), start_s)
+    return can.Logger(str(path))
+
+
+class _AscWriter(can.ASCWriter):
+    def __init__(self, file, start_s: float, **kwargs):
+        self._header_at = datetime.fromtimestamp(start_s)
+        super().__init__(file, **kwargs)
+
+    def _format_header_datetime(self, dt):
+        if self._header_at is not None:  # the first call writes the header's date
+            dt, self._header_at = self._header_at, None
+        # milliseconds in three digits, as CANoe writes them (python-can 4.6 writes 20:04:48.5 for .005)
+        return dt.strftime(f"%a %b %d %H:%M:%S.{dt.microsecond // 1000:03d} %Y")
+
+
 _TEXT_READERS = {".asc": can.ASCReader, ".log": can.CanutilsLogReader, ".trc": can.TRCReader, ".csv": can.CSVReader}
 
 
@@ -175,6 +210,10 @@ def _position(reader) -> int | None:
         return None  # text files refuse tell() while being iterated
 
 
+class NothingSelected(LogError):
+    """A selection (--start, --stop, --ids, --channel) that keeps none of a log's frames."""
+
+
 @dataclass
 class Selection:
     start_s: float | None = None
@@ -193,6 +232,33 @@ class Selection:
         if self.channel is not None and str(msg.channel) != self.channel:
             return False
         return True
+
+
+def select_frames(path, start_s=None, stop_s=None, ids=None, channel=None) -> tuple[LogRead, list[can.Message]]:
+    """A log read whole and the frames the selection keeps (times from the log's first frame)."""
+    got = read_log(path)
+    frames = got.frames
+    if frames:
+        sel = Selection(start_s, stop_s, ids, channel)
+        t0 = frames[0].timestamp
+        frames = [m for m in frames if sel.keep(m, t0)]
+        if not frames:
+            raise NothingSelected(_nothing_selected(path, got.frames, start_s, stop_s, ids, channel))
+    return got, frames
+
+
+def _nothing_selected(path, frames, start_s, stop_s, ids, channel) -> str:
+    """What the log holds against what the selection asked for."""
+    span = frames[-1].timestamp - frames[0].timestamp
+    channels = sorted({str(m.channel) for m in frames})
+    asked = [f"{flag} {value}" for flag, value in (("--start", start_s), ("--stop", stop_s),
+                                                   ("--channel", channel)) if value is not None]
+    if ids is not None:
+        asked.append("--ids " + ",".join(f"{i:X}" for i in sorted(ids)))
+    seen = sorted({m.arbitration_id for m in frames})
+    shown = ",".join(f"{i:X}" for i in seen[:12]) + (",..." if len(seen) > 12 else "")
+    return (f"{path}: {' '.join(asked)} selects none of its {len(frames)} frames (log time 0 to {span:.6f} s, "
+            f"channels {', '.join(channels)}, IDs {shown})")
 
 
 def schedule(frames: list[can.Message], speed: float = 1.0, skip_gaps_s: float | None = None) -> list[float]:
@@ -285,218 +351,6 @@ def classify(msg: can.Message) -> str:
     if c.name.startswith(CONTROLLER_NAMES):
         return "controller"
     return "input"
-
-
-def _detections_from_frames(frames, dt_s: float | None = None) -> list[dict]:
-    """Contact/collision events; timed by their TICK field when dt_s is known (a frame on a timed bus
-    arrives some time after the tick that sent it), else by the frame's timestamp."""
-    out = []
-    ev = protocol.codec("TELEM_EVENT")
-    for m in frames:
-        if m.arbitration_id == ev.frame_id:
-            try:
-                v = ev.decode(m.data)
-            except protocol.ProtocolError:
-                continue
-            kind = _EVENT.get(v["EVENT"], "")
-            if kind in ("CONTACT", "COLLISION"):
-                t = v["TICK"] * dt_s if dt_s else m.timestamp
-                out.append({"t_s": round(t, 6), "kind": kind.lower(), "joint": v["JOINT"],
-                            "isolated_link": v["ISOLATED_LINK"]})
-    return out
-
-
-def _select(frames, channel: str | None) -> tuple[list[tuple[can.Message, str]], int]:
-    """The protocol frames of the chosen channel with their kind, and how many others were ignored."""
-    out, ignored = [], 0
-    for m in frames:
-        kind = classify(m)
-        if (channel is not None and str(m.channel) != channel) or kind == "foreign":
-            ignored += 1
-        else:
-            out.append((m, kind))
-    return out, ignored
-
-
-def rerun(frames: list[can.Message], make_firmware, channel: str | None = None, out=None,
-          deadline_s: float | None = None) -> dict:
-    """Drive a fresh firmware with the log's inputs, tick by tick on the log's SYNCs; compare outputs.
-
-    deadline_s: the log comes from a timed bus (hil-sim's bus timing model) whose firmware stepped at
-    tick * dt + deadline on what had arrived by then: inputs are assigned to ticks by their receive
-    time, sensor frames received before their tick's SYNC are late (as in the loop), and the outputs,
-    which the bus delivers in arbitration order, are compared ID by ID in sequence.
-    """
-    if deadline_s is not None:
-        return _rerun_timed(frames, make_firmware, channel, out, deadline_s)
-    sync_id = protocol.codec("SYNC").frame_id
-    read = len(frames)
-    used = 0
-    ticks: list[tuple[can.Message, list, list]] = []  # (SYNC, inputs, expected outputs)
-    selected, ignored = _select(frames, channel)
-    for m, kind in selected:
-        if m.arbitration_id == sync_id:
-            ticks.append((m, [], []))
-            used += 1
-            continue
-        if not ticks:
-            ignored += 1  # before the first SYNC nothing can be aligned
-            continue
-        ticks[-1][1 if kind == "input" else 2].append(m)
-        used += 1
-    fw = make_firmware()
-    first_diff = None
-    got_all: list[can.Message] = []
-    sync_codec = protocol.codec("SYNC")
-    for k, (sync, inputs, expected) in enumerate(ticks):
-        try:
-            tick = sync_codec.decode(sync.data)["SYNC_TICK"]
-        except protocol.ProtocolError:
-            tick = k & 0xFFFF
-        tick_full = k if (k & 0xFFFF) == tick else tick  # the log's tick counter wraps at 2^16
-        for m in inputs:
-            m.timestamp = sync.timestamp
-        got = [fw.sync(tick_full)] + fw.step(inputs, tick_full)
-        got_all.extend(got)
-        if out is not None:
-            for m in [*got[:1], *inputs, *got[1:]]:
-                out.frame(m)
-        if first_diff is None:
-            exp = [sync] + expected
-            for a, b in zip(exp, got):
-                if a.arbitration_id != b.arbitration_id or bytes(a.data) != bytes(b.data):
-                    first_diff = _diff(a, b)
-                    break
-            else:
-                # the log's last tick may be cut short (a capture stopped, a file cut off): the frames it
-                # has are compared, the ones it lacks are not a difference
-                cut_short = k == len(ticks) - 1 and len(exp) < len(got)
-                if len(exp) != len(got) and not cut_short:
-                    longer = exp if len(exp) > len(got) else got
-                    extra = longer[min(len(exp), len(got))]  # the first frame only one side has
-                    first_diff = {"t_s": round(sync.timestamp, 6), "arbitration_id": extra.arbitration_id,
-                                  "expected": bytes(extra.data).hex() if longer is exp else "-",
-                                  "got": bytes(extra.data).hex() if longer is got else "-",
-                                  "note": f"{len(exp)} frames in the log, {len(got)} from the re-run"}
-    log_det = _detections_from_frames((f for f in frames if classify(f) == "controller"), fw.dt)
-    det = _detections_from_frames(got_all, fw.dt)
-    report = {"frames_read": read, "frames_used": used, "frames_ignored": ignored, "ticks": len(ticks),
-              "identical": first_diff is None if ticks else None, "first_difference": first_diff,
-              "detections": det, "log_detections": log_det}
-    if not ticks:
-        report["note"] = NO_SYNC_NOTE
-    return report
-
-
-NO_SYNC_NOTE = "no SYNC frame of the protocol in the log: nothing to align a re-run on"
-_SENSOR_IDS = frozenset(protocol.joint_frame("JOINT_SENSORS", j).frame_id for j in range(1, protocol.MAX_JOINTS + 1))
-
-
-def _rerun_timed(frames, make_firmware, channel, out, deadline_s: float) -> dict:
-    sync_id = protocol.codec("SYNC").frame_id
-    sync_codec = protocol.codec("SYNC")
-    fw = make_firmware()
-    dt = fw.dt
-    read = len(frames)
-    syncs: list[tuple[int, can.Message]] = []
-    inputs: list[can.Message] = []
-    expected: dict[int, list[can.Message]] = {}
-    selected, ignored = _select(frames, channel)
-    for m, kind in selected:
-        if m.arbitration_id == sync_id:
-            try:
-                tick = sync_codec.decode(m.data)["SYNC_TICK"]
-            except protocol.ProtocolError:
-                ignored += 1
-                continue
-            base = syncs[-1][0] + 1 if syncs else tick
-            syncs.append((base + ((tick - base) & 0xFFFF), m))  # unwrap the 16-bit tick counter
-        elif kind == "input":
-            inputs.append(m)
-        else:
-            expected.setdefault(m.arbitration_id, []).append(m)
-    got: dict[int, list[can.Message]] = {}
-    got_all: list[can.Message] = []
-    i = 0
-    inputs.sort(key=lambda m: m.timestamp)
-    for tick, sync in syncs:
-        t_step = tick * dt + deadline_s
-        rx, late = [], []
-        while i < len(inputs) and inputs[i].timestamp <= t_step + 1e-12:
-            m = inputs[i]
-            i += 1
-            (late if m.arbitration_id in _SENSOR_IDS and m.timestamp < sync.timestamp else rx).append(m)
-        step = fw.step(rx, tick, late)
-        got_all.extend(step)
-        if out is not None:
-            for m in [fw.sync(tick), *rx, *step]:
-                out.frame(m)
-        for m in step:
-            got.setdefault(m.arbitration_id, []).append(m)
-    first_diff = None
-    last_tick_s = syncs[-1][0] * dt if syncs else 0.0
-    for fid in sorted(set(expected) | set(got)):
-        exp, g = expected.get(fid, []), got.get(fid, [])
-        for a, b in zip(exp, g):
-            if bytes(a.data) != bytes(b.data):
-                d = _diff(a, b)
-                if first_diff is None or d["t_s"] < first_diff["t_s"]:
-                    first_diff = d
-                break
-        else:
-            # frames the re-run made in the log's last tick may be missing from a log cut short there
-            if len(exp) < len(g) and syncs and g[len(exp)].timestamp >= last_tick_s - 1e-12:
-                continue
-            if len(exp) != len(g):
-                extra = (exp if len(exp) > len(g) else g)[min(len(exp), len(g))]
-                d = {"t_s": round(extra.timestamp, 6), "arbitration_id": fid,
-                     "note": f"{len(exp)} frames of ID 0x{fid:03X} in the log, {len(g)} from the re-run"}
-                if first_diff is None or d["t_s"] < first_diff["t_s"]:
-                    first_diff = d
-    used = len(syncs) + i + sum(len(v) for v in expected.values())
-    report = {"frames_read": read, "frames_used": used, "frames_ignored": ignored + len(inputs) - i,
-              "ticks": len(syncs), "identical": first_diff is None if syncs else None,
-              "first_difference": first_diff, "detections": _detections_from_frames(got_all, dt),
-              "log_detections": _detections_from_frames((m for v in expected.values() for m in v), dt),
-              "bus": "timed"}
-    if not syncs:
-        report["note"] = NO_SYNC_NOTE
-    return report
-
-
-def _diff(a: can.Message, b: can.Message) -> dict:
-    d = {"t_s": round(a.timestamp, 6), "arbitration_id": a.arbitration_id, "expected": bytes(a.data).hex(),
-         "got": bytes(b.data).hex()}
-    c = protocol.CODECS_BY_ID.get(a.arbitration_id)
-    if c is not None and a.arbitration_id == b.arbitration_id:
-        d["frame"] = c.name
-        try:
-            va, vb = c.decode(a.data), c.decode(b.data)
-            d["signals"] = {k: [va[k], vb[k]] for k in va if va[k] != vb[k]}
-        except protocol.ProtocolError:
-            pass
-    return d
-
-
-def describe_changes(report: dict) -> list[str]:
-    """Human lines for detections that differ: 'collision detected at t = 1.2345 s on joint 4; in the log: none'."""
-    def key(d):
-        return (d["kind"], d["joint"])
-    lines = []
-    log = report["log_detections"]
-    for d in report["detections"]:
-        match = [x for x in log if key(x) == key(d) and abs(x["t_s"] - d["t_s"]) < 1e-9]
-        if not match:
-            near = [x for x in log if x["kind"] == d["kind"]]
-            was = (f"{near[0]['kind']} at t = {near[0]['t_s']:.4f} s on joint {near[0]['joint']}" if near else "none")
-            lines.append(f"{d['kind']} detected at t = {d['t_s']:.4f} s on joint {d['joint']}; in the log: {was}")
-    for x in log:
-        if not any(key(x) == key(d) and abs(x["t_s"] - d["t_s"]) < 1e-9 for d in report["detections"]):
-            near = [d for d in report["detections"] if d["kind"] == x["kind"]]
-            if not near:
-                lines.append(f"in the log: {x['kind']} at t = {x['t_s']:.4f} s on joint {x['joint']}; "
-                             f"the re-run: none")
-    return lines
 
 
 def to_json(report: dict) -> str:

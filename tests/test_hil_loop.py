@@ -22,8 +22,9 @@ HIL = [sys.executable, "-m", "hil_sim.cli"]
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 
 
-def hil(*args, timeout=300, cwd=None):
-    return subprocess.run(HIL + list(args), capture_output=True, text=True, timeout=timeout, cwd=cwd, env=ENV)
+def hil(*args, timeout=300, cwd=None, env=None):
+    return subprocess.run(HIL + list(args), capture_output=True, text=True, timeout=timeout, cwd=cwd,
+                          env=dict(ENV, **(env or {})))
 
 
 @pytest.fixture(scope="module")
@@ -111,10 +112,14 @@ def test_run_log_and_plot_files_are_written_and_the_log_decodes_with_the_dbc(def
 
 
 def test_same_scenario_and_seed_give_byte_identical_recordings_and_frames(tmp_path):
+    """The MCAP is in run time; the raw log is stamped from the wall clock as captures are, so two runs'
+    logs are byte-identical with that clock pinned (SOURCE_DATE_EPOCH), and their first frame is then at it."""
     for name in ("a", "b"):
         p = hil("run", "sea_impact", "--duration", "0.6", "--json", "--out", str(tmp_path / f"{name}.mcap"),
-                "--log", str(tmp_path / f"{name}.log"), cwd=tmp_path)
+                "--log", str(tmp_path / f"{name}.log"), cwd=tmp_path, env={"SOURCE_DATE_EPOCH": "1797363343"})
         assert p.returncode == 0, p.stderr
+        assert json.loads(p.stdout)["log_epoch_s"] == 1797363343
+    assert (tmp_path / "a.log").read_text().startswith("(1797363343.000000) ")
     assert (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
     assert (tmp_path / "a.log").read_text() == (tmp_path / "b.log").read_text()
     p = hil("run", "sea_impact", "--duration", "0.6", "--seed", "99", "--out", str(tmp_path / "c.mcap"), cwd=tmp_path)

@@ -18,7 +18,8 @@ MESSAGE = "compiling simulation kernels, first run only ..."
 
 
 def _env(cache: Path, **extra) -> dict:
-    env = dict(os.environ, JCS_CACHE_DIR=str(cache), PYTHONPATH=str(ROOT))
+    # the raw log is stamped from the wall clock: pinned, so that runs seconds apart log the same bytes
+    env = dict(os.environ, JCS_CACHE_DIR=str(cache), PYTHONPATH=str(ROOT), SOURCE_DATE_EPOCH="1797363343")
     env.pop("NUMBA_DISABLE_JIT", None)
     env.pop("NUMBA_BOUNDSCHECK", None)  # these runs compile everything cold; bounds checks add 20 % to that
     env.update(extra)

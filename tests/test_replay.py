@@ -17,7 +17,8 @@ from netutil import free_port, wait_for_port
 from host_tools.cli import main as jointctl_main
 from hil_sim import scenario
 from hil_sim.loop import firmware_config
-from host_tools.replay import classify, read_log, rerun, schedule
+from host_tools.replay import classify, read_log, schedule
+from hil_sim.rerun import rerun
 from joint_firmware.core import Firmware
 from joint_firmware import protocol
 
@@ -363,3 +364,130 @@ def test_timed_playback_follows_the_log_schedule_speed_selection_loops_and_gap_s
     # after the gap the frames sit at 2.5 s + k * 5 ms; a window between frame times: k = 101..119
     rc, got, _ = play("--fast", "--start", "2.5025", "--stop", "2.5975", "--loop", "2", expect=38)
     assert rc == 0 and len(got) == 2 * 19
+
+
+# ---- logs as real buses and other tools write them
+
+@pytest.fixture(scope="module")
+def raw_logs(tmp_path_factory):
+    """hand_impact (timed CAN FD bus) and sea_impact (ideal bus) as candump .log files from hil-sim run,
+    their clock pinned at 1797363343 s (SOURCE_DATE_EPOCH)."""
+    d = tmp_path_factory.mktemp("raw")
+    out = {}
+    for name, secs in (("hand_impact", "1.0"), ("sea_impact", "1.2")):
+        p = subprocess.run([PY, "-m", "hil_sim.cli", "run", name, "--duration", secs, "--out", "", "--json",
+                            "--log", str(d / f"{name}.log")], capture_output=True, text=True, timeout=300, cwd=d,
+                           env=dict(ENV, SOURCE_DATE_EPOCH="1797363343"))
+        assert p.returncode == 0, p.stderr
+        out[name] = d / f"{name}.log"
+    return out
+
+
+def _shift(src, dst, offset_s: float, start_line: int = 0) -> None:
+    """A candump .log with offset_s added to every timestamp (and its lines from start_line on)."""
+    lines = src.read_text().splitlines(keepends=True)[start_line:]
+    with open(dst, "w") as f:
+        for line in lines:
+            ts, rest = line.split(" ", 1)
+            f.write(f"({float(ts.strip('()')) + offset_s:.6f}) {rest}")
+
+
+@pytest.mark.parametrize("name", ["hand_impact", "sea_impact"])
+def test_a_log_at_any_epoch_reruns_identical_on_the_timed_and_the_ideal_bus(raw_logs, tmp_path, name):
+    """GIVEN a run's raw log (wall-clock stamps from 1797363343 s), the same log moved to run time 0 and to
+    an epoch with a fraction of a tick WHEN each is re-run offline THEN each is identical, and the report
+    finds the log time of tick 0 to the microsecond and gives the detections in run time."""
+    src = raw_logs[name]
+    assert src.read_text().startswith("(1797363343.0000")  # tick 0 at the pinned wall clock
+    cases = {"as written": (src, 1797363343.0)}
+    for label, offset in (("run time", -1797363343.0), ("odd epoch", 14.1234567 + 0.0005)):
+        dst = tmp_path / f"{label.replace(' ', '_')}.log"
+        _shift(src, dst, offset)
+        cases[label] = (dst, round(1797363343.0 + offset, 6))
+    dets = []
+    for label, (path, origin) in cases.items():
+        p = jctl("replay", str(path), "--offline", "--json", *(["--scenario", name] if name != "hand_impact" else []))
+        rep = json.loads(p.stdout)
+        assert p.returncode == 0 and rep["identical"] is True, (label, p.stderr, rep["first_difference"])
+        assert rep["frames_ignored"] == 0 and rep["ticks"] > 900, label
+        assert abs(rep["log_time_of_tick_0_s"] - origin) < 0.6e-6, (label, rep["log_time_of_tick_0_s"], origin)
+        dets.append(rep["detections"])
+    assert dets[0] == dets[1] == dets[2]
+    if name == "sea_impact":
+        assert dets[0] and all(0.5 < d["t_s"] < 1.2 for d in dets[0])  # run time, not epochs
+
+
+def _can_utils(tool: str) -> str:
+    import shutil
+    path = shutil.which(tool)
+    assert path, f"{tool} not found: the tests need can-utils (apt-get install can-utils; .ci/run installs it)"
+    return path
+
+
+def test_can_utils_convert_a_hil_sim_log_and_its_round_trip_reruns_identical(raw_logs, tmp_path):
+    """GIVEN hand_impact's raw .log WHEN can-utils' log2asc converts it THEN the ASC has one date header and
+    its frames start at 0 s with the log's gaps; and asc2log's log of that ASC re-runs identical."""
+    src = raw_logs["hand_impact"]
+    asc, back = tmp_path / "x.asc", tmp_path / "back.log"
+    p = subprocess.run([_can_utils("log2asc"), "-I", str(src), "-O", str(asc), "vcan0"], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    text = asc.read_text().splitlines()
+    assert sum(line.startswith("date ") for line in text) == 1
+    stamps = [float(line.split()[0]) for line in text if line[:1] == " " and "Rx" in line]
+    first = [float(ts.strip("()")) for ts in (line.split(" ", 1)[0] for line in src.read_text().splitlines()[:50])]
+    assert len(stamps) == len(src.read_text().splitlines())
+    assert all(abs(s - (f - first[0])) < 1.5e-6 for s, f in zip(stamps, first))  # the log's own gaps from 0
+    p = subprocess.run([_can_utils("asc2log"), "-I", str(asc), "-O", str(back)], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 0, p.stderr
+    p = jctl("replay", str(back), "--offline", "--json")
+    rep = json.loads(p.stdout)
+    assert p.returncode == 0 and rep["identical"] is True and rep["frames_ignored"] == 0, p.stderr
+
+
+def test_an_asc_from_hil_sim_has_one_start_date_in_its_header_and_its_triggerblock(tmp_path):
+    """GIVEN hil-sim run --log x.asc with the clock pinned THEN the header's date and Begin Triggerblock's
+    are the same instant (python-can alone writes the time the file was opened in one, the first frame's in
+    the other), in CANoe's three-digit milliseconds; and python-can reads the frames back."""
+    p = subprocess.run([PY, "-m", "hil_sim.cli", "run", "sea_impact", "--duration", "0.2", "--out", "",
+                        "--log", str(tmp_path / "x.asc")], capture_output=True, text=True, timeout=300,
+                       env=dict(ENV, SOURCE_DATE_EPOCH="1797363343", TZ="UTC"))
+    assert p.returncode == 0, p.stderr
+    lines = (tmp_path / "x.asc").read_text().splitlines()
+    assert lines[0] == "date Tue Dec 15 19:35:43.000 2026"
+    assert lines[3] == "Begin Triggerblock Tue Dec 15 19:35:43.000 2026"
+    assert len(list(can.LogReader(str(tmp_path / "x.asc")))) > 200
+
+
+def test_a_capture_that_starts_mid_run_says_what_it_can_compare(raw_logs, tmp_path):
+    """GIVEN sea_impact's log cut to start at a SYNC before the enable (t = 0.05 s) and at one after it
+    WHEN each is re-run THEN the first starts a fresh core at that tick, compares no bytes (a fresh core lacks
+    the logged one's history) but the detections, which match (exit 0), and a changed threshold shows as
+    other detections (exit 1); the second says the capture began at tick N with the controller OPERATIONAL
+    while a fresh core starts DISABLED, compares nothing (exit 1) and still reports what the fresh core did (no collision: it was never enabled)."""
+    src = raw_logs["sea_impact"]
+    lines = src.read_text().splitlines()
+    syncs = [i for i, line in enumerate(lines) if line.split()[2].startswith("080#")]
+    early, late = tmp_path / "early.log", tmp_path / "late.log"
+    _shift(src, early, 0.0, syncs[20])
+    _shift(src, late, 0.0, syncs[400])
+    p = jctl("replay", str(early), "--offline", "--json", "--scenario", "sea_impact")
+    rep = json.loads(p.stdout)
+    assert p.returncode == 0 and rep["identical"] is None and rep["detections_match"] is True, p.stderr
+    assert rep["capture"]["first_tick"] == 20 and rep["capture"]["state"] == "DISABLED"
+    assert rep["log_detections"] and [d["kind"] for d in rep["detections"]] == [d["kind"] for d in rep["log_detections"]]
+    assert "the capture began at tick 20 with the controller DISABLED: a fresh core started there lacks" in p.stderr
+    p = jctl("replay", str(early), "--offline", "--scenario", "sea_impact", "--set", "collision_nominal_Nm_j1=40")
+    assert p.returncode == 1 and "detections other than the log's" in p.stdout, p.stdout
+    p = jctl("replay", str(late), "--offline", "--scenario", "sea_impact")
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    assert ("the capture began at tick 400 with the controller OPERATIONAL, while a fresh core starts DISABLED: "
+            "its outputs cannot be compared") in p.stderr
+    assert "identical" not in p.stdout and "first difference" not in p.stdout
+    p = jctl("replay", str(late), "--offline", "--json", "--scenario", "sea_impact")
+    rep = json.loads(p.stdout)
+    assert rep["identical"] is None and rep["ticks"] == 800 and rep["capture"]["comparable"] is False
+    # a fresh core never enabled declares no collision (the log's did); it still reports contacts
+    assert not any(d["kind"] == "collision" for d in rep["detections"]) and "detections_match" not in rep
+    assert any(d["kind"] == "collision" for d in rep["log_detections"])
