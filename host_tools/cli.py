@@ -96,6 +96,10 @@ def bus_config(args) -> dict:
     return cfg
 
 
+NO_BUS_HINT = ("  start a simulated controller with: hil-sim serve, or name a bus: -i INTERFACE -c CHANNEL "
+               "(socketcan can0, virtual, remote ws://HOST:PORT/)")
+
+
 def open_bus(cfg: dict) -> can.BusABC:
     try:
         return can.Bus(**cfg)
@@ -489,6 +493,37 @@ def _load_selected(args):
         raise Usage(str(e)) from None
 
 
+def _progress_printer(total: int, fast: bool):
+    """A replay's progress on stderr about once a second: time, frames sent, timing error so far (a line
+    rewritten in place on a terminal, one line each on a pipe); the final call ends the line."""
+    tty = sys.stderr.isatty()
+    state = {"next": time.monotonic() + 1.0, "t0": time.monotonic(), "shown": False}
+
+    def show(stats, final: bool = False) -> None:
+        now = time.monotonic()
+        if not final and now < state["next"]:
+            return
+        state["next"] = now + 1.0
+        if final and not state["shown"]:
+            return  # a replay shorter than a second: the summary says it all
+        late = stats.lateness_s
+        timing = "" if fast or not late else f", timing error so far max {max(late) * 1e6:.0f} us"
+        line = f"jointctl replay: {now - state['t0']:6.1f} s, {stats.sent} of {total} frames sent{timing}"
+        end = "\n" if final or not tty else ""
+        print(("\r" if tty else "") + line, end=end, file=sys.stderr, flush=True)
+        state["shown"] = True
+    return show
+
+
+def _replay_summary(doc: dict, args) -> str:
+    t = doc["timing_error_us"]
+    timing = ("timing not kept (--fast)" if args.fast else "no frame timed" if t["median"] is None else
+              f"timing error median {t['median']:g} us, p99 {t['p99']:g} us, max {t['max']:g} us")
+    loops = f" ({args.loop} loops)" if args.loop > 1 else ""
+    return (f"sent {doc['sent']} frames{loops} of {doc['frames_selected']} selected ({doc['frames_read']} in the "
+            f"log) at x{args.speed:g}, {doc['send_errors']} send errors; {timing}")
+
+
 def cmd_replay_bus(args, cfg) -> int:
     from .replay import play
     bad = [f"{flag} {value:g}: expected {rule}" for flag, value, ok, rule in (
@@ -510,10 +545,12 @@ def cmd_replay_bus(args, cfg) -> int:
     try:
         bus = open_bus(cfg)
     except NoAnswer as e:
-        print(f"jointctl: {e}", file=sys.stderr)
+        print(f"jointctl: {e}\n{NO_BUS_HINT}", file=sys.stderr)
         return EXIT_NO_ANSWER
+    total = len(frames) * args.loop
+    show = _progress_printer(total, args.fast)
     try:
-        stats = play(bus, frames, args.speed, args.loop, args.skip_gaps, args.fast)
+        stats = play(bus, frames, args.speed, args.loop, args.skip_gaps, args.fast, progress=show)
     except BUS_ERRORS as e:
         print(f"jointctl: the bus went away during the replay: {type(e).__name__}: {e}", file=sys.stderr)
         return EXIT_BUS_LOST
@@ -521,10 +558,11 @@ def cmd_replay_bus(args, cfg) -> int:
         return 130
     finally:
         shutdown(bus)
+    show(stats, final=True)
     doc = {"frames_read": len(got.frames), "frames_selected": len(frames), **stats.summary()}
     if got.error:
         doc["error"] = got.error
-    print(json.dumps(doc, indent=2) if args.json else _kv(doc))
+    print(json.dumps(doc, indent=2) if args.json else _replay_summary(doc, args))
     if got.error:
         print(f"jointctl: {got.error}", file=sys.stderr)
         return EXIT_BAD_LOG
@@ -732,7 +770,7 @@ def _main(args, ap) -> int:
         print(f"jointctl: {e}", file=sys.stderr)
         return EXIT_USAGE
     except NoAnswer as e:
-        print(f"jointctl: {e}\n  start a simulated controller with: hil-sim serve", file=sys.stderr)
+        print(f"jointctl: {e}\n{NO_BUS_HINT}", file=sys.stderr)
         return EXIT_NO_ANSWER
     client = HostClient(bus, args.timeout, args.retries)
     try:

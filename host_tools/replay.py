@@ -86,10 +86,15 @@ def read_log(path: str | Path) -> LogRead:
             frames.append(msg)
         if isinstance(reader, can.BLFReader):  # before any frame is dropped: it counts what the file holds
             problems.append(_blf_cut(path, reader, frames))
-        if cut_line is not None and _line_is_a_frame(path, len(frames)):
-            last = f" (log time {frames[-1].timestamp:.6f} s)" if frames else ""
-            problems.append(f"{path}: the last line has no newline, so it may be cut off in the middle of a "
-                            f"frame, and is not read ({cut_line[:40]!r}); {len(frames)} frames read up to it{last}")
+        if cut_line is not None:
+            whole, extra = _last_line(path, suffix, len(frames), cut_line)
+            if whole:
+                frames.extend(extra)  # a complete frame that merely lacks its newline (PEAK's TRC files end so)
+            elif extra is None:
+                last = f" (log time {frames[-1].timestamp:.6f} s)" if frames else ""
+                problems.append(f"{path}: the last line has no newline, so it may be cut off in the middle of a "
+                                f"frame, and is not read ({cut_line[:40]!r}); {len(frames)} frames read up to "
+                                f"it{last}")
     except LogError:
         raise
     except McapLogError as e:
@@ -151,14 +156,41 @@ class _AscWriter(can.ASCWriter):
 _TEXT_READERS = {".asc": can.ASCReader, ".log": can.CanutilsLogReader, ".trc": can.TRCReader, ".csv": can.CSVReader}
 
 
-def _line_is_a_frame(path: Path, frames_before: int) -> bool:
-    """Whether python-can reads a frame from the whole file's last line (or fails on it): a closing
-    line without its newline ("End TriggerBlock") is no damage."""
+def _last_line(path: Path, suffix: str, frames_before: int, line: bytes) -> tuple[bool, list | None]:
+    """What a text log's last line, which lacks its newline, holds: (True, [frame]) a complete frame;
+    (False, []) no frame (a closing line: "End TriggerBlock"); (False, None) a frame that may be cut off.
+
+    Complete means python-can reads a frame from it with as many data bytes as its DLC says, and the line
+    ends on a whole token: "RTR" or a two-digit data byte (TRC), an even number of data digits or the
+    direction flag (candump .log), the data column (CSV). An ASC line never is: an ASC ends with End
+    TriggerBlock, so a frame line last means the file was cut."""
     try:
         with can.LogReader(str(path)) as reader:
-            return sum(1 for _ in reader) > frames_before
+            every = list(reader)
     except Exception:  # noqa: BLE001 - the line is broken in a way python-can's parser refuses
-        return True
+        return False, None
+    if len(every) <= frames_before:
+        return False, []
+    if suffix.removesuffix(".gz") == ".asc" or len(every) != frames_before + 1:
+        return False, None
+    m = every[-1]
+    want = 0 if m.is_remote_frame else (m.dlc if m.is_fd else min(m.dlc, 8))
+    tokens = line.decode("utf-8", "replace").split()
+    last = tokens[-1] if tokens else ""
+    if len(m.data) != want:
+        return False, None
+    kind = suffix.removesuffix(".gz")
+    if kind == ".trc":
+        whole = last.upper() == "RTR" or (len(last) == 2 and all(c in "0123456789abcdefABCDEF" for c in last))
+    elif kind == ".log":
+        data = last.split("#")[-1][1 if "##" in last else 0:] if "#" in last else None  # after an FD flag digit
+        if m.is_remote_frame:
+            whole = last in ("R", "T") or (data is not None and data[:1].upper() == "R")
+        else:
+            whole = last in ("R", "T") or (data is not None and len(data) % 2 == 0)
+    else:
+        whole = True  # CSV: a cut base64 column fails to parse or leaves fewer bytes than the DLC
+    return whole, [m] if whole else None
 
 
 def _ends_with_newline(path: Path) -> bool:
@@ -291,8 +323,10 @@ class PlaybackStats:
 
 
 def play(bus: can.BusABC, frames: list[can.Message], speed: float = 1.0, loops: int = 1,
-         skip_gaps_s: float | None = None, as_fast_as_possible: bool = False, stop=None) -> PlaybackStats:
-    """Put frames on the bus with the log's timing (or as fast as possible)."""
+         skip_gaps_s: float | None = None, as_fast_as_possible: bool = False, stop=None,
+         progress=None) -> PlaybackStats:
+    """Put frames on the bus with the log's timing (or as fast as possible); progress(stats) is called
+    every 16 frames (it decides itself when to show anything)."""
     stats = PlaybackStats()
     offsets = schedule(frames, speed, skip_gaps_s)
     period = (offsets[-1] if offsets else 0.0) + (1e-3 / speed)
@@ -307,16 +341,18 @@ def play(bus: can.BusABC, frames: list[can.Message], speed: float = 1.0, loops: 
     if not as_fast_as_possible:
         sys.setswitchinterval(GIL_SWITCH_S)
     try:
-        _play(out, offsets, period, t_start, loops, send, stats, as_fast_as_possible, stop)
+        _play(out, offsets, period, t_start, loops, send, stats, as_fast_as_possible, stop, progress)
     finally:
         sys.setswitchinterval(switch)
     return stats
 
 
-def _play(out, offsets, period, t_start, loops, send, stats, as_fast_as_possible, stop) -> None:
+def _play(out, offsets, period, t_start, loops, send, stats, as_fast_as_possible, stop, progress) -> None:
     for loop in range(loops):
         base = t_start + loop * period
-        for msg, off in zip(out, offsets):
+        for k, (msg, off) in enumerate(zip(out, offsets)):
+            if progress is not None and k & 15 == 0:
+                progress(stats)
             if stop is not None and stop.is_set():
                 return
             if not as_fast_as_possible:
