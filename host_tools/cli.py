@@ -119,6 +119,11 @@ def _reason(resp: dict, what: str) -> str:
         text += f" (the firmware's {bound}: {resp['VALUE']:g})"
     elif st == Status.BUSY:
         text += " (a reaction or a motion is in progress)"
+    elif st == Status.READ_ONLY:
+        text += f" (no write changes it; its value: {resp['VALUE']:g})"
+    elif st == Status.NO_SUCH_JOINT:
+        n = int(resp["VALUE"])
+        text += f" (a parameter of a joint this controller lacks: it drives {n} joint{'s' if n != 1 else ''})"
     return text
 
 
@@ -154,6 +159,10 @@ def cmd_status(client: HostClient, args) -> dict:
         joints.append({"joint": j, "q_rad": v["Q"], "dq_rad_s": v["DQ"], "tau_J_Nm": v["TAU_J"],
                        "residual_Nm": v["RESIDUAL"], "contact_threshold_Nm": contact,
                        "collision_threshold_Nm": collision,
+                       # what the firmware declared (TELEM_STATE's masks, held until acknowledged), which a
+                       # residual back below its threshold after the reaction does not undo
+                       "detected": "collision" if st.get("COLLISION_MASK", 0) >> (j - 1) & 1 else
+                       "contact" if st.get("CONTACT_MASK", 0) >> (j - 1) & 1 else None,
                        "level": "collision" if abs(v["RESIDUAL"]) > collision else
                        "contact" if abs(v["RESIDUAL"]) > contact else "free"})
     state = STATES.get(int(resp["VALUE"]), str(resp["VALUE"]))
@@ -185,16 +194,35 @@ def print_status(doc: dict) -> None:
         head += f", [red]collision on joint {doc['collision_joint']}[/red] (isolated link >= {doc['isolated_link']})"
     con.print(head + f", strategy {doc['strategy']}, thresholds: {doc['phase']}")
     t = Table()
-    for col in ("joint", "q (deg)", "tau_J (Nm)", "residual (Nm)", "contact / collision (Nm)", "detected"):
+    for col in ("joint", "q (deg)", "tau_J (Nm)", "residual (Nm)", "contact / collision (Nm)", "detected", "now"):
         t.add_column(col)
     for j in doc["joints"]:
         t.add_row(str(j["joint"]), f"{math.degrees(j['q_rad']):8.2f}", f"{j['tau_J_Nm']:8.2f}",
                   f"{j['residual_Nm']:8.2f}", f"{j['contact_threshold_Nm']:g} / {j['collision_threshold_Nm']:g}",
-                  {"collision": "[red]COLLISION[/red]", "contact": "[yellow]contact[/yellow]"}.get(j["level"], ""))
+                  {"collision": "[red]COLLISION[/red]", "contact": "[yellow]contact[/yellow]"}.get(j["detected"], ""),
+                  {"collision": "above collision", "contact": "above contact"}.get(j["level"], ""))
     con.print(t)
 
 
+def _joint_count(client: HostClient) -> int:
+    """The controller's joint count, in one request: the last joint's parameter answers NO_SUCH_JOINT with it."""
+    resp = client.request(lambda s: builders.param_read(s, f"collision_nominal_Nm_j{protocol.MAX_JOINTS}"),
+                          is_param=True)
+    return int(resp["VALUE"]) if resp["STATUS"] == Status.NO_SUCH_JOINT else protocol.MAX_JOINTS
+
+
 def cmd_move(client: HostClient, args) -> dict:
+    n = _joint_count(client)
+    unit = "deg" if args.deg else "rad"
+    if args.joint is not None:
+        if not 1 <= args.joint <= n:
+            raise Usage(f"--joint {args.joint}: this controller drives joints 1 to {n}")
+        if len(args.targets) != 1:
+            raise Usage(f"--joint {args.joint} takes one target, got {len(args.targets)}")
+    elif len(args.targets) != n:
+        raise Usage(f"{len(args.targets)} target{'s' if len(args.targets) != 1 else ''} for a controller of {n} "
+                    f"joint{'s' if n != 1 else ''}: give one per joint (in {unit}), or one with --joint J")
+    joints = [args.joint] if args.joint is not None else list(range(1, n + 1))
     targets = [math.radians(x) for x in args.targets] if args.deg else list(args.targets)
     duration = args.duration or 0.0
     if args.speed is not None:
@@ -204,18 +232,36 @@ def cmd_move(client: HostClient, args) -> dict:
         if len(tel.joints) < len(targets):
             raise NoAnswer("no joint telemetry to measure the distance for --speed")
         speed = math.radians(args.speed) if args.deg else args.speed
-        dist = max(abs(q - tel.joints[j + 1]["Q"]) for j, q in enumerate(targets))
+        dist = max(abs(q - tel.joints[j]["Q"]) for j, q in zip(joints, targets))
         duration = dist / speed
-    for j, q in enumerate(targets):
-        _command(client, lambda s, j=j, q=q: builders.set_target(s, j + 1, q), f"move: target of joint {j + 1}")
+    for j, q in zip(joints, targets):
+        resp = client.request(lambda s, j=j, q=q: builders.set_target(s, j, q))
+        if not is_ok(resp):
+            what = f"move: target of joint {j}"
+            if resp["STATUS"] == Status.BAD_ARGUMENT and resp.get("DETAIL") in (1, 2):  # a joint limit
+                bound = math.degrees(resp["VALUE"]) if args.deg else resp["VALUE"]  # in the unit typed
+                side = "minimum" if resp["DETAIL"] == 1 else "maximum"
+                raise Rejected(f"{what}: BAD_ARGUMENT (the firmware's {side}: {bound:.6g} {unit})")
+            raise Rejected(_reason(resp, what))
     resp = _command(client, lambda s: builders.move(s, duration), "move")
-    return {"duration_s": resp["VALUE"], "targets_rad": targets}
+    return {"duration_s": resp["VALUE"], "joints": joints, "targets_rad": targets}
 
 
 def cmd_param(client: HostClient, args) -> dict | list:
     if args.param_verb == "list":
-        rows = [{"index": f"0x{p.index:04X}", "name": p.name, "unit": p.unit, "default": p.default, "min": p.minimum,
-                 "max": p.maximum, "write": p.write.value, "doc": p.doc} for p in P.TABLE]
+        rows = []
+        for p in P.TABLE:
+            row = {"index": f"0x{p.index:04X}", "name": p.name, "unit": p.unit, "default": p.default,
+                   "min": p.minimum, "max": p.maximum, "write": p.write.value, "doc": p.doc}
+            if client is not None:  # the controller's own values, for the joints it has
+                resp = client.request(lambda s, p=p: builders.param_read(s, p.name), is_param=True)
+                if resp["STATUS"] == Status.NO_SUCH_JOINT:
+                    continue
+                if resp["STATUS"] != Status.OK:
+                    raise Rejected(_reason(resp, f"param get {p.name}"))
+                row["value"] = resp["VALUE"]
+                row["changed"] = resp["VALUE"] != P.lookup(p.name).default
+            rows.append(row)
         return rows
     p = _lookup_param(args.name)
     if args.param_verb == "get":
@@ -224,7 +270,7 @@ def cmd_param(client: HostClient, args) -> dict | list:
         value = float(args.value)
     except ValueError:
         raise Usage(f"{args.value!r} is not a number") from None
-    reason = p.check(value)
+    reason = _write_refusal(p, value)
     if reason:
         raise Usage(f"refused before sending: {reason}")
     resp = client.request(lambda s: builders.param_write(s, p.name, value), is_param=True)
@@ -232,6 +278,54 @@ def cmd_param(client: HostClient, args) -> dict | list:
         raise Rejected(_reason(resp, f"param set {p.name}") + (
             " (a safety parameter: write it with the arm disabled)" if resp["STATUS"] == Status.NOT_ALLOWED else ""))
     return {"name": p.name, "value": resp["VALUE"]}
+
+
+def _print_params(rows: list[dict], as_json: bool) -> None:
+    """The parameter table; with the controller's values, those that differ from the default marked *."""
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return
+    live = bool(rows) and "value" in rows[0]
+    print(f"{'index':<6} {'name':<28} " + (f"{'value':>10}   " if live else "") + f"{'default':>10} {'unit':<12} "
+          f"{'range':<20} write")
+    for r in rows:
+        value = f"{r['value']:>10g} {'*' if r['changed'] else ' '} " if live else ""
+        print(f"{r['index']} {r['name']:<28} {value}{r['default']:>10g} {r['unit']:<12} "
+              f"{'[' + format(r['min'], 'g') + ', ' + format(r['max'], 'g') + ']':<20} {r['write']}")
+    if live:
+        changed = sum(r["changed"] for r in rows)
+        print(f"{len(rows)} parameters of this controller, {changed} changed from the default (*)")
+
+
+_SEQ_BYTE = protocol.codec("HOST_REQ").signal("SEQ").start // 8  # the same in all four request/answer layouts
+
+
+def cmd_send(bus: can.BusABC, msg: can.Message, args) -> int:
+    """Send one frame, say what it was (decoded with the DBC), and for a host or parameter request show the
+    controller's answer (or that none came within --timeout)."""
+    answer_ids = {protocol.codec("HOST_REQ").frame_id: protocol.codec("HOST_RESP").frame_id,
+                  protocol.codec("PARAM_REQ").frame_id: protocol.codec("PARAM_RESP").frame_id}
+    want = answer_ids.get(msg.arbitration_id) if not (msg.is_extended_id or msg.is_remote_frame) else None
+    bus.send(msg)
+    print(f"sent   {describe(msg)}", flush=True)
+    if want is None:
+        return EXIT_OK
+    deadline = time.monotonic() + args.timeout
+    while time.monotonic() < deadline:
+        got = recv(bus, max(0.0, deadline - time.monotonic()))
+        if got is not None and got.arbitration_id == want and not got.is_extended_id \
+                and got.data[_SEQ_BYTE:_SEQ_BYTE + 1] == msg.data[_SEQ_BYTE:_SEQ_BYTE + 1]:  # the same SEQ
+            print(f"answer {describe(got)}", flush=True)
+            return EXIT_OK
+    print(f"jointctl: no answer (0x{want:03X}) within {args.timeout:g} s", file=sys.stderr)
+    return EXIT_NO_ANSWER
+
+
+def _write_refusal(p: P.Param, value: float) -> str | None:
+    """Why the table refuses this write (read-only, out of range), or None."""
+    if p.write is P.Write.READ_ONLY:
+        return f"{p.name} is read-only (fixed at {p.default:g} {p.unit}; `jointctl param get {p.name}` reads it)"
+    return p.check(value)
 
 
 def _lookup_param(name: str) -> P.Param:
@@ -646,7 +740,9 @@ def build_parser() -> argparse.ArgumentParser:
                       ("reset", "reset a fault")):
         sub.add_parser(name, help=hlp)
     m = sub.add_parser("move", help="move to joint targets (point to point)")
-    m.add_argument("targets", nargs="+", type=float, help="one target per joint")
+    m.add_argument("targets", nargs="+", type=float, help="one target per joint of the controller (or one, with "
+                   "--joint)")
+    m.add_argument("--joint", type=int, default=None, metavar="J", help="move joint J only (the others hold)")
     unit = m.add_mutually_exclusive_group()
     unit.add_argument("--deg", action="store_true", help="targets (and --speed) in degrees")
     unit.add_argument("--rad", action="store_true", help="targets in radians (default)")
@@ -657,7 +753,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("name", choices=[x.name.lower() for x in Strategy])
     p = sub.add_parser("param", help="list, get or set firmware parameters")
     psub = p.add_subparsers(dest="param_verb", metavar="list|get|set", required=True)
-    psub.add_parser("list")
+    pl = psub.add_parser("list", help="the controller's parameters and values, those changed from the default "
+                         "marked (--defaults: the table alone, no controller needed)")
+    pl.add_argument("--defaults", action="store_true", help="the parameter table with its defaults; opens no bus")
     g = psub.add_parser("get")
     g.add_argument("name", help="parameter name or index (0x0130)")
     st = psub.add_parser("set")
@@ -731,14 +829,8 @@ def _main(args, ap) -> int:
         ap.print_help()
         return EXIT_USAGE
     out = sys.stdout
-    if args.verb == "param" and args.param_verb == "list":
-        rows = cmd_param(None, args)
-        if args.json:
-            print(json.dumps(rows, indent=2))
-        else:
-            for r in rows:
-                print(f"{r['index']} {r['name']:<28} {r['default']:>10g} {r['unit']:<12} [{r['min']:g}, {r['max']:g}]"
-                      f"  {r['write']}")
+    if args.verb == "param" and args.param_verb == "list" and args.defaults:
+        _print_params(cmd_param(None, args), args.json)
         return EXIT_OK
     if args.verb == "replay" and args.offline:
         return cmd_replay_offline(args)
@@ -756,11 +848,11 @@ def _main(args, ap) -> int:
             check_record_target(args.out)
             if args.joints is not None and not 1 <= args.joints <= protocol.MAX_JOINTS:
                 raise Usage(f"--joints {args.joints}: expected 1 to {protocol.MAX_JOINTS}")
-        if args.verb == "param":  # a name is checked before the bus is opened
+        if args.verb == "param" and args.param_verb != "list":  # a name is checked before the bus is opened
             p = _lookup_param(args.name)
         if args.verb == "param" and args.param_verb == "set":
             try:
-                reason = p.check(float(args.value))
+                reason = _write_refusal(p, float(args.value))
             except ValueError:
                 raise Usage(f"{args.value!r} is not a number") from None
             if reason:
@@ -770,12 +862,16 @@ def _main(args, ap) -> int:
         print(f"jointctl: {e}", file=sys.stderr)
         return EXIT_USAGE
     except NoAnswer as e:
-        print(f"jointctl: {e}\n{NO_BUS_HINT}", file=sys.stderr)
+        print(f"jointctl: {e}\n{NO_BUS_HINT}" + (
+            "\n  the table alone, without a controller: jointctl param list --defaults"
+            if args.verb == "param" and args.param_verb == "list" else ""), file=sys.stderr)
         return EXIT_NO_ANSWER
     client = HostClient(bus, args.timeout, args.retries)
     try:
         if args.verb == "send":
-            bus.send(msg)
+            return cmd_send(bus, msg, args)
+        if args.verb == "param" and args.param_verb == "list":
+            _print_params(cmd_param(client, args), args.json)
             return EXIT_OK
         if args.verb == "dump":
             return cmd_dump(bus, args)

@@ -844,8 +844,10 @@ class Firmware:
     def _param(self, v: dict) -> can.Message:
         op, seq, index, value = v["OP"], v["SEQ"], v["INDEX"], v["VALUE"]
         p = P.BY_INDEX.get(index)
-        if p is None or p.joint > self.n:
+        if p is None:
             return self._param_response(op, seq, index, Status.UNKNOWN_COMMAND, 0.0)
+        if p.joint > self.n:  # in the table, for a joint this controller does not drive
+            return self._param_response(op, seq, index, Status.NO_SUCH_JOINT, float(self.n))
         if op == ParamOp.READ:
             return self._param_response(op, seq, index, Status.OK, self.pv[p.name])
         if op == ParamOp.READ_MIN:
@@ -857,7 +859,7 @@ class Firmware:
         if op != ParamOp.WRITE:
             return self._param_response(op, seq, index, Status.UNKNOWN_COMMAND, 0.0)
         if p.write is P.Write.READ_ONLY:
-            return self._param_response(op, seq, index, Status.NOT_ALLOWED, self.pv[p.name])
+            return self._param_response(op, seq, index, Status.READ_ONLY, self.pv[p.name])
         if p.write is P.Write.NOT_OPERATIONAL and self.sm.state in ENABLED_STATES:
             return self._param_response(op, seq, index, Status.NOT_ALLOWED, float(int(self.sm.state)))
         if not math.isfinite(value) or value < p.minimum:

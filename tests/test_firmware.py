@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from host_tools import builders
+from joint_firmware import params as P
 from joint_firmware import protocol
 from joint_firmware.e2e import E2eResult
 from joint_firmware.protocol import Command, FaultCode, ParamOp, State, Status, Strategy
@@ -281,6 +282,29 @@ def test_parameter_reads_and_out_of_range_writes_report_the_allowed_range():
     rig.send(raw(ParamOp.READ, 0x7777, 0.0))
     rig.tick()
     assert rig.response(name="PARAM_RESP")["STATUS"] == Status.UNKNOWN_COMMAND
+
+
+def test_a_read_only_write_and_a_parameter_of_a_missing_joint_get_statuses_that_say_so():
+    """A write of a read-only parameter answers READ_ONLY with the value it keeps (not NOT_ALLOWED, whose
+    VALUE is a state); a parameter of joint 7 on the 1-DoF controller answers NO_SUCH_JOINT with the
+    controller's joint count, for a read as for a write; the DBC names both statuses."""
+    rig = Rig("sea1")
+    rig.run(3)
+    p = protocol.codec("PARAM_REQ")
+    raw = lambda op, name, val: can.Message(arbitration_id=p.frame_id, is_extended_id=False,  # noqa: E731
+                                            data=p.encode({"OP": op, "SEQ": 5, "INDEX": P.lookup(name).index,
+                                                           "VALUE": val}))
+    rig.send(raw(ParamOp.WRITE, "aux_period_ticks", 5.0))
+    rig.tick()
+    r = rig.response(name="PARAM_RESP")
+    assert (r["STATUS"], r["VALUE"]) == (Status.READ_ONLY, 10.0) and rig.fw.pv["aux_period_ticks"] == 10.0
+    for op in (ParamOp.READ, ParamOp.WRITE):
+        rig.send(raw(op, "collision_nominal_Nm_j7", 20.0))
+        rig.tick()
+        r = rig.response(name="PARAM_RESP")
+        assert (r["STATUS"], r["VALUE"]) == (Status.NO_SUCH_JOINT, 1.0)
+    names = protocol.choices("PARAM_RESP", "STATUS")
+    assert names[Status.READ_ONLY] == "READ_ONLY" and names[Status.NO_SUCH_JOINT] == "NO_SUCH_JOINT"
 
 
 def test_a_malformed_host_frame_is_answered_with_an_error_and_counted():

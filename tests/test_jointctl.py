@@ -83,15 +83,43 @@ def _flow(bus_args, run, runner):
     # a value outside the table's range is refused before anything is sent, naming the range
     rc, out, err = run(bus_args + ["param", "set", "collision_nominal_Nm_j1", "900"])
     assert rc == 2 and "allowed range [0.1, 300]" in err
+    # a target past the joint's limit: the firmware's bound, reported in the unit typed
+    rc, _, err = run(bus_args + ["move", "400", "--deg", "--joint", "1"])
+    assert rc == 1 and "move: target of joint 1: BAD_ARGUMENT (the firmware's maximum: " in err, err
+    bound = float(err.split("the firmware's maximum: ")[1].split()[0])
+    assert err.rstrip().endswith(" deg)") and 90 < bound < 360, err  # degrees, as typed
     # WHEN it moves into the forearm
     rc, out, err = run(bus_args + ["move", "40", "--deg"])
     assert rc == 0, err
     # THEN status shows the collision on joint 1, held until acknowledged
     doc = _wait_state(bus_args, "HOLD", runner=runner)
     assert doc["collision_joint"] == 1
+    # and its table says so on the joint's row, from the firmware's latched mask, whatever the residual is now
+    assert doc["joints"][0]["detected"] == "collision"
     assert run(bus_args + ["ack"])[0] == 0
     doc = _wait_state(bus_args, "OPERATIONAL", runner=runner)
     assert doc["collision_joint"] == 0
+
+
+def _answers_checks(bus_args, run):
+    """The answers of section 3 on the 1-DoF controller, DISABLED: read-only refused before sending, a
+    parameter of a joint it lacks, live values in `param list`, one target per joint, bounds in the unit typed."""
+    rc, _, err = run(bus_args + ["param", "set", "aux_period_ticks", "5"])
+    assert rc == 2 and "refused before sending: aux_period_ticks is read-only (fixed at 10 ticks" in err, err
+    rc, _, err = run(bus_args + ["param", "get", "collision_nominal_Nm_j7"])
+    assert rc == 1 and "NO_SUCH_JOINT (a parameter of a joint this controller lacks: it drives 1 joint)" in err, err
+    assert run(bus_args + ["param", "set", "telemetry_period_ticks", "20"])[0] == 0
+    rc, out, _ = run(bus_args + ["param", "list"])
+    row = [line for line in out.splitlines() if " telemetry_period_ticks " in line]
+    assert rc == 0 and len(row) == 1 and row[0].split()[2:5] == ["20", "*", "10"], row
+    assert "collision_nominal_Nm_j1" in out and "collision_nominal_Nm_j2" not in out  # its joints only
+    assert out.rstrip().endswith("changed from the default (*)")
+    rc, out, _ = run(["param", "list", "--defaults", "--json"])  # no bus named, none needed
+    assert rc == 0 and [r["default"] for r in json.loads(out) if r["name"] == "telemetry_period_ticks"] == [10]
+    assert run(bus_args + ["param", "set", "telemetry_period_ticks", "10"])[0] == 0
+    rc, _, err = run(bus_args + ["move", "40", "20", "--deg"])
+    assert rc == 2 and "2 targets for a controller of 1 joint: give one per joint (in deg), or one with --joint J" \
+        in err, err
 
 
 def test_the_host_flow_against_hil_sim_serve_in_a_subprocess(tmp_path):
@@ -121,7 +149,12 @@ def test_the_host_flow_against_hil_sim_serve_in_a_subprocess(tmp_path):
         assert rc == 0 and "JOINT_SENSORS_1 MOTOR_COUNTS=" in out and "SYNC SYNC_TICK=" in out
         rc, out, _ = run(bus_args + ["monitor", "--duration", "2"])
         assert rc == 0 and "DISABLED" in out and "frames/s" in out
-        assert run(bus_args + ["send", "601#0901000000000000"])[0] == 0  # a raw HEARTBEAT
+        rc, out, _ = run(bus_args + ["send", "601#0901000000000000"])  # a raw HEARTBEAT: the frame and the answer
+        sent, answer = out.splitlines()
+        assert rc == 0 and sent.startswith("sent ") and " 601  [ 8]  09 01 00" in sent, out
+        assert "HOST_REQ CMD_ID=HEARTBEAT, SEQ=1" in sent
+        assert answer.startswith("answer ") and "HOST_RESP CMD_ID=HEARTBEAT, SEQ=1, STATUS=OK" in answer, out
+        _answers_checks(bus_args, run)
         _record_checks(bus_args, tmp_path)
     finally:
         server.send_signal(signal.SIGTERM)
@@ -211,8 +244,10 @@ def test_usage_errors_exit_2_without_touching_the_bus():
                        (["record", "x.mcap", "--joints", "9"], "--joints 9: expected 1 to 7")):
         p = _run(args)
         assert p.returncode == 2 and says in p.stderr and "Traceback" not in p.stderr, p.stderr
-    p = _run(["param", "list", "--json"])
+    p = _run(["param", "list", "--defaults", "--json"])  # the table alone: no bus
     assert p.returncode == 0 and any(r["name"] == "k_obs_1_s_j1" for r in json.loads(p.stdout))
+    p = _run(["-c", "ws://127.0.0.1:9/", "param", "list"])  # the controller's values: none answers here
+    assert p.returncode == 3 and "jointctl param list --defaults" in p.stderr
 
 
 # ---- bad input: a message that names it and what is allowed, a documented exit code, never a traceback
