@@ -513,6 +513,7 @@ def cmd_record(bus: can.BusABC, args) -> int:
 
 
 def cmd_monitor(client: HostClient, args) -> int:
+    from rich.console import Console
     from rich.live import Live
     from rich.table import Table
     from joint_firmware.e2e import E2eMonitor, E2eResult
@@ -525,45 +526,56 @@ def cmd_monitor(client: HostClient, args) -> int:
     thresholds = {}
     deadline = time.monotonic() + args.duration if args.duration else None
 
+    def account(msg: can.Message) -> None:
+        """Rates and E2E checks of every frame heard, also those heard while a parameter read waited (a
+        frame the checks did not see would look like a counter jump)."""
+        counts[msg.arbitration_id] = counts.get(msg.arbitration_id, 0) + 1
+        c = protocol.CODECS_BY_ID.get(msg.arbitration_id) if not msg.is_extended_id else None
+        if c is None or not c.protected:
+            return
+        mon = monitors.setdefault(msg.arbitration_id, E2eMonitor(1 << 30))  # syncs on its first frame
+        try:
+            if mon.accept_counter(c.decode(msg.data)["ALIVE"]) is not E2eResult.OK:
+                e2e_errors["counter"] += 1
+        except protocol.CrcError:
+            e2e_errors["CRC"] += 1
+        except protocol.ProtocolError:
+            e2e_errors["length"] += 1
+
+    console = Console()
+
     def table() -> Table:
+        width = console.width  # the terminal's (80 when not a terminal)
+        bar_w = max(10, min(80, width - 30))  # the bar takes what the other columns leave
         st = tel.state or {}
         t = Table(title=f"{STATES.get(st.get('STATE', -1), '?')}  fault {FAULTS.get(st.get('FAULT_CODE', 0), '?')}"
-                        f"  collision joint {st.get('COLLISION_JOINT', 0)}  E2E errors {e2e_errors}")
-        t.add_column("joint")
-        t.add_column("residual vs collision threshold")
-        t.add_column("Nm")
+                        f"  collision joint {st.get('COLLISION_JOINT', 0)}", width=min(width, bar_w + 30))
+        t.add_column("joint", width=5)
+        t.add_column("residual / collision threshold", width=bar_w)
+        t.add_column("Nm", width=16)
         for j, v in sorted(tel.joints.items()):
             thr = thresholds.get(j, 10.0)
             frac = min(1.0, abs(v["RESIDUAL"]) / thr) if thr else 0.0
-            bar = "#" * int(round(30 * frac))
+            bar = "#" * int(round(bar_w * frac))
             color = "red" if frac >= 1 else "yellow" if frac > 0.5 else "green"
-            t.add_row(str(j), f"[{color}]{bar:<30}[/{color}]", f"{v['RESIDUAL']:7.2f} / {thr:g}")
-        t.caption = "frames/s: " + ", ".join(f"{k:03X}:{r:.0f}" for k, r in sorted(rates.items())[:14])
+            t.add_row(str(j), f"[{color}]{bar:<{bar_w}}[/{color}]", f"{v['RESIDUAL']:7.2f} / {thr:g}")
+        errors = ", ".join(f"{k} {v}" for k, v in e2e_errors.items())
+        t.caption = (f"E2E errors: {errors}\nframes/s: "
+                     + ", ".join(f"{k:03X} {r:.0f}" for k, r in sorted(rates.items())))
         return t
 
+    client.on_frame = account
     try:
-        with Live(table(), refresh_per_second=5) as live:
+        with Live(table(), console=console, refresh_per_second=5) as live:
             while deadline is None or time.monotonic() < deadline:
                 msg = recv(client.bus, 0.1)
                 if msg is not None:
                     tel.take(msg)
-                    counts[msg.arbitration_id] = counts.get(msg.arbitration_id, 0) + 1
-                    c = protocol.CODECS_BY_ID.get(msg.arbitration_id)
-                    if c is not None and c.protected:
-                        mon = monitors.setdefault(msg.arbitration_id, E2eMonitor(1 << 30))
-                        try:
-                            v = c.decode(msg.data)
-                            r = mon.accept_counter(v["ALIVE"])
-                            if r is not E2eResult.OK:
-                                e2e_errors["counter"] += 1
-                        except protocol.CrcError:
-                            e2e_errors["CRC"] += 1
-                        except protocol.ProtocolError:
-                            e2e_errors["length"] += 1
+                    account(msg)
                 now = time.monotonic()
                 if now - last >= 0.5:
                     rates = {k: v / (now - last) for k, v in counts.items()}
-                    counts = {}
+                    counts.clear()
                     last = now
                     if not thresholds and tel.joints:
                         for j in tel.joints:
@@ -574,6 +586,8 @@ def cmd_monitor(client: HostClient, args) -> int:
                     live.update(table())
     except KeyboardInterrupt:
         pass
+    finally:
+        client.on_frame = None
     return EXIT_OK
 
 

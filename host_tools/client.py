@@ -51,6 +51,7 @@ class HostClient:
         self.retries = retries
         self.seq = int(time.monotonic() * 1000) & 0xFF  # fresh per invocation, so stale answers do not match
         self.telemetry = Telemetry()
+        self.on_frame = None  # called with every frame heard while awaiting an answer (a monitor's accounting)
 
     def next_seq(self) -> int:
         s = self.seq
@@ -65,6 +66,8 @@ class HostClient:
             msg = self.bus.recv(timeout=left)
             if msg is None:
                 return None
+            if self.on_frame is not None:
+                self.on_frame(msg)
             if msg.arbitration_id == codec.frame_id:
                 try:
                     v = codec.decode(msg.data)
