@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -276,6 +277,8 @@ def cmd_run(args) -> int:
         if p is not None and p.suffix.lower() not in allowed:
             hint = " (.mf4 needs asammdf: pip install 'python-can[mf4]')" if p.suffix.lower() == ".mf4" else ""
             raise ConfigError(str(p), "", None, f"a file ending in {', '.join(allowed)}{hint}")
+    for p in (out, log, Path(args.plot) if args.plot else None):
+        _check_writable(p)  # before the run: a bad path found after it would lose the run's summary
     if log is not None and log.suffix.lower() == ".trc" and _carries_fd(sc):
         # python-can's TRC writer logs no FD frame (one warning per frame, then a log of the classic ones)
         raise ConfigError(str(log), "", None, "a format that carries CAN FD frames (.log, .asc, .blf, .csv, .db) "
@@ -307,6 +310,19 @@ def cmd_run(args) -> int:
         console.print(f"{sc.duration_s:g} s simulated in {wall:.2f} s wall ({sc.duration_s / wall:.1f}x real "
                       f"time){extra}")
     return EXIT_OK
+
+
+def _check_writable(p: Path | None) -> None:
+    """A file the run will write: its folder exists and takes files, and it is not a folder itself."""
+    if p is None:
+        return
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.is_dir():
+        raise ConfigError(str(p), "", None, f"a file in an existing folder (there is no folder {folder})")
+    if p.is_dir():
+        raise ConfigError(str(p), "", None, "a file name, not a folder")
+    if not os.access(folder, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise ConfigError(str(p), "", None, f"a file this user may write (no write permission in {folder})")
 
 
 def cmd_scenarios(args) -> int:

@@ -59,6 +59,7 @@ class HostCommand:
     strategy: int | None = None
     param: str | None = None
     value: float | None = None
+    entry: int = 0  # its place among the file's [[command]] tables, from 1 (they run sorted by t_s)
 
 
 @dataclass
@@ -458,6 +459,7 @@ def parse(text: str, path: Path | None = None, overrides: dict[str, str] | None 
         raise ConfigError(path, "obstacle/force name", names, "unique names")
     for k, t in enumerate(r.tables("command")):
         sc.commands.append(_command(_Reader(path, t, f"command[{k + 1}]."), robot))
+        sc.commands[-1].entry = k + 1
     sc.commands.sort(key=lambda c: c.t_s)
     host = _Reader(path, r.table("host"), "host.")
     host.unknown({"heartbeat_period_ms"})
@@ -468,7 +470,28 @@ def parse(text: str, path: Path | None = None, overrides: dict[str, str] | None 
     if overrides:
         apply_overrides(sc, overrides)
         sc.overrides = dict(overrides)
+    _check_param_commands(sc)
     return sc
+
+
+def _check_param_commands(sc: Scenario) -> None:
+    """A parameter written by a [[command]] is checked as --set and [firmware] check it (after --set, which
+    may change the cycle the sensor deadline must fit in): a run never meets a write the firmware refuses."""
+    limit = fw_params.sensor_deadline_max_us(sc.dt_s)
+    for c in sc.commands:
+        if c.cmd != "param":
+            continue
+        p = fw_params.BY_NAME[c.param]
+        if p.write is fw_params.Write.READ_ONLY:
+            raise ConfigError(sc.path, f"command[{c.entry}].name", c.param,
+                              f"a writable parameter ({c.param} is read-only)")
+        reason = p.check(c.value)
+        if reason:
+            raise ConfigError(sc.path, f"command[{c.entry}].value", c.value, reason.split(": ", 1)[1])
+        if c.param == "sensor_deadline_us" and c.value > limit:
+            raise ConfigError(sc.path, f"command[{c.entry}].value", c.value,
+                              f"a deadline below the cycle time: at most {limit:g} us "
+                              f"({fw_params.DEADLINE_CYCLE_FRACTION:g} of the {sc.dt_s * 1e6:g} us cycle)")
 
 
 def _sensor_bounds(f: dataclasses.Field) -> tuple[type, float, float]:

@@ -298,6 +298,12 @@ HIL_SIM_BAD = [
     (["run", "--out", "x.txt"], 3, "expected a file ending in .mcap"),
     (["run", "--plot", "x.jpg"], 3, "expected a file ending in .png, .pdf, .svg"),
     (["run", "/etc/hostname"], 3, "expected valid TOML"),
+    (["run", "--plot", "/no-such-dir/x.png"], 3, "x.png: expected a file in an existing folder (there is no folder "
+                                                 "/no-such-dir)"),
+    (["run", "--log", "/no-such-dir/x.log"], 3, "expected a file in an existing folder"),
+    (["run", "--out", "/tmp"], 3, "expected a file ending in .mcap"),
+    (["rerun", "no-such.log"], 4, "no-such.log: no such file"),
+    (["rerun", "x.log", "--ids", "ZZ"], 2, "expected comma-separated hex IDs"),
     (["serve", "nosuch"], 3, "expected an existing scenario file"),
     (["serve", "--port", "99999"], 2, "99999 outside 0..65535"),
     (["serve", "--rate-hz", "1"], 3, "expected a rate in [10, 10000] Hz"),

@@ -174,3 +174,27 @@ def test_a_joint_parameter_file_refuses_unknown_keys_and_joints_the_urdf_lacks(t
     (tmp_path / "extra.toml").write_text(text + "\n[joint.no_such_joint]\ngear_ratio = 100\n")
     with pytest.raises(ConfigError, match="joint.no_such_joint = .*one of the keys"):
         load_urdf_robot(data / "tree_arm.urdf", tmp_path / "extra.toml")
+
+
+@pytest.mark.parametrize("name, value, says", [
+    ("sensor_deadline_us", 5000, r"command\[2\].value = 5000.0: expected a deadline below the cycle time: at most "
+                                 r"900 us \(0.9 of the 1000 us cycle\)"),
+    ("debounce_samples", 99, r"command\[2\].value = 99.0: expected .*\[1, 50\]"),
+    ("aux_period_ticks", 5, r"command\[2\].name = 'aux_period_ticks': expected a writable parameter "
+                            r"\(aux_period_ticks is read-only\)"),
+])
+def test_a_parameter_written_by_a_command_is_checked_as_set_checks_it(tmp_path, name, value, says):
+    """GIVEN hand_impact (timed bus) with a [[command]] that writes a parameter the firmware would refuse
+    WHEN the scenario loads THEN it is refused there, naming the entry as the file counts it (the second
+    [[command]], though it runs first), as --set refuses the same value."""
+    text = scenario.SCENARIOS_DIR.joinpath("hand_impact.toml").read_text()
+    second = text.index("[[command]]", text.index("[[command]]") + 1)
+    f = tmp_path / "s.toml"
+    f.write_text(text[:second] + f'[[command]]\nt_s = 0.01\ncmd = "param"\nname = "{name}"\nvalue = {value}\n\n'
+                 + text[second:])
+    with pytest.raises(ConfigError, match=says):
+        scenario.load(f)
+    if name != "aux_period_ticks":  # --set refuses the same value (the deadline when the loop is configured)
+        from hil_sim.loop import firmware_config
+        with pytest.raises(ConfigError):
+            firmware_config(scenario.load("hand_impact", {name: str(value)}))
