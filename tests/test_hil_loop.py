@@ -293,7 +293,8 @@ def test_a_recording_that_cannot_be_opened_fails_at_once_with_the_path_named(tmp
         RecorderProcess(tmp_path / "no" / "such" / "dir" / "x.mcap", 7)
     assert e.value.filename and e.value.filename.endswith("x.mcap")
     p = hil("run", "--duration", "0.2", "--out", str(tmp_path / "missing" / "x.mcap"), cwd=tmp_path)
-    assert p.returncode != 0 and "x.mcap" in p.stderr and "No such file or directory" in p.stderr
+    # refused before the run (a path found bad after it would lose the run's summary)
+    assert p.returncode == 3 and "x.mcap: expected a file in an existing folder (there is no folder " in p.stderr
     assert "Traceback" not in p.stderr
 
 
