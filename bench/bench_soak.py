@@ -19,6 +19,7 @@ import subprocess
 import sys
 import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 
@@ -28,6 +29,16 @@ from hil_sim.scenario import HostCommand
 
 PAGE_KB = os.sysconf("SC_PAGE_SIZE") / 1024
 
+
+
+def _where(frame) -> str:
+    """file:line of an allocation, relative to the checkout (the page must not name this machine's paths)."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        name = Path(frame.filename).resolve().relative_to(root)
+    except ValueError:
+        name = Path(frame.filename).name  # outside the checkout: the library's file name
+    return f"{name}:{frame.lineno}"
 
 def rss_mb(pid: int | None = None) -> float:
     with open(f"/proc/{pid or 'self'}/status") as f:
@@ -76,7 +87,7 @@ def lockstep(sim_minutes: float) -> list[tuple[float, float, float]]:
           f"{traced0 / 1e6:.3f} -> {traced1 / 1e6:.3f} MB ({(traced1 - traced0) / ticks:+.1f} bytes per tick); "
           "largest growth:")
     for st in top:
-        print(f"  {st.size_diff / 1e3:+.1f} kB in {st.count_diff:+d} blocks at {st.traceback[0]}")
+        print(f"  {st.size_diff / 1e3:+.1f} kB in {st.count_diff:+d} blocks at {_where(st.traceback[0])}")
     return rows
 
 
