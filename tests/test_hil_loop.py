@@ -330,7 +330,7 @@ def test_bad_input_to_run_is_a_clear_message_not_a_traceback(tmp_path):
     p = hil("run", "--out", str(tmp_path / "x.txt"), "--duration", "0.1")
     assert p.returncode == 3 and "a file ending in .mcap" in p.stderr
     p = hil("run", "--out", str(tmp_path / "no" / "dir" / "x.mcap"), "--duration", "0.1")
-    assert p.returncode == 4 and "Traceback" not in p.stderr
+    assert p.returncode == 3 and "expected a file in an existing folder" in p.stderr and "Traceback" not in p.stderr
     for verb in ("run", "serve"):
         p = hil(verb, "--duration", "-1")
         assert p.returncode == 2 and "argument --duration: -1 s: expected a finite duration > 0 s" in p.stderr
