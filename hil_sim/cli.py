@@ -143,6 +143,10 @@ def _print_summary(res, sc, console) -> None:
         t.add_row("isolation", f"link >= {max(iso)}; true link {', '.join(map(str, true_links))}")
     t.add_row("reflex states", " -> ".join(f"{s}@{ts:.3f}" for ts, s in res.reflex) or "-")
     t.add_row("faults", ", ".join(f"{f['code']} j{f['joint']}@{f['t_s']:.3f}" for f in res.faults) or "none")
+    dropped = res.internal.get("host_dropped", {})
+    if any(dropped.values()):  # requests the firmware did not act on: a host that thinks it commanded should know
+        t.add_row("host requests dropped", f"{sum(dropped.values())} of {res.internal['host_requests']} (E2E: "
+                  + ", ".join(f"{v} {k}" for k, v in dropped.items() if v) + "), unanswered")
     internal = res.internal
     if internal.get("faults_not_seen_on_bus"):
         t.add_row("firmware (internal)", f"{internal['state']}, {internal['fault_code']} j{internal['fault_joint']}: "

@@ -266,6 +266,10 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
         "faults": [{"t_s": round(t * sc.dt_s, 6), "code": label.split(":", 1)[1], "joint": j}
                    for t, label, j, _ in fw.events if label.startswith("fault:")],
         "frames_late": fw.counters["frames_late"],
+        # host requests the firmware served, and those it dropped unanswered (E2E: CRC, exact repeat; length)
+        "host_requests": fw.counters["host_requests"],
+        "host_dropped": {"crc": fw.counters["host_e2e_crc"], "repeated": fw.counters["host_e2e_repeated"],
+                         "malformed": fw.counters["host_malformed"]},
         "brakes_engaged": [bool(m.brake) for m in loop.elec.mods]}  # the modules' drivers (ground truth)
     res.internal["faults_not_seen_on_bus"] = sum(1 for f in res.internal["faults"] if (f["code"], f["joint"]) not in seen)
     for obs in sc.obstacles + sc.forces:

@@ -1,7 +1,9 @@
 """Pure builders of host frames: each returns the `can.Message` to send (STYLE 6: build, then send).
 
 Sending, waiting for the response with the same sequence number and retrying
-is one small layer elsewhere (host_tools.client). Values are checked against
+is one small layer elsewhere (host_tools.client). Every request is E2E-protected
+(ALIVE counter and CRC-8/SAE-J1850 over ID and payload, filled in by the codec);
+a PARAM_REQ's sequence number is 4 bits. Values are checked against
 the DBC's ranges by the codec; parameter values against the parameter table
 before anything is built.
 """
@@ -25,8 +27,21 @@ def _frame(codec, values: dict) -> can.Message:
     return can.Message(arbitration_id=codec.frame_id, is_extended_id=False, data=codec.encode(values))
 
 
-def command(cmd: Command | int, seq: int, arg_u16: int = 0, arg_f32: float = 0.0) -> can.Message:
-    return _frame(HOST_REQ, {"CMD_ID": int(cmd), "SEQ": seq & 0xFF, "ARG_U16": int(arg_u16), "ARG_F32": float(arg_f32)})
+def restamp(msg: can.Message, alive: int) -> can.Message:
+    """The same request with another E2E ALIVE counter (and so another CRC): a sender counts every frame
+    it sends, a retry too, since the controller drops the exact repeat of a request's previous frame."""
+    codec = protocol.codec_for_id(msg.arbitration_id)
+    v = codec.decode(msg.data)
+    v.pop("CRC", None)  # the codec computes it
+    v["ALIVE"] = alive & 0x0F
+    return _frame(codec, v)
+
+
+def command(cmd: Command | int, seq: int, arg_u8: int = 0, arg_f32: float = 0.0) -> can.Message:
+    """A HOST_REQ; its ALIVE counter is the sequence number's low nibble (a sender that retries or keeps
+    its own count restamps it)."""
+    return _frame(HOST_REQ, {"CMD_ID": int(cmd), "ALIVE": seq & 0x0F, "SEQ": seq & 0xFF, "ARG_U8": int(arg_u8),
+                             "ARG_F32": float(arg_f32)})
 
 
 def enable(seq: int) -> can.Message:
@@ -85,7 +100,7 @@ def set_strategy(seq: int, strategy: protocol.Strategy | int) -> can.Message:
 
 def param_read(seq: int, param: str | int, op: ParamOp = ParamOp.READ) -> can.Message:
     p = P.lookup(param)
-    return _frame(PARAM_REQ, {"OP": int(op), "SEQ": seq & 0xFF, "INDEX": p.index, "VALUE": 0.0})
+    return _frame(PARAM_REQ, {"OP": int(op), "ALIVE": seq & 0x0F, "SEQ": seq & 0x0F, "INDEX": p.index, "VALUE": 0.0})
 
 
 def param_write(seq: int, param: str | int, value: float) -> can.Message:
@@ -93,4 +108,5 @@ def param_write(seq: int, param: str | int, value: float) -> can.Message:
     reason = p.check(float(value))
     if reason:
         raise ArgumentError(reason)
-    return _frame(PARAM_REQ, {"OP": int(ParamOp.WRITE), "SEQ": seq & 0xFF, "INDEX": p.index, "VALUE": float(value)})
+    return _frame(PARAM_REQ, {"OP": int(ParamOp.WRITE), "ALIVE": seq & 0x0F, "SEQ": seq & 0x0F, "INDEX": p.index,
+                              "VALUE": float(value)})

@@ -297,15 +297,42 @@ def _print_params(rows: list[dict], as_json: bool) -> None:
         print(f"{len(rows)} parameters of this controller, {changed} changed from the default (*)")
 
 
-_SEQ_BYTE = protocol.codec("HOST_REQ").signal("SEQ").start // 8  # the same in all four request/answer layouts
+def _with_e2e(msg: can.Message) -> can.Message:
+    """A protected frame of the protocol as typed, with a fresh ALIVE counter and its CRC filled in (the
+    controller drops a request whose CRC fails); any other frame as it is."""
+    from joint_firmware import e2e
+    c = protocol.CODECS_BY_ID.get(msg.arbitration_id) if not (msg.is_extended_id or msg.is_remote_frame) else None
+    if c is None or not c.protected or len(msg.data) != c.length:
+        return msg
+    body = bytes(msg.data[:-1])
+    try:
+        v = c.decode(body + bytes([e2e.frame_crc(msg.arbitration_id, body)]))
+        v.pop("CRC", None)  # encode computes it
+        v["ALIVE"] = int(time.monotonic() * 1000) & 0x0F
+        data = c.encode(v)
+    except protocol.ProtocolError:
+        return msg  # a value the codec refuses: sent as typed, and the controller will say what it thinks
+    return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, is_fd=msg.is_fd,
+                       bitrate_switch=msg.bitrate_switch, data=data)
+
+
+def _seq_of(msg: can.Message) -> int | None:
+    """The SEQ of a request or answer (None: it does not decode, its CRC fails)."""
+    try:
+        return protocol.codec_for_id(msg.arbitration_id).decode(msg.data)["SEQ"]
+    except (protocol.ProtocolError, KeyError):
+        return None
 
 
 def cmd_send(bus: can.BusABC, msg: can.Message, args) -> int:
-    """Send one frame, say what it was (decoded with the DBC), and for a host or parameter request show the
-    controller's answer (or that none came within --timeout)."""
+    """Send one frame (a protected one of the protocol with its E2E filled in, unless --raw), say what it
+    was (decoded with the DBC), and for a host or parameter request show the controller's answer (or that
+    none came within --timeout)."""
     answer_ids = {protocol.codec("HOST_REQ").frame_id: protocol.codec("HOST_RESP").frame_id,
                   protocol.codec("PARAM_REQ").frame_id: protocol.codec("PARAM_RESP").frame_id}
     want = answer_ids.get(msg.arbitration_id) if not (msg.is_extended_id or msg.is_remote_frame) else None
+    if not args.raw:
+        msg = _with_e2e(msg)
     bus.send(msg)
     print(f"sent   {describe(msg)}", flush=True)
     if want is None:
@@ -314,7 +341,7 @@ def cmd_send(bus: can.BusABC, msg: can.Message, args) -> int:
     while time.monotonic() < deadline:
         got = recv(bus, max(0.0, deadline - time.monotonic()))
         if got is not None and got.arbitration_id == want and not got.is_extended_id \
-                and got.data[_SEQ_BYTE:_SEQ_BYTE + 1] == msg.data[_SEQ_BYTE:_SEQ_BYTE + 1]:  # the same SEQ
+                and _seq_of(got) is not None and _seq_of(got) == _seq_of(msg):
             print(f"answer {describe(got)}", flush=True)
             return EXIT_OK
     print(f"jointctl: no answer (0x{want:03X}) within {args.timeout:g} s", file=sys.stderr)
@@ -777,8 +804,11 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("value")
     mon = sub.add_parser("monitor", help="live table: state, residual bars, frame rates, E2E errors")
     mon.add_argument("--duration", type=_SECONDS, default=None)
-    snd = sub.add_parser("send", help="send one frame, can-utils cansend syntax (123#DEADBEEF)")
+    snd = sub.add_parser("send", help="send one frame, can-utils cansend syntax (123#DEADBEEF); a protected frame "
+                         "of the protocol gets a fresh E2E ALIVE counter and its CRC")
     snd.add_argument("frame")
+    snd.add_argument("--raw", action="store_true", help="send the bytes exactly as typed (no E2E filled in: to see "
+                     "the controller drop a frame whose CRC fails)")
     r = sub.add_parser("replay", help="play a captured log onto the bus, or re-run it offline through a fresh "
                        "firmware core (--offline)")
     r.add_argument("log", help="ASC, BLF, candump .log, TRC, CSV, .db, .gz variants, or MCAP")

@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 import can
 
 from joint_firmware import protocol
+
+from . import builders
 from joint_firmware.protocol import Status
 
 HOST_RESP = protocol.codec("HOST_RESP")
@@ -50,6 +52,7 @@ class HostClient:
         self.timeout = timeout_s
         self.retries = retries
         self.seq = int(time.monotonic() * 1000) & 0xFF  # fresh per invocation, so stale answers do not match
+        self.alive = (self.seq * 7) & 0x0F  # the E2E counter of this client's requests
         self.telemetry = Telemetry()
         self.on_frame = None  # called with every frame heard while awaiting an answer (a monitor's accounting)
 
@@ -68,9 +71,9 @@ class HostClient:
                 return None
             if self.on_frame is not None:
                 self.on_frame(msg)
-            if msg.arbitration_id == codec.frame_id:
+            if msg.arbitration_id == codec.frame_id and not msg.is_extended_id:
                 try:
-                    v = codec.decode(msg.data)
+                    v = codec.decode(msg.data)  # checks the CRC: a damaged answer is no answer
                 except protocol.ProtocolError:
                     continue
                 if v["SEQ"] == seq and v[key] == value:
@@ -79,15 +82,18 @@ class HostClient:
                 self.telemetry.take(msg)
 
     def request(self, build, is_param: bool = False) -> dict:
-        """build(seq) -> can.Message; returns the decoded response (HOST_RESP or PARAM_RESP)."""
+        """build(seq) -> can.Message; returns the decoded response (HOST_RESP or PARAM_RESP), matched by
+        sequence number and command (a parameter's by sequence number and index). Each send, a retry too,
+        carries the next value of this client's ALIVE counter."""
         seq = self.next_seq()
         msg = build(seq)
-        codec = PARAM_RESP if is_param else HOST_RESP
-        key = "OP" if is_param else "CMD_ID"
-        value = msg.data[0] & (0x0F if is_param else 0xFF)
+        req = protocol.codec_for_id(msg.arbitration_id).decode(msg.data)
+        codec, key = (PARAM_RESP, "INDEX") if is_param else (HOST_RESP, "CMD_ID")
+        value = req[key]
         for _ in range(self.retries + 1):
-            self.bus.send(msg)
-            v = self._await(codec, seq, key, value, time.monotonic() + self.timeout)
+            self.bus.send(builders.restamp(msg, self.alive))
+            self.alive = (self.alive + 1) & 0x0F
+            v = self._await(codec, req["SEQ"], key, value, time.monotonic() + self.timeout)
             if v is not None:
                 return v
         raise NoAnswer(seq)

@@ -205,8 +205,8 @@ class McapRecorder:
                     self._pending_writes[v["SEQ"]] = (P.BY_INDEX[v["INDEX"]].name, v["VALUE"])
             elif fid == self.ids["PARAM_RESP"]:
                 v = protocol.codec_for_id(fid).decode(data)
-                w = self._pending_writes.pop(v["SEQ"], None)
-                if w and v["STATUS"] == protocol.Status.OK and v["OP"] == protocol.ParamOp.WRITE:
+                w = self._pending_writes.pop(v["SEQ"], None)  # only writes are pending
+                if w and v["STATUS"] == protocol.Status.OK and P.BY_NAME[w[0]].index == v["INDEX"]:
                     self.pv[w[0]] = w[1]
         except protocol.ProtocolError:
             pass  # a bad frame is still in /can, raw; it just has no decoded view

@@ -44,7 +44,7 @@ from .trajectory import PointToPoint
 _NO_FRAME = (-1,) + (0,) * (wire.ROW_COLS - 1)  # the row of an error frame, or of one longer than CAN carries
 _NO_DATA = bytes(64)
 TX_ROWS = 64  # frames one tick can send: commands (1 or n), n + 1 telemetry, responses and events
-DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX, DETAIL_BAD_LENGTH = 1, 2, 3, 4
+DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX = 1, 2, 3
 MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
 # the fault a stream's last E2E error stands for (an OK result has no fault: E2E_CRC keeps the table total)
 E2E_FAULT = {E2eResult.CRC: FaultCode.E2E_CRC, E2eResult.COUNTER_REPEATED: FaultCode.E2E_COUNTER,
@@ -193,7 +193,12 @@ class Firmware:
         self.tick = 0
         self.strategy = int(self.pv["reflex_strategy"])
         self.counters = {"frames_rx": 0, "frames_foreign": 0, "frames_bad": 0, "host_malformed": 0,
-                         "host_requests": 0, "frames_late": 0, "values_saturated": 0}
+                         "host_requests": 0, "host_e2e_crc": 0, "host_e2e_repeated": 0, "frames_late": 0,
+                         "values_saturated": 0}
+        # E2E of the host streams: the last request frame of each (a repeat of it is dropped), and the
+        # controller's ALIVE counters of its two answer streams
+        self._last_request: dict[int, bytes] = {}
+        self._answer_alive = {self.host_resp.frame_id: 0, self.param_resp.frame_id: 0}
         self.events: list[tuple[int, str, int, int]] = []  # (tick, kind, joint, isolated_link), also sent
         self.telem_event = protocol.codec("TELEM_EVENT")
         self.event_tx: list[can.Message] = []
@@ -721,34 +726,46 @@ class Firmware:
     # ---- 3. host service
     def _host(self, msg: can.Message) -> can.Message | None:
         """The answer to one host request; None when it comes in a later tick (a RESET that waits for the
-        modules to clear their latched faults)."""
+        modules to clear their latched faults), or never: a request that fails its E2E check (CRC, length,
+        the exact repeat of the previous frame of its stream) is dropped and counted, unanswered, since
+        none of its fields (command, sequence number) can be trusted."""
         self.counters["host_requests"] += 1
         data = bytes(msg.data)
         is_param = msg.arbitration_id == self.param_req.frame_id
         codec = self.param_req if is_param else self.host_req
         try:
             v = codec.decode(data)
+        except protocol.CrcError:
+            self.counters["host_e2e_crc"] += 1
+            return None
         except protocol.ProtocolError:
             self.counters["host_malformed"] += 1
-            seq = data[1] if len(data) > 1 else 0
-            first = data[0] if data else 0
-            if is_param:
-                return self._param_response(first & 0x0F, seq, 0, Status.BAD_ARGUMENT, float(DETAIL_BAD_LENGTH))
-            return self._response(first, seq, Status.BAD_ARGUMENT, DETAIL_BAD_LENGTH, 0.0)
+            return None
+        if self._last_request.get(msg.arbitration_id) == data:  # same ALIVE, same bytes: a stuck or replayed frame
+            self.counters["host_e2e_repeated"] += 1
+            return None
+        self._last_request[msg.arbitration_id] = data
         if is_param:
             return self._param(v)
         return self._command(v)
 
+    def _answer_alive_next(self, codec) -> int:
+        a = self._answer_alive[codec.frame_id]
+        self._answer_alive[codec.frame_id] = (a + 1) & 0x0F
+        return a
+
     def _response(self, cmd: int, seq: int, status: Status, detail: int = 0, value: float = 0.0) -> can.Message:
         return self._msg(self.host_resp, self._encode(
-            self.host_resp, {"CMD_ID": cmd, "SEQ": seq, "STATUS": int(status), "DETAIL": detail, "VALUE": float(value)}))
+            self.host_resp, {"CMD_ID": cmd, "ALIVE": self._answer_alive_next(self.host_resp), "SEQ": seq,
+                             "STATUS": int(status), "DETAIL": detail, "VALUE": float(value)}))
 
-    def _param_response(self, op: int, seq: int, index: int, status: Status, value: float = 0.0) -> can.Message:
+    def _param_response(self, seq: int, index: int, status: Status, value: float = 0.0) -> can.Message:
         return self._msg(self.param_resp, self._encode(
-            self.param_resp, {"OP": op, "STATUS": int(status), "SEQ": seq, "INDEX": index, "VALUE": float(value)}))
+            self.param_resp, {"STATUS": int(status), "ALIVE": self._answer_alive_next(self.param_resp), "SEQ": seq,
+                              "INDEX": index, "VALUE": float(value)}))
 
     def _command(self, v: dict) -> can.Message:
-        cmd, seq, arg_u, arg_f = v["CMD_ID"], v["SEQ"], v["ARG_U16"], v["ARG_F32"]
+        cmd, seq, arg_u, arg_f = v["CMD_ID"], v["SEQ"], v["ARG_U8"], v["ARG_F32"]
         st = self.sm.state
         ok = lambda value=0.0: self._response(cmd, seq, Status.OK, 0, value)  # noqa: E731
         not_allowed = lambda: self._response(cmd, seq, Status.NOT_ALLOWED, int(st), 0.0)  # noqa: E731
@@ -845,36 +862,36 @@ class Firmware:
         op, seq, index, value = v["OP"], v["SEQ"], v["INDEX"], v["VALUE"]
         p = P.BY_INDEX.get(index)
         if p is None:
-            return self._param_response(op, seq, index, Status.UNKNOWN_COMMAND, 0.0)
+            return self._param_response(seq, index, Status.UNKNOWN_COMMAND, 0.0)
         if p.joint > self.n:  # in the table, for a joint this controller does not drive
-            return self._param_response(op, seq, index, Status.NO_SUCH_JOINT, float(self.n))
+            return self._param_response(seq, index, Status.NO_SUCH_JOINT, float(self.n))
         if op == ParamOp.READ:
-            return self._param_response(op, seq, index, Status.OK, self.pv[p.name])
+            return self._param_response(seq, index, Status.OK, self.pv[p.name])
         if op == ParamOp.READ_MIN:
-            return self._param_response(op, seq, index, Status.OK, p.minimum)
+            return self._param_response(seq, index, Status.OK, p.minimum)
         if op == ParamOp.READ_MAX:
-            return self._param_response(op, seq, index, Status.OK, p.maximum)
+            return self._param_response(seq, index, Status.OK, p.maximum)
         if op == ParamOp.READ_DEFAULT:
-            return self._param_response(op, seq, index, Status.OK, p.default)
+            return self._param_response(seq, index, Status.OK, p.default)
         if op != ParamOp.WRITE:
-            return self._param_response(op, seq, index, Status.UNKNOWN_COMMAND, 0.0)
+            return self._param_response(seq, index, Status.UNKNOWN_COMMAND, 0.0)
         if p.write is P.Write.READ_ONLY:
-            return self._param_response(op, seq, index, Status.READ_ONLY, self.pv[p.name])
+            return self._param_response(seq, index, Status.READ_ONLY, self.pv[p.name])
         if p.write is P.Write.NOT_OPERATIONAL and self.sm.state in ENABLED_STATES:
-            return self._param_response(op, seq, index, Status.NOT_ALLOWED, float(int(self.sm.state)))
+            return self._param_response(seq, index, Status.NOT_ALLOWED, float(int(self.sm.state)))
         if not math.isfinite(value) or value < p.minimum:
-            return self._param_response(op, seq, index, Status.BAD_ARGUMENT, p.minimum)
+            return self._param_response(seq, index, Status.BAD_ARGUMENT, p.minimum)
         if value > p.maximum:
-            return self._param_response(op, seq, index, Status.BAD_ARGUMENT, p.maximum)
+            return self._param_response(seq, index, Status.BAD_ARGUMENT, p.maximum)
         if p.kind is not P.Kind.FLOAT and value != int(value):
-            return self._param_response(op, seq, index, Status.BAD_ARGUMENT, float(round(value)))
+            return self._param_response(seq, index, Status.BAD_ARGUMENT, float(round(value)))
         if p.name == "reflex_strategy" and self.sm.state is State.REACTION:
-            return self._param_response(op, seq, index, Status.BUSY, self.pv[p.name])
+            return self._param_response(seq, index, Status.BUSY, self.pv[p.name])
         if p.name == "sensor_deadline_us" and value > P.sensor_deadline_max_us(self.dt):
-            return self._param_response(op, seq, index, Status.BAD_ARGUMENT, P.sensor_deadline_max_us(self.dt))
+            return self._param_response(seq, index, Status.BAD_ARGUMENT, P.sensor_deadline_max_us(self.dt))
         self.pv[p.name] = float(value)
         self._param_changed(p.name)
-        return self._param_response(op, seq, index, Status.OK, float(value))
+        return self._param_response(seq, index, Status.OK, float(value))
 
     def _param_changed(self, name: str) -> None:
         self._pj_cache.clear()

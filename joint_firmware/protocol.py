@@ -461,7 +461,7 @@ def _build(db) -> tuple[dict[str, FrameCodec], dict[int, FrameCodec]]:
 
 DATABASE = load_database()
 CODECS, CODECS_BY_ID = _build(DATABASE)
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 
 
 def sensor_ids() -> frozenset[int]:

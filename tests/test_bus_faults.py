@@ -319,3 +319,25 @@ def test_a_controller_gone_bus_off_leaves_every_module_braked_on_its_own_command
     # no SYNC, so no sensor frames: the firmware faults, but cannot say so on the bus
     assert res.internal["fault_code"] == "SENSOR_TIMEOUT" and res.faults == []
     assert all(res.internal["brakes_engaged"])  # each module's own safe state (cmd_timeout_cycles)
+
+
+def test_corrupted_host_requests_are_never_executed_and_the_run_reports_them(tmp_path):
+    """GIVEN hand_impact with every HOST_REQ payload corrupted before the host's CAN controller (a bit flips:
+    the CAN CRC is good, the E2E CRC-8 is not) WHEN it runs, with two seeds THEN the firmware executes none of
+    them: the arm is never enabled, never moves, nothing is detected; it answers none, and the run reports
+    every request as dropped for its CRC."""
+    text = scenario.SCENARIOS_DIR.joinpath("hand_impact.toml").read_text()
+    for seed in (7, 8):
+        sc = scenario.parse(text + f'\n[[fault]]\nkind = "payload_corrupt"\nt_s = 0.0\nframe = "HOST_REQ"\n'
+                                   f'probability = 1.0\nseed = {seed}\n')
+        res = run_scenario(sc, out=None)
+        doc = json.loads(json.dumps(res.to_json()))
+        internal = doc["firmware_internal"]
+        sent = len(sc.commands) + sum(len(c.q_rad) for c in sc.commands if c.cmd == "move")  # a move: targets too
+        assert internal["host_requests"] == sent >= 10
+        assert internal["host_dropped"] == {"crc": sent, "repeated": 0, "malformed": 0}
+        assert [state for _, state in doc["reflex"]] == ["DISABLED"] and doc["detections"] == []
+        assert all(internal["brakes_engaged"])
+        assert [(c["onset_s"], c["peak_force_N"]) for c in doc["contacts"]] == [(None, 0.0)]  # it never moved
+        hit = [f for f in doc["injected_faults"] if f["kind"] == "payload_corrupt"]
+        assert len(hit) == 1 and hit[0]["frames_hit"] == sent and hit[0]["target"] == "0x601"

@@ -225,7 +225,7 @@ def test_commands_answer_with_their_sequence_number_and_status():
     rig.tick()
     r = rig.response()
     assert (r["SEQ"], r["CMD_ID"], r["STATUS"], r["DETAIL"]) == (17, Command.ACK, Status.NOT_ALLOWED, State.DISABLED)
-    rig.send(builders.command(0xEE, 18))
+    rig.send(builders.command(0x0E, 18))  # a CMD_ID the protocol does not define
     rig.tick()
     assert rig.response()["STATUS"] == Status.UNKNOWN_COMMAND and rig.response()["SEQ"] == 18
     rig.send(builders.command(Command.SET_TARGET, 22, 1, 0.1))  # a target belongs to a MOVE of the enabled arm
@@ -269,7 +269,7 @@ def test_parameter_reads_and_out_of_range_writes_report_the_allowed_range():
     rig.run(3)
     p = protocol.codec("PARAM_REQ")
     raw = lambda op, idx, val: can.Message(arbitration_id=p.frame_id, is_extended_id=False,  # noqa: E731
-                                           data=p.encode({"OP": op, "SEQ": 4, "INDEX": idx, "VALUE": val}))
+                                           data=p.encode({"OP": op, "ALIVE": op, "SEQ": 4, "INDEX": idx, "VALUE": val}))
     rig.send(raw(ParamOp.WRITE, 0x0200, 99.0))
     rig.tick()
     r = rig.response(name="PARAM_RESP")
@@ -279,7 +279,7 @@ def test_parameter_reads_and_out_of_range_writes_report_the_allowed_range():
         rig.send(raw(op, 0x0200, 0.0))
         rig.tick()
         assert rig.response(name="PARAM_RESP")["VALUE"] == expected
-    rig.send(raw(ParamOp.READ, 0x7777, 0.0))
+    rig.send(raw(ParamOp.READ, 0x777, 0.0))  # an index the table lacks
     rig.tick()
     assert rig.response(name="PARAM_RESP")["STATUS"] == Status.UNKNOWN_COMMAND
 
@@ -292,7 +292,7 @@ def test_a_read_only_write_and_a_parameter_of_a_missing_joint_get_statuses_that_
     rig.run(3)
     p = protocol.codec("PARAM_REQ")
     raw = lambda op, name, val: can.Message(arbitration_id=p.frame_id, is_extended_id=False,  # noqa: E731
-                                            data=p.encode({"OP": op, "SEQ": 5, "INDEX": P.lookup(name).index,
+                                            data=p.encode({"OP": op, "ALIVE": op, "SEQ": 5, "INDEX": P.lookup(name).index,
                                                            "VALUE": val}))
     rig.send(raw(ParamOp.WRITE, "aux_period_ticks", 5.0))
     rig.tick()
@@ -307,15 +307,67 @@ def test_a_read_only_write_and_a_parameter_of_a_missing_joint_get_statuses_that_
     assert names[Status.READ_ONLY] == "READ_ONLY" and names[Status.NO_SUCH_JOINT] == "NO_SUCH_JOINT"
 
 
-def test_a_malformed_host_frame_is_answered_with_an_error_and_counted():
+def test_a_malformed_or_damaged_host_frame_is_dropped_counted_and_not_answered():
+    """A request too short for its layout, one whose CRC fails and the exact repeat of the previous request
+    are dropped and counted, and answered by nothing (none of their fields can be trusted); the next good
+    request is served."""
     rig = Rig()
     rig.run(3)
     rig.send(can.Message(arbitration_id=0x601, data=bytes([1, 33, 0]), is_extended_id=False))
     rig.tick()
-    r = rig.response()
-    assert r["STATUS"] == Status.BAD_ARGUMENT and r["SEQ"] == 33 and r["DETAIL"] == 4
-    assert rig.fw.counters["host_malformed"] == 1
+    assert Rig.decoded(rig.last_tx, "HOST_RESP") == [] and rig.fw.counters["host_malformed"] == 1
+    bad = bytearray(builders.enable(34).data)
+    bad[7] ^= 0x01  # the CRC byte
+    rig.send(can.Message(arbitration_id=0x601, data=bytes(bad), is_extended_id=False))
+    rig.tick()
+    assert Rig.decoded(rig.last_tx, "HOST_RESP") == [] and rig.fw.counters["host_e2e_crc"] == 1
+    rig.send(builders.get_state(35))
+    rig.tick()
+    assert rig.response()["SEQ"] == 35
+    rig.send(builders.get_state(35))  # the same frame again: a stuck or replayed sender
+    rig.tick()
+    assert Rig.decoded(rig.last_tx, "HOST_RESP") == [] and rig.fw.counters["host_e2e_repeated"] == 1
+    rig.send(builders.restamp(builders.get_state(35), 36 & 0x0F))  # a retry with its next ALIVE: served
+    rig.tick()
+    assert rig.response()["SEQ"] == 35
     assert rig.fw.state is State.DISABLED
+
+
+def _host_requests(n: int) -> list[can.Message]:
+    """One of every host request kind, as a host sends them."""
+    return [builders.enable(1), builders.disable(2), builders.stop(3), builders.ack(4), builders.reset_fault(5),
+            builders.heartbeat(6), builders.get_state(7), builders.set_target(8, min(3, n), 0.25),
+            builders.move(9, 1.5), builders.set_strategy(10, Strategy.NONE), builders.command(0x0E, 11),
+            builders.param_read(12, "collision_nominal_Nm_j1"), builders.param_write(13, "telemetry_period_ticks", 10),
+            builders.param_read(14, "collision_nominal_Nm_j1", ParamOp.READ_DEFAULT)]
+
+
+def test_every_single_bit_flip_of_every_host_request_is_rejected_and_changes_nothing():
+    """GIVEN an OPERATIONAL core WHEN any one of the 64 payload bits of any host request kind (every command,
+    parameter reads and writes) is flipped THEN the frame is dropped and counted as an E2E CRC error,
+    nothing answers it, and the core's state, strategy, targets and parameters are as before; the unflipped
+    frames of the same kinds are answered."""
+    rig = _operational_rig()
+    before = (rig.fw.state, rig.fw.strategy, dict(rig.fw.pv), rig.fw.q_ref.copy())
+    crc0, flips = rig.fw.counters["host_e2e_crc"], 0
+    for msg in _host_requests(rig.n):
+        for bit in range(8 * len(msg.data)):
+            data = bytearray(msg.data)
+            data[bit // 8] ^= 1 << (bit % 8)
+            rig.send(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, data=bytes(data)))
+            flips += 1
+            rig.tick()
+            assert not Rig.decoded(rig.last_tx, "HOST_RESP") and not Rig.decoded(rig.last_tx, "PARAM_RESP"), \
+                (msg, bit)
+    assert rig.fw.counters["host_e2e_crc"] - crc0 == flips == 14 * 64
+    after = (rig.fw.state, rig.fw.strategy, dict(rig.fw.pv), rig.fw.q_ref.copy())
+    assert before[:3] == after[:3] and np.array_equal(before[3], after[3])
+    answered = 0
+    for msg in _host_requests(rig.n)[6:8]:  # GET_STATE and a SET_TARGET, intact: served
+        rig.send(msg)
+        rig.tick()
+        answered += len(Rig.decoded(rig.last_tx, "HOST_RESP"))
+    assert answered == 2
 
 
 def test_move_runs_a_synchronised_trajectory_and_refuses_an_infeasible_duration():

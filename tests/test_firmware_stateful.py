@@ -49,7 +49,7 @@ class FirmwareMachine(RuleBasedStateMachine):
 
     def _request(self, msg, ticks: int = 30) -> dict:
         self.rig.send(msg)
-        seq = msg.data[1]
+        seq = protocol.codec_for_id(msg.arbitration_id).decode(msg.data)["SEQ"]  # 8 bits, a parameter's 4
         answer = "PARAM_RESP" if msg.arbitration_id == protocol.codec("PARAM_REQ").frame_id else "HOST_RESP"
         for _ in range(ticks):
             for v in Rig.decoded(self._tick(), answer):

@@ -20,6 +20,7 @@ from hil_sim.loop import Loop
 from hil_sim.serve import SharedBus, serve
 from host_tools import builders
 from host_tools.cli import main as jointctl_main, parse_cansend
+from joint_firmware import e2e
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,13 +28,20 @@ JOINTCTL = [sys.executable, "-m", "host_tools.cli"]
 
 
 def test_builders_pin_their_exact_bytes():
-    assert bytes(builders.enable(7).data) == bytes([1, 7, 0, 0, 0, 0, 0, 0])
+    """Host requests with their E2E: CMD_ID (or OP) in the low nibble of byte 0, ALIVE (the sequence number's
+    low nibble) in the high one, CRC-8/SAE-J1850 over the ID and payload in byte 7."""
+    crc = lambda fid, body: bytes([e2e.crc8_sae_j1850(fid.to_bytes(2, "little") + body)])  # noqa: E731
+    body = bytes([0x71, 7, 0, 0, 0, 0, 0])
+    assert bytes(builders.enable(7).data) == body + crc(0x601, body)
     assert builders.enable(7).arbitration_id == 0x601
-    m = builders.set_target(8, 3, 1.5)
-    assert bytes(m.data) == bytes([4, 8, 3, 0]) + bytes.fromhex("0000c03f")  # float32 1.5, little endian
+    body = bytes([0x84, 8, 3]) + bytes.fromhex("0000c03f")  # float32 1.5, little endian
+    assert bytes(builders.set_target(8, 3, 1.5).data) == body + crc(0x601, body)
     m = builders.param_write(9, "debounce_samples", 5)
-    assert m.arbitration_id == 0x602 and bytes(m.data) == bytes([2, 9, 0x00, 0x02]) + bytes.fromhex("0000a040")
-    assert bytes(builders.move(10, 0.0).data) == bytes([5, 10, 0, 0, 0, 0, 0, 0])
+    body = bytes([0x92, 0x09, 0x20]) + bytes.fromhex("0000a040")  # OP 2, ALIVE 9, SEQ 9, INDEX 0x200, 5.0
+    assert m.arbitration_id == 0x602 and bytes(m.data) == body + crc(0x602, body)
+    body = bytes([0xA5, 10, 0, 0, 0, 0, 0])
+    assert bytes(builders.move(10, 0.0).data) == body + crc(0x601, body)
+    assert bytes(builders.restamp(builders.move(10, 0.0), 11).data)[:1] == bytes([0xB5])
     with pytest.raises(builders.ArgumentError, match=r"outside the allowed range \[1, 50\]"):
         builders.param_write(1, "debounce_samples", 99)
 
@@ -152,10 +160,15 @@ def test_the_host_flow_against_hil_sim_serve_in_a_subprocess(tmp_path):
         # a healthy bus: no E2E error, also not for the frames heard while the thresholds were read
         assert "E2E errors: CRC 0, counter 0, length 0" in out and "{" not in out, out
         rc, out, _ = run(bus_args + ["send", "601#0901000000000000"])  # a raw HEARTBEAT: the frame and the answer
-        sent, answer = out.splitlines()
-        assert rc == 0 and sent.startswith("sent ") and " 601  [ 8]  09 01 00" in sent, out
-        assert "HOST_REQ CMD_ID=HEARTBEAT, SEQ=1" in sent
-        assert answer.startswith("answer ") and "HOST_RESP CMD_ID=HEARTBEAT, SEQ=1, STATUS=OK" in answer, out
+        sent, answer = out.splitlines()  # the E2E filled in: a fresh ALIVE in byte 0's high nibble, the CRC
+        assert rc == 0 and sent.startswith("sent ") and " 601  [ 8]  " in sent and "HOST_REQ CMD_ID=HEARTBEAT" in sent
+        data = bytes.fromhex(sent.split("[ 8]")[1].split("HOST_REQ")[0].replace(" ", ""))
+        assert data[0] & 0x0F == 9 and data[1:7] == bytes([1, 0, 0, 0, 0, 0])
+        assert data[7] == e2e.crc8_sae_j1850(b"\x01\x06" + data[:7]), out
+        assert answer.startswith("answer ") and "HOST_RESP CMD_ID=HEARTBEAT" in answer and "SEQ=1, STATUS=OK" in answer
+        # as typed (--raw), the CRC byte 00 fails: the controller drops the frame and nothing answers
+        rc, out, err = run(bus_args + ["send", "--raw", "601#0901000000000000"])
+        assert rc == 3 and out.startswith("sent ") and "no answer (0x581) within 1 s" in err, (out, err)
         _answers_checks(bus_args, run)
         _record_checks(bus_args, tmp_path)
     finally:

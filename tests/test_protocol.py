@@ -76,8 +76,11 @@ def test_hand_worked_command_frame_bytes():
 
 
 def test_hand_worked_host_request_and_sync_bytes():
-    req = protocol.codec("HOST_REQ").encode(dict(CMD_ID=4, SEQ=9, ARG_U16=3, ARG_F32=1.25))
-    assert req == bytes([4, 9, 3, 0]) + struct.pack("<f", 1.25)
+    # CMD_ID 4 in bits 0..3, ALIVE 9 in 4..7 -> byte 0 = 0x94; SEQ; ARG_U8 3; float32 1.25 in bytes 3..6;
+    # CRC-8/SAE-J1850 over the ID (0x601, little endian) and the seven bytes before it
+    req = protocol.codec("HOST_REQ").encode(dict(CMD_ID=4, ALIVE=9, SEQ=9, ARG_U8=3, ARG_F32=1.25))
+    body = bytes([0x94, 9, 3]) + struct.pack("<f", 1.25)
+    assert req == body + bytes([e2e.crc8_sae_j1850(b"\x01\x06" + body)])
     assert protocol.codec("SYNC").encode(dict(SYNC_TICK=0x0102, PROTOCOL_VERSION=1)) == bytes([2, 1, 1])
 
 
@@ -129,7 +132,7 @@ def test_encode_refuses_an_out_of_range_value_like_cantools_strict():
     with pytest.raises(SignalRangeError, match="not a number"):
         c.encode(dict(TAU_CMD="1", ENABLE=1, BRAKE=0, FAULT_RESET=0, ALIVE=0))
     with pytest.raises(SignalRangeError):
-        protocol.codec("HOST_REQ").encode(dict(CMD_ID=1, SEQ=0, ARG_U16=0, ARG_F32=float("nan")))
+        protocol.codec("HOST_REQ").encode(dict(CMD_ID=1, ALIVE=0, SEQ=0, ARG_U8=0, ARG_F32=float("nan")))
 
 
 def test_encode_names_missing_and_unknown_signals():
