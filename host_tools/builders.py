@@ -64,8 +64,9 @@ def reset_fault(seq: int) -> can.Message:
     return command(Command.RESET_FAULT, seq)
 
 
-def heartbeat(seq: int) -> can.Message:
-    return command(Command.HEARTBEAT, seq)
+def heartbeat(seq: int, goodbye: bool = False) -> can.Message:
+    """I am here (the controller supervises a host from its first heartbeat), or goodbye: stop watching me."""
+    return command(Command.HEARTBEAT, seq, protocol.HEARTBEAT_GOODBYE if goodbye else 0)
 
 
 def get_state(seq: int) -> can.Message:

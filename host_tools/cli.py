@@ -234,6 +234,9 @@ def cmd_move(client: HostClient, args) -> dict:
         speed = math.radians(args.speed) if args.deg else args.speed
         dist = max(abs(q - tel.joints[j]["Q"]) for j, q in zip(joints, targets))
         duration = dist / speed
+    period = None if args.no_wait else _heartbeat_period_s(client)
+    if period is not None:  # supervised from here: if this process dies, the arm stops (heartbeat_timeout_ms)
+        _command(client, builders.heartbeat, "move: heartbeat")
     for j, q in zip(joints, targets):
         resp = client.request(lambda s, j=j, q=q: builders.set_target(s, j, q))
         if not is_ok(resp):
@@ -244,7 +247,33 @@ def cmd_move(client: HostClient, args) -> dict:
                 raise Rejected(f"{what}: BAD_ARGUMENT (the firmware's {side}: {bound:.6g} {unit})")
             raise Rejected(_reason(resp, what))
     resp = _command(client, lambda s: builders.move(s, duration), "move")
-    return {"duration_s": resp["VALUE"], "joints": joints, "targets_rad": targets}
+    doc = {"duration_s": resp["VALUE"], "joints": joints, "targets_rad": targets, "supervised": period is not None}
+    if period is not None:
+        _supervise(client, resp["VALUE"], period)
+    return doc
+
+
+def _heartbeat_period_s(client: HostClient) -> float | None:
+    """How often a supervised command sends HEARTBEAT: a quarter of the controller's timeout, at most
+    every 100 ms (None: the controller supervises no host, heartbeat_timeout_ms = 0)."""
+    timeout_ms = _param(client, "heartbeat_timeout_ms")["value"]
+    return None if timeout_ms <= 0 else min(0.1, timeout_ms * 1e-3 / 4)
+
+
+def _supervise(client: HostClient, duration_s: float, period_s: float) -> None:
+    """Stay with the move until it ends, sending heartbeats, then say goodbye (the controller stops watching).
+    Ctrl-C stops the arm first: the user who started the move aborted it. A process that dies says no
+    goodbye, and the controller stops the arm after its heartbeat timeout."""
+    end = time.monotonic() + duration_s
+    try:
+        while time.monotonic() < end:
+            time.sleep(max(0.0, min(period_s, end - time.monotonic())))
+            _command(client, builders.heartbeat, "move: heartbeat")
+    except KeyboardInterrupt:
+        _command(client, builders.stop, "stop")
+        raise
+    finally:
+        client.request(lambda s: builders.heartbeat(s, goodbye=True))
 
 
 def cmd_param(client: HostClient, args) -> dict | list:
@@ -784,6 +813,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("targets", nargs="+", type=float, help="one target per joint of the controller (or one, with "
                    "--joint)")
     m.add_argument("--joint", type=int, default=None, metavar="J", help="move joint J only (the others hold)")
+    m.add_argument("--no-wait", action="store_true", help="return once the move is accepted, unsupervised (by "
+                   "default jointctl stays until the move ends, sending heartbeats: if it dies, the controller "
+                   "stops the arm after heartbeat_timeout_ms; Ctrl-C stops it at once)")
     unit = m.add_mutually_exclusive_group()
     unit.add_argument("--deg", action="store_true", help="targets (and --speed) in degrees")
     unit.add_argument("--rad", action="store_true", help="targets in radians (default)")

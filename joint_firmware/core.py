@@ -190,6 +190,7 @@ class Firmware:
         self.fault_code = FaultCode.NONE
         self.fault_joint = 0
         self.last_heartbeat_tick = 0
+        self.host_supervised = False  # a host that sends heartbeats is watched (heartbeat_supervision)
         self.tick = 0
         self.strategy = int(self.pv["reflex_strategy"])
         self.counters = {"frames_rx": 0, "frames_foreign": 0, "frames_bad": 0, "host_malformed": 0,
@@ -411,7 +412,8 @@ class Firmware:
         k = int(fs[kernels.FS_N_CAUSES])
         causes = [(FaultCode(c), j) for c, j in self._causes[:k].tolist()] if k else []
         hb = self.pv["heartbeat_timeout_ms"]
-        if hb > 0 and self.sm.state in ENABLED_STATES and (self.tick - self.last_heartbeat_tick) * self.dt * 1e3 > hb:
+        if hb > 0 and self.host_supervised and self.sm.state in ENABLED_STATES \
+                and (self.tick - self.last_heartbeat_tick) * self.dt * 1e3 > hb:
             causes.append((FaultCode.HEARTBEAT_TIMEOUT, 0))
             raised = raised or (FaultCode.HEARTBEAT_TIMEOUT, 0)
         return raised, causes
@@ -420,6 +422,8 @@ class Firmware:
         if self.sm.state is State.FAULT:
             return
         self.fault_code, self.fault_joint = code, joint
+        self.host_supervised = self.pv["heartbeat_supervision"] == 1  # a host that timed out is gone; a live one
+        # says so with its next heartbeat
         self._event(EventKind.FAULT, joint, 0, int(code))
         self._fire(Event.FAULT)
 
@@ -771,6 +775,8 @@ class Firmware:
         not_allowed = lambda: self._response(cmd, seq, Status.NOT_ALLOWED, int(st), 0.0)  # noqa: E731
         if cmd == Command.HEARTBEAT:
             self.last_heartbeat_tick = self.tick
+            # ARG_U8 1: the host leaves (its supervised command is done); any other: it is here, watch it
+            self.host_supervised = arg_u != protocol.HEARTBEAT_GOODBYE or self.pv["heartbeat_supervision"] == 1
             return ok()
         if cmd == Command.GET_STATE:
             return ok(float(int(st)))
@@ -779,6 +785,8 @@ class Firmware:
                 return ok()
             if st is State.DISABLED and self.sensors_valid:
                 self.last_heartbeat_tick = self.tick
+                if self.pv["heartbeat_supervision"] == 1:  # FROM_ENABLE: every enabled arm is watched
+                    self.host_supervised = True
                 self._fire(Event.ENABLE)
                 return ok()
             return not_allowed()

@@ -71,7 +71,9 @@ TABLE: tuple[FaultRule, ...] = (
               "the latest aux sample is at a rail or disagrees",
               "nothing to clear"),
     FaultRule(FaultCode.HEARTBEAT_TIMEOUT,
-              "enabled and no HEARTBEAT (or ENABLE) from the host for heartbeat_timeout_ms (0: not supervised)",
+              "enabled, the host supervised (from its first HEARTBEAT until its goodbye or a fault; with "
+              "heartbeat_supervision FROM_ENABLE from ENABLE on) and no HEARTBEAT (or ENABLE) from it for "
+              "heartbeat_timeout_ms (default 500; 0: no supervision)",
               "only while enabled, so gone in FAULT: the RESET request is itself the host talking",
               "nothing to clear"),
     FaultRule(FaultCode.DRIVER_FAULT,

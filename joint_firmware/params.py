@@ -139,8 +139,15 @@ _p("torque_plausibility_Nm", 0x0224, "Nm", 15.0, 0.5, 200.0, NO,
    "Largest strain-gauge vs double-encoder torque disagreement before TORQUE_PLAUSIBILITY.")
 _p("strain_gauge_check", 0x0225, "", 1, 0, 1, NO, "1: compare the strain-gauge torque with the double-encoder one.",
    Kind.BOOL)
-_p("heartbeat_timeout_ms", 0x0226, "ms", 0, 0, 10000, NO,
-   "Host heartbeat timeout while enabled; 0 disables the check.", Kind.INT)
+_p("heartbeat_timeout_ms", 0x0226, "ms", 500, 0, 10000, NO,
+   "Host heartbeat timeout while enabled: a supervised host silent this long is HEARTBEAT_TIMEOUT (stop, "
+   "brake); 0 disables the check. Default 500 ms: five heartbeats of a 100 ms host, and about the stop time "
+   "of a move, so a host that dies mid-move stops the arm within one.", Kind.INT)
+_p("heartbeat_supervision", 0x0229, "", 0, 0, 1, NO,
+   "Which host is supervised: FIRST_HEARTBEAT (0, as a CANopen heartbeat consumer: from the host's first "
+   "HEARTBEAT until it says goodbye, a HEARTBEAT with ARG_U8 = 1, or a fault), or FROM_ENABLE (1: every "
+   "enabled arm needs heartbeats; ENABLE counts as the first).", Kind.ENUM,
+   choices=["FIRST_HEARTBEAT", "FROM_ENABLE"])
 _p("sensor_deadline_us", 0x0227, "us", 600, 50, 100000, NO,
    "Sensor frames count for a cycle only if received between its SYNC and this time after the cycle "
    "start (the receive window); a later one is late and counts as missing. At most 90 % of the cycle, "

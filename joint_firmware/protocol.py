@@ -462,6 +462,7 @@ def _build(db) -> tuple[dict[str, FrameCodec], dict[int, FrameCodec]]:
 DATABASE = load_database()
 CODECS, CODECS_BY_ID = _build(DATABASE)
 PROTOCOL_VERSION = 3
+HEARTBEAT_GOODBYE = 1  # HOST_REQ HEARTBEAT's ARG_U8: the host ends its supervision (0: it is here)
 
 
 def sensor_ids() -> frozenset[int]:

@@ -199,7 +199,7 @@ def test_each_fault_raises_refuses_reset_while_its_cause_lasts_and_resets_once_i
 
 
 def test_a_heartbeat_timeout_resets_at_once_since_the_reset_is_the_host_talking():
-    rig = Rig(params={"heartbeat_timeout_ms": 50})
+    rig = Rig(params={"heartbeat_timeout_ms": 50, "heartbeat_supervision": 1})  # FROM_ENABLE
     rig.to_operational()
     rig.run(60)
     assert rig.fw.fault_code is FaultCode.HEARTBEAT_TIMEOUT

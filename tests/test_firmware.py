@@ -170,14 +170,56 @@ def test_a_driver_fault_and_an_encoder_error_fault():
 
 
 def test_a_missing_host_heartbeat_faults_when_enabled():
-    rig = Rig(params={"heartbeat_timeout_ms": 50})
+    rig = Rig(params={"heartbeat_timeout_ms": 50, "heartbeat_supervision": 1})  # FROM_ENABLE
     rig.to_operational()
-    for _ in range(40):
-        rig.send(builders.heartbeat(1))
+    for k in range(40):
+        rig.send(builders.heartbeat(k))
         rig.tick()
     assert rig.fw.state is State.OPERATIONAL
     rig.run(52)
     _expect_fault(rig, FaultCode.HEARTBEAT_TIMEOUT, 0)
+
+
+def test_by_default_a_host_that_dies_in_the_middle_of_a_move_stops_the_arm_within_the_timeout():
+    """GIVEN the default configuration (heartbeat_timeout_ms 500, supervision from the host's first
+    heartbeat) and a host that sends HEARTBEAT every 100 ms WHEN it dies in the middle of a move THEN the
+    arm is in FAULT with HEARTBEAT_TIMEOUT 500 ms after its last heartbeat (to the tick), drives disabled
+    and brakes engaged; a host that never sent a heartbeat is not supervised; one that says goodbye is no
+    longer."""
+    rig = Rig()
+    assert rig.fw.pv["heartbeat_timeout_ms"] == 500 and rig.fw.pv["heartbeat_supervision"] == 0
+    rig.to_operational()
+    rig.run(150)
+    seq = 100
+    for k in range(300):  # 0.3 s of a host heartbeating
+        if k % 100 == 0:
+            rig.send(builders.heartbeat(seq))
+            seq += 1
+        rig.tick()
+    target = READY_Q + np.deg2rad([30, 0, 0, 0, 0, 0, 0])
+    rig.send(builders.heartbeat(seq), *builders.move_frames(seq + 1, list(target), 2.0))
+    rig.tick()
+    last_heartbeat = rig.k - 1
+    for _ in range(499):  # the host is gone mid-move: 499 ms later still moving
+        rig.tick()
+    assert rig.fw.state is State.OPERATIONAL and rig.fw.dq_ref[0] != 0.0
+    rig.run(2)
+    _expect_fault(rig, FaultCode.HEARTBEAT_TIMEOUT, 0)
+    fault_tick = [t for t, label, _, _ in rig.fw.events if label == "fault:HEARTBEAT_TIMEOUT"][0]
+    assert 500 <= fault_tick - last_heartbeat <= 501
+    rig.run(200)
+    assert all(m.brake for m in rig.elec.mods) and not any(m.enabled for m in rig.elec.mods)
+    # a host that never heartbeats (jointctl's one-shot commands) is not watched
+    quiet = _operational_rig()
+    quiet.run(1000)
+    assert quiet.fw.state is State.OPERATIONAL
+    # a host that says goodbye is no longer watched
+    bye = _operational_rig()
+    bye.send(builders.heartbeat(1))
+    bye.run(100)
+    bye.send(builders.heartbeat(2, goodbye=True))
+    bye.run(1000)
+    assert bye.fw.state is State.OPERATIONAL
 
 
 def _answer(rig: Rig, seq: int, ticks: int = 30) -> dict:

@@ -20,7 +20,7 @@ from hil_sim.loop import Loop
 from hil_sim.serve import SharedBus, serve
 from host_tools import builders
 from host_tools.cli import main as jointctl_main, parse_cansend
-from joint_firmware import e2e
+from joint_firmware import e2e, protocol
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 ROOT = Path(__file__).resolve().parents[1]
@@ -394,3 +394,50 @@ def test_an_offline_rerun_of_a_log_without_metadata_checks_the_joint_count_and_n
     p = _run(["replay", str(log), "--offline", "--scenario", "sea_impact"])
     assert p.returncode == 0 and "outputs identical" in p.stdout, p.stderr
     assert "with scenario sea_impact (--scenario; --scenario NAME|FILE for another)" in p.stderr
+
+
+def test_a_jointctl_move_killed_mid_move_stops_the_arm_after_the_heartbeat_timeout(tmp_path):
+    """GIVEN hil-sim serve in real time with the default configuration, the arm enabled by jointctl WHEN a
+    `jointctl move` (which stays with its move, sending heartbeats) is SIGKILLed in the middle of it THEN the
+    controller faults with HEARTBEAT_TIMEOUT, 500 ms of simulated time after the last heartbeat on the bus
+    (to the tick); and a move that runs to its end says goodbye, so the arm stays enabled after it."""
+    port = free_port()
+    out = tmp_path / "serve.mcap"
+    server = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", "serve", "sea_impact", "--no-script",
+                               "--port", str(port), "--duration", "120", "--out", str(out)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV, cwd=tmp_path)
+    try:
+        assert wait_for_port(port), "hil-sim serve did not start"
+        bus_args = ["-i", "remote", "-c", f"ws://127.0.0.1:{port}/", "--timeout", "1.0"]
+        _wait_state(bus_args, "DISABLED", runner=_subprocess_runner)
+        assert _run(bus_args + ["enable"]).returncode == 0
+        _wait_state(bus_args, "OPERATIONAL", runner=_subprocess_runner)
+        p = _run(bus_args + ["move", "-10", "--deg", "--duration", "0.5", "--json"])
+        assert p.returncode == 0 and json.loads(p.stdout)["supervised"] is True, p.stderr
+        time.sleep(1.5)  # three timeouts after its goodbye
+        assert _subprocess_runner(bus_args + ["--json", "status"])["state"] == "OPERATIONAL"
+        mover = subprocess.Popen(JOINTCTL + bus_args + ["move", "-40", "--deg", "--duration", "4"],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+        time.sleep(1.5)
+        assert mover.poll() is None  # still with its move
+        mover.kill()
+        mover.wait(10)
+        doc = _wait_state(bus_args, "FAULT", seconds=5, runner=_subprocess_runner)
+        assert doc["fault"] == "HEARTBEAT_TIMEOUT"
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(30)
+    from hil_sim.recorder import read_messages
+    import base64
+    hb, faults = [], []
+    for topic, t_ns, data in read_messages(out):
+        m = json.loads(data)
+        if topic == "/can" and m["arbitration_id"] == 0x601:
+            raw = base64.b64decode(m["data"])
+            if raw[0] & 0x0F == int(protocol.Command.HEARTBEAT):
+                hb.append(t_ns * 1e-9)
+        elif topic == "/firmware/events" and m["event"] == "FAULT":
+            faults.append((m["t_s"], m["code"]))
+    assert [code for _, code in faults] == ["HEARTBEAT_TIMEOUT"]
+    last = max(t for t in hb if t < faults[0][0])
+    assert 0.5 <= faults[0][0] - last <= 0.502 + 0.001, (last, faults)
