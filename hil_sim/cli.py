@@ -12,7 +12,7 @@ from host_tools.cli import hex_ids
 
 from .errors import ConfigError
 
-EXIT_OK, EXIT_USAGE, EXIT_CONFIG, EXIT_IO = 0, 2, 3, 4
+EXIT_OK, EXIT_USAGE, EXIT_CONFIG, EXIT_IO, EXIT_UNSAFE = 0, 2, 3, 4, 5  # 5: a safety check of the verdict failed
 
 
 def _port(text: str) -> int:
@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
                    ".blf, .csv, .trc)")
     r.add_argument("--plot", default=None, metavar="FILE.png", help="residuals vs thresholds, state, contact force")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
+    r.add_argument("--no-verdict-exit", action="store_true", help="exit 0 also when a safety check of the verdict "
+                   "fails (default: exit 5), for scripts that only want the data")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario number (duration_s, seed, ...) or a firmware parameter")
     s = sub.add_parser("serve", help="the loop paced to the wall clock, its bus open to other processes")
@@ -125,6 +127,11 @@ def _print_summary(res, sc, console) -> None:
             ok_q = "OK" if c.quasi_static_force_N <= c.limit_quasi_static_N else "EXCEEDED"
             t.add_row("  transient force", f"{c.peak_force_N:.1f} N vs ISO/TS 15066 {lim_t}: {ok_t}")
             t.add_row("  quasi-static force", f"{c.quasi_static_force_N:.1f} N vs {c.limit_quasi_static_N:g} N: {ok_q}")
+            if c.speed_at_onset_m_s is not None:
+                over = "over" if c.speed_at_onset_m_s > c.permissible_speed_m_s else "within"
+                t.add_row("  speed at onset", f"{c.speed_at_onset_m_s:.3f} m/s toward the body, {over} the "
+                          f"{c.permissible_speed_m_s:.3f} m/s ISO/TS 15066 permits for {c.effective_mass_kg:.2f} kg "
+                          f"effective robot mass")
         else:
             t.add_row("  peak force", f"{c.peak_force_N:.1f} N")
     if not res.detections:
@@ -143,6 +150,10 @@ def _print_summary(res, sc, console) -> None:
         t.add_row("isolation", f"link >= {max(iso)}; true link {', '.join(map(str, true_links))}")
     t.add_row("reflex states", " -> ".join(f"{s}@{ts:.3f}" for ts, s in res.reflex) or "-")
     t.add_row("faults", ", ".join(f"{f['code']} j{f['joint']}@{f['t_s']:.3f}" for f in res.faults) or "none")
+    v = res.verdict()
+    failed = [ch["check"] for ch in v["checks"] if not ch["ok"]]
+    t.add_row("verdict", f"OK ({len(v['checks'])} safety checks)" if v["ok"] else
+              f"[red]FAILED[/red]: {'; '.join(failed)} (exit 5)")
     dropped = res.internal.get("host_dropped", {})
     if any(dropped.values()):  # requests the firmware did not act on: a host that thinks it commanded should know
         t.add_row("host requests dropped", f"{sum(dropped.values())} of {res.internal['host_requests']} (E2E: "
@@ -313,6 +324,8 @@ def cmd_run(args) -> int:
         extra += f", plot {args.plot}" if args.plot else ""
         console.print(f"{sc.duration_s:g} s simulated in {wall:.2f} s wall ({sc.duration_s / wall:.1f}x real "
                       f"time){extra}")
+    if not res.verdict()["ok"] and not args.no_verdict_exit:
+        return EXIT_UNSAFE
     return EXIT_OK
 
 

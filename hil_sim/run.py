@@ -18,6 +18,7 @@ import can
 import numpy as np
 
 from host_tools.replay import log_epoch_s, log_writer
+from joint_firmware import params as P
 from joint_firmware import protocol
 
 from .canbus import CycleLoad
@@ -78,6 +79,14 @@ class ContactReport:
     transient_allowed: bool = True
     in_contact_at_end: bool = False
     force_at_end_N: float = 0.0
+    # at onset: the contact point's speed toward the body, the robot's effective mass along the normal
+    # there (link side: the springs decouple the rotors in the first milliseconds), and the speed
+    # ISO/TS 15066 Annex A permits for that mass and body region
+    speed_at_onset_m_s: float | None = None
+    effective_mass_kg: float | None = None
+    permissible_speed_m_s: float | None = None
+    # the first time the true external torque passed a joint's collision threshold while it touched
+    over_collision_threshold_s: float | None = None
 
 
 @dataclass
@@ -105,6 +114,32 @@ class RunResult:
             return None
         return round((min(collisions) - min(onsets)) * 1e3, 3)
 
+    def verdict(self) -> dict:
+        """The run's safety verdict: one check per body-region contact and ISO/TS 15066 limit (transient:
+        the peak in the first TRANSIENT_WINDOW_S after onset; quasi-static: the largest force after it), one
+        per contact whose true external torque passed a joint's collision threshold but that was never
+        declared a collision, one per fault. ok: every check passed."""
+        checks = []
+        collisions = [d["t_s"] for d in self.detections if d["kind"] == "collision"]
+        for c in self.contacts:
+            if c.limit_transient_N is None or c.onset_s is None:
+                continue
+            checks.append({"check": f"contact '{c.name}' transient force", "ok": c.peak_force_N <= c.limit_transient_N,
+                           "value": round(c.peak_force_N, 3), "limit": c.limit_transient_N, "unit": "N"})
+            checks.append({"check": f"contact '{c.name}' quasi-static force",
+                           "ok": c.quasi_static_force_N <= c.limit_quasi_static_N,
+                           "value": round(c.quasi_static_force_N, 3), "limit": c.limit_quasi_static_N, "unit": "N"})
+            if c.over_collision_threshold_s is not None:
+                declared = [t for t in collisions if t >= c.onset_s]
+                checks.append({"check": f"contact '{c.name}' over a collision threshold declared a collision",
+                               "ok": bool(declared), "value": _us(declared[0]) if declared else None,
+                               "limit": _us(c.over_collision_threshold_s), "unit": "s"})
+        # the firmware's own faults (also one whose event never made it onto an overloaded bus)
+        for f in self.internal.get("faults", self.faults):
+            checks.append({"check": f"fault {f['code']} joint {f['joint']}", "ok": False, "value": _us(f["t_s"]),
+                           "limit": None, "unit": "s"})
+        return {"ok": all(ch["ok"] for ch in checks), "checks": checks}
+
     @property
     def bus_load(self) -> float:
         return self.bus.get("load_mean", 0.0)
@@ -119,7 +154,11 @@ class RunResult:
                           "peak_force_N": round(c.peak_force_N, 3),
                           "quasi_static_force_N": round(c.quasi_static_force_N, 3),
                           "limit_transient_N": c.limit_transient_N, "limit_quasi_static_N": c.limit_quasi_static_N,
-                          "in_contact_at_end": c.in_contact_at_end, "name": c.name} for c in self.contacts],
+                          "in_contact_at_end": c.in_contact_at_end, "name": c.name,
+                          "speed_at_onset_m_s": _round(c.speed_at_onset_m_s, 4),
+                          "effective_mass_kg": _round(c.effective_mass_kg, 4),
+                          "permissible_speed_m_s": _round(c.permissible_speed_m_s, 4),
+                          "over_collision_threshold_s": _us(c.over_collision_threshold_s)} for c in self.contacts],
             "detections": [dict(d, t_s=_us(d["t_s"])) for d in self.detections],
             "detection_delay_ms": self.detection_delay_ms,
             "reflex": [[_us(t), state] for t, state in self.reflex],
@@ -128,8 +167,13 @@ class RunResult:
             "firmware_internal": self.internal,
             "bus_load": round(self.bus_load, 4),
             "bus": self.bus,
+            "verdict": self.verdict(),
             **({"log_epoch_s": self.log_epoch_s} if self.log_epoch_s is not None else {}),
         }
+
+
+def _round(x: float | None, digits: int) -> float | None:
+    return None if x is None else round(x, digits)
 
 
 def _us(t_s: float | None) -> float | None:
@@ -196,6 +240,51 @@ def run_metadata(sc: Scenario) -> dict[str, str]:
             "overrides": json.dumps(sc.overrides, sort_keys=True), "dt_s": repr(sc.dt_s)}
 
 
+class ContactWatch:
+    """What the verdict needs of each body-region contact beyond its forces: at onset, the contact point's
+    speed toward the body and the robot's effective mass along the normal, 1 / (u^T J M^-1 J^T u) with the
+    link-side M(q) (ISO/TS 15066 Annex A: in the first milliseconds the joint springs decouple the rotors);
+    while it touches, whether the true external torque passed a joint's collision threshold (the
+    accelerating phase's, the larger, so that a pass is one whatever the phase was)."""
+
+    def __init__(self, loop: Loop, sc: Scenario):
+        import pinocchio as pin
+        self._pin = pin
+        self.plant = loop.plant
+        self.fw = loop.fw
+        self.n = sc.robot.n
+        self.data = self.plant.model.createData()
+        self.items = [(obs, loop.plant.truth[obs.name]) for obs in sc.obstacles if isinstance(obs, BodyRegionContact)]
+        self.onset: dict[str, tuple[float, float, float]] = {}
+        self.over: dict[str, float] = {}
+
+    def after_tick(self, t_s: float) -> None:
+        for obs, tr in self.items:
+            if not tr.in_contact:
+                continue
+            if obs.name not in self.onset:
+                self.onset[obs.name] = self._at_onset(obs)
+            if obs.name not in self.over:
+                thr = P.per_joint(self.fw.pv, "collision_accel_Nm", self.n)
+                if any(abs(float(x)) > th for x, th in zip(self.plant.tau_ext_Nm, thr)):
+                    self.over[obs.name] = t_s
+
+    def _at_onset(self, obs: BodyRegionContact) -> tuple[float, float, float]:
+        pin, model, data = self._pin, self.plant.model, self.data
+        q, dq = np.ascontiguousarray(self.plant.q), np.ascontiguousarray(self.plant.dq)
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        # eigenpy hands a 6x1 Jacobian (a 1-DoF arm) back as a vector: shape it
+        J = np.asarray(pin.getFrameJacobian(model, data, obs.point.frame_id, pin.LOCAL_WORLD_ALIGNED)).reshape(
+            6, model.nv)[:3]
+        M = np.asarray(pin.crba(model, data, q)).reshape(model.nv, model.nv)
+        M = np.triu(M) + np.triu(M, 1).T
+        u = obs.normal  # toward the robot: the point approaches the body along -u
+        mass = 1.0 / float(u @ J @ np.linalg.solve(M, J.T @ u))
+        speed = float(-(J @ dq) @ u)
+        return speed, mass, obs.region.permissible_speed_m_s(mass)
+
+
 def _stamped(msg: can.Message, epoch_s: float) -> can.Message:
     m = copy.copy(msg)
     m.timestamp = epoch_s + msg.timestamp
@@ -231,6 +320,7 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
             writer = log_writer(log, res.log_epoch_s)
             loop.bus.add_tap(lambda m, s: writer.on_message_received(_stamped(m, res.log_epoch_s)))
         ticks = int(math.floor(sc.duration_s / sc.dt_s + 1e-9))
+        watch = ContactWatch(loop, sc)
         truths = list(loop.plant.truth.values())
         forces = {c.name: [] for c in truths}
         for k in range(ticks):
@@ -239,6 +329,7 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
             t = loop.t_s
             for c in truths:
                 forces[c.name].append(c.force_mag_N)
+            watch.after_tick(t)
             if rec is not None:
                 rec.truth(t, loop.plant.tau_ext_Nm, truths)
                 while logged < len(injector.log):
@@ -267,6 +358,7 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
                    for t, label, j, _ in fw.events if label.startswith("fault:")],
         "frames_late": fw.counters["frames_late"],
         # host requests the firmware served, and those it dropped unanswered (E2E: CRC, exact repeat; length)
+        "contact_escalations": fw.counters["contact_escalations"],  # contacts declared collisions by their duration
         "host_requests": fw.counters["host_requests"],
         "host_dropped": {"crc": fw.counters["host_e2e_crc"], "repeated": fw.counters["host_e2e_repeated"],
                          "malformed": fw.counters["host_malformed"]},
@@ -290,5 +382,8 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
             rep.limit_transient_N = region.force_transient_N
             rep.limit_quasi_static_N = region.force_qs_N
             rep.transient_allowed = region.transient_allowed
+            if obs.name in watch.onset:
+                rep.speed_at_onset_m_s, rep.effective_mass_kg, rep.permissible_speed_m_s = watch.onset[obs.name]
+            rep.over_collision_threshold_s = watch.over.get(obs.name)
         res.contacts.append(rep)
     return res

@@ -235,8 +235,21 @@ def cmd_move(client: HostClient, args) -> dict:
         dist = max(abs(q - tel.joints[j]["Q"]) for j, q in zip(joints, targets))
         duration = dist / speed
     period = None if args.no_wait else _heartbeat_period_s(client)
-    if period is not None:  # supervised from here: if this process dies, the arm stops (heartbeat_timeout_ms)
-        _command(client, builders.heartbeat, "move: heartbeat")
+    if period is None:
+        return _move(client, args, joints, targets, duration, unit)
+    # supervised from here: if this process dies, the arm stops (heartbeat_timeout_ms); whatever ends the
+    # command (a refused target, the move's end, Ctrl-C), it says goodbye
+    _command(client, builders.heartbeat, "move: heartbeat")
+    try:
+        doc = _move(client, args, joints, targets, duration, unit)
+        doc["supervised"] = True
+        _supervise(client, doc["duration_s"], period)
+        return doc
+    finally:
+        client.request(lambda s: builders.heartbeat(s, goodbye=True))
+
+
+def _move(client: HostClient, args, joints: list[int], targets: list[float], duration: float, unit: str) -> dict:
     for j, q in zip(joints, targets):
         resp = client.request(lambda s, j=j, q=q: builders.set_target(s, j, q))
         if not is_ok(resp):
@@ -247,10 +260,7 @@ def cmd_move(client: HostClient, args) -> dict:
                 raise Rejected(f"{what}: BAD_ARGUMENT (the firmware's {side}: {bound:.6g} {unit})")
             raise Rejected(_reason(resp, what))
     resp = _command(client, lambda s: builders.move(s, duration), "move")
-    doc = {"duration_s": resp["VALUE"], "joints": joints, "targets_rad": targets, "supervised": period is not None}
-    if period is not None:
-        _supervise(client, resp["VALUE"], period)
-    return doc
+    return {"duration_s": resp["VALUE"], "joints": joints, "targets_rad": targets, "supervised": False}
 
 
 def _heartbeat_period_s(client: HostClient) -> float | None:
@@ -261,9 +271,9 @@ def _heartbeat_period_s(client: HostClient) -> float | None:
 
 
 def _supervise(client: HostClient, duration_s: float, period_s: float) -> None:
-    """Stay with the move until it ends, sending heartbeats, then say goodbye (the controller stops watching).
-    Ctrl-C stops the arm first: the user who started the move aborted it. A process that dies says no
-    goodbye, and the controller stops the arm after its heartbeat timeout."""
+    """Stay with the move until it ends, sending heartbeats (the caller then says goodbye). Ctrl-C stops
+    the arm first: the user who started the move aborted it. A process that dies says no goodbye, and the
+    controller stops the arm after its heartbeat timeout."""
     end = time.monotonic() + duration_s
     try:
         while time.monotonic() < end:
@@ -272,8 +282,6 @@ def _supervise(client: HostClient, duration_s: float, period_s: float) -> None:
     except KeyboardInterrupt:
         _command(client, builders.stop, "stop")
         raise
-    finally:
-        client.request(lambda s: builders.heartbeat(s, goodbye=True))
 
 
 def cmd_param(client: HostClient, args) -> dict | list:

@@ -45,6 +45,7 @@ _NO_FRAME = (-1,) + (0,) * (wire.ROW_COLS - 1)  # the row of an error frame, or 
 _NO_DATA = bytes(64)
 TX_ROWS = 64  # frames one tick can send: commands (1 or n), n + 1 telemetry, responses and events
 DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX = 1, 2, 3
+MOVING_RAD_S = 1e-3  # a reference speed above this is a move driving the arm on (escalation)
 MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
 # the fault a stream's last E2E error stands for (an OK result has no fault: E2E_CRC keeps the table total)
 E2E_FAULT = {E2eResult.CRC: FaultCode.E2E_CRC, E2eResult.COUNTER_REPEATED: FaultCode.E2E_COUNTER,
@@ -184,6 +185,8 @@ class Firmware:
         # detection and faults
         self.det = Detection(0, 0, 0, 0)
         self.contact_flag = False
+        self.contact_since_tick = 0  # when the current contact-level episode began
+        self.contact_joint = 0
         self.collision_latched_mask = 0
         self.collision_joint = 0
         self.isolated_link = 0
@@ -195,7 +198,7 @@ class Firmware:
         self.strategy = int(self.pv["reflex_strategy"])
         self.counters = {"frames_rx": 0, "frames_foreign": 0, "frames_bad": 0, "host_malformed": 0,
                          "host_requests": 0, "host_e2e_crc": 0, "host_e2e_repeated": 0, "frames_late": 0,
-                         "values_saturated": 0}
+                         "values_saturated": 0, "contact_escalations": 0}
         # E2E of the host streams: the last request frame of each (a repeat of it is dropped), and the
         # controller's ALIVE counters of its two answer streams
         self._last_request: dict[int, bytes] = {}
@@ -616,11 +619,29 @@ class Firmware:
         if det.contact_mask and not self.contact_flag:
             self.contact_flag = True
             j = int(np.argmax(np.abs(self.r) / c_thr)) + 1
+            self.contact_since_tick, self.contact_joint = self.tick, j
             self._event(EventKind.CONTACT, j, self.isolated_link)
             self._fire(Event.CONTACT_ON)
         elif not det.contact_mask and self.contact_flag:
             self.contact_flag = False
             self._fire(Event.CONTACT_OFF)
+        self._escalate()
+
+    def _escalate(self) -> None:
+        """A contact that persists while a move keeps pushing into it is a collision: a slow impact on a
+        proximal link may never pass a collision threshold, and the arm would press on (measured: a hand
+        pushed with 30 N to the end of the run). A contact while the arm stands still (a person leaning on
+        it) stays a contact."""
+        if not self.contact_flag or self.sm.state is not State.CONTACT or self.collision_latched_mask:
+            return  # the common case, every tick: nothing to escalate
+        esc = self.pv["contact_escalation_s"]
+        if (esc > 0 and (self.tick - self.contact_since_tick) * self.dt >= esc and self.traj.active
+                and float(np.max(np.abs(self.dq_ref))) > MOVING_RAD_S):
+            self.counters["contact_escalations"] += 1
+            self.collision_latched_mask = 1 << (self.contact_joint - 1)
+            self.collision_joint = self.contact_joint
+            self._event(EventKind.COLLISION, self.contact_joint, self.isolated_link)
+            self._fire(Event.COLLISION)
 
     def _timers(self) -> None:
         st = self.sm.state

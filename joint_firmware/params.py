@@ -120,6 +120,10 @@ _p("auto_recovery", 0x0214, "", 0, 0, 1, NO,
    "1: a latched collision clears by itself after auto_recovery_delay_s with the residuals below contact level.",
    Kind.BOOL)
 _p("auto_recovery_delay_s", 0x0215, "s", 1.0, 0.1, 60.0, NO, "Quiet time before automatic recovery.")
+_p("contact_escalation_s", 0x0216, "s", 0.25, 0.0, 10.0, NO,
+   "A contact-level detection that lasts this long while a move drives the arm on escalates to a collision "
+   "(the strategy's reaction); 0: never. Default: half the 0.5 s transient phase, so that a press seen only "
+   "at contact level is reacted to before its force counts as quasi-static (docs/FIRMWARE.md).")
 
 # --- fault handling
 _p("sensor_timeout_cycles", 0x0220, "cycles", 3, 1, 100, NO,

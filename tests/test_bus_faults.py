@@ -194,11 +194,13 @@ def test_hil_sim_run_reports_a_bus_off_node_in_the_summary_json_and_mcap(tmp_pat
     out = tmp_path / "r.mcap"
     p = subprocess.run([sys.executable, "-m", "hil_sim.cli", "run", "bus_off_joint", "--json", "--out", str(out)],
                        capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr
+    assert p.returncode == 5, p.stderr  # a fault: the verdict fails, and the exit code says so
     doc = json.loads(p.stdout)
     assert {"bitrate", "data_bitrate", "load_mean", "load_peak", "late_frames", "error_frames", "nodes"} <= set(
         doc["bus"])
     assert [(f["code"], f["joint"]) for f in doc["faults"]] == [("SENSOR_TIMEOUT", 3)]
+    assert doc["verdict"]["ok"] is False
+    assert [(c["check"], c["ok"]) for c in doc["verdict"]["checks"]] == [("fault SENSOR_TIMEOUT joint 3", False)]
     joint3 = next(n for n in doc["bus"]["nodes"] if n["name"] == "joint3")
     assert joint3["state"] == "bus off" and joint3["tx_errors"] == 32
     assert 0.6 < joint3["bus_off_at_s"] < 0.61  # 32 attempts of a ~13-bit start plus an error frame each

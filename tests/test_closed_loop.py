@@ -124,3 +124,49 @@ def test_the_default_scenario_detects_the_hand_and_reacts():
     states = [s.name for _, s in loop.fw.sm.history]
     assert states[:5] == ["INIT", "DISABLED", "OPERATIONAL", "CONTACT", "REACTION"]
     assert states[-2:] == ["HOLD", "OPERATIONAL"]  # held, then acknowledged by the host
+
+
+ESCALATION = """
+robot = "lwr7"
+duration_s = 2.0
+seed = 2
+command_frames = "fd"
+[initial]
+q_deg = [0, -45, 0, -135, 0, 90, 45]
+[sensors]
+encoder_noise_counts = 0.3
+[[force]]
+name = "press"
+shape = "step"
+start_s = 1.2
+amplitude = 7.5    # Nm on joint 1: between its contact (5 Nm) and collision (10 Nm) thresholds
+joint = 1
+[[command]]
+t_s = 0.05
+cmd = "enable"
+[[command]]
+t_s = 0.2
+cmd = "move"
+q_deg = [{target}, -45, 0, -135, 0, 90, 45]
+duration_s = 2.5
+"""
+
+
+def test_a_contact_that_persists_while_the_arm_moves_into_it_escalates_to_a_collision_reaction():
+    """GIVEN a steady 7.5 Nm external torque on joint 1 (contact level: above its 5 Nm contact threshold,
+    below the 10 Nm collision threshold) that starts in the middle of a slow move WHEN the move keeps driving
+    the arm into it THEN the contact is declared, and after contact_escalation_s (0.25 s by default, to the
+    tick) a collision on joint 1 follows with the strategy's reaction; with escalation off the arm presses on
+    in CONTACT; and when the arm stands still (a move to where it is) the contact stays a contact."""
+    from hil_sim.run import run_scenario
+    res = run_scenario(scenario.parse(ESCALATION.format(target=60)))
+    kinds = [(d["kind"], d["joint"]) for d in res.detections]
+    assert kinds[:2] == [("contact", 1), ("collision", 1)], res.detections
+    contact_t, collision_t = res.detections[0]["t_s"], res.detections[1]["t_s"]
+    assert 1.2 < contact_t < 1.25 and collision_t - contact_t == pytest.approx(0.25, abs=1e-9)
+    assert [s for _, s in res.reflex][-2:] == ["REACTION", "HOLD"]
+    assert res.internal["contact_escalations"] == 1
+    off = run_scenario(scenario.parse(ESCALATION.format(target=60), overrides={"contact_escalation_s": "0"}))
+    assert "collision" not in [d["kind"] for d in off.detections] and "REACTION" not in [s for _, s in off.reflex]
+    still = run_scenario(scenario.parse(ESCALATION.format(target=0)))
+    assert [d["kind"] for d in still.detections] == ["contact"] and still.reflex[-1][1] == "CONTACT"
