@@ -1,0 +1,69 @@
+"""A small impact grid: a hand met by the 7-DoF arm's base rotation at a given link and speed, and free
+motion with and without model error. Each hand is placed where its link point is at q1 = 30 deg, facing the
+point's motion, and the base speed limit set so that the point meets it at the speed asked."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from arm_description import load_builtin
+from hil_sim import scenario
+from hil_sim.run import run_scenario
+
+_ROBOT = load_builtin("lwr7")
+PLACE_Q_DEG = [30, -45, 0, -135, 0, 90, 45]
+
+
+def hand_impact(link: int, offset_m: list[float], speed_m_s: float, seed: int = 1):
+    """hand_impact with the hand on `link` at `offset_m` (that joint's frame), met at about `speed_m_s`."""
+    model, data = _ROBOT.model, _ROBOT.model.createData()
+    pin.forwardKinematics(model, data, np.deg2rad(PLACE_Q_DEG))
+    placement = data.oMi[link]
+    p = placement.translation + placement.rotation @ np.asarray(offset_m, float)
+    r = math.hypot(p[0], p[1])  # the point's distance from the base axis
+    normal = np.array([p[1], -p[0], 0.0]) / r  # against its motion for a positive base rotation
+    text = scenario.SCENARIOS_DIR.joinpath("hand_impact.toml").read_text()
+    for old, new in (("link = 7\n", f"link = {link}\n"), ("offset_m = [0.04, 0.0, 0.1]", f"offset_m = {offset_m}"),
+                     ("normal = [0.5, -0.866, 0.0]", f"normal = [{normal[0]:.6f}, {normal[1]:.6f}, 0.0]"),
+                     ("v_max_rad_s_j1 = 2.0", f"v_max_rad_s_j1 = {speed_m_s / r:.6f}")):
+        assert old in text
+        text = text.replace(old, new)
+    return run_scenario(scenario.parse(text, overrides={"seed": str(seed)}))
+
+
+REACTS = [(7, [0.04, 0.0, 0.1], 0.3), (7, [0.04, 0.0, 0.1], 0.6), (5, [0.0, 0.0, 0.1], 0.3), (5, [0.0, 0.0, 0.1], 0.6)]
+REACTION_BOUND_S = 0.4  # measured 2026-12-16: 0.001 to 0.339 s from onset (link 7 at 0.3 m/s the slowest)
+
+
+@pytest.mark.parametrize("link, offset_m, speed", REACTS)
+def test_a_hand_met_on_the_distal_links_ends_in_a_reaction(link, offset_m, speed):
+    res = hand_impact(link, offset_m, speed)
+    (c,) = res.contacts
+    assert c.onset_s is not None and c.speed_at_onset_m_s == pytest.approx(speed, rel=0.1)
+    reactions = [t for t, s in res.reflex if s == "REACTION" and t >= c.onset_s]
+    assert reactions and reactions[0] - c.onset_s <= REACTION_BOUND_S, (res.detections, res.reflex)
+    assert res.verdict()["ok"]
+
+
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-16: on links 3, 4 and 6 at 0.3 m/s the hand's sustained "
+                   "press after the impact's peak (22 N on link 3, 16 N on link 4, 20 N on link 6) gives joint "
+                   "torques below the contact thresholds (on link 3: 4.9 Nm on joint 1, whose threshold is 5 Nm), "
+                   "so no contact-level detection lasts for escalation to act on: link 4 is never detected at all, "
+                   "links 3 and 6 only as brief contacts, and the arm presses on to the end of the run. Needs thresholds at the contact (Cartesian or "
+                   "identification, issues 17 and 20) or thresholds tuned from free-motion data (issue 18).")
+@pytest.mark.parametrize("link, offset_m", [(3, [0.0, 0.0, 0.0]), (4, [0.0, 0.0, 0.0]), (6, [0.0, 0.0, 0.0])])
+def test_a_hand_met_on_a_proximal_link_at_0_3_m_s_ends_in_a_reaction(link, offset_m):
+    res = hand_impact(link, offset_m, 0.3)
+    (c,) = res.contacts
+    reactions = [t for t, s in res.reflex if s == "REACTION" and t >= c.onset_s]
+    assert reactions and reactions[0] - c.onset_s <= REACTION_BOUND_S, (res.detections, res.reflex)
+
+
+@pytest.mark.parametrize("name", ["free_motion", "model_error"])
+def test_free_motion_raises_nothing_with_or_without_model_error(name):
+    for seed in (1, 2, 3):
+        res = run_scenario(scenario.load(name, {"seed": str(seed)}))
+        assert res.detections == [] and res.faults == [] and res.verdict() == {"ok": True, "checks": []}, seed
