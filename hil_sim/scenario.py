@@ -442,6 +442,11 @@ def parse(text: str, path: Path | None = None, overrides: dict[str, str] | None 
         p = fw_params.BY_NAME.get(k)
         if p is None:
             raise ConfigError(path, fw.key(k), v, "a firmware parameter name (see docs/PARAMETERS.md)")
+        if p.choices and isinstance(v, str):  # an enum parameter by name: pfl_region = "face"
+            if v.strip().upper() not in p.choices:
+                raise ConfigError(path, fw.key(k), v, f"one of {', '.join(c.lower() for c in p.choices)}")
+            sc.firmware_params[k] = float(p.choices.index(v.strip().upper()))
+            continue
         val = fw.num(k)
         reason = p.check(val)
         if reason:
@@ -530,10 +535,14 @@ def apply_overrides(sc: Scenario, overrides: dict[str, str]) -> None:
                 raise ConfigError("--set", key, raw, "'ideal' or 'timed'")
             sc.bus.model = raw
             continue
+        p = fw_params.BY_NAME.get(key)
+        if p is not None and p.choices and raw.strip().upper() in p.choices:  # an enum parameter by name
+            raw = str(p.choices.index(raw.strip().upper()))
         try:
             value = float(raw)
         except ValueError:
-            raise ConfigError("--set", key, raw, "a number") from None
+            raise ConfigError("--set", key, raw, "a number" + (f" or one of {', '.join(c.lower() for c in p.choices)}"
+                                                              if p is not None and p.choices else "")) from None
         if key in SET_BOUNDS:  # the bounds a scenario file has for the same key
             lo, hi, whole = SET_BOUNDS[key]
             ok = lo < value <= hi if key == "duration_s" else lo <= value <= hi

@@ -32,6 +32,7 @@ from .config import FirmwareConfig
 from .detection import Detection, Detector
 from . import wire
 from .e2e import E2eResult, monitor_bank
+from .iso15066 import REGIONS
 from .estimator import VelocityEstimator
 from .observer import MomentumObserver
 from .protocol import Command, FaultCode, ParamOp, State, Status, Strategy
@@ -76,6 +77,8 @@ class Firmware:
                                            cfg.encoder_noise_counts, cfg.kalman_jerk_psd)
         self.observer = MomentumObserver(cfg.model, self._pj("k_obs_1_s"), cfg.dt_s)
         self._ctl_work = rbd.Work(n)  # the control law's scratch arrays (g of the reference)
+        self._pfl_work, self._pfl_M, self._pfl_J = rbd.Work(n), np.zeros((n, n)), np.zeros((3, n))  # the limiter's
+        self.pfl_scale = 1.0  # the move's clock against real time (power and force limiting)
         self._ctl_g = np.zeros(n)
         self.detector = Detector(n)
         self.traj = PointToPoint(n)
@@ -672,6 +675,29 @@ class Firmware:
                            self._ctl_g, out)
         return out
 
+    def _pfl_scale(self, q_ref: np.ndarray, dq_ref: np.ndarray) -> float:
+        """The largest time scale (at most 1) at which every link frame origin, moving along the profile at
+        (q_ref, dq_ref), stays at or under ISO/TS 15066's permissible speed for the protected region and
+        the robot's effective mass at that point along its motion, 1 / (u^T J M^-1 J^T u) with the
+        firmware's own (link-side) model. Not compiled: about 80 us a tick on the dev VM, paid only while a
+        move runs with pfl_region set."""
+        region = REGIONS[P.lookup("pfl_region").choices[int(self.pv["pfl_region"])].lower()]
+        fm = self.observer.flat
+        fr, vec, mat, _ = self._pfl_work.arrays
+        rbd.crba(fm.mi, fm.mf, np.ascontiguousarray(q_ref, dtype=float), fr, vec, mat, self._pfl_M)
+        m_inv = np.linalg.inv(self._pfl_M)
+        J, scale = self._pfl_J, 1.0
+        for b in range(self.n):
+            rbd.point_jacobian(fm.mi, vec, b, fr[b, 9], fr[b, 10], fr[b, 11], J)
+            v = J @ dq_ref
+            speed = float(np.linalg.norm(v))
+            if speed < 1e-9:
+                continue
+            ju = J.T @ (v / speed)
+            mass = 1.0 / float(ju @ m_inv @ ju)
+            scale = min(scale, region.permissible_speed_m_s(mass) / speed)
+        return scale
+
     def _control(self) -> None:
         st = self.sm.state
         n = self.n
@@ -681,7 +707,13 @@ class Firmware:
         if self.sensors_valid and st in ENABLED_STATES:
             enable, brake = True, False
             if st in (State.OPERATIONAL, State.CONTACT):
-                q_ref, dq_ref, _, acc = self.traj.sample(self.dt)
+                # power and force limiting: the move's clock runs at pfl_scale (<= 1) of real time
+                q_ref, dq_ref, _, acc = self.traj.sample(self.dt * self.pfl_scale)
+                if self.traj.active and self.pv["pfl_region"]:
+                    self.pfl_scale = self._pfl_scale(q_ref, dq_ref)
+                    dq_ref = dq_ref * self.pfl_scale  # the speed the slowed clock gives
+                else:
+                    self.pfl_scale = 1.0
                 self.q_ref, self.dq_ref, self.accelerating = q_ref, dq_ref, acc
                 target = self._pd(q_ref, dq_ref)
             elif st is State.REACTION:

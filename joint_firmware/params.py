@@ -30,6 +30,7 @@ import math
 import sys
 from dataclasses import dataclass
 
+from .iso15066 import REGIONS
 from .protocol import MAX_JOINTS, Strategy
 
 
@@ -120,6 +121,11 @@ _p("auto_recovery", 0x0214, "", 0, 0, 1, NO,
    "1: a latched collision clears by itself after auto_recovery_delay_s with the residuals below contact level.",
    Kind.BOOL)
 _p("auto_recovery_delay_s", 0x0215, "s", 1.0, 0.1, 60.0, NO, "Quiet time before automatic recovery.")
+_p("pfl_region", 0x0217, "", 0, 0, len(REGIONS), NO,
+   "Power and force limiting: the ISO/TS 15066 body region to protect (NONE: off). Each tick of a move the "
+   "trajectory is slowed so that every link frame origin moves at most at the permissible speed of Annex A for "
+   "that region and the robot's effective mass at that point along its motion (the firmware's own model); "
+   "never faster than the commanded profile.", Kind.ENUM, choices=["NONE"] + [k.upper() for k in REGIONS])
 _p("contact_escalation_s", 0x0216, "s", 0.25, 0.0, 10.0, NO,
    "A contact-level detection that lasts this long while a move drives the arm on escalates to a collision "
    "(the strategy's reaction); 0: never. Default: half the 0.5 s transient phase, so that a press seen only "
