@@ -79,6 +79,11 @@ class Firmware:
         self._ctl_work = rbd.Work(n)  # the control law's scratch arrays (g of the reference)
         self._pfl_work, self._pfl_M, self._pfl_J = rbd.Work(n), np.zeros((n, n)), np.zeros((3, n))  # the limiter's
         self.pfl_scale = 1.0  # the move's clock against real time (power and force limiting)
+        # Cartesian thresholds: the flange wrench estimate [F (3), M (3), |F|, |M|] and its debounce counters
+        self._cart_work, self._cart_J, self._cart_A = rbd.Work(n), np.zeros((6, n)), np.zeros((6, 7))
+        self.wrench = np.zeros(8)
+        self._cart_up_x = self._cart_up_c = self._cart_down_c = 0
+        self.cart_contact = False
         self._ctl_g = np.zeros(n)
         self.detector = Detector(n)
         self.traj = PointToPoint(n)
@@ -599,6 +604,7 @@ class Firmware:
         c_thr, x_thr = self._thresholds()
         det = self.detector.step(self.r, c_thr, x_thr, int(self.pv["debounce_samples"]),
                                  self.pv["isolation_fraction"])
+        det = self._cartesian(det, x_thr)
         self.det = det
         st = self.sm.state
         # isolation: every joint that becomes significant proves the contact is on that link or beyond,
@@ -629,6 +635,34 @@ class Firmware:
             self.contact_flag = False
             self._fire(Event.CONTACT_OFF)
         self._escalate()
+
+    def _cartesian(self, det, x_thr: np.ndarray):
+        """The joint detection and the Cartesian thresholds on the flange wrench estimated from r (compiled,
+        kernels.flange_wrench), debounced as the joints are: a Cartesian collision or contact sets the bit
+        of the joint whose residual is largest against its collision threshold."""
+        pv = self.pv
+        fc, fx, mc, mx = (pv["cart_contact_force_N"], pv["cart_collision_force_N"], pv["cart_contact_moment_Nm"],
+                          pv["cart_collision_moment_Nm"])
+        if not (fc or fx or mc or mx):
+            return det
+        fm = self.observer.flat
+        w = self.wrench
+        kernels.flange_wrench(fm.mi, fm.mf, self.q, self.r, *self._cart_work.arrays[:3], self._cart_J, self._cart_A, w)
+        debounce = int(pv["debounce_samples"])
+        up_x = (fx > 0 and w[6] > fx) or (mx > 0 and w[7] > mx)
+        up_c = (fc > 0 and w[6] > fc) or (mc > 0 and w[7] > mc)
+        self._cart_up_x = self._cart_up_x + 1 if up_x else 0
+        self._cart_up_c, self._cart_down_c = (self._cart_up_c + 1, 0) if up_c else (0, self._cart_down_c + 1)
+        self.cart_contact = (self.cart_contact or self._cart_up_c >= debounce) and self._cart_down_c < debounce
+        x = self._cart_up_x >= debounce
+        if not (x or self.cart_contact):
+            return det
+        j = int(np.argmax(np.abs(self.r) / x_thr))
+        if x and not det.collision_mask:
+            det = Detection(det.contact_mask | 1 << j, 1 << j, det.isolated_link, j + 1)
+        if self.cart_contact and not det.contact_mask:
+            det = Detection(1 << j, det.collision_mask, det.isolated_link, det.first_collision_joint)
+        return det
 
     def _escalate(self) -> None:
         """A contact that persists while a move keeps pushing into it is a collision: a slow impact on a

@@ -541,3 +541,61 @@ def limit_torque(target, tau_prev, tau_max, dtau_max, dt_s, rate_limited, releas
         if gap > worst or gap != gap:
             worst = gap if gap == gap else math.inf
     return release_pending and not worst < 0.5
+
+
+@njit
+def flange_wrench(mi, mf, q, r, fr, vec, mat, J, A, out):
+    """The external wrench at the last body's frame origin (the flange) that explains the residual r in
+    least squares, as Franka's Cartesian collision thresholds estimate it: J^T w = r with J (6, n) the
+    flange's [linear; angular] velocity per joint rate, w = (J J^T + eps I)^-1 J r (damped, so that an
+    arm of fewer than 6 joints gets the least-norm wrench). out: [force (3), moment about the flange (3),
+    |force|, |moment|]."""
+    rbd.placements(mi, mf, q, fr, vec, mat)
+    n = q.shape[0]
+    last = n - 1
+    px, py, pz = fr[last, 9], fr[last, 10], fr[last, 11]
+    for c in range(n):
+        for k in range(6):
+            J[k, c] = 0.0
+    j = last
+    while j >= 0:
+        s = vec[j, rbd.S]
+        J[0, j] = s[0] + s[4] * pz - s[5] * py
+        J[1, j] = s[1] + s[5] * px - s[3] * pz
+        J[2, j] = s[2] + s[3] * py - s[4] * px
+        J[3, j] = s[3]
+        J[4, j] = s[4]
+        J[5, j] = s[5]
+        j = mi[j]
+    # A = [J J^T + eps I | J r], then Gauss-Jordan elimination with partial pivoting
+    for a in range(6):
+        for b in range(6):
+            acc = 0.0
+            for c in range(n):
+                acc += J[a, c] * J[b, c]
+            A[a, b] = acc + (1e-9 if a == b else 0.0)
+        acc = 0.0
+        for c in range(n):
+            acc += J[a, c] * r[c]
+        A[a, 6] = acc
+    for col in range(6):
+        piv = col
+        for row in range(col + 1, 6):
+            if abs(A[row, col]) > abs(A[piv, col]):
+                piv = row
+        if piv != col:
+            for k in range(7):
+                A[col, k], A[piv, k] = A[piv, k], A[col, k]
+        d = A[col, col]
+        for k in range(col, 7):
+            A[col, k] /= d
+        for row in range(6):
+            if row != col:
+                f = A[row, col]
+                if f != 0.0:
+                    for k in range(col, 7):
+                        A[row, k] -= f * A[col, k]
+    for k in range(6):
+        out[k] = A[k, 6]
+    out[6] = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+    out[7] = math.sqrt(out[3] * out[3] + out[4] * out[4] + out[5] * out[5])

@@ -107,6 +107,17 @@ _p("debounce_samples", 0x0200, "samples", 3, 1, 50, NO,
    "Consecutive ticks above a threshold before contact/collision is declared.", Kind.INT)
 _p("isolation_fraction", 0x0201, "", 0.5, 0.05, 1.0, NO,
    "A joint's residual is significant for isolation above this fraction of its contact threshold.")
+_p("cart_contact_force_N", 0x0202, "N", 0.0, 0.0, 1000.0, NO,
+   "Cartesian contact threshold: the external force at the flange estimated from the residuals "
+   "(J^T least squares, as Franka's setCollisionBehavior has it); 0: off (the default: the joint thresholds "
+   "alone decide, as before). Free motion measured at most 7.2 N with a 5 % model error: 12 N is 1.7x that "
+   "(docs/FIRMWARE.md).")
+_p("cart_collision_force_N", 0x0203, "N", 0.0, 0.0, 1000.0, NO,
+   "Cartesian collision threshold on the flange force estimate; 0: off (24 N: twice the contact level above).")
+_p("cart_contact_moment_Nm", 0x0204, "Nm", 0.0, 0.0, 500.0, NO,
+   "Cartesian contact threshold on the flange moment estimate; 0: off (free motion: at most 0.41 Nm).")
+_p("cart_collision_moment_Nm", 0x0205, "Nm", 0.0, 0.0, 500.0, NO,
+   "Cartesian collision threshold on the flange moment estimate; 0: off.")
 
 # --- reaction
 _p("reflex_strategy", 0x0210, "", int(Strategy.REFLEX), 0, max(Strategy), Write.ALWAYS,

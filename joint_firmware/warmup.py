@@ -30,4 +30,6 @@ def warm_firmware() -> None:
     fw._encode_commands(np.zeros(n), True, False)
     fw._telemetry()
     fw.detector.step(np.zeros(n), np.ones(n), np.ones(n), 2, 0.5)
+    from .detection import Detection
+    fw._cartesian(Detection(0, 0, 0, 0), np.ones(n))  # the flange wrench kernel (no run before sensing)
     kernels.limit_torque(np.zeros(n), np.zeros(n), np.ones(n), np.ones(n), 0.001, True, False, np.zeros(n))

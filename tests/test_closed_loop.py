@@ -170,3 +170,56 @@ def test_a_contact_that_persists_while_the_arm_moves_into_it_escalates_to_a_coll
     assert "collision" not in [d["kind"] for d in off.detections] and "REACTION" not in [s for _, s in off.reflex]
     still = run_scenario(scenario.parse(ESCALATION.format(target=0)))
     assert [d["kind"] for d in still.detections] == ["contact"] and still.reflex[-1][1] == "CONTACT"
+
+
+CARTESIAN = {"cart_contact_force_N": "12", "cart_collision_force_N": "24", "cart_contact_moment_Nm": "2",
+             "cart_collision_moment_Nm": "4"}
+
+
+def test_cartesian_thresholds_on_the_flange_wrench_estimate_detect_what_the_joint_thresholds_let_pass():
+    """GIVEN a 40 N push on the 7-DoF arm's flange (a [[force]] at link 7's frame origin, sideways) with the
+    joint collision thresholds raised out of reach WHEN the Cartesian thresholds are off THEN nothing is
+    declared a collision; WHEN they are set (12/24 N, 2/4 Nm) THEN a collision follows within a few ticks of
+    the push, and the firmware's flange force estimate is the push within 25 % (measured 31.7 N for 40 N: the
+    residual's own error on real sensing, issue 19; from the true external torque the kernel gives 40 N
+    exactly, test_rbd). Free motion with a 5 % model error still raises nothing with them set."""
+    from hil_sim.run import run_scenario
+    push = """
+robot = "lwr7"
+duration_s = 0.9
+seed = 2
+command_frames = "fd"
+[initial]
+q_deg = [0, -45, 0, -135, 0, 90, 45]
+[[force]]
+name = "push"
+shape = "step"
+start_s = 0.5
+amplitude = 40.0
+link = 7
+offset_m = [0.0, 0.0, 0.0]
+direction = [0.0, 1.0, 0.0]
+[[command]]
+t_s = 0.05
+cmd = "enable"
+"""
+    high = {f"collision_{p}_Nm_j{j}": "300" for p in ("accel", "nominal") for j in range(1, 8)}
+    high.update({f"contact_{p}_Nm_j{j}": "300" for p in ("accel", "nominal") for j in range(1, 8)})
+    off = run_scenario(scenario.parse(push, overrides=high))
+    assert off.detections == []
+    from hil_sim.loop import Loop
+    loop = Loop(scenario.parse(push, overrides=dict(high, **CARTESIAN)))
+    for _ in range(800):
+        loop.tick()
+    from arm_description import rbd
+    from joint_firmware import kernels
+    fm, exact = loop.fw.observer.flat, np.zeros(8)  # the kernel on the true external torque: the push itself
+    kernels.flange_wrench(fm.mi, fm.mf, np.ascontiguousarray(loop.plant.q), np.ascontiguousarray(loop.plant.tau_ext_Nm),
+                          *rbd.Work(7).arrays[:3], np.zeros((6, 7)), np.zeros((6, 7)), exact)
+    assert np.allclose(exact[:6], [0, 40, 0, 0, 0, 0], atol=1e-6), exact
+    assert abs(loop.fw.wrench[6] - 40.0) < 10.0 and abs(loop.fw.wrench[1]) > 0.9 * loop.fw.wrench[6], loop.fw.wrench
+    on = run_scenario(scenario.parse(push, overrides=dict(high, **CARTESIAN)))
+    collisions = [d["t_s"] for d in on.detections if d["kind"] == "collision"]
+    assert collisions and 0.5 < collisions[0] < 0.52, on.detections
+    quiet = run_scenario(scenario.load("model_error", CARTESIAN))
+    assert quiet.detections == []

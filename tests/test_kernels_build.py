@@ -117,7 +117,7 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
     assert contact["onset_s"] is not None and contact["peak_force_N"] > 10.0  # the contact happened
     entries = [hk.plant_tick, hk.truth, hk.plant_derivative, hk.sample_frames, hk.receive_command, hk.end_cycle,
                fk.observer_step, fk.observer_reset, fk.estimator_step, fk.estimator_predict, fk.sense,
-               fk.detect, fk.limit_torque, fk.encode_commands, fk.command_tick, fk.encode_telemetry, e2e.monitor_accept,
+               fk.detect, fk.flange_wrench, fk.limit_torque, fk.encode_commands, fk.command_tick, fk.encode_telemetry, e2e.monitor_accept,
                e2e.monitor_report, fk.pd_gravity, rbd.crba, rbd.gravity, rbd.placements, rbd.force_torques, canbus.bus_run,
                canbus.enqueue, canbus.enqueue_rows, canbus.take_inboxes, canbus.late_flags, fk.front_rows, wire.put_rows, canbus.load_at]
     for k in entries:

@@ -99,6 +99,19 @@ def test_every_kernel_agrees_with_pinocchio_on_random_states(name):
         F = f_local[0, :3]
         rbd.force_torques(fm.mi, w.vec, body, p[0], p[1], p[2], F[0], F[1], F[2], tau_f)
         checks["J^T F"] = (tau_f, Jp.T @ F)
+        # the flange wrench estimate (joint_firmware.kernels.flange_wrench): the damped least squares of
+        # J^T w = r with Pinocchio's Jacobian of the last body's origin and numpy's solve as the oracle. The
+        # damping (1e-9) makes J J^T + eps I as ill-conditioned as 1e9 for arms of fewer than 6 joints and
+        # near singular postures (random q has some), so the two solutions agree to 1e-6 and explain r to 1e-4.
+        from joint_firmware import kernels as fk
+        J6 = pin.getJointJacobian(model, data, n, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).reshape(6, n)
+        r = J6.T @ np.concatenate([f_local[0, :3], f_local[0, 3:] * 0.1])
+        got = np.zeros(8)
+        fk.flange_wrench(fm.mi, fm.mf, q, r, *w.arrays[:3], np.zeros((6, n)), np.zeros((6, 7)), got)
+        ref = np.linalg.solve(J6 @ J6.T + 1e-9 * np.eye(6), J6 @ r)
+        assert np.max(np.abs(got[:6] - ref)) <= 1e-6 * np.max(np.abs(ref)), (name, k, got, ref)
+        assert np.allclose(got[6:], [np.linalg.norm(got[:3]), np.linalg.norm(got[3:6])], rtol=1e-12)
+        assert np.max(np.abs(J6.T @ got[:6] - r)) <= 1e-4 * np.max(np.abs(r)), (name, k)  # it explains r
         for what, (got, ref) in checks.items():
             ok, err = close(got, ref)
             assert ok, f"{name} state {k}: {what} differs from Pinocchio by {err:.3g}"
