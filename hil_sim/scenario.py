@@ -476,7 +476,21 @@ def parse(text: str, path: Path | None = None, overrides: dict[str, str] | None 
         apply_overrides(sc, overrides)
         sc.overrides = dict(overrides)
     _check_param_commands(sc)
+    _check_heartbeat(sc)
     return sc
+
+
+def _check_heartbeat(sc: Scenario) -> None:
+    """A scripted host that heartbeats is supervised (from its first HEARTBEAT): its period must be shorter
+    than the firmware's timeout, or the arm faults between two heartbeats."""
+    timeout_ms = sc.firmware_params.get("heartbeat_timeout_ms", fw_params.BY_NAME["heartbeat_timeout_ms"].default)
+    period_ms = sc.host_heartbeat_period_s * 1e3
+    if period_ms > 0 and timeout_ms > 0 and period_ms >= timeout_ms:
+        where = ("--set", "heartbeat_timeout_ms") if "heartbeat_timeout_ms" in sc.overrides else (
+            sc.path, "host.heartbeat_period_ms")
+        raise ConfigError(*where, period_ms if where[1].startswith("host") else timeout_ms,
+                          f"a heartbeat period shorter than the firmware's heartbeat_timeout_ms ({timeout_ms:g} ms), "
+                          f"or the supervised arm faults between two heartbeats")
 
 
 def _check_param_commands(sc: Scenario) -> None:

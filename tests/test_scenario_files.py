@@ -198,3 +198,18 @@ def test_a_parameter_written_by_a_command_is_checked_as_set_checks_it(tmp_path, 
         from hil_sim.loop import firmware_config
         with pytest.raises(ConfigError):
             firmware_config(scenario.load("hand_impact", {name: str(value)}))
+
+
+def test_a_scripted_host_heartbeat_slower_than_the_firmware_timeout_is_refused(tmp_path):
+    """A scenario's host that heartbeats is supervised from its first heartbeat: a period of 600 ms against
+    the default 500 ms timeout would fault the arm between two heartbeats, so the file is refused, naming both;
+    with the timeout raised to 1000 ms it loads."""
+    text = scenario.SCENARIOS_DIR.joinpath("sea_impact.toml").read_text() + "\n[host]\nheartbeat_period_ms = 600\n"
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=r"host.heartbeat_period_ms = 600.0: expected a heartbeat period shorter "
+                                          r"than the firmware's heartbeat_timeout_ms \(500 ms\)"):
+        scenario.load(f)
+    assert scenario.load(f, {"heartbeat_timeout_ms": "1000"}).host_heartbeat_period_s == 0.6
+    with pytest.raises(ConfigError, match=r"--set: heartbeat_timeout_ms = 400"):
+        scenario.load(f, {"heartbeat_timeout_ms": "400"})
