@@ -229,6 +229,7 @@ def test_a_cut_off_or_unfinished_blf_says_so_with_what_its_header_promised(run_l
     assert got.error and f"cut off: {2 * len(blf) // 3} of {len(blf)} bytes, {len(got.frames)} of " \
                          f"{doc['frames']} frames" in got.error
     p = jctl("replay", str(cut), "--offline", "--json", "--scenario", "sea_impact", "--set", "duration_s=1.5")
+    assert p.stdout, (p.returncode, p.stderr)  # once seen empty under load: say what the process said instead
     rep = json.loads(p.stdout)
     assert p.returncode == 4 and "cut off" in p.stderr and "Traceback" not in p.stderr
     assert rep["identical"] is True and rep["frames_read"] == len(got.frames)  # what it has still re-runs
