@@ -30,6 +30,8 @@ def warm_firmware() -> None:
     fw._encode_commands(np.zeros(n), True, False)
     fw._telemetry()
     fw.detector.step(np.zeros(n), np.ones(n), np.ones(n), 2, 0.5)
-    from .detection import Detection
-    fw._cartesian(Detection(0, 0, 0, 0), np.ones(n))  # the flange wrench kernel (no run before sensing)
+    # the flange wrench kernel, called as _cartesian calls it (which returns early while the thresholds are
+    # off, the default: without this the first run that sets them would compile in the middle of the loop)
+    fm = fw.observer.flat
+    kernels.flange_wrench(fm.mi, fm.mf, fw.q, fw.r, *fw._cart_work.arrays[:3], fw._cart_J, fw._cart_A, fw.wrench)
     kernels.limit_torque(np.zeros(n), np.zeros(n), np.ones(n), np.ones(n), 0.001, True, False, np.zeros(n))
