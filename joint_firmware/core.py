@@ -194,6 +194,10 @@ class Firmware:
         self.det = Detection(0, 0, 0, 0)
         self.contact_flag = False
         self.contact_since_tick = 0  # when the current contact-level episode began
+        # escalation: when a move first drove the arm into the present contact episode (None: none did),
+        # and the last tick a contact was seen (the episode ends after contact_escalation_s without one)
+        self.driven_since_tick: int | None = None
+        self.contact_seen_tick = 0
         self.contact_joint = 0
         self.collision_latched_mask = 0
         self.collision_joint = 0
@@ -443,6 +447,7 @@ class Firmware:
         self._event(EventKind.STATE_CHANGE)
         if new not in (State.OPERATIONAL, State.CONTACT):
             self.pending_target = None  # targets belong to a MOVE of the operational arm
+            self.driven_since_tick = None  # and so does a press to escalate
         if new is State.OPERATIONAL and old in (State.DISABLED, State.HOLD):
             self.q_ref = self.q.copy()
             self.traj.stop_at(self.q_ref)
@@ -665,15 +670,30 @@ class Firmware:
         return det
 
     def _escalate(self) -> None:
-        """A contact that persists while a move keeps pushing into it is a collision: a slow impact on a
+        """A contact that a move drove the arm into, and that persists, is a collision: a slow impact on a
         proximal link may never pass a collision threshold, and the arm would press on (measured: a hand
-        pushed with 30 N to the end of the run). A contact while the arm stands still (a person leaning on
-        it) stays a contact."""
-        if not self.contact_flag or self.sm.state is not State.CONTACT or self.collision_latched_mask:
-            return  # the common case, every tick: nothing to escalate
+        pushed with 30 N to the end of the run). The episode is counted from the first tick a move drove
+        the arm while a contact was seen, and it survives the move's end and the deceleration's raised
+        thresholds (a press above the constant-velocity contact thresholds before, during and after the
+        deceleration is one press), until every residual has stayed below those thresholds for
+        contact_escalation_s. A contact
+        while the arm stands still (someone leaning on it) is never driven: it stays a contact."""
         esc = self.pv["contact_escalation_s"]
-        if (esc > 0 and (self.tick - self.contact_since_tick) * self.dt >= esc and self.traj.active
-                and float(np.max(np.abs(self.dq_ref))) > MOVING_RAD_S):
+        if self.contact_flag:
+            self.contact_seen_tick = self.tick
+            if (self.driven_since_tick is None and self.traj.active
+                    and float(np.max(np.abs(self.dq_ref))) > MOVING_RAD_S):
+                self.driven_since_tick = self.tick
+        elif self.driven_since_tick is not None:
+            if np.any(np.abs(self.r) > self._pj("contact_nominal_Nm")):
+                self.contact_seen_tick = self.tick  # still pressing, under the raised (accelerating) thresholds
+            elif (self.tick - self.contact_seen_tick) * self.dt >= esc:
+                self.driven_since_tick = None  # the episode is over: quiet for as long as it may last
+        if (self.driven_since_tick is None or not self.contact_flag or esc <= 0
+                or self.sm.state is not State.CONTACT or self.collision_latched_mask):
+            return  # the common case, every tick: nothing to escalate
+        if (self.tick - self.driven_since_tick) * self.dt >= esc:
+            self.driven_since_tick = None
             self.counters["contact_escalations"] += 1
             self.collision_latched_mask = 1 << (self.contact_joint - 1)
             self.collision_joint = self.contact_joint

@@ -11,7 +11,8 @@ Sources of defaults:
 - Collision thresholds per joint {20,20,18,18,16,14,12} Nm (accelerating) are
   libfranka's example setCollisionBehavior values; the constant-velocity
   (nominal) upper thresholds are half of those, following the example's
-  20 Nm / 10 Nm split. Contact (lower) thresholds are half the upper ones.
+  20 Nm / 10 Nm split. Contact (lower) thresholds are half the upper ones,
+  except joint 1's (3.5 / 7 Nm): measured from free motion, see docs/FIRMWARE.md.
 - Joint PD gains {600,600,600,600,250,150,50} Nm/rad and {50,50,50,50,30,25,15}
   Nm s/rad are libfranka's joint impedance example gains.
 - Torque limits {87,87,87,87,12,12,12} Nm and velocity limits
@@ -91,13 +92,17 @@ def _per_joint(name, base, unit, defaults, lo, hi, write, doc, kind=Kind.FLOAT):
 
 NO = Write.NOT_OPERATIONAL
 FRANKA_COLLISION_ACCEL_NM = (20, 20, 18, 18, 16, 14, 12)
+# contact (lower) thresholds: half the collision ones, except joint 1, whose axis is vertical on the arms
+# this table is for: no gravity or mass error loads it, and its free-motion residual is the smallest of the
+# large joints (docs/FIRMWARE.md), so it can see a press on the upper arm that stays below 5 Nm
+CONTACT_ACCEL_NM = (7.0,) + tuple(t / 2 for t in FRANKA_COLLISION_ACCEL_NM[1:])
 
 # --- observer and detection (safety: not while operational)
 _per_joint("k_obs_1_s", 0x0100, "1/s", 100.0, 1.0, 500.0, NO,
            "Momentum-observer gain K_O: residual r follows tau_ext through K_O/(s+K_O).")
-_per_joint("contact_accel_Nm", 0x0110, "Nm", [t / 2 for t in FRANKA_COLLISION_ACCEL_NM], 0.1, 300.0, NO,
+_per_joint("contact_accel_Nm", 0x0110, "Nm", CONTACT_ACCEL_NM, 0.1, 300.0, NO,
            "Lower (contact) residual threshold while the trajectory accelerates.")
-_per_joint("contact_nominal_Nm", 0x0120, "Nm", [t / 4 for t in FRANKA_COLLISION_ACCEL_NM], 0.1, 300.0, NO,
+_per_joint("contact_nominal_Nm", 0x0120, "Nm", [t / 2 for t in CONTACT_ACCEL_NM], 0.1, 300.0, NO,
            "Lower (contact) residual threshold at constant velocity or standstill.")
 _per_joint("collision_accel_Nm", 0x0130, "Nm", FRANKA_COLLISION_ACCEL_NM, 0.1, 300.0, NO,
            "Upper (collision) residual threshold while the trajectory accelerates.")

@@ -139,7 +139,7 @@ encoder_noise_counts = 0.3
 name = "press"
 shape = "step"
 start_s = 1.2
-amplitude = 7.5    # Nm on joint 1: between its contact (5 Nm) and collision (10 Nm) thresholds
+amplitude = 7.5    # Nm on joint 1: between its contact (3.5 Nm) and collision (10 Nm) thresholds
 joint = 1
 [[command]]
 t_s = 0.05
@@ -153,7 +153,7 @@ duration_s = 2.5
 
 
 def test_a_contact_that_persists_while_the_arm_moves_into_it_escalates_to_a_collision_reaction():
-    """GIVEN a steady 7.5 Nm external torque on joint 1 (contact level: above its 5 Nm contact threshold,
+    """GIVEN a steady 7.5 Nm external torque on joint 1 (contact level: above its 3.5 Nm contact threshold,
     below the 10 Nm collision threshold) that starts in the middle of a slow move WHEN the move keeps driving
     the arm into it THEN the contact is declared, and after contact_escalation_s (0.25 s by default, to the
     tick) a collision on joint 1 follows with the strategy's reaction; with escalation off the arm presses on
@@ -170,6 +170,31 @@ def test_a_contact_that_persists_while_the_arm_moves_into_it_escalates_to_a_coll
     assert "collision" not in [d["kind"] for d in off.detections] and "REACTION" not in [s for _, s in off.reflex]
     still = run_scenario(scenario.parse(ESCALATION.format(target=0)))
     assert [d["kind"] for d in still.detections] == ["contact"] and still.reflex[-1][1] == "CONTACT"
+
+
+def test_a_driven_press_ends_when_the_residuals_stay_quiet_and_a_later_contact_at_standstill_stays_a_contact():
+    """GIVEN a 0.1 s push of 7.5 Nm on joint 1 in the middle of a slow move (a driven contact, too short to
+    escalate) and, after the move has ended, a steady 7.5 Nm push on the standing arm WHEN the residuals
+    were below the contact thresholds for longer than contact_escalation_s between the two THEN the first
+    episode is over: the second push is a contact that nobody drove into and it is never escalated; and
+    WHEN a steady push starts in the move's last 0.15 s THEN it escalates 0.25 s after its contact, when the
+    move is over (the press outlasts the move that drove into it)."""
+    from hil_sim.run import run_scenario
+    text = ESCALATION.format(target=60).replace("duration_s = 2.0", "duration_s = 3.6").replace(
+        'shape = "step"\nstart_s = 1.2', 'shape = "pulse"\nstart_s = 1.2\nduration_s = 0.1')
+    later = text + '[[force]]\nname = "lean"\nshape = "step"\nstart_s = 3.0\namplitude = 7.5\njoint = 1\n'
+    res = run_scenario(scenario.parse(later))
+    assert [d["kind"] for d in res.detections] == ["contact", "contact"], res.detections
+    assert 1.2 < res.detections[0]["t_s"] < 1.25 and 3.0 < res.detections[1]["t_s"] < 3.05
+    assert res.internal["contact_escalations"] == 0 and res.reflex[-1][1] == "CONTACT"
+    # a push that starts in the move's last 0.15 s: driven, and escalated after the move has ended
+    end = text.replace('shape = "pulse"\nstart_s = 1.2\nduration_s = 0.1', 'shape = "step"\nstart_s = 2.55')
+    res = run_scenario(scenario.parse(end))
+    # the contact flickers while the move decelerates (its thresholds step up); one press all the same
+    contact_t = res.detections[0]["t_s"]
+    (collision_t,) = [d["t_s"] for d in res.detections if d["kind"] == "collision"]
+    assert 2.55 < contact_t < 2.6 and collision_t - contact_t == pytest.approx(0.25, abs=1e-9)
+    assert collision_t > 2.7 + 0.01 and res.internal["contact_escalations"] == 1  # the move ended at 2.7 s
 
 
 CARTESIAN = {"cart_contact_force_N": "12", "cart_collision_force_N": "24", "cart_contact_moment_Nm": "2",

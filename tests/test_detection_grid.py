@@ -35,7 +35,7 @@ def hand_impact(link: int, offset_m: list[float], speed_m_s: float, seed: int = 
 
 
 REACTS = [(7, [0.04, 0.0, 0.1], 0.3), (7, [0.04, 0.0, 0.1], 0.6), (5, [0.0, 0.0, 0.1], 0.3), (5, [0.0, 0.0, 0.1], 0.6)]
-REACTION_BOUND_S = 0.4  # measured 2026-12-16: 0.001 to 0.339 s from onset (link 7 at 0.3 m/s the slowest)
+REACTION_BOUND_S = 0.4  # measured 2026-12-16: 0.006 to 0.255 s from onset (link 7 at 0.3 m/s, escalated, the slowest)
 
 
 @pytest.mark.parametrize("link, offset_m, speed", REACTS)
@@ -48,18 +48,35 @@ def test_a_hand_met_on_the_distal_links_ends_in_a_reaction(link, offset_m, speed
     assert res.verdict()["ok"]
 
 
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-16: on links 3, 4 and 6 at 0.3 m/s the hand's sustained "
-                   "press after the impact's peak (22 N on link 3, 16 N on link 4, 20 N on link 6) gives joint "
-                   "torques below the contact thresholds (on link 3: 4.9 Nm on joint 1, whose threshold is 5 Nm), "
-                   "so no contact-level detection lasts for escalation to act on: link 4 is never detected at all, "
-                   "links 3 and 6 only as brief contacts, and the arm presses on to the end of the run. Needs thresholds at the contact (Cartesian or "
-                   "identification, issues 17 and 20) or thresholds tuned from free-motion data (issue 18).")
-@pytest.mark.parametrize("link, offset_m", [(3, [0.0, 0.0, 0.0]), (4, [0.0, 0.0, 0.0]), (6, [0.0, 0.0, 0.0])])
-def test_a_hand_met_on_a_proximal_link_at_0_3_m_s_ends_in_a_reaction(link, offset_m):
-    res = hand_impact(link, offset_m, 0.3)
+PROXIMAL_REACTION_BOUND_S = 0.6  # measured 2026-12-16: 0.553 and 0.558 s from onset (links 6 and 3; seeds 1 to 3 alike)
+
+
+@pytest.mark.parametrize("link, speed", [(3, 0.3), (6, 0.3)])
+def test_a_hand_pressed_by_a_proximal_link_ends_in_a_reaction_by_escalation(link, speed):
+    """The press after such an impact stays under the collision thresholds: the firmware declares a contact
+    while the move drives the arm into the hand, the thresholds step up while the move decelerates and the
+    contact drops, and when the move has ended the press is declared again and escalated (contact_escalation_s
+    counted from the first driven contact). Link 3's press (about 4.2 Nm on joint 1) needs joint 1's contact
+    threshold of 3.5 Nm; link 6's (7.3 Nm on joint 3) needs the escalation to outlast the move's end."""
+    res = hand_impact(link, [0.0, 0.0, 0.0], speed)
+    (c,) = res.contacts
+    assert c.speed_at_onset_m_s == pytest.approx(speed, rel=0.1)
+    reactions = [t for t, s in res.reflex if s == "REACTION" and t >= c.onset_s]
+    assert reactions and 0.25 < reactions[0] - c.onset_s <= PROXIMAL_REACTION_BOUND_S, (res.detections, res.reflex)
+    assert res.internal["contact_escalations"] == 1 and res.verdict()["ok"]
+
+
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-16: a hand met at 0.3 m/s by the elbow (link 4's frame "
+                   "origin; the rest of link 4 folds back towards the base axis in this pose) is pressed with 16 N, "
+                   "which gives r = [2.3, 2.3, 1.2] Nm on joints 1 to 3; free motion with a 5 % model error alone "
+                   "gives up to [1.6, 2.4, 1.8] Nm (12 runs), so no joint threshold with a margin sees the press "
+                   "and nothing is declared. Needs thresholds at the contact point (identification, issue 20) or a "
+                   "smaller model error in the residual (issue 19).")
+def test_a_hand_met_by_the_elbow_at_0_3_m_s_ends_in_a_reaction():
+    res = hand_impact(4, [0.0, 0.0, 0.0], 0.3)
     (c,) = res.contacts
     reactions = [t for t, s in res.reflex if s == "REACTION" and t >= c.onset_s]
-    assert reactions and reactions[0] - c.onset_s <= REACTION_BOUND_S, (res.detections, res.reflex)
+    assert reactions and reactions[0] - c.onset_s <= PROXIMAL_REACTION_BOUND_S, (res.detections, res.reflex)
 
 
 @pytest.mark.parametrize("name", ["free_motion", "model_error"])
