@@ -820,6 +820,7 @@ class TimedBus:
                 self._cyc[fid] = 1
         self._wat = np.zeros(N_STD_IDS, dtype=np.uint8)
         self._pyn = np.zeros(N_STD_IDS, dtype=np.uint8)
+        self._python_ids: set[int] = set()
         self._pyn_dirty = False
         # statistics
         self.load = CycleLoad(cycle_s)
@@ -959,6 +960,10 @@ class TimedBus:
             for fid in n.accept:
                 if 0 <= fid < N_STD_IDS:
                     pyn[fid] = 1
+        # what Python nodes and taps see, watchers aside (sole_watcher)
+        self._python_ids = set(np.flatnonzero(pyn).tolist())
+        for ids in self._tap_ids:
+            self._python_ids.update(ids or ())
         for fid in self._watched_ids:
             if 0 <= fid < N_STD_IDS:
                 pyn[fid] = 1
@@ -1082,8 +1087,29 @@ class TimedBus:
         self.late_by_id[frame_id] += 1
 
     # ---- time
-    def run_until(self, t_end: float) -> None:
-        """Arbitrate, transmit and deliver every frame that starts before t_end."""
+    def run_arrays(self) -> tuple:
+        """bus_run's arrays after its first three arguments (current: the pending table grows)."""
+        ld = self.load
+        return (self._pi, self._pf, self._pdata, self._ni, self._nf, self._bs, self._bi, self._bab, self._bab_t,
+                self._tpl_i, self._tpl_data, self._ev, self._evt, ld.ring_v, ld.ring_k, ld.tot, ld.cycle_s, self._cnt,
+                self._latmax, self._acc, self._pyn, self._rbi, self._rbt, self._rbd, self._lgi, self._lgt, self._lgd)
+
+    @property
+    def row_queue_arrays(self) -> tuple:
+        """enqueue_rows's bus arrays after the pending table's: overwrite counts, cyclic and watched IDs."""
+        return self._ovw, self._cyc, self._wat
+
+    def sole_watcher(self, frame_id: int) -> bool:
+        """True when the one consumer of this standard ID's deliveries on the Python side is its one
+        watcher (no tap, Python node or fault rule sees it): a compiled run may then act on it itself."""
+        if self._pyn_dirty:
+            self._update_python_wants()
+        return (not self.rules and not self._bi[B_TAPS] and frame_id not in self._python_ids
+                and len(self.watchers.get(frame_id, ())) == 1)
+
+    def run_until(self, t_end: float, run: Callable | None = None) -> None:
+        """Arbitrate, transmit and deliver every frame that starts before t_end. run: bus_run's stand-in
+        for a run that needs no fault rule's decision, called with t_end (kernels.bus_run_sampling)."""
         if len(self.babblers) != self._bab_synced:
             self._sync_babblers()
         if self._pyn_dirty:
@@ -1092,10 +1118,14 @@ class TimedBus:
         decision = False
         ld = self.load
         while True:
-            status = bus_run(t_end, need, decision, self._pi, self._pf, self._pdata, self._ni, self._nf,
+            if run is not None and not need:
+                status = run(t_end)
+            else:
+                status = bus_run(t_end, need, decision, self._pi, self._pf, self._pdata, self._ni, self._nf,
                              self._bs, self._bi, self._bab, self._bab_t, self._tpl_i, self._tpl_data,
                              self._ev, self._evt, ld.ring_v, ld.ring_k, ld.tot, ld.cycle_s, self._cnt, self._latmax,
-                             self._acc, self._pyn, self._rbi, self._rbt, self._rbd, self._lgi, self._lgt, self._lgd)
+                                 self._acc, self._pyn, self._rbi, self._rbt, self._rbd, self._lgi, self._lgt,
+                                 self._lgd)
             watched = self._handle_events() if self._bi[B_NEV] else None
             if self._bi[B_NLOG]:
                 count = int(self._bi[B_NLOG])

@@ -86,12 +86,19 @@ class _NormalBlocks:
         self._k = 0
 
     def next(self) -> np.ndarray:
+        row = self.peek()
+        self._k += 1
+        return row
+
+    def peek(self) -> np.ndarray:
+        """The next call's draws, not yet taken (advance() takes them)."""
         if self._k >= len(self._buf):
             self._buf = self.rng.standard_normal((self.BLOCK, self.width))
             self._k = 0
-        row = self._buf[self._k]
+        return self._buf[self._k]
+
+    def advance(self) -> None:
         self._k += 1
-        return row
 
 
 class _Int:
@@ -264,14 +271,38 @@ class JointElectronics:
                dtheta_rad_s: np.ndarray) -> tuple[int, bool]:
         """Sample at SYNC into frame rows: (rows written to frame_rows, with the aux frames). The rows are
         JOINT_SENSORS_1..n, or with aux each joint's JOINT_SENSORS_j then JOINT_AUX_j (frame_ids)."""
-        self.sync_count += 1
-        send_aux = bool(self.s.aux_period_ticks) and (self.sync_count - 1) % self.s.aux_period_ticks == 0
-        enc = self._enc_noise.next() if self.s.encoder_noise_counts > 0 else self._no_noise
-        sg = self._sg_noise.next() if send_aux and self.s.sg_noise_counts > 0 else self._no_noise
-        rows = kn.sample_frames(q_rad, theta_rad, dq_rad_s, dtheta_rad_s, self._ec, self._es, self._ei, self._ef,
-                                enc, sg, send_aux, self._sens_li, self._sens_lf, self._aux_li, self._aux_lf,
-                                self._crc_sens, self._crc_aux, self._phys, self._out)
+        enc, sg, send_aux = self.sample_inputs()
+        self.commit_sample(send_aux)
+        rows = kn.sample_frames(q_rad, theta_rad, dq_rad_s, dtheta_rad_s, *self.module_arrays, enc, sg, send_aux,
+                                *self.pack_arrays)
         return rows, send_aux
+
+    def sample_inputs(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The next sample's encoder and gauge noise draws and whether it sends the aux frames, not yet
+        taken: commit_sample takes them once the sample is made (a compiled bus run samples at SYNC itself,
+        kernels.bus_run_sampling, and may not reach the SYNC)."""
+        send_aux = bool(self.s.aux_period_ticks) and self.sync_count % self.s.aux_period_ticks == 0
+        enc = self._enc_noise.peek() if self.s.encoder_noise_counts > 0 else self._no_noise
+        sg = self._sg_noise.peek() if send_aux and self.s.sg_noise_counts > 0 else self._no_noise
+        return enc, sg, send_aux
+
+    def commit_sample(self, send_aux: bool) -> None:
+        self.sync_count += 1
+        if self.s.encoder_noise_counts > 0:
+            self._enc_noise.advance()
+        if send_aux and self.s.sg_noise_counts > 0:
+            self._sg_noise.advance()
+
+    @property
+    def module_arrays(self) -> tuple:
+        """The modules' state arrays, as kernels.sample_frames takes them after the plant's state."""
+        return self._ec, self._es, self._ei, self._ef
+
+    @property
+    def pack_arrays(self) -> tuple:
+        """The frame layouts, E2E states and output rows, as kernels.sample_frames takes them last."""
+        return (self._sens_li, self._sens_lf, self._aux_li, self._aux_lf, self._crc_sens, self._crc_aux, self._phys,
+                self._out)
 
     @property
     def frame_rows(self) -> np.ndarray:

@@ -30,6 +30,8 @@ from arm_description.jit import njit
 from joint_firmware import e2e, wire
 from joint_firmware.kernels import FD_JOINTS
 
+from . import canbus as cb
+
 # pj columns
 K_, D_, B_, FVL, FCL, FVM, FCM, QMIN, QMAX = range(9)
 PJ_COLS = 9
@@ -349,6 +351,45 @@ def sample_frames(q, theta, dq, dtheta, ec, es, ei, ef, enc_noise, sg_noise, sen
             wire.pack(aux_li, aux_lf, 8, True, crc_aux[j], phys, out[rows])
             rows += 1
     return rows
+
+
+@njit
+def bus_run_sampling(t_end, sync_id, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data, ev, evt, ld_v,
+                     ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd, ovw, cyc, wat,
+                     q, theta, dq, dtheta, ec, es, ei, ef, enc_noise, sg_noise, send_aux, sens_li, sens_lf, aux_li,
+                     aux_lf, crc_sens, crc_aux, phys, out, nodes, fids, fd, brs, lens, lag, t_rows, sampled):
+    """canbus.bus_run with the joint modules' sampling at SYNC done inside, as the loop's SYNC watcher does
+    it from Python (JointElectronics.sample, then the frames queued at their nodes, each ready its
+    sample-to-send lag after the SYNC's reception): one call instead of a return to Python at the SYNC.
+
+    Only a run that stops at the delivery of the SYNC alone (the one event, sync_id, standard) is continued
+    here, and only once (sampled[0] is set, sampled[1] the SYNC's reception time); anything else, a SYNC
+    delivered with other events or with too few free slots left, returns as bus_run returned it, for the
+    Python side to handle as always. The caller only takes this path when nothing but the loop watches the
+    SYNC and no fault rule needs a decision."""
+    count = fids.shape[0]
+    while True:
+        status = cb.bus_run(t_end, False, False, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data, ev,
+                            evt, ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd)
+        if (status != cb.RUN_WATCH or sampled[0] != 0.0 or bi[cb.B_NEV] != 1 or ev[0, cb.EV_KIND] != cb.EV_DELIVER
+                or ev[0, cb.EV_FID] != sync_id or (ev[0, cb.EV_FLAGS] & cb.EF_EXT) != 0):
+            return status
+        free = 0
+        for s in range(pi.shape[0]):
+            if pi[s, cb.P_STATE] == cb.FREE:
+                free += 1
+        if free < count:
+            return status  # the Python side grows the table
+        slot = ev[0, cb.EV_A]
+        pi[slot, cb.P_STATE] = cb.RESERVED if pi[slot, cb.P_BABBLE] >= 0 else cb.FREE  # the watcher's copy: done
+        t_rx = evt[0, 0]
+        bi[cb.B_NEV] = 0
+        sample_frames(q, theta, dq, dtheta, ec, es, ei, ef, enc_noise, sg_noise, send_aux, sens_li, sens_lf, aux_li,
+                      aux_lf, crc_sens, crc_aux, phys, out)
+        for r in range(count):
+            t_rows[r] = t_rx + lag[r]
+        cb.enqueue_rows(pi, pf, pdata, ni, bi, ovw, cyc, wat, 0, count, nodes, fids, fd, brs, lens, out, t_rows)
+        sampled[0], sampled[1] = 1.0, t_rx
 
 
 @njit

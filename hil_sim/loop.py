@@ -34,6 +34,7 @@ from joint_firmware.core import Firmware
 from joint_firmware import protocol
 
 from . import canbus
+from . import kernels as hk
 from .canbus import NodeConfig, TimedBus
 from .electronics import JointElectronics
 from .errors import ConfigError
@@ -246,6 +247,8 @@ class Loop:
             self._sample_rows[aux] = (len(ids), nodes, np.array(ids, dtype=np.int64), fd, fd,
                                       np.full(len(ids), elec.frame_rows.shape[1], dtype=np.int64), lag)
         self._sample_t = np.zeros(2 * n)
+        self._sampled = np.zeros(2)  # bus_run_sampling's [sampled, SYNC reception time]
+        self._sample_args = (elec.module_arrays, elec.pack_arrays, bus.row_queue_arrays)
         self._tx_nodes = np.full(len(self.fw.tx_ids), self._ctl, dtype=np.int64)
         one_fd = np.full(1, 1 if self.fw.fd_bus else 0, dtype=np.uint8)  # SYNC goes as the controller's frames go
         self._sync_send = (np.full(1, self._ctl, dtype=np.int64), np.full(1, SYNC_ID, dtype=np.int64), one_fd, one_fd,
@@ -277,6 +280,29 @@ class Loop:
         for m in frames:
             node = self._sender[m.arbitration_id]
             self.bus.send(node, m, t_rx + self.cfg[int(node[5:])].sample_to_send_s)
+
+    def _run_sampling(self, t_step: float) -> None:
+        """The cycle's first window with the modules' SYNC sampling compiled into the bus run
+        (kernels.bus_run_sampling); what it cannot do there (the SYNC with other events), _on_sync does."""
+        bus, elec, p = self.bus, self.elec, self.plant
+        enc, sg, aux = elec.sample_inputs()
+        _, nodes, ids, fd, brs, lens, lag = self._sample_rows[aux]
+        (ec, es, ei, ef), pack, (ovw, cyc, wat) = self._sample_args
+        sampled = self._sampled
+        sampled[0] = 0.0
+        q, theta, dq, dtheta = p.q, p.theta, p.dq, p.dtheta
+
+        def run(t_end: float) -> int:
+            if self.sync_rx_s is not None:
+                sampled[0] = 1.0  # _on_sync sampled already: the rest of the window is a plain run
+            return hk.bus_run_sampling(t_end, SYNC_ID, *bus.run_arrays(), ovw, cyc, wat, q, theta, dq, dtheta, ec,
+                                       es, ei, ef, enc, sg, aux, *pack, nodes, ids, fd, brs, lens, lag,
+                                       self._sample_t, sampled)
+
+        bus.run_until(t_step, run)
+        if sampled[0] and self.sync_rx_s is None:
+            elec.commit_sample(aux)
+            self.sync_rx_s = float(sampled[1])
 
     def _controller_rx(self) -> tuple[list[can.Message], list[can.Message]]:
         """(frames for this step, late ones): on a timed bus a sensor frame received outside this
@@ -371,7 +397,10 @@ class Loop:
         for m in self.host.due(t0):
             bus.send(NODE_HOST, m, t0)
         t_step = t0 + (self.fw.pv["sensor_deadline_us"] * 1e-6 if self.timed else 0.0)
-        bus.run_until(t_step)
+        if rows and bus.sole_watcher(SYNC_ID):
+            self._run_sampling(t_step)
+        else:
+            bus.run_until(t_step)
         t_tx = t_step + self.ctrl_cfg.compute_s if self.timed else t0
         if rows:
             self._step_rows(k, t_tx)

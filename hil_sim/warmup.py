@@ -90,12 +90,22 @@ def warm_bus() -> None:
     CycleLoad(1e-3).add_demand(0.0, 1e-4)
 
 
+def warm_loop() -> None:
+    """Two cycles of a 1-DoF loop on the timed bus: the kernels that join the participants (the modules'
+    SYNC sampling inside the bus run), called with the types a real run gives them."""
+    from . import scenario
+    from .loop import Loop
+
+    Loop(scenario.parse('robot = "sea1"\nduration_s = 0.002\n[bus]\nmodel = "timed"\n')).run()
+
+
 def warm_all() -> None:
     from joint_firmware.warmup import warm_firmware
     warm_firmware()
     warm_plant()
     warm_electronics()
     warm_bus()
+    warm_loop()  # last: what it joins is compiled (or loaded) by then
 
 
 def _warm_here() -> None:

@@ -287,6 +287,34 @@ def test_the_row_tap_records_the_same_bytes_as_a_tap_of_messages(tmp_path):
     assert (tmp_path / "rows.mcap").read_bytes() == (tmp_path / "msgs.mcap").read_bytes()
 
 
+@pytest.mark.parametrize("name", ["hand_impact", "bus_classic_overload"])
+def test_sampling_at_sync_inside_the_compiled_bus_run_sends_what_the_python_watcher_sends(tmp_path, name):
+    """The modules sample at SYNC inside the compiled bus run (kernels.bus_run_sampling) when nothing but
+    the loop watches the SYNC; a tap on the SYNC sends each SYNC to Python, where the loop's watcher
+    samples. The same scenario both ways: every frame (ID, payload, time) the same, and the compiled path
+    taken at every tick of the first run and never in the second."""
+    from hil_sim.loop import Loop, SYNC_ID
+    from hil_sim.recorder import McapRecorder
+    runs = []
+    for via_python in (False, True):
+        sc = scenario.load(name, {"duration_s": "0.5"})
+        loop = Loop(sc)
+        rec = McapRecorder(tmp_path / f"{via_python}.mcap", sc.robot.n, sc.firmware_params)
+        loop.bus.add_row_tap(rec.frame_rows)
+        if via_python:
+            loop.bus.add_tap(lambda m, s: None, frozenset({SYNC_ID}))
+        compiled = 0
+        for _ in range(int(round(sc.duration_s / sc.dt_s))):
+            loop.tick()
+            compiled += int(loop._sampled[0])
+            loop._sampled[0] = 0.0
+        rec.close()
+        runs.append((compiled, loop.k, (tmp_path / f"{via_python}.mcap").read_bytes()))
+    (fast, ticks, a), (slow, _, b) = runs
+    assert fast == ticks == 500 and slow == 0
+    assert len(a) > 100_000 and a == b
+
+
 def test_a_recording_that_cannot_be_opened_fails_at_once_with_the_path_named(tmp_path):
     from hil_sim.recorder import RecorderProcess
     with pytest.raises(OSError) as e:
