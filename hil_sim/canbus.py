@@ -1110,40 +1110,47 @@ class TimedBus:
     def run_until(self, t_end: float, run: Callable | None = None) -> None:
         """Arbitrate, transmit and deliver every frame that starts before t_end. run: bus_run's stand-in
         for a run that needs no fault rule's decision, called with t_end (kernels.bus_run_sampling)."""
-        if len(self.babblers) != self._bab_synced:
-            self._sync_babblers()
-        if self._pyn_dirty:
-            self._update_python_wants()
+        self.prepare_run()
         need = any(r.action == "corrupt" for r in self.rules)
         decision = False
-        ld = self.load
         while True:
             if run is not None and not need:
                 status = run(t_end)
             else:
-                status = bus_run(t_end, need, decision, self._pi, self._pf, self._pdata, self._ni, self._nf,
-                             self._bs, self._bi, self._bab, self._bab_t, self._tpl_i, self._tpl_data,
-                             self._ev, self._evt, ld.ring_v, ld.ring_k, ld.tot, ld.cycle_s, self._cnt, self._latmax,
-                                 self._acc, self._pyn, self._rbi, self._rbt, self._rbd, self._lgi, self._lgt,
-                                 self._lgd)
-            watched = self._handle_events() if self._bi[B_NEV] else None
-            if self._bi[B_NLOG]:
-                count = int(self._bi[B_NLOG])
-                self._bi[B_NLOG] = 0
-                for tap in self.row_taps:
-                    tap(count, self._lgi, self._lgt, self._lgd)
-            if status == RUN_DONE:
+                status = bus_run(t_end, need, decision, *self.run_arrays())
+            done, decision = self.after_run(status)
+            if done:
                 return
-            decision = False
-            if status == RUN_WATCH:
-                slot, eof = watched
-                self._run_watchers(self._take(slot), eof)
-            elif status == RUN_DECIDE:
-                slot = int(self._bi[B_PICK])
-                msg = self._message(slot)
-                sender = self._node_list[int(self._pi[slot, P_NODE])].name
-                start = float(self._bs[B_PICK_START])
-                decision = any(r.action == "corrupt" and r.fires(msg, sender, start) for r in self.rules)
+
+    def prepare_run(self) -> None:
+        """What a run of the kernel needs first: babblers added and the Python side's wants up to date."""
+        if len(self.babblers) != self._bab_synced:
+            self._sync_babblers()
+        if self._pyn_dirty:
+            self._update_python_wants()
+
+    def after_run(self, status: int) -> tuple[bool, bool]:
+        """The Python side of one kernel run that returned status: its events (statistics, Python inboxes,
+        taps), its frame log to the row taps, a watched delivery's watchers, a fault rule's decision.
+        Returns (the window is done, the decision to resume with)."""
+        watched = self._handle_events() if self._bi[B_NEV] else None
+        if self._bi[B_NLOG]:
+            count = int(self._bi[B_NLOG])
+            self._bi[B_NLOG] = 0
+            for tap in self.row_taps:
+                tap(count, self._lgi, self._lgt, self._lgd)
+        if status == RUN_DONE:
+            return True, False
+        if status == RUN_WATCH:
+            slot, eof = watched
+            self._run_watchers(self._take(slot), eof)
+        elif status == RUN_DECIDE:
+            slot = int(self._bi[B_PICK])
+            msg = self._message(slot)
+            sender = self._node_list[int(self._pi[slot, P_NODE])].name
+            start = float(self._bs[B_PICK_START])
+            return False, any(r.action == "corrupt" and r.fires(msg, sender, start) for r in self.rules)
+        return False, False
 
     def _run_watchers(self, msg: can.Message, eof: float) -> None:
         for cb in self.watchers.get(msg.arbitration_id, ()):

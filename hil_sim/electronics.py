@@ -38,6 +38,8 @@ from joint_firmware.e2e import E2eMonitor, E2eResult, monitor_bank
 
 from . import kernels as kn
 
+N_STD_IDS = 1 << 11  # the standard (11-bit) CAN identifiers
+
 from arm_description import Robot
 
 MOTOR_COUNTS_MODULO = protocol.MOTOR_COUNTS_MODULO
@@ -234,14 +236,35 @@ class JointElectronics:
         # the command decoders (kernels.receive_command): one layout per family, the CRC start per ID
         cmd = [wire.Layout.of(c.name, fk.CMD_TX) for c in self.cmd_codecs]
         self._cmd_li, self._cmd_lf, self._cmd_len = cmd[0].li, cmd[0].lf, cmd[0].length
-        self._cmd_crc = [x.crc_state for x in cmd]
+        self._cmd_crc = np.array([x.crc_state for x in cmd], dtype=np.int64)
         fd = wire.Layout.of("JOINT_CMD_FD", fk.CMD_FD_TX)
         self._fd = (fd.li, fd.lf, fd.length, fd.crc_state)
         self.fd_id = fd.frame_id
         self._cmd_phys = np.zeros(len(fk.CMD_FD_TX))
         self._cmd_results = np.zeros(n, dtype=np.int64)
+        self._rejected = np.zeros(len(E2eResult), dtype=np.int64)  # command frames rejected, by E2E outcome
+        # a module's command ID -> its index (-1: not a module's own command), for the compiled cycle end
+        self._cmd_joint = np.full(N_STD_IDS, -1, dtype=np.int64)
+        for fid, j in self.cmd_ids.items():
+            self._cmd_joint[fid] = j
         self.sync_count = 0
-        self.frames_rejected = {r: 0 for r in E2eResult}
+
+    @property
+    def frames_rejected(self) -> dict[E2eResult, int]:
+        """Command frames the modules rejected, by E2E outcome (one per module a frame addressed)."""
+        return {r: int(self._rejected[r]) for r in E2eResult}
+
+    @property
+    def command_arrays(self) -> tuple:
+        """kernels.cycle_end's command decoding: module per command ID, the classic and FD layouts, the E2E
+        monitors, the modules' state, the overtemperature limit and the decoding's scratch and counts."""
+        return (self._cmd_joint, self._cmd_li, self._cmd_lf, self._cmd_len, self._cmd_crc, *self._fd, self._cmd_mon,
+                self._ei, self._ef, float(self.s.overtemp_C), self._cmd_phys, self._cmd_results, self._rejected)
+
+    @property
+    def cycle_arrays(self) -> tuple:
+        """kernels.end_cycle's arrays after (dt_s, act_s), its outputs (torques, brakes) last."""
+        return self._ec, self._es, self._ei, self._ef, self._tau, self._brake
 
     def _refresh_settings(self) -> None:
         """The settings as the kernels read them (taken at construction)."""
@@ -342,10 +365,7 @@ class JointElectronics:
         if not isinstance(data, np.ndarray):
             data = np.frombuffer(bytearray(data), dtype=np.uint8)  # writable: one compiled signature with rows
         kn.receive_command(fd, data, len(data), joint, li, lf, length, crc_state, self._cmd_mon, self._ei, self._ef,
-                           float(self.s.overtemp_C), self._cmd_phys, self._cmd_results)
-        for r in self._cmd_results.tolist():
-            if r > 0 and r != E2eResult.OK_SOME_LOST:
-                self.frames_rejected[E2eResult(r)] += 1
+                           float(self.s.overtemp_C), self._cmd_phys, self._cmd_results, self._rejected)
 
     # ---- end of a cycle: command supervision and the driver's output
     def end_cycle(self, dt_s: float, act_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -355,5 +375,5 @@ class JointElectronics:
         applies it). The current loop's first-order lag starts there: the torque returned is the mean
         motor torque over [act_s, dt_s], which the plant applies from act_s on, and the current carried
         into the next cycle is the one reached at dt_s."""
-        kn.end_cycle(float(dt_s), float(act_s), self._ec, self._es, self._ei, self._ef, self._tau, self._brake)
+        kn.end_cycle(float(dt_s), float(act_s), *self.cycle_arrays)
         return self._tau.copy(), self._brake.copy()

@@ -417,12 +417,14 @@ def apply_command(ei, ef, j, tau_Nm, enable, brake, fault_reset, overtemp_C):
 
 
 @njit
-def receive_command(fd, data, n_bytes, joint, li, lf, length, crc_state, mon, ei, ef, overtemp_C, phys, results):
+def receive_command(fd, data, n_bytes, joint, li, lf, length, crc_state, mon, ei, ef, overtemp_C, phys, results,
+                    rejected):
     """One command frame reaching the modules: a JOINT_CMD_FD (fd; for every module when joint < 0, else
     for module `joint`), or module `joint`'s JOINT_CMD_j. Decoded once, judged by each module's own E2E
     monitor (row j of mon: a bad length or CRC is that module's rejected frame, its counter its own
     stream), applied where accepted, counted as dropped where not. results[j]: the E2E outcome per
-    addressed module, -1 for the others. Layouts: kernels.CMD_FD_TX and CMD_TX of joint_firmware."""
+    addressed module, -1 for the others; rejected[result] counts each module's rejected frame. Layouts:
+    kernels.CMD_FD_TX and CMD_TX of joint_firmware."""
     n = ei.shape[0]
     for j in range(n):
         results[j] = -1
@@ -430,13 +432,16 @@ def receive_command(fd, data, n_bytes, joint, li, lf, length, crc_state, mon, ei
     j0, j1 = (0, n) if joint < 0 else (joint, joint + 1)
     for j in range(j0, j1):
         if ok != wire.OK:
-            results[j] = e2e.monitor_report(mon, j, np.int64(e2e.R_CRC if ok == wire.BAD_CRC else e2e.R_LENGTH))
+            r = e2e.monitor_report(mon, j, np.int64(e2e.R_CRC if ok == wire.BAD_CRC else e2e.R_LENGTH))
+            results[j] = r
+            rejected[r] += 1
             ei[j, DROPPED] += 1
             continue
         alive = phys[li.shape[0] - 1]
         r = e2e.monitor_accept(mon, j, int(alive))
         results[j] = r
         if r != e2e.R_OK and r != e2e.R_OK_SOME_LOST:
+            rejected[r] += 1
             ei[j, DROPPED] += 1
             continue
         if fd:
@@ -445,6 +450,74 @@ def receive_command(fd, data, n_bytes, joint, li, lf, length, crc_state, mon, ei
                           overtemp_C)
         else:
             apply_command(ei, ef, j, phys[0], phys[1] != 0.0, phys[2] != 0.0, phys[3] != 0.0, overtemp_C)
+
+
+@njit
+def effective_delay(dt_s, delay_s, substeps):
+    """When into a tick of dt_s inputs given with delay_s take effect: the first substep boundary at or
+    after it (dt_s: the next tick)."""
+    if delay_s <= 0.0:
+        return 0.0
+    h = dt_s / substeps
+    return min(dt_s, math.ceil(delay_s / h - 1e-12 / h) * h)
+
+
+@njit
+def plant_inputs(u, sv, tau, brake, keep_brake, delay_s):
+    """New motor torques (and brakes, unless keep_brake) for the plant, taking effect delay_s into the next
+    tick (plant_tick rounds it up to a substep)."""
+    for j in range(tau.shape[0]):
+        u[2, j] = tau[j]
+        u[3, j] = u[1, j] if keep_brake else 1.0 - brake[j]
+    sv[PENDING] = 1.0
+    sv[DELAY] = delay_s if delay_s > 0.0 else 0.0
+
+
+@njit
+def cycle_end(t_end, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data, ev, evt, ld_v, ld_k, ld_tot,
+              cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd, idx, lag, t0, sync_id, fd_id, todo,
+              cmd_joint, cmd_li, cmd_lf, cmd_len, cmd_crc, fd_li, fd_lf, fd_len, fd_crc, mon, ei, ef, overtemp_C,
+              cphys, results, rejected, dt_s, ec, es, tau, brake, mi, mf, grav, pj, pc, ci, cf, fi, ff, x, u, sv,
+              t_s, substeps, ws, fr, vec, mat, sc, wn, wf, truth_F, truth_mag, tau_ext, done):
+    """The end of a cycle in one call: the bus to the cycle's end (canbus.bus_run), the commands each
+    module received (canbus.take_inboxes, receive_command: one FD frame that every module got is decoded
+    once), the modules' cycle (end_cycle, the current loops' lag from when the last command acts) and the
+    plant's tick with the new torques from then on (plant_inputs, plant_tick), as the loop does it from
+    Python. done[0] = 1 once it all ran; a bus run that stops short (a watched delivery, a full buffer)
+    returns its status at once, with nothing else done, for the Python side to go on as always."""
+    done[0] = 0
+    status = cb.bus_run(t_end, False, False, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data, ev, evt,
+                        ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd)
+    if status != cb.RUN_DONE:
+        return status
+    act, count, common = cb.take_inboxes(ni, idx, rbi, rbt, lag, t0, sync_id, fd_id, todo)
+    if not count:
+        act = 0.0
+    elif common:
+        node, i = idx[0], todo[0, 1]
+        receive_command(True, rbd[node, i], rbi[node, i, cb.RB_N], -1, fd_li, fd_lf, fd_len, fd_crc, mon, ei, ef,
+                        overtemp_C, cphys, results, rejected)
+    else:
+        for k in range(count):
+            p, i = todo[k, 0], todo[k, 1]
+            node = idx[p]
+            if rbi[node, i, cb.RB_EXT] != 0 or rbi[node, i, cb.RB_REMOTE] != 0:
+                continue
+            fid = rbi[node, i, cb.RB_FID]
+            j = cmd_joint[fid]
+            if j >= 0:
+                if j == p:
+                    receive_command(False, rbd[node, i], rbi[node, i, cb.RB_N], j, cmd_li, cmd_lf, cmd_len,
+                                    cmd_crc[j], mon, ei, ef, overtemp_C, cphys, results, rejected)
+            elif fid == fd_id:
+                receive_command(True, rbd[node, i], rbi[node, i, cb.RB_N], p, fd_li, fd_lf, fd_len, fd_crc, mon, ei,
+                                ef, overtemp_C, cphys, results, rejected)
+    end_cycle(dt_s, effective_delay(dt_s, act, substeps), ec, es, ei, ef, tau, brake)
+    plant_inputs(u, sv, tau, brake, False, act)
+    plant_tick(mi, mf, grav, pj, pc, ci, cf, fi, ff, x, u, sv, t_s, dt_s, substeps, ws, fr, vec, mat, sc, wn, wf,
+               truth_F, truth_mag, tau_ext)
+    done[0] = 1
+    return status
 
 
 @njit

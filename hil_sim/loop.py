@@ -223,6 +223,10 @@ class Loop:
             if self._rows:
                 self._setup_rows()
         self.bus.watch(SYNC_ID, self._on_sync)
+        # the timed bus's row path joins the participants in compiled calls (kernels.bus_run_sampling,
+        # kernels.cycle_end) where nothing on the Python side needs to see in between; False: each step
+        # from Python (the same kernels one by one: the tests compare the two)
+        self.compiled_joins = True
         self.k = 0
         self.sync_rx_s: float | None = None  # when this cycle's SYNC reached the joint modules
         self.late_frames = 0
@@ -248,6 +252,12 @@ class Loop:
                                       np.full(len(ids), elec.frame_rows.shape[1], dtype=np.int64), lag)
         self._sample_t = np.zeros(2 * n)
         self._sampled = np.zeros(2)  # bus_run_sampling's [sampled, SYNC reception time]
+        self._cycle_args = (self._joint_idx, self._joint_lag)
+        ec, es, _, _, tau, brake = elec.cycle_arrays  # the modules' ei, ef come with the command arrays
+        self._end_args = (ec, es, tau, brake)
+        self._cmd_args = elec.command_arrays  # fixed arrays, and the settings as taken at construction
+        self._plant_args = self.plant.tick_arrays
+        self._cycle_done = np.zeros(1, dtype=np.int64)
         self._sample_args = (elec.module_arrays, elec.pack_arrays, bus.row_queue_arrays)
         self._tx_nodes = np.full(len(self.fw.tx_ids), self._ctl, dtype=np.int64)
         one_fd = np.full(1, 1 if self.fw.fd_bus else 0, dtype=np.uint8)  # SYNC goes as the controller's frames go
@@ -397,7 +407,7 @@ class Loop:
         for m in self.host.due(t0):
             bus.send(NODE_HOST, m, t0)
         t_step = t0 + (self.fw.pv["sensor_deadline_us"] * 1e-6 if self.timed else 0.0)
-        if rows and bus.sole_watcher(SYNC_ID):
+        if rows and self.compiled_joins and bus.sole_watcher(SYNC_ID):
             self._run_sampling(t_step)
         else:
             bus.run_until(t_step)
@@ -408,12 +418,31 @@ class Loop:
             rx, late = self._controller_rx()
             for m in self.fw.step(rx, k, late):
                 bus.send(NODE_CONTROLLER, m, t_tx)
-        bus.run_until(t0 + dt)
-        delay = self._joints_rx_rows(t0) if rows else self._joints_rx(t0)
+        if not (rows and self.compiled_joins and self._cycle_end(t0 + dt, t0)):
+            bus.run_until(t0 + dt)
+            delay = self._joints_rx_rows(t0) if rows else self._joints_rx(t0)
+            tau, brake = self.elec.end_cycle(dt, self.plant.effective_delay_s(dt, delay))
+            self.plant.step(dt, tau, brake, delay_s=delay)
         bus.receive(NODE_HOST)  # the scripted host sends on time and reads no answer: drain its inbox
-        tau, brake = self.elec.end_cycle(dt, self.plant.effective_delay_s(dt, delay))
-        self.plant.step(dt, tau, brake, delay_s=delay)
         self.k += 1
+
+    def _cycle_end(self, t_end: float, t0: float) -> bool:
+        """The bus to the cycle's end, the modules' commands and cycle and the plant's tick in one kernel
+        call (kernels.cycle_end); False, with the bus run handled, when it stopped short: the caller goes
+        on the Python way."""
+        bus = self.bus
+        if bus.rules:
+            return False
+        bus.prepare_run()
+        pl, done = self._plant_args, self._cycle_done
+        status = hk.cycle_end(t_end, *bus.run_arrays(), *self._cycle_args, t0, SYNC_ID, _CMD_FD_ID, self._todo,
+                              *self._cmd_args, self.dt, *self._end_args, *pl[:12], self.plant.t_s,
+                              self.plant.substeps, *pl[12:], done)
+        bus.after_run(status)
+        if not done[0]:
+            return False
+        self.plant.ticked(self.dt)
+        return True
 
     def run(self, seconds: float | None = None, on_tick: Callable[["Loop"], None] | None = None) -> None:
         ticks = int(math.floor((self.sc.duration_s if seconds is None else seconds) / self.dt + 1e-9))

@@ -27,7 +27,6 @@ the contact normal), integrated in the same RK4 step.
 """
 from __future__ import annotations
 
-import math
 
 from dataclasses import dataclass, field
 
@@ -164,6 +163,7 @@ class FlexibleJointPlant:
                 self._ff[k, kn.FOFF:kn.FOFF + 3] = f.point.offset_m
                 self._ff[k, kn.FDIR:kn.FDIR + 3] = f.direction
         self._u = np.zeros((4, n))
+        self._no_brake = np.zeros(n)  # plant_inputs' brake argument when the brakes are kept
         self._u[1] = 1.0  # rotors free
         self._sv = np.zeros(kn.SV_LEN)
         self._ws = np.zeros((5, 2 * self.npos))
@@ -271,23 +271,27 @@ class FlexibleJointPlant:
         u, sv = self._u, self._sv
         sv[kn.PENDING] = 0.0
         if tau_m_Nm is not None or brake is not None:
-            u[2] = u[0] if tau_m_Nm is None else tau_m_Nm
-            u[3] = u[1] if brake is None else 1.0 - np.asarray(brake, float)
-            sv[kn.PENDING] = 1.0
-            sv[kn.DELAY] = max(0.0, float(delay_s))
-        kn.plant_tick(*self._args(), self.x, u, sv, float(self.t_s), float(dt_s), self.substeps,
-                      self._ws, *self.work.arrays, self._wn, self._wf, self._truth_F, self._truth_mag,
-                      self._tau_ext)
+            tau = u[0].copy() if tau_m_Nm is None else np.ascontiguousarray(tau_m_Nm, dtype=float)
+            kn.plant_inputs(u, sv, tau, self._no_brake if brake is None else np.ascontiguousarray(brake, dtype=float),
+                            brake is None, float(delay_s))
+        kn.plant_tick(*self.tick_arrays[:12], float(self.t_s), float(dt_s), self.substeps, *self.tick_arrays[12:])
+        self.ticked(dt_s)
+
+    @property
+    def tick_arrays(self) -> tuple:
+        """kernels.plant_tick's arrays: those before (t_s, dt_s, substeps), then those after."""
+        return (*self._args(), self.x, self._u, self._sv, self._ws, *self.work.arrays, self._wn, self._wf,
+                self._truth_F, self._truth_mag, self._tau_ext)
+
+    def ticked(self, dt_s: float) -> None:
+        """The bookkeeping after plant_tick ran one tick (here or inside a larger kernel): time, truth."""
         self.t_s = self.t_s + dt_s
         self._record_truth()
 
     def effective_delay_s(self, dt_s: float, delay_s: float) -> float:
         """When into a tick of dt_s inputs given with delay_s take effect: the first substep boundary at or
         after it (dt_s: the next tick)."""
-        if delay_s <= 0.0:
-            return 0.0
-        h = dt_s / self.substeps
-        return min(dt_s, math.ceil(delay_s / h - 1e-12 / h) * h)
+        return kn.effective_delay(float(dt_s), float(delay_s), self.substeps)
 
     # ---- ground truth
     def update_truth(self) -> None:

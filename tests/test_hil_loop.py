@@ -288,31 +288,36 @@ def test_the_row_tap_records_the_same_bytes_as_a_tap_of_messages(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["hand_impact", "bus_classic_overload"])
-def test_sampling_at_sync_inside_the_compiled_bus_run_sends_what_the_python_watcher_sends(tmp_path, name):
-    """The modules sample at SYNC inside the compiled bus run (kernels.bus_run_sampling) when nothing but
-    the loop watches the SYNC; a tap on the SYNC sends each SYNC to Python, where the loop's watcher
-    samples. The same scenario both ways: every frame (ID, payload, time) the same, and the compiled path
-    taken at every tick of the first run and never in the second."""
+def test_the_compiled_joins_of_the_loop_send_what_the_python_steps_send(tmp_path, name):
+    """On the timed bus the loop joins the participants in compiled calls: the modules sample at SYNC inside
+    the bus run (kernels.bus_run_sampling) when nothing but the loop watches the SYNC, and the cycle's end
+    (bus, commands, modules, plant) is one call (kernels.cycle_end). The same scenario three ways: joined;
+    with a tap on the SYNC (the SYNC goes to Python, where the loop's watcher samples; the cycle's end stays
+    joined); and with the joins off (each step from Python). Every frame (ID, payload, time) the same, the
+    ground truth the same, and each compiled path taken at every tick where it is on and never where not."""
     from hil_sim.loop import Loop, SYNC_ID
     from hil_sim.recorder import McapRecorder
     runs = []
-    for via_python in (False, True):
+    for mode in ("joined", "sync tap", "python"):
         sc = scenario.load(name, {"duration_s": "0.5"})
         loop = Loop(sc)
-        rec = McapRecorder(tmp_path / f"{via_python}.mcap", sc.robot.n, sc.firmware_params)
+        loop.compiled_joins = mode != "python"
+        rec = McapRecorder(tmp_path / f"{mode}.mcap", sc.robot.n, sc.firmware_params)
         loop.bus.add_row_tap(rec.frame_rows)
-        if via_python:
+        if mode == "sync tap":
             loop.bus.add_tap(lambda m, s: None, frozenset({SYNC_ID}))
-        compiled = 0
+        sampled = ended = 0
         for _ in range(int(round(sc.duration_s / sc.dt_s))):
-            loop.tick()
-            compiled += int(loop._sampled[0])
             loop._sampled[0] = 0.0
+            loop._cycle_done[0] = 0
+            loop.tick()
+            sampled += int(loop._sampled[0])
+            ended += int(loop._cycle_done[0])
         rec.close()
-        runs.append((compiled, loop.k, (tmp_path / f"{via_python}.mcap").read_bytes()))
-    (fast, ticks, a), (slow, _, b) = runs
-    assert fast == ticks == 500 and slow == 0
-    assert len(a) > 100_000 and a == b
+        runs.append(((sampled, ended), loop.plant.x.copy(), (tmp_path / f"{mode}.mcap").read_bytes()))
+    assert [r[0] for r in runs] == [(500, 500), (0, 500), (0, 0)]
+    assert len(runs[0][2]) > 100_000 and runs[0][2] == runs[1][2] == runs[2][2]
+    assert runs[0][1].tolist() == runs[1][1].tolist() == runs[2][1].tolist()
 
 
 def test_a_recording_that_cannot_be_opened_fails_at_once_with_the_path_named(tmp_path):
