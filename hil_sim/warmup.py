@@ -26,6 +26,7 @@ def warm_plant() -> None:
     plant = FlexibleJointPlant(robot, contacts=contacts, forces=forces)
     plant.set_state(np.zeros(1))
     plant.step(0.001, np.zeros(1), np.zeros(1), 0.0003)
+    plant.effective_delay_s(0.001, 0.0003)  # from Python on the loop's Python path (fault rules on the bus)
     plant.step(0.001)
     plant.update_truth()
     plant.derivative(0.0, plant.x)

@@ -78,6 +78,7 @@ class Firmware:
         self.observer = MomentumObserver(cfg.model, self._pj("k_obs_1_s"), cfg.dt_s)
         self._ctl_work = rbd.Work(n)  # the control law's scratch arrays (g of the reference)
         self._pfl_work, self._pfl_M, self._pfl_J = rbd.Work(n), np.zeros((n, n)), np.zeros((3, n))  # the limiter's
+        self._pfl_L, self._pfl_y = np.zeros((n, n)), np.zeros(n)
         self.pfl_scale = 1.0  # the move's clock against real time (power and force limiting)
         # Cartesian thresholds: the flange wrench estimate [F (3), M (3), |F|, |M|] and its debounce counters
         self._cart_work, self._cart_J, self._cart_A = rbd.Work(n), np.zeros((6, n)), np.zeros((6, 7))
@@ -732,25 +733,14 @@ class Firmware:
     def _pfl_scale(self, q_ref: np.ndarray, dq_ref: np.ndarray) -> float:
         """The largest time scale (at most 1) at which every link frame origin, moving along the profile at
         (q_ref, dq_ref), stays at or under ISO/TS 15066's permissible speed for the protected region and
-        the robot's effective mass at that point along its motion, 1 / (u^T J M^-1 J^T u) with the
-        firmware's own (link-side) model. Not compiled: about 80 us a tick on the dev VM, paid only while a
-        move runs with pfl_region set."""
+        the robot's effective mass at that point along its motion (compiled: kernels.pfl_scale)."""
         region = REGIONS[P.lookup("pfl_region").choices[int(self.pv["pfl_region"])].lower()]
         fm = self.observer.flat
         fr, vec, mat, _ = self._pfl_work.arrays
-        rbd.crba(fm.mi, fm.mf, np.ascontiguousarray(q_ref, dtype=float), fr, vec, mat, self._pfl_M)
-        m_inv = np.linalg.inv(self._pfl_M)
-        J, scale = self._pfl_J, 1.0
-        for b in range(self.n):
-            rbd.point_jacobian(fm.mi, vec, b, fr[b, 9], fr[b, 10], fr[b, 11], J)
-            v = J @ dq_ref
-            speed = float(np.linalg.norm(v))
-            if speed < 1e-9:
-                continue
-            ju = J.T @ (v / speed)
-            mass = 1.0 / float(ju @ m_inv @ ju)
-            scale = min(scale, region.permissible_speed_m_s(mass) / speed)
-        return scale
+        return kernels.pfl_scale(fm.mi, fm.mf, np.ascontiguousarray(q_ref, dtype=float),
+                                 np.ascontiguousarray(dq_ref, dtype=float), fr, vec, mat, self._pfl_M, self._pfl_L,
+                                 self._pfl_J, self._pfl_y, region.force_transient_N, region.stiffness_N_m,
+                                 region.mass_kg)
 
     def _control(self) -> None:
         st = self.sm.state

@@ -13,6 +13,7 @@ from arm_description import rbd
 from arm_description.jit import njit
 
 from . import e2e, wire
+from .iso15066 import permissible_speed
 from .faults import ENCODER_QUIET_TICKS, SG_PLAUSIBILITY_SAMPLES
 from .protocol import MOTOR_COUNTS_MODULO as MOTOR_MOD
 
@@ -599,3 +600,45 @@ def flange_wrench(mi, mf, q, r, fr, vec, mat, J, A, out):
         out[k] = A[k, 6]
     out[6] = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
     out[7] = math.sqrt(out[3] * out[3] + out[4] * out[4] + out[5] * out[5])
+
+
+@njit
+def pfl_scale(mi, mf, q_ref, dq_ref, fr, vec, mat, M, L, J, y, force_N, stiffness_N_m, region_mass_kg):
+    """Power and force limiting: the largest time scale (at most 1) at which every link frame origin, moving
+    along the profile at (q_ref, dq_ref), stays at or under ISO/TS 15066's permissible speed against the
+    region (its transient force, stiffness and mass) for the robot's effective mass at that point along its
+    motion, 1 / (u^T J M^-1 J^T u) on the firmware's own model (u the point's direction of motion; M^-1
+    through M's Cholesky factor L, so that u^T J M^-1 J^T u = |L^-1 J^T u|^2)."""
+    rbd.crba(mi, mf, q_ref, fr, vec, mat, M)
+    n = q_ref.shape[0]
+    for i in range(n):  # Cholesky, M = L L^T (M is symmetric positive definite)
+        for j in range(i + 1):
+            acc = M[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = math.sqrt(acc) if i == j else acc / L[j, j]
+        for j in range(i + 1, n):
+            L[i, j] = 0.0
+    scale = 1.0
+    for b in range(n):
+        rbd.point_jacobian(mi, vec, b, fr[b, 9], fr[b, 10], fr[b, 11], J)
+        vx, vy, vz = 0.0, 0.0, 0.0
+        for c in range(n):
+            vx += J[0, c] * dq_ref[c]
+            vy += J[1, c] * dq_ref[c]
+            vz += J[2, c] * dq_ref[c]
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if speed < 1e-9:
+            continue
+        ux, uy, uz = vx / speed, vy / speed, vz / speed
+        inv_mass = 0.0
+        for i in range(n):  # y = L^-1 J^T u, forward substitution
+            acc = J[0, i] * ux + J[1, i] * uy + J[2, i] * uz
+            for k in range(i):
+                acc -= L[i, k] * y[k]
+            y[i] = acc / L[i, i]
+            inv_mass += y[i] * y[i]
+        v_max = permissible_speed(force_N, stiffness_N_m, region_mass_kg, 1.0 / inv_mass)
+        if v_max / speed < scale:
+            scale = v_max / speed
+    return scale

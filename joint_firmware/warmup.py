@@ -34,4 +34,7 @@ def warm_firmware() -> None:
     # off, the default: without this the first run that sets them would compile in the middle of the loop)
     fm = fw.observer.flat
     kernels.flange_wrench(fm.mi, fm.mf, fw.q, fw.r, *fw._cart_work.arrays[:3], fw._cart_J, fw._cart_A, fw.wrench)
+    # the speed limiter (off by default: pfl_region NONE), called as _pfl_scale calls it
+    kernels.pfl_scale(fm.mi, fm.mf, q, np.zeros(n) + 0.1, *fw._pfl_work.arrays[:3], fw._pfl_M, fw._pfl_L, fw._pfl_J,
+                      fw._pfl_y, 130.0, 1.5e5, 4.4)
     kernels.limit_torque(np.zeros(n), np.zeros(n), np.ones(n), np.ones(n), 0.001, True, False, np.zeros(n))

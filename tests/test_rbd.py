@@ -135,3 +135,38 @@ def test_tree_arm_has_a_branch_and_unaligned_axes():
     unaligned = [a for a in axes if np.count_nonzero(np.abs(a) > 1e-12) > 1]
     assert len(unaligned) == 2
     assert {int(np.argmax(np.abs(a))) for a in axes if np.count_nonzero(np.abs(a) > 1e-12) == 1} == {0, 1, 2}
+
+
+@pytest.mark.parametrize("name", sorted(ROBOTS))
+def test_the_speed_limiters_scale_agrees_with_pinocchio_on_random_states(name):
+    """kernels.pfl_scale (power and force limiting: M's Cholesky factor, each joint origin's Jacobian, the
+    effective mass along the point's motion and ISO/TS 15066's permissible speed) against the same
+    quantity from Pinocchio's CRBA and joint Jacobians with numpy's inverse, on random states; for each
+    region of the standard."""
+    from joint_firmware import kernels as fk
+    from joint_firmware.iso15066 import REGIONS
+    model = ROBOTS[name]
+    data = model.createData()
+    fm = rbd.FlatModel.from_pinocchio(model)
+    n = model.nv
+    work, M, L, J, y = rbd.Work(n), np.zeros((n, n)), np.zeros((n, n)), np.zeros((3, n)), np.zeros(n)
+    checked = 0
+    for (q, dq, *_), region in zip(states(model, 11), list(REGIONS.values()) * STATES):
+        Mp = pin.crba(model, data, q)
+        Mp = np.triu(Mp) + np.triu(Mp, 1).T
+        pin.computeJointJacobians(model, data, q)
+        m_inv, ref = np.linalg.inv(Mp), 1.0
+        for b in range(1, n + 1):
+            Jb = np.reshape(pin.getJointJacobian(model, data, b, pin.LOCAL_WORLD_ALIGNED), (6, n))[:3]
+            v = Jb @ dq
+            speed = float(np.linalg.norm(v))
+            if speed < 1e-9:
+                continue
+            ju = Jb.T @ (v / speed)
+            ref = min(ref, region.permissible_speed_m_s(1.0 / float(ju @ m_inv @ ju)) / speed)
+        got = fk.pfl_scale(fm.mi, fm.mf, q, dq, *work.arrays[:3], M, L, J, y, region.force_transient_N,
+                           region.stiffness_N_m, region.mass_kg)
+        assert got == pytest.approx(ref, rel=REL, abs=1e-12), (q, dq, region.key)
+        checked += ref < 1.0
+    # the limit binds in many states, not only the cap at 1 (sea1's one frame origin lies on its axis: 1 always)
+    assert checked >= 100 if n > 1 else checked == 0
