@@ -298,6 +298,7 @@ class Firmware:
         keep = (kernels.MOTOR_ZERO, kernels.FRESH, kernels.SG_FRESH)
         kept = ji[:, keep].copy()
         ji[:] = 0
+        self._fs[kernels.FS_MAX_MISSING] = 0
         ji[:, keep] = kept
         for col in kernels.JI_NONE:
             ji[:, col] = -1
@@ -560,7 +561,7 @@ class Firmware:
         # trusted, and a timed-out joint's extrapolated angles leak through the coupled model into
         # every residual)
         if (self.sensors_valid and self.sm.state is not State.FAULT
-                and int(self._ji[:, kernels.MISSING].max()) < self.pv["sensor_timeout_cycles"]):
+                and self._fs[kernels.FS_MAX_MISSING] < self.pv["sensor_timeout_cycles"]):
             self._detect()
         if self.sm.state is State.INIT and self.sensors_valid and not self.causes:
             self._fire(Event.SENSORS_READY)
@@ -723,7 +724,7 @@ class Firmware:
 
     def _pd(self, q_ref: np.ndarray, dq_ref: np.ndarray) -> np.ndarray:
         """Motor-side PD with gravity compensation: theta_ref = q_ref + K^-1 g(q_ref) (compiled)."""
-        fm, out = self.observer.flat, np.zeros(self.n)
+        fm, out = self.observer.flat, np.empty(self.n)  # pd_gravity writes every entry
         kernels.pd_gravity(fm.mi, fm.mf, fm.grav, np.ascontiguousarray(q_ref, dtype=float),
                            np.ascontiguousarray(dq_ref, dtype=float), self.theta, self.dtheta, self.K,
                            self._pj("kp_Nm_rad"), self._pj("kd_Nms_rad"), *self._ctl_work.arrays[:3],

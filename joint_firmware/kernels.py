@@ -35,8 +35,9 @@ JF_MOTOR_SCALE, JF_LINK_SCALE, JF_LINK_OFFSET, JF_CENTRE, JF_SG_GAIN, JF_SG_OFFS
 JF_COLS = 6
 # fs: the core's integer state and settings that `front` reads or writes
 (FS_REJECTED, FS_FRAMES_BAD, FS_INIT, FS_SENSORS_VALID, FS_TICK, FS_TIMEOUT, FS_AUX_STREAM, FS_AUX_PERIOD,
- FS_SG_CHECK, FS_N_CAUSES, FS_RAISED, FS_RAISED_JOINT, FS_MEASURED, FS_SENS_LEN, FS_AUX_LEN) = range(15)
-FS_LEN = 15
+ FS_SG_CHECK, FS_N_CAUSES, FS_RAISED, FS_RAISED_JOINT, FS_MEASURED, FS_SENS_LEN, FS_AUX_LEN,
+ FS_MAX_MISSING) = range(16)
+FS_LEN = 16
 # ff: float settings
 FF_DT, FF_JUMP, FF_DEFLECTION, FF_PLAUSIBILITY = range(4)
 FF_LEN = 4
@@ -264,6 +265,11 @@ def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff
             ji[j, MISSING] += 1
             if not anyone and fs[FS_INIT]:
                 ji[j, MISSING] = 0  # nothing to miss before the bus is up; once any module talks, a silent one is
+    worst = 0
+    for j in range(n):
+        if ji[j, MISSING] > worst:
+            worst = ji[j, MISSING]
+    fs[FS_MAX_MISSING] = worst  # the longest silence, for the detection's gate
     period = fs[FS_AUX_PERIOD]
     if fs[FS_AUX_STREAM] and every:
         # a JOINT_AUX stream that falls silent is a missing frame each period it owes, so e2e_error_limit
