@@ -38,11 +38,10 @@ from joint_firmware.e2e import E2eMonitor, E2eResult, monitor_bank
 
 from . import kernels as kn
 
-N_STD_IDS = 1 << 11  # the standard (11-bit) CAN identifiers
-
 from arm_description import Robot
 
 MOTOR_COUNTS_MODULO = protocol.MOTOR_COUNTS_MODULO
+N_STD_IDS = 1 << 11  # the standard (11-bit) CAN identifiers
 TWO_PI = 2.0 * math.pi
 _CURRENT_RANGE = protocol.signal_range("JOINT_AUX_1", "MOTOR_CURRENT")
 _TEMPERATURE_RANGE = protocol.signal_range("JOINT_AUX_1", "TEMPERATURE")

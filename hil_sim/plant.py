@@ -27,7 +27,6 @@ the contact normal), integrated in the same RK4 step.
 """
 from __future__ import annotations
 
-
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -274,7 +273,8 @@ class FlexibleJointPlant:
             tau = u[0].copy() if tau_m_Nm is None else np.ascontiguousarray(tau_m_Nm, dtype=float)
             kn.plant_inputs(u, sv, tau, self._no_brake if brake is None else np.ascontiguousarray(brake, dtype=float),
                             brake is None, float(delay_s))
-        kn.plant_tick(*self.tick_arrays[:12], float(self.t_s), float(dt_s), self.substeps, *self.tick_arrays[12:])
+        arrays = self.tick_arrays
+        kn.plant_tick(*arrays[:12], float(self.t_s), float(dt_s), self.substeps, *arrays[12:])
         self.ticked(dt_s)
 
     @property
