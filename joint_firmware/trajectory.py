@@ -18,16 +18,64 @@ import math
 
 import numpy as np
 
+from arm_description.jit import njit
+
+# the profile's state, one float array (tr): running (1.0) or not, duration T, accelerating time ta, time t
+TR_ACTIVE, TR_T, TR_TA, TR_TIME = range(4)
+
+
+@njit
+def sample_profile(tr, q0, q1, dt_s, q_out, dq_out, ddq_out):
+    """Advance the profile tr by dt_s; q_ref, dq_ref, ddq_ref into the outputs; returns accelerating."""
+    n = q0.shape[0]
+    if tr[TR_ACTIVE] != 0.0:
+        tr[TR_TIME] += dt_s
+        if tr[TR_TIME] >= tr[TR_T]:
+            tr[TR_ACTIVE] = 0.0
+    if tr[TR_ACTIVE] == 0.0:
+        for j in range(n):
+            q_out[j], dq_out[j], ddq_out[j] = q1[j], 0.0, 0.0
+        return False
+    t, T, ta = tr[TR_TIME], tr[TR_T], tr[TR_TA]
+    vpk = 1.0 / (T - ta)  # normalised peak speed
+    apk = vpk / ta
+    if t < ta:
+        s, ds, dds = 0.5 * apk * t * t, apk * t, apk
+    elif t <= T - ta:
+        s, ds, dds = vpk * (t - 0.5 * ta), vpk, 0.0
+    else:
+        tr_ = T - t
+        s, ds, dds = 1.0 - 0.5 * apk * tr_ * tr_, apk * tr_, -apk
+    for j in range(n):
+        d = q1[j] - q0[j]
+        q_out[j], dq_out[j], ddq_out[j] = q0[j] + s * d, ds * d, dds * d
+    return dds != 0.0
+
+
+class _Field:
+    """A profile value kept in the profile's array (sample_profile reads and writes it there)."""
+
+    def __init__(self, col: int, kind=float):
+        self.col, self.kind = col, kind
+
+    def __get__(self, obj, cls=None):
+        return self if obj is None else self.kind(obj.tr[self.col])
+
+    def __set__(self, obj, value) -> None:
+        obj.tr[self.col] = float(value)
+
 
 class PointToPoint:
+    active = _Field(TR_ACTIVE, bool)
+    T = _Field(TR_T)
+    ta = _Field(TR_TA)
+    t = _Field(TR_TIME)
+
     def __init__(self, n: int):
         self.n = n
-        self.active = False
+        self.tr = np.zeros(4)
         self.q0 = np.zeros(n)
         self.q1 = np.zeros(n)
-        self.T = 0.0
-        self.ta = 0.0
-        self.t = 0.0
 
     @staticmethod
     def _limits(q0, q1, v_max, a_max) -> tuple[float, float]:
@@ -63,24 +111,7 @@ class PointToPoint:
         self.q1 = self.q0.copy()
 
     def sample(self, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """Advance by dt_s; return (q_ref, dq_ref, ddq_ref, accelerating)."""
-        if not self.active:
-            z = np.zeros(self.n)
-            return self.q1, z, z, False
-        self.t += dt_s
-        if self.t >= self.T:
-            self.active = False
-            z = np.zeros(self.n)
-            return self.q1, z, z, False
-        t, T, ta = self.t, self.T, self.ta
-        vpk = 1.0 / (T - ta)  # normalised peak speed
-        apk = vpk / ta
-        if t < ta:
-            s, ds, dds = 0.5 * apk * t * t, apk * t, apk
-        elif t <= T - ta:
-            s, ds, dds = vpk * (t - 0.5 * ta), vpk, 0.0
-        else:
-            tr = T - t
-            s, ds, dds = 1.0 - 0.5 * apk * tr * tr, apk * tr, -apk
-        d = self.q1 - self.q0
-        return self.q0 + s * d, ds * d, dds * d, dds != 0.0
+        """Advance by dt_s; return (q_ref, dq_ref, ddq_ref, accelerating) (sample_profile)."""
+        q, dq, ddq = np.empty(self.n), np.empty(self.n), np.empty(self.n)
+        acc = sample_profile(self.tr, self.q0, self.q1, float(dt_s), q, dq, ddq)
+        return q, dq, ddq, bool(acc)
