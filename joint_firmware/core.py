@@ -80,6 +80,9 @@ class Firmware:
         self._pfl_work, self._pfl_M, self._pfl_J = rbd.Work(n), np.zeros((n, n)), np.zeros((3, n))  # the limiter's
         self._pfl_L, self._pfl_y = np.zeros((n, n)), np.zeros(n)
         self.pfl_scale = 1.0  # the move's clock against real time (power and force limiting)
+        # a tick on which nothing is going on runs as one compiled call (kernels.quiet_tick); False: step by step
+        # (the same kernels one by one: the tests compare the two)
+        self.quiet_path = True
         # Cartesian thresholds: the flange wrench estimate [F (3), M (3), |F|, |M|] and its debounce counters
         self._cart_work, self._cart_J, self._cart_A = rbd.Work(n), np.zeros((6, n)), np.zeros((6, 7))
         self.wrench = np.zeros(8)
@@ -137,7 +140,7 @@ class Firmware:
         self._cmd_alive = np.zeros(len(cmd), dtype=np.int64)
         self._cmd_phys = np.zeros(len(cmd[0].signals))
         self._cmd_out = np.zeros((len(cmd), cmd[0].length), dtype=np.uint8)
-        self._cmd_flags = np.zeros(2, dtype=np.int64)  # kernels.command_tick: release pending, torque clipped
+        self._cmd_flags = np.zeros(4, dtype=np.int64)  # command_tick: release pending, torque clipped; quiet_tick: frames, accelerating
         tel = [wire.Layout.of(c.name, kernels.TELEM_TX) for c in self.telem_joint]
         self._tel = tel[0]
         self._tel_crc = np.array([x.crc_state for x in tel], dtype=np.int64)
@@ -393,15 +396,28 @@ class Firmware:
         queue, the rest counted as foreign (SYNC echoes, our own frames on a shared bus, other nodes)."""
         if count > self._rx_cap:
             self._grow_rx(count)
-        g, fs = self._g, self._fs
-        bad_before = int(fs[kernels.FS_FRAMES_BAD])
+        bad_before = self._front_settings()
+        kernels.front_rows(count, rows, data, late, *self._front_args())
+        self._received(rows, data, msgs, bad_before)
+
+    def _front_settings(self) -> int:
+        """What kernels.front reads of this tick; returns the bad-frame count before it."""
+        fs = self._fs
         fs[kernels.FS_INIT] = int(self.sm.state is State.INIT)
         fs[kernels.FS_SENSORS_VALID] = int(self.sensors_valid)
         fs[kernels.FS_TICK] = self.tick
-        kernels.front_rows(count, rows, data, late, self._stream_of, self._meta, self._blob, self._host_rows, g,
-                           self._sens_li, self._sens_lf, self._aux_li, self._aux_lf, self._crc, self._mon, self._ji,
-                           self._jf, fs, self._ff, _FRONT_CODES, _E2E_CODES, self.q, self.dq, self.theta,
-                           self.dtheta, self.tau_J, self._phys, self._q_meas, self._theta_meas, self._causes)
+        return int(fs[kernels.FS_FRAMES_BAD])
+
+    def _front_args(self) -> tuple:
+        """kernels.front_rows' arguments after the frames."""
+        return (self._stream_of, self._meta, self._blob, self._host_rows, self._g, self._sens_li, self._sens_lf,
+                self._aux_li, self._aux_lf, self._crc, self._mon, self._ji, self._jf, self._fs, self._ff, _FRONT_CODES,
+                _E2E_CODES, self.q, self.dq, self.theta, self.dtheta, self.tau_J, self._phys, self._q_meas,
+                self._theta_meas, self._causes)
+
+    def _received(self, rows: np.ndarray, data: np.ndarray, msgs: list[can.Message] | None, bad_before: int) -> None:
+        """The receive's counts, and its host requests into the queue."""
+        g, fs = self._g, self._fs
         _, _, n_host, rx, n_late, foreign = g.tolist()
         counters = self.counters
         counters["frames_rx"] += rx
@@ -428,12 +444,15 @@ class Firmware:
             if fs[kernels.FS_RAISED] else None
         k = int(fs[kernels.FS_N_CAUSES])
         causes = [(FaultCode(c), j) for c, j in self._causes[:k].tolist()] if k else []
-        hb = self.pv["heartbeat_timeout_ms"]
-        if hb > 0 and self.host_supervised and self.sm.state in ENABLED_STATES \
-                and (self.tick - self.last_heartbeat_tick) * self.dt * 1e3 > hb:
+        if self._heartbeat_lapsed():
             causes.append((FaultCode.HEARTBEAT_TIMEOUT, 0))
             raised = raised or (FaultCode.HEARTBEAT_TIMEOUT, 0)
         return raised, causes
+
+    def _heartbeat_lapsed(self) -> bool:
+        hb = self.pv["heartbeat_timeout_ms"]
+        return bool(hb > 0 and self.host_supervised and self.sm.state in ENABLED_STATES
+                    and (self.tick - self.last_heartbeat_tick) * self.dt * 1e3 > hb)
 
     def _enter_fault(self, code: FaultCode, joint: int) -> None:
         if self.sm.state is State.FAULT:
@@ -502,8 +521,7 @@ class Firmware:
         data is not used and the joint counts as missing."""
         self.tick = tick
         count, msgs = self._rows_of_messages(rx_frames, late_frames)
-        self._receive(count, self._rx_rows, self._rx_data, self._rx_late, msgs)
-        self._tick()
+        self._run_tick(count, self._rx_rows, self._rx_data, self._rx_late, msgs)
         return self.tx_messages()
 
     def step_rows(self, count: int, rows: np.ndarray, data: np.ndarray, late: np.ndarray, tick: int) -> None:
@@ -511,8 +529,67 @@ class Firmware:
         the first `count` of each: a bus that keeps its frames in arrays); what it sends is left in tx_count,
         tx_ids, tx_len, tx_fd and tx_data."""
         self.tick = tick
-        self._receive(count, rows, data, late, None)
-        self._tick()
+        self._run_tick(count, rows, data, late, None)
+
+    def _run_tick(self, count: int, rows: np.ndarray, data: np.ndarray, late: np.ndarray,
+                  msgs: list[can.Message] | None) -> None:
+        """The receive and the tick: in one compiled call when nothing is going on (kernels.quiet_tick),
+        else, or from where that call stopped, step by step."""
+        if self.quiet_path and self._quiet():
+            self._quiet_tick(count, rows, data, late, msgs)
+        else:
+            self._receive(count, rows, data, late, msgs)
+            self._tick()
+
+    def _quiet(self) -> bool:
+        """An enabled arm with its estimator and observer running, on which nothing is going on: no
+        contact, collision or isolation episode open, no reset pending, no heartbeat about to lapse, no
+        speed limiter or Cartesian threshold to apply (kernels.quiet_tick covers exactly this tick)."""
+        st, pv = self.sm.state, self.pv
+        return ((st is State.OPERATIONAL or st is State.CONTACT) and self.sensors_valid and self.observer.initialized
+                and self.pending_reset is None and not self.host_queue and not self.event_tx
+                and not self.contact_flag and not self.collision_latched_mask and not self.collision_joint
+                and not self.isolated_link and self.driven_since_tick is None and self.pfl_scale == 1.0
+                and not pv["pfl_region"] and not (pv["cart_contact_force_N"] or pv["cart_collision_force_N"]
+                                                  or pv["cart_contact_moment_Nm"] or pv["cart_collision_moment_Nm"])
+                and not self._heartbeat_lapsed())
+
+    def _quiet_tick(self, count: int, rows: np.ndarray, data: np.ndarray, late: np.ndarray,
+                    msgs: list[can.Message] | None) -> None:
+        if count > self._rx_cap:
+            self._grow_rx(count)
+        n, ob, fm, est, det = self.n, self.observer, self.observer.flat, self.estimator, self.detector
+        bad_before = self._front_settings()
+        c_thr, x_thr = self._thresholds()
+        q_ref, dq_ref, ddq_ref, target, tau = (np.empty(n) for _ in range(5))
+        fl, tr = self._cmd_flags, self.traj
+        stage = kernels.quiet_tick(
+            count, rows, data, late, *self._front_args(), est.F, est.K, est.x, self._z, self._pred, self.K, self._est,
+            fm.mi, fm.mf, fm.grav, ob.k, ob.dt, *ob.work.arrays[:3], ob.M, ob.st, ob.ctq,
+            int(self.pv["sensor_timeout_cycles"]), c_thr, x_thr, int(self.pv["debounce_samples"]),
+            float(self.pv["isolation_fraction"]), det.counters, det.out, tr.tr, tr.q0, tr.q1, q_ref, dq_ref, ddq_ref,
+            self._pj("kp_Nm_rad"), self._pj("kd_Nms_rad"), *self._ctl_work.arrays[:3], self._ctl_g, target,
+            self.tau_cmd, self._pj("tau_max_Nm"), self._pj("dtau_max_Nm_s"), self.brake_release_pending, tau,
+            self._cmd_alive, self.fd_bus, self._cmd_li, self._cmd_lf, self._cmd_len, self._cmd_crc, self._cmd_phys,
+            self._cmd_out, self._cmd_ids, self.tx_ids, self.tx_len, self.tx_fd, self.tx_data, 0, fl)
+        self._received(rows, data, msgs, bad_before)
+        if stage != kernels.QT_DONE:  # the Python side goes on from where it stopped
+            self._tick(sensed=stage >= kernels.QT_SENSED, detected=stage == kernels.QT_DETECTED)
+            return
+        # what _tick does around these kernels on such a tick
+        self.module_reset = False
+        _, self.causes = self._check_faults()
+        self._sensed(self._q_meas.copy(), self._theta_meas.copy())
+        self.det = Detection(0, 0, 0, 0)
+        self.pfl_scale = 1.0
+        self.q_ref, self.dq_ref, self.accelerating = q_ref, dq_ref, bool(fl[3])
+        self.brake_release_pending = bool(fl[0])
+        if fl[1]:
+            self.counters["values_saturated"] += 1
+        self.tau_cmd = tau
+        self.tx_count = int(fl[2])
+        if self.tick % int(self.pv["telemetry_period_ticks"]) == 0:
+            self._telemetry()
 
     def tx_messages(self) -> list[can.Message]:
         """This tick's frames as python-can messages (on an FD bus each goes as FD with bit-rate switch)."""
@@ -535,8 +612,9 @@ class Firmware:
         self.tx_count = wire.put_rows(self.tx_ids, self.tx_len, self.tx_fd, self.tx_data, self.tx_count, ids, rows,
                                       1 if fd else 0)
 
-    def _tick(self) -> None:
-        """The tick after the receive, its frames into tx_*."""
+    def _tick(self, sensed: bool = False, detected: bool = False) -> None:
+        """The tick after the receive, its frames into tx_*; sensed: kernels.quiet_tick has sensed already,
+        detected: and detected (det.out holds what it found)."""
         self.tx_count = 0
         q_meas = theta_meas = None
         if self._fs[kernels.FS_MEASURED]:
@@ -556,13 +634,16 @@ class Firmware:
         self.host_queue.clear()
         # 4. sensing, estimation, observer
         if q_meas is not None:
-            self._sense(q_meas, theta_meas)
+            if sensed:
+                self._sensed(q_meas, theta_meas)
+            else:
+                self._sense(q_meas, theta_meas)
         # 5. detection and state machine; none in FAULT (the data that caused the fault is not to be
         # trusted, and a timed-out joint's extrapolated angles leak through the coupled model into
         # every residual)
         if (self.sensors_valid and self.sm.state is not State.FAULT
                 and self._fs[kernels.FS_MAX_MISSING] < self.pv["sensor_timeout_cycles"]):
-            self._detect()
+            self._detect(detected)
         if self.sm.state is State.INIT and self.sensors_valid and not self.causes:
             self._fire(Event.SENSORS_READY)
         self._timers()
@@ -598,19 +679,24 @@ class Firmware:
         kernels.sense(not self.sensors_valid, not ob.initialized, est.F, est.K, est.x, self._z, self._pred, q_meas,
                       theta_meas, self._ji, self.K, self._est, fm.mi, fm.mf, fm.grav, ob.k, ob.dt, *ob.work.arrays[:3],
                       ob.M, ob.st, ob.ctq)
-        self.sensors_valid = ob.initialized = True
+        self._sensed(q_meas, theta_meas)
+
+    def _sensed(self, q_meas: np.ndarray, theta_meas: np.ndarray) -> None:
+        """After kernels.sense: the estimates and the residual are this tick's."""
+        self.sensors_valid = self.observer.initialized = True
         self.q_meas, self.theta_meas = q_meas, theta_meas
-        self.r = ob.st[2].copy()
+        self.r = self.observer.st[2].copy()
 
     def _thresholds(self) -> tuple[np.ndarray, np.ndarray]:
         if self.accelerating:
             return self._pj("contact_accel_Nm"), self._pj("collision_accel_Nm")
         return self._pj("contact_nominal_Nm"), self._pj("collision_nominal_Nm")
 
-    def _detect(self) -> None:
+    def _detect(self, detected: bool = False) -> None:
+        """detected: kernels.quiet_tick ran the detection already (det.out)."""
         c_thr, x_thr = self._thresholds()
-        det = self.detector.step(self.r, c_thr, x_thr, int(self.pv["debounce_samples"]),
-                                 self.pv["isolation_fraction"])
+        det = self.detector.last() if detected else self.detector.step(
+            self.r, c_thr, x_thr, int(self.pv["debounce_samples"]), self.pv["isolation_fraction"])
         det = self._cartesian(det, x_thr)
         self.det = det
         st = self.sm.state

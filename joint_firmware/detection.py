@@ -37,7 +37,7 @@ class Detector:
     def __init__(self, n: int):
         self.n = n
         self.counters = np.zeros((4, n), dtype=np.int64)  # kernels.DET_* rows
-        self._out = np.zeros(4, dtype=np.int64)
+        self.out = np.zeros(4, dtype=np.int64)  # kernels.detect's last outcome
 
     def reset(self) -> None:
         self.counters[:] = 0
@@ -50,8 +50,12 @@ class Detector:
     def step(self, r: np.ndarray, contact_thr: np.ndarray, collision_thr: np.ndarray, debounce: int,
              isolation_fraction: float) -> Detection:
         kernels.detect(r, contact_thr, collision_thr, int(debounce), float(isolation_fraction), self.counters,
-                       self._out)
-        return Detection(*self._out.tolist())
+                       self.out)
+        return self.last()
+
+    def last(self) -> Detection:
+        """The last detection kernels.detect made (here or inside kernels.quiet_tick)."""
+        return Detection(*self.out.tolist())
 
 
 def contact_force_estimate(model: pin.Model, data: pin.Data, q: np.ndarray, r: np.ndarray, link: int,

@@ -14,6 +14,7 @@ from arm_description.jit import njit
 
 from . import e2e, wire
 from .iso15066 import permissible_speed
+from .trajectory import sample_profile
 from .faults import ENCODER_QUIET_TICKS, SG_PLAUSIBILITY_SAMPLES
 from .protocol import MOTOR_COUNTS_MODULO as MOTOR_MOD
 
@@ -648,3 +649,44 @@ def pfl_scale(mi, mf, q_ref, dq_ref, fr, vec, mat, M, L, J, y, force_N, stiffnes
         if v_max / speed < scale:
             scale = v_max / speed
     return scale
+
+
+# how far quiet_tick went: the receive only, the sensing too (detection gated off), the detection too (it
+# found something), or the whole tick
+QT_RECEIVED, QT_SENSED, QT_DETECTED, QT_DONE = range(4)
+
+
+@njit
+def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
+               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes,
+               F, Kss, x, z, pred, stiffness, est, mi, mf, grav, k_obs, dt_s, fr, vec, mat, M, st, ctq,
+               timeout, c_thr, x_thr, debounce, isolation_fraction, det, det_out,
+               tr, q0, q1, q_ref, dq_ref, ddq_ref, kp, kd, cfr, cvec, cmat, cg, target,
+               tau_prev, tau_max, dtau_max, pending, tau_out, alive, fd, li, lf, length, ccrc, cphys, cout, ids,
+               tx_ids, tx_len, tx_fd, tx_data, tx_count, flags):
+    """The firmware's tick of a moving or standing arm on which nothing happens, in one call: the receive
+    (front_rows), sensing and the observer (sense), detection (detect), the trajectory (sample_profile),
+    the PD with gravity (pd_gravity) and the command frames (command_tick), as Firmware._tick runs them one
+    by one. The caller takes this path only for an enabled arm (OPERATIONAL or CONTACT) whose estimator
+    and observer run, with no episode open (no contact, collision or isolation), no reset pending and no
+    heartbeat due to lapse; it stops, returning how far it got, at whatever needs the Python side: a host
+    request, a fault raised, a tick without a measurement (QT_RECEIVED), the detection gated off by a
+    silent joint (QT_SENSED), a detection that found something (QT_DETECTED). QT_DONE: tx_count in
+    flags[2]."""
+    front_rows(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
+               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes)
+    if g[G_HOST] != 0 or fs[FS_RAISED] != 0 or fs[FS_MEASURED] == 0:
+        return QT_RECEIVED
+    sense(False, False, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffness, est, mi, mf, grav, k_obs, dt_s, fr,
+          vec, mat, M, st, ctq)
+    if fs[FS_MAX_MISSING] >= timeout:
+        return QT_SENSED
+    detect(st[2], c_thr, x_thr, debounce, isolation_fraction, det, det_out)
+    if det_out[0] != 0 or det_out[1] != 0 or det_out[2] != 0 or det_out[3] != 0:
+        return QT_DETECTED
+    flags[3] = 1 if sample_profile(tr, q0, q1, dt_s, q_ref, dq_ref, ddq_ref) else 0
+    pd_gravity(mi, mf, grav, q_ref, dq_ref, theta, dtheta, stiffness, kp, kd, cfr, cvec, cmat, cg, target)
+    flags[2] = command_tick(target, True, False, False, tau_prev, tau_max, dtau_max, dt_s, True, pending, tau_out,
+                            alive, fd, li, lf, length, ccrc, cphys, cout, ids, tx_ids, tx_len, tx_fd, tx_data, tx_count,
+                            flags)
+    return QT_DONE

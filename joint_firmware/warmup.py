@@ -38,3 +38,6 @@ def warm_firmware() -> None:
     kernels.pfl_scale(fm.mi, fm.mf, q, np.zeros(n) + 0.1, *fw._pfl_work.arrays[:3], fw._pfl_M, fw._pfl_L, fw._pfl_J,
                       fw._pfl_y, 130.0, 1.5e5, 4.4)
     kernels.limit_torque(np.zeros(n), np.zeros(n), np.ones(n), np.ones(n), 0.001, True, False, np.zeros(n))
+    fw.traj.sample(0.001)
+    # the quiet tick, as step_rows calls it (it stops at once here: no frames), and through step
+    fw._quiet_tick(0, fw._rx_rows, fw._rx_data, fw._rx_late, None)

@@ -288,20 +288,25 @@ def test_the_row_tap_records_the_same_bytes_as_a_tap_of_messages(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["hand_impact", "bus_classic_overload"])
-def test_the_compiled_joins_of_the_loop_send_what_the_python_steps_send(tmp_path, name):
+def test_the_compiled_joins_of_the_loop_send_what_the_python_steps_send(tmp_path, monkeypatch, name):
     """On the timed bus the loop joins the participants in compiled calls: the modules sample at SYNC inside
     the bus run (kernels.bus_run_sampling) when nothing but the loop watches the SYNC, and the cycle's end
-    (bus, commands, modules, plant) is one call (kernels.cycle_end). The same scenario three ways: joined;
-    with a tap on the SYNC (the SYNC goes to Python, where the loop's watcher samples; the cycle's end stays
-    joined); and with the joins off (each step from Python). Every frame (ID, payload, time) the same, the
-    ground truth the same, and each compiled path taken at every tick where it is on and never where not."""
+    (bus, commands, modules, plant) is one call (kernels.cycle_end); the firmware's tick is one call
+    (kernels.quiet_tick) while nothing is going on. The same scenario three ways: joined; with a tap on the
+    SYNC (the SYNC goes to Python, where the loop's watcher samples; the rest stays joined); and with the
+    joins and the firmware's quiet path off (each step from Python). Every frame (ID, payload, time) the
+    same, the ground truth the same, and each compiled path taken at every tick where it is on and never
+    where not (the firmware's: on every tick of the enabled arm before the impact)."""
     from hil_sim.loop import Loop, SYNC_ID
     from hil_sim.recorder import McapRecorder
+    from joint_firmware import core, kernels as fk
+    quiet, kernel = [], fk.quiet_tick
+    monkeypatch.setattr(core.kernels, "quiet_tick", lambda *a: quiet.append(kernel(*a)) or quiet[-1])
     runs = []
     for mode in ("joined", "sync tap", "python"):
         sc = scenario.load(name, {"duration_s": "0.5"})
         loop = Loop(sc)
-        loop.compiled_joins = mode != "python"
+        loop.compiled_joins = loop.fw.quiet_path = mode != "python"
         rec = McapRecorder(tmp_path / f"{mode}.mcap", sc.robot.n, sc.firmware_params)
         loop.bus.add_row_tap(rec.frame_rows)
         if mode == "sync tap":
@@ -314,8 +319,13 @@ def test_the_compiled_joins_of_the_loop_send_what_the_python_steps_send(tmp_path
             sampled += int(loop._sampled[0])
             ended += int(loop._cycle_done[0])
         rec.close()
-        runs.append(((sampled, ended), loop.plant.x.copy(), (tmp_path / f"{mode}.mcap").read_bytes()))
-    assert [r[0] for r in runs] == [(500, 500), (0, 500), (0, 0)]
+        ops = [t for t, s in loop.fw.sm.history if s.name == "OPERATIONAL"]
+        enabled = 500 - ops[0] if ops else 0  # ticks of an enabled arm (bus_classic_overload faults at once)
+        runs.append(((sampled, ended, quiet.count(fk.QT_DONE)), loop.plant.x.copy(),
+                     (tmp_path / f"{mode}.mcap").read_bytes()))
+        quiet.clear()
+    assert [r[0][:2] for r in runs] == [(500, 500), (0, 500), (0, 0)]
+    assert runs[0][0][2] == runs[1][0][2] >= enabled - 5 and runs[2][0][2] == 0, (runs[0][0], enabled)
     assert len(runs[0][2]) > 100_000 and runs[0][2] == runs[1][2] == runs[2][2]
     assert runs[0][1].tolist() == runs[1][1].tolist() == runs[2][1].tolist()
 

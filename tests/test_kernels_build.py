@@ -110,6 +110,7 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
     from hil_sim.warmup import warm_all
     from arm_description import rbd
     from joint_firmware import e2e, kernels as fk, wire
+    from joint_firmware.trajectory import sample_profile
     warm_all()
     sc = scn.load("hand_impact", {"duration_s": "0.8"})
     res = run_scenario(sc, None, None, None)
@@ -120,7 +121,8 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
                fk.detect, fk.flange_wrench, fk.limit_torque, fk.encode_commands, fk.command_tick, fk.encode_telemetry, e2e.monitor_accept,
                e2e.monitor_report, fk.pd_gravity, rbd.crba, rbd.gravity, rbd.placements, rbd.force_torques, canbus.bus_run,
                canbus.enqueue, canbus.enqueue_rows, canbus.take_inboxes, canbus.late_flags, fk.front_rows, wire.put_rows, canbus.load_at,
-               hk.bus_run_sampling, hk.cycle_end, hk.effective_delay, hk.plant_inputs, fk.pfl_scale]
+               hk.bus_run_sampling, hk.cycle_end, hk.effective_delay, hk.plant_inputs, fk.pfl_scale,
+               fk.quiet_tick, sample_profile]
     for k in entries:
         assert len(k.signatures) == 1, f"{k.__name__}: {k.signatures}"
     # the frame length is also compiled into bus_run for a row of its payload table (a second, intended
