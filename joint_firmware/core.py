@@ -642,7 +642,7 @@ class Firmware:
         # trusted, and a timed-out joint's extrapolated angles leak through the coupled model into
         # every residual)
         if (self.sensors_valid and self.sm.state is not State.FAULT
-                and self._fs[kernels.FS_MAX_MISSING] < self.pv["sensor_timeout_cycles"]):
+                and self._fs[kernels.FS_MAX_MISSING] < int(self.pv["sensor_timeout_cycles"])):
             self._detect(detected)
         if self.sm.state is State.INIT and self.sensors_valid and not self.causes:
             self._fire(Event.SENSORS_READY)
