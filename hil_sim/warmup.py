@@ -91,13 +91,27 @@ def warm_bus() -> None:
     CycleLoad(1e-3).add_demand(0.0, 1e-4)
 
 
-def warm_loop() -> None:
-    """Two cycles of a 1-DoF loop on the timed bus: the kernels that join the participants (the modules'
-    SYNC sampling inside the bus run), called with the types a real run gives them."""
+def _timed_loop():
     from . import scenario
     from .loop import Loop
 
-    Loop(scenario.parse('robot = "sea1"\nduration_s = 0.002\n[bus]\nmodel = "timed"\n')).run()
+    return Loop(scenario.parse('robot = "sea1"\nduration_s = 0.002\n[bus]\nmodel = "timed"\n'))
+
+
+def warm_sampling() -> None:
+    """The kernel that joins the bus and the modules' SYNC sampling (kernels.bus_run_sampling), called as
+    the loop calls it (constructing a loop compiles no firmware kernel but the E2E monitors' reset)."""
+    _timed_loop()._run_sampling(0.0005)
+
+
+def warm_cycle_end() -> None:
+    """The kernel of the cycle's end (kernels.cycle_end: bus, modules, plant), called as the loop calls it."""
+    _timed_loop()._cycle_end(0.001, 0.0)
+
+
+def warm_loop() -> None:
+    """Two cycles of a 1-DoF loop on the timed bus: everything the loop joins, with a real run's types."""
+    _timed_loop().run()
 
 
 def warm_all() -> None:
@@ -110,13 +124,17 @@ def warm_all() -> None:
 
 
 def _warm_here() -> None:
-    """The half of a cold compile this process does (the other: _CHILD, in a second process)."""
+    """The half of a cold compile this process does (the other: _CHILD, in a second process). Balanced by
+    measurement (2026-12-16, serial: firmware with its quiet tick 19.4 s, bus 10.6 s, plant and modules
+    9.2 s, the two joined kernels about 4 s each, each of those recompiling what it joins): the firmware
+    and then the cycle's end here, by when the child has put the bus, plant and modules into the cache."""
     from joint_firmware.warmup import warm_firmware
     warm_firmware()
-    warm_bus()
+    warm_cycle_end()
 
 
-_CHILD = "from hil_sim.warmup import warm_plant, warm_electronics; warm_plant(); warm_electronics()"
+_CHILD = ("from hil_sim.warmup import warm_bus, warm_plant, warm_electronics, warm_sampling; "
+          "warm_bus(); warm_plant(); warm_electronics(); warm_sampling()")
 
 
 def ensure() -> float | None:
