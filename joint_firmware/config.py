@@ -27,6 +27,7 @@ class JointCalibration:
     link_offset_rad: float = 0.0
     sg_gain_counts_per_Nm: float = 0.0  # 0: no strain gauge
     sg_offset_counts: float = 32768.0
+    damping_Nms_rad: float = 0.0  # the joint's damping D_cal: tau_J = K (theta - q) + D (theta' - q')
 
 
 @dataclass
@@ -79,12 +80,15 @@ class FirmwareConfig:
                 stiffness_Nm_rad=d.stiffness_Nm_rad * (1.0 + err), q_min_rad=d.q_min_rad, q_max_rad=d.q_max_rad,
                 motor_zero_counts=int(getattr(sensors, "motor_zero_counts", 0)) if sensors else 0,
                 link_offset_rad=float(getattr(sensors, "link_offset_rad", 0.0)) if sensors else 0.0,
-                sg_gain_counts_per_Nm=sg_gain))
+                sg_gain_counts_per_Nm=sg_gain, damping_Nms_rad=d.damping_Nms_rad))
         noise = float(getattr(sensors, "encoder_noise_counts", 0.3)) if sensors else 0.3
         values = dict(param_values or {})
         aux = int(getattr(sensors, "aux_period_ticks", 10)) if sensors else 10
         if aux > 0:
             values.setdefault("aux_period_ticks", aux)  # the modules' own period (read-only to the host)
+        for j, d in enumerate(robot.drives, start=1):  # the arm's identified link friction, unless set
+            values.setdefault(f"friction_viscous_Nms_rad_j{j}", d.friction_viscous_link_Nms_rad)
+            values.setdefault(f"friction_coulomb_Nm_j{j}", d.friction_coulomb_link_Nm)
         return FirmwareConfig(model=model_robot.model, joints=joints, dt_s=dt_s, command_frames=command_frames,
                               param_values=values, encoder_noise_counts=noise, aux_stream=aux > 0)
 

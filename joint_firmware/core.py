@@ -76,6 +76,7 @@ class Firmware:
         self.estimator = VelocityEstimator(cfg.dt_s, np.concatenate([lsb_link, lsb_motor]),
                                            cfg.encoder_noise_counts, cfg.kalman_jerk_psd)
         self.observer = MomentumObserver(cfg.model, self._pj("k_obs_1_s"), cfg.dt_s)
+        self._load_friction()
         self._ctl_work = rbd.Work(n)  # the control law's scratch arrays (g of the reference)
         self._pfl_work, self._pfl_M, self._pfl_J = rbd.Work(n), np.zeros((n, n)), np.zeros((3, n))  # the limiter's
         self._pfl_L, self._pfl_y = np.zeros((n, n)), np.zeros(n)
@@ -93,6 +94,7 @@ class Firmware:
         self.traj = PointToPoint(n)
         self.sm = StateMachine()
         self.K = cfg.array("stiffness_Nm_rad")
+        self.D = cfg.array("damping_Nms_rad")
         self.q_min, self.q_max = cfg.array("q_min_rad"), cfg.array("q_max_rad")
         # codecs, looked up once
         self.sens_codecs = [protocol.joint_frame("JOINT_SENSORS", j + 1) for j in range(n)]
@@ -222,6 +224,13 @@ class Firmware:
         self.events: list[tuple[int, str, int, int]] = []  # (tick, kind, joint, isolated_link), also sent
         self.telem_event = protocol.codec("TELEM_EVENT")
         self.event_tx: list[can.Message] = []
+
+    def _load_friction(self) -> None:
+        """The observer's link friction model from the parameter table (kernels.FR_* rows)."""
+        fric = self.observer.fric
+        fric[kernels.FR_V] = self._pj("friction_viscous_Nms_rad")
+        fric[kernels.FR_C] = self._pj("friction_coulomb_Nm")
+        fric[kernels.FR_VS] = self.pv["friction_smooth_rad_s"]
 
     # ---- helpers
     def _pj(self, base: str) -> np.ndarray:
@@ -480,7 +489,7 @@ class Firmware:
             if old is State.HOLD:
                 self._clear_collision()
                 self.detector.reset()
-                self.observer.reset(self.q, self.dq)
+                self.observer.reset(self.q, self.dq, self.tau_J)
             self.brake_in_hold = False
         elif new is State.REACTION:
             self.reaction_start_tick = self.tick
@@ -564,8 +573,9 @@ class Firmware:
         q_ref, dq_ref, ddq_ref, target, tau = (np.empty(n) for _ in range(5))
         fl, tr = self._cmd_flags, self.traj
         stage = kernels.quiet_tick(
-            count, rows, data, late, *self._front_args(), est.F, est.K, est.x, self._z, self._pred, self.K, self._est,
-            fm.mi, fm.mf, fm.grav, ob.k, ob.dt, *ob.work.arrays[:3], ob.M, ob.st, ob.ctq,
+            count, rows, data, late, *self._front_args(), est.F, est.K, est.x, self._z, self._pred, self.K, self.D,
+            self._est,
+            fm.mi, fm.mf, fm.grav, ob.k, ob.fric, ob.dt, *ob.work.arrays[:3], ob.M, ob.st, ob.ctq,
             int(self.pv["sensor_timeout_cycles"]), c_thr, x_thr, int(self.pv["debounce_samples"]),
             float(self.pv["isolation_fraction"]), det.counters, det.out, tr.tr, tr.q0, tr.q1, q_ref, dq_ref, ddq_ref,
             self._pj("kp_Nm_rad"), self._pj("kd_Nms_rad"), *self._ctl_work.arrays[:3], self._ctl_g, target,
@@ -677,15 +687,15 @@ class Firmware:
         """Kalman velocities, tau_J and the momentum observer (kernels.sense)."""
         ob, fm, est = self.observer, self.observer.flat, self.estimator
         kernels.sense(not self.sensors_valid, not ob.initialized, est.F, est.K, est.x, self._z, self._pred, q_meas,
-                      theta_meas, self._ji, self.K, self._est, fm.mi, fm.mf, fm.grav, ob.k, ob.dt, *ob.work.arrays[:3],
-                      ob.M, ob.st, ob.ctq)
+                      theta_meas, self._ji, self.K, self.D, self._est, fm.mi, fm.mf, fm.grav, ob.k, ob.fric, ob.dt,
+                      *ob.work.arrays[:3], ob.M, ob.st, ob.ctq)
         self._sensed(q_meas, theta_meas)
 
     def _sensed(self, q_meas: np.ndarray, theta_meas: np.ndarray) -> None:
         """After kernels.sense: the estimates and the residual are this tick's."""
         self.sensors_valid = self.observer.initialized = True
         self.q_meas, self.theta_meas = q_meas, theta_meas
-        self.r = self.observer.st[2].copy()
+        self.r = self.observer.st[kernels.ST_R].copy()
 
     def _thresholds(self) -> tuple[np.ndarray, np.ndarray]:
         if self.accelerating:
@@ -1089,6 +1099,8 @@ class Firmware:
         self._pj_cache.clear()
         if name.startswith("k_obs_1_s"):
             self.observer.k = self._pj("k_obs_1_s")
+        elif name.startswith("friction_"):
+            self._load_friction()
         elif name == "reflex_strategy":
             self.strategy = int(self.pv[name])
         elif name == "e2e_error_limit":

@@ -82,36 +82,60 @@ def estimator_predict(F, x, out):
         out[c] = F[0, 0] * x[0, c] + F[0, 1] * x[1, c] + F[0, 2] * x[2, c]
 
 
+# st: the observer's state rows
+ST_P0, ST_S, ST_R, ST_G, ST_U = range(5)
+ST_ROWS = 5
+# fric: the observer's link-friction model rows (viscous Nm s/rad, Coulomb Nm, smoothing rad/s)
+FR_V, FR_C, FR_VS = range(3)
+
+
 @njit
-def observer_reset(mi, mf, q, dq, fr, vec, mat, M, st):
-    """Start over at (q, q'): p0 = M q', the integral and r zero. st rows: p0, S, r, g."""
+def _observer_terms(mi, mf, grav, q, dq, tau_J, fric, fr, vec, mat, M, st, ctq):
+    """M(q), g(q) (st[ST_G]) and C^T q' (ctq) from one kinematics pass; returns nothing, leaves the
+    integrand u = tau_J - tau_f(q') - g + C^T q' in ctq."""
     n = q.shape[0]
-    rbd.crba(mi, mf, q, fr, vec, mat, M)
+    rbd.kinematics(mi, mf, q, dq, fr, vec, mat)
+    rbd.coriolis_t_terms(mi, vec, ctq)
+    rbd.gravity_terms(mi, vec, mat, grav, st[ST_G])
+    rbd.crba_terms(mi, vec, mat, M)
+    for i in range(n):
+        tau_f = fric[FR_V, i] * dq[i] + fric[FR_C, i] * math.tanh(dq[i] / fric[FR_VS, i])
+        ctq[i] = tau_J[i] - tau_f - st[ST_G, i] + ctq[i]
+
+
+@njit
+def observer_reset(mi, mf, grav, q, dq, tau_J, fric, fr, vec, mat, M, st, ctq):
+    """Start over at (q, q'): p0 = M q', the integral and r zero, u of this tick kept for the next."""
+    n = q.shape[0]
+    _observer_terms(mi, mf, grav, q, dq, tau_J, fric, fr, vec, mat, M, st, ctq)
     for i in range(n):
         s = 0.0
         for k in range(n):
             s += M[i, k] * dq[k]
-        st[0, i] = s
-        st[1, i] = 0.0
-        st[2, i] = 0.0
+        st[ST_P0, i] = s
+        st[ST_S, i] = 0.0
+        st[ST_R, i] = 0.0
+        st[ST_U, i] = ctq[i]
 
 
 @njit
-def observer_step(mi, mf, grav, k_obs, dt_s, q, dq, tau_J, fr, vec, mat, M, st, ctq):
-    """r = K_O (M q' - p0 - S);  S += (tau_J - g + C^T q' + r) dt.  Updates st (p0, S, r, g) and M."""
+def observer_step(mi, mf, grav, k_obs, fric, dt_s, q, dq, tau_J, fr, vec, mat, M, st, ctq):
+    """One tick of the momentum observer:
+        S_k = S_k-1 + dt (u_k-1 + u_k) / 2 + dt r_k-1,   u = tau_J - tau_f(q') - g(q) + C(q, q')^T q'
+        r_k = K_d (M(q_k) q'_k - p0 - S_k),              K_d = (1 - exp(-K_O dt)) / dt
+    The trapezoid keeps the integral of an elastic joint's ringing tau_J (a 100 Hz mode is 0.6 rad a
+    tick at 1 kHz) exact to 3 %; K_d puts the discrete pole at exp(-K_O dt), so that r's response to a
+    torque step is the sampled K_O / (s + K_O). Updates st (p0, S, r, g, u) and M; ctq is scratch."""
     n = q.shape[0]
-    rbd.kinematics(mi, mf, q, dq, fr, vec, mat)
-    rbd.coriolis_t_terms(mi, vec, ctq)
-    rbd.gravity_terms(mi, vec, mat, grav, st[3])
-    rbd.crba_terms(mi, vec, mat, M)
+    _observer_terms(mi, mf, grav, q, dq, tau_J, fric, fr, vec, mat, M, st, ctq)
     for i in range(n):
         p = 0.0
         for k in range(n):
             p += M[i, k] * dq[k]
-        r = k_obs[i] * (p - st[0, i] - st[1, i])
-        beta = st[3, i] - ctq[i]
-        st[1, i] += (tau_J[i] - beta + r) * dt_s
-        st[2, i] = r
+        kd = (1.0 - math.exp(-k_obs[i] * dt_s)) / dt_s
+        st[ST_S, i] += (0.5 * (st[ST_U, i] + ctq[i]) + st[ST_R, i]) * dt_s
+        st[ST_U, i] = ctq[i]
+        st[ST_R, i] = kd * (p - st[ST_P0, i] - st[ST_S, i])
 
 
 @njit
@@ -434,16 +458,16 @@ EST_Q, EST_DQ, EST_THETA, EST_DTHETA, EST_TAU_J = range(5)
 
 
 @njit
-def sense(first, obs_reset, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffness, est,
-          mi, mf, grav, k_obs, dt_s, fr, vec, mat, M, st, ctq):
+def sense(first, obs_reset, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffness, damping, est,
+          mi, mf, grav, k_obs, fric, dt_s, fr, vec, mat, M, st, ctq):
     """Estimation and the observer for one tick, from the measured angles (kernels.front).
 
     The Kalman filter starts at the readings (first), else predicts and corrects: a joint without a fresh
     frame has its first missed cycle predicted (zero innovation: one tick of the constant-acceleration
     model) and from the second on holds its last good reading at rest, so a joint that stays silent is
-    never extrapolated. tau_J comes from the measured (not filtered) angles: the double-encoder
-    measurement itself; its spring damping is not measured, an error the observer sees. The observer
-    starts over at (q, q') when obs_reset."""
+    never extrapolated. tau_J = K (theta - q) + D (theta' - q'): the spring from the measured (not
+    filtered) angles, the double-encoder measurement itself, and its damping from the estimated rates.
+    The observer starts over at (q, q') when obs_reset."""
     n = q_meas.shape[0]
     for j in range(n):
         z[j] = q_meas[j]
@@ -477,10 +501,12 @@ def sense(first, obs_reset, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffnes
         est[EST_DQ, j] = x[1, j]
         est[EST_THETA, j] = x[0, n + j]
         est[EST_DTHETA, j] = x[1, n + j]
-        est[EST_TAU_J, j] = stiffness[j] * (theta_meas[j] - q_meas[j])
+        est[EST_TAU_J, j] = stiffness[j] * (theta_meas[j] - q_meas[j]) + damping[j] * (x[1, n + j] - x[1, j])
     if obs_reset:
-        observer_reset(mi, mf, q_meas, est[EST_DQ], fr, vec, mat, M, st)
-    observer_step(mi, mf, grav, k_obs, dt_s, q_meas, est[EST_DQ], est[EST_TAU_J], fr, vec, mat, M, st, ctq)
+        observer_reset(mi, mf, grav, q_meas, est[EST_DQ], est[EST_TAU_J], fric, fr, vec, mat, M, st, ctq)
+    else:
+        observer_step(mi, mf, grav, k_obs, fric, dt_s, q_meas, est[EST_DQ], est[EST_TAU_J], fr, vec, mat, M, st,
+                      ctq)
 
 
 # det: the detector's counters per joint (int64 rows); det_out: contact mask, collision mask, isolated link,
@@ -659,8 +685,8 @@ QT_RECEIVED, QT_SENSED, QT_DETECTED, QT_DONE = range(4)
 @njit
 def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
                ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes,
-               F, Kss, x, z, pred, stiffness, est, mi, mf, grav, k_obs, dt_s, fr, vec, mat, M, st, ctq,
-               timeout, c_thr, x_thr, debounce, isolation_fraction, det, det_out,
+               F, Kss, x, z, pred, stiffness, damping, est, mi, mf, grav, k_obs, fric, dt_s, fr, vec, mat, M, st,
+               ctq, timeout, c_thr, x_thr, debounce, isolation_fraction, det, det_out,
                tr, q0, q1, q_ref, dq_ref, ddq_ref, kp, kd, cfr, cvec, cmat, cg, target,
                tau_prev, tau_max, dtau_max, pending, tau_out, alive, fd, li, lf, length, ccrc, cphys, cout, ids,
                tx_ids, tx_len, tx_fd, tx_data, tx_count, flags):
@@ -677,11 +703,11 @@ def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li,
                ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes)
     if g[G_HOST] != 0 or fs[FS_RAISED] != 0 or fs[FS_MEASURED] == 0:
         return QT_RECEIVED
-    sense(False, False, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffness, est, mi, mf, grav, k_obs, dt_s, fr,
-          vec, mat, M, st, ctq)
+    sense(False, False, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffness, damping, est, mi, mf, grav, k_obs,
+          fric, dt_s, fr, vec, mat, M, st, ctq)
     if fs[FS_MAX_MISSING] >= timeout:
         return QT_SENSED
-    detect(st[2], c_thr, x_thr, debounce, isolation_fraction, det, det_out)
+    detect(st[ST_R], c_thr, x_thr, debounce, isolation_fraction, det, det_out)
     if det_out[0] != 0 or det_out[1] != 0 or det_out[2] != 0 or det_out[3] != 0:
         return QT_DETECTED
     flags[3] = 1 if sample_profile(tr, q0, q1, dt_s, q_ref, dq_ref, ddq_ref) else 0

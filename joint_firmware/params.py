@@ -108,6 +108,15 @@ _per_joint("collision_accel_Nm", 0x0130, "Nm", FRANKA_COLLISION_ACCEL_NM, 0.1, 3
            "Upper (collision) residual threshold while the trajectory accelerates.")
 _per_joint("collision_nominal_Nm", 0x0140, "Nm", [t / 2 for t in FRANKA_COLLISION_ACCEL_NM], 0.1, 300.0, NO,
            "Upper (collision) residual threshold at constant velocity or standstill.")
+# link friction in the observer's model, tau_f = f_v q' + f_c tanh(q' / v_smooth), subtracted from tau_J:
+# a held or slowly moving arm then carries no friction bias in r. 0 here (no model); the firmware
+# configured from an arm description takes that arm's identified link friction (docs/FIRMWARE.md)
+_per_joint("friction_viscous_Nms_rad", 0x0150, "Nm s/rad", 0.0, 0.0, 50.0, NO,
+           "Link-side viscous friction f_v in the observer's model (configured: the arm description's value).")
+_per_joint("friction_coulomb_Nm", 0x0160, "Nm", 0.0, 0.0, 50.0, NO,
+           "Link-side Coulomb friction f_c in the observer's model (configured: the arm description's value).")
+_p("friction_smooth_rad_s", 0x0170, "rad/s", 0.01, 0.001, 1.0, NO,
+   "Velocity scale v_smooth of the observer's Coulomb term f_c tanh(q'/v_smooth).")
 _p("debounce_samples", 0x0200, "samples", 3, 1, 50, NO,
    "Consecutive ticks above a threshold before contact/collision is declared.", Kind.INT)
 _p("isolation_fraction", 0x0201, "", 0.5, 0.05, 1.0, NO,

@@ -23,7 +23,8 @@ def warm_firmware() -> None:
     fw.estimator.reset(np.concatenate([q, theta]))
     fw.estimator.step(np.concatenate([q, theta]))
     fw.estimator.predict()
-    fw.observer.step(q, np.zeros(n), np.zeros(n))
+    fw.observer.step(q, np.zeros(n), np.zeros(n))  # the reset
+    fw.observer.step(q, np.zeros(n), np.zeros(n))  # and a step
     fw._pd(q, np.zeros(n))
     fw._gravity(q)
     fw._sense(q, theta)

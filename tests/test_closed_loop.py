@@ -63,9 +63,10 @@ def test_free_motion_with_an_exact_model_and_ideal_angle_sensors_keeps_r_below_5
     assert np.all(moved[:6] > 0.5), moved  # and the motion was fast: every moved joint above 0.5 rad/s
 
 
-@pytest.mark.xfail(strict=True, reason="measured 8.7 % of the collision threshold on joint 2 (2026-12-14, again "
-                   "2026-12-15): the 20-bit link encoder's quantization in the velocity estimate, times K_O M; "
-                   "1.5 % with ideal angles (the test above); see docs/FIRMWARE.md")
+@pytest.mark.xfail(strict=True, reason="measured 9.6 % of the collision threshold on joint 2 (2026-12-17, with the "
+                   "observer's trapezoid, exact pole, damping and friction terms; 10.1 % before them): the 20-bit "
+                   "link encoder's quantization in the velocity estimate, times K_O M; with ideal angles the test "
+                   "above passes; see docs/FIRMWARE.md")
 def test_free_motion_with_an_exact_model_and_noise_free_20_bit_encoders_keeps_r_below_5_percent():
     sc = scenario.load("free_motion", {"sensors.encoder_noise_counts": "0"})
     sc.robot = override_drives(sc.robot, dict(friction_viscous_link_Nms_rad=0.0, friction_coulomb_link_Nm=0.0))

@@ -66,12 +66,13 @@ def test_a_hand_pressed_by_a_proximal_link_ends_in_a_reaction_by_escalation(link
     assert res.internal["contact_escalations"] == 1 and res.verdict()["ok"]
 
 
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-16: a hand met at 0.3 m/s by the elbow (link 4's frame "
-                   "origin; the rest of link 4 folds back towards the base axis in this pose) is pressed with 16 N, "
-                   "which gives r = [2.3, 2.3, 1.2] Nm on joints 1 to 3; free motion with a 5 % model error alone "
-                   "gives up to [1.6, 2.4, 1.8] Nm (12 runs), so no joint threshold with a margin sees the press "
-                   "and nothing is declared. Needs thresholds at the contact point (identification, issue 20) or a "
-                   "smaller model error in the residual (issue 19).")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-16, again 2026-12-17: a hand met at 0.3 m/s by the elbow "
+                   "(link 4's frame origin; the rest of link 4 folds back towards the base axis in this pose) is "
+                   "pressed with 16 N, which gives r = [2.3, 2.2, 1.2] Nm on joints 1 to 3; free motion with a 5 % "
+                   "mass and 20 % friction model error alone gives up to [1.3, 2.3, 1.5] Nm (12 runs; [1.7, 2.6, "
+                   "1.8] before the observer's friction and damping terms) and 1.9 Nm on joint 1 on random moves, "
+                   "so no joint threshold with a margin sees the press: only the impact's 4 ms contact is declared. "
+                   "Needs thresholds at the contact point (identification, issue 20).")
 def test_a_hand_met_by_the_elbow_at_0_3_m_s_ends_in_a_reaction():
     res = hand_impact(4, [0.0, 0.0, 0.0], 0.3)
     (c,) = res.contacts

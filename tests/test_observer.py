@@ -15,8 +15,14 @@ DT = 0.001
 SUB = 10  # rigid-body simulation at 0.1 ms between the 1 kHz observer samples
 
 
+TAU_LAG_S = 0.001
+
+
 def _simulate(joint: int, step_Nm: float, t_step: float, seconds: float, model_for_observer=None):
-    """A moving rigid 7-DoF arm under PD + gravity; tau_ext steps on one joint. Returns times and residuals."""
+    """A moving 7-DoF arm under PD + gravity; tau_ext steps on one joint. Returns times and residuals.
+
+    The joint torque changes continuously, as an elastic joint's spring torque does (the PD's command
+    reaches it through a TAU_LAG_S first-order lag); the observer is fed its value at the samples."""
     robot = load_builtin("lwr7")
     model = robot.model
     data = model.createData()
@@ -27,24 +33,28 @@ def _simulate(joint: int, step_Nm: float, t_step: float, seconds: float, model_f
     Mjj = np.diag(pin.crba(model, data, q))
     kp, kd = Mjj * 30.0 ** 2, Mjj * 2 * 0.7 * 30.0
     q0 = q.copy()
+    tau_J = pin.computeGeneralizedGravity(model, data, q)
     ts, rs = [], []
     for k in range(int(seconds / DT)):
         t = k * DT
         # a brisk reference on joints 1, 2 and 4 so that M(q), C(q, q') and g(q) all change
         ref = q0 + 0.3 * np.sin(2 * math.pi * 1.0 * t) * np.array([1, 0.5, 0, 0.7, 0, 0, 0])
-        tau_J = pin.computeGeneralizedGravity(model, data, q) + kp * (ref - q) - kd * dq  # held over the tick
+        tau_cmd = pin.computeGeneralizedGravity(model, data, q) + kp * (ref - q) - kd * dq  # held over the tick
         ts.append(t)
         rs.append(obs.step(q, dq, tau_J).copy())
         tau_ext = np.zeros(7)
         for s in range(SUB):
+            h = DT / SUB
+            tau_start = tau_J
+            tau_J = tau_cmd + (tau_J - tau_cmd) * math.exp(-h / TAU_LAG_S)
+            tau_mid = 0.5 * (tau_start + tau_J)  # over the substep
             tt = t + s * DT / SUB
             tau_ext[:] = 0.0
             if tt >= t_step:
                 tau_ext[joint - 1] = step_Nm
-            h = DT / SUB
 
             def f(q_, dq_):
-                return pin.aba(model, data, q_, dq_, tau_J + tau_ext)
+                return pin.aba(model, data, q_, dq_, tau_mid + tau_ext)
             a1 = f(q, dq)
             a2 = f(q + 0.5 * h * dq, dq + 0.5 * h * a1)
             a3 = f(q + 0.5 * h * (dq + 0.5 * h * a1), dq + 0.5 * h * a2)
@@ -63,8 +73,7 @@ def test_residual_follows_a_torque_step_through_a_first_order_lag(joint):
     k_step = int(round(t_step / DT))
     before = rs[:k_step]
     assert np.max(np.abs(before)) < 0.05  # exact model, exact inputs: nothing before the step
-    # at t = t_step + 1/K_O: 63.2 % for the continuous lag; the discrete observer gives 1 - (1 - K_O dt)^10
-    # = 65.1 % there, inside the 5 % the issue allows
+    # at t = t_step + 1/K_O: 63.2 % for the continuous lag (the discrete observer's pole is exp(-K_O dt))
     k_tau = k_step + int(round(1.0 / K_O / DT))
     assert rs[k_tau, j] / step == pytest.approx(1 - math.exp(-1), rel=0.05)
     # settles within 1 %
@@ -72,6 +81,18 @@ def test_residual_follows_a_torque_step_through_a_first_order_lag(joint):
     # decoupled: the other joints stay near zero
     others = np.delete(rs[k_step:], j, axis=1)
     assert np.max(np.abs(others)) < 0.02 * step
+
+
+@pytest.mark.parametrize("joint", [1, 3, 6])
+def test_the_step_response_is_the_sampled_first_order_lag_tick_by_tick(joint):
+    # GIVEN exact inputs and a step that starts on a sample
+    step, k_step = 10.0, 200
+    _, rs = _simulate(joint, step, k_step * DT, 0.45)
+    t = np.arange(250) * DT
+    # THEN r_k is A (1 - exp(-K_O k dt)) within 0.5 % of the step on every tick (the discrete pole is
+    # exp(-K_O dt); with the pole at 1 - K_O dt instead the gap would reach 1.9 % at t = 1/K_O)
+    err = rs[k_step:k_step + 250, joint - 1] - step * (1 - np.exp(-K_O * t))
+    assert np.max(np.abs(err)) < 0.005 * step
 
 
 def test_a_model_error_shows_up_in_the_residual_but_no_external_torque_does():
