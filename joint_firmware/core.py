@@ -76,7 +76,7 @@ class Firmware:
         self.estimator = VelocityEstimator(cfg.dt_s, np.concatenate([lsb_link, lsb_motor]),
                                            cfg.encoder_noise_counts, cfg.kalman_jerk_psd)
         self.observer = MomentumObserver(cfg.model, self._pj("k_obs_1_s"), cfg.dt_s)
-        self._load_friction()
+        self._load_observer_model()
         self._ctl_work = rbd.Work(n)  # the control law's scratch arrays (g of the reference)
         self._pfl_work, self._pfl_M, self._pfl_J = rbd.Work(n), np.zeros((n, n)), np.zeros((3, n))  # the limiter's
         self._pfl_L, self._pfl_y = np.zeros((n, n)), np.zeros(n)
@@ -179,7 +179,7 @@ class Firmware:
         self.host_queue: list[can.Message] = []
         # estimates
         # the estimates, rows of one array that kernels.sense writes in place (q, dq, theta, dtheta, tau_J)
-        self._est = np.zeros((5, n))
+        self._est = np.zeros((kernels.EST_ROWS, n))
         self.q, self.dq, self.theta = self._est[kernels.EST_Q], self._est[kernels.EST_DQ], self._est[kernels.EST_THETA]
         self.dtheta, self.tau_J = self._est[kernels.EST_DTHETA], self._est[kernels.EST_TAU_J]
         self._z, self._pred = np.zeros(2 * n), np.zeros(2 * n)
@@ -225,8 +225,11 @@ class Firmware:
         self.telem_event = protocol.codec("TELEM_EVENT")
         self.event_tx: list[can.Message] = []
 
-    def _load_friction(self) -> None:
-        """The observer's link friction model from the parameter table (kernels.FR_* rows)."""
+    def _load_observer_model(self) -> None:
+        """The observer's link friction model and the strain-gauge fusion's filter step per reading (0: off)
+        from the parameter table."""
+        t = self.pv["sg_fusion_s"]
+        self._sg_a = 0.0 if t <= 0.0 else 1.0 - math.exp(-self.pv["aux_period_ticks"] * self.dt / t)
         fric = self.observer.fric
         fric[kernels.FR_V] = self._pj("friction_viscous_Nms_rad")
         fric[kernels.FR_C] = self._pj("friction_coulomb_Nm")
@@ -421,8 +424,8 @@ class Firmware:
         """kernels.front_rows' arguments after the frames."""
         return (self._stream_of, self._meta, self._blob, self._host_rows, self._g, self._sens_li, self._sens_lf,
                 self._aux_li, self._aux_lf, self._crc, self._mon, self._ji, self._jf, self._fs, self._ff, _FRONT_CODES,
-                _E2E_CODES, self.q, self.dq, self.theta, self.dtheta, self.tau_J, self._phys, self._q_meas,
-                self._theta_meas, self._causes)
+                _E2E_CODES, self.q, self.dq, self.theta, self.dtheta, self._est[kernels.EST_TAU_ENC], self._phys,
+                self._q_meas, self._theta_meas, self._causes)
 
     def _received(self, rows: np.ndarray, data: np.ndarray, msgs: list[can.Message] | None, bad_before: int) -> None:
         """The receive's counts, and its host requests into the queue."""
@@ -573,8 +576,8 @@ class Firmware:
         q_ref, dq_ref, ddq_ref, target, tau = (np.empty(n) for _ in range(5))
         fl, tr = self._cmd_flags, self.traj
         stage = kernels.quiet_tick(
-            count, rows, data, late, *self._front_args(), est.F, est.K, est.x, self._z, self._pred, self.K, self.D,
-            self._est,
+            count, rows, data, late, *self._front_args(), est.F, est.K, est.x, self._z, self._pred, self._sg_a,
+            self.pv["sg_fusion_max_Nm"], self.K, self.D, self._est,
             fm.mi, fm.mf, fm.grav, ob.k, ob.fric, ob.dt, *ob.work.arrays[:3], ob.M, ob.st, ob.ctq,
             int(self.pv["sensor_timeout_cycles"]), c_thr, x_thr, int(self.pv["debounce_samples"]),
             float(self.pv["isolation_fraction"]), det.counters, det.out, tr.tr, tr.q0, tr.q1, q_ref, dq_ref, ddq_ref,
@@ -687,8 +690,8 @@ class Firmware:
         """Kalman velocities, tau_J and the momentum observer (kernels.sense)."""
         ob, fm, est = self.observer, self.observer.flat, self.estimator
         kernels.sense(not self.sensors_valid, not ob.initialized, est.F, est.K, est.x, self._z, self._pred, q_meas,
-                      theta_meas, self._ji, self.K, self.D, self._est, fm.mi, fm.mf, fm.grav, ob.k, ob.fric, ob.dt,
-                      *ob.work.arrays[:3], ob.M, ob.st, ob.ctq)
+                      theta_meas, self._ji, self._jf, self._sg_a, self.pv["sg_fusion_max_Nm"], self.K, self.D,
+                      self._est, fm.mi, fm.mf, fm.grav, ob.k, ob.fric, ob.dt, *ob.work.arrays[:3], ob.M, ob.st, ob.ctq)
         self._sensed(q_meas, theta_meas)
 
     def _sensed(self, q_meas: np.ndarray, theta_meas: np.ndarray) -> None:
@@ -1099,8 +1102,8 @@ class Firmware:
         self._pj_cache.clear()
         if name.startswith("k_obs_1_s"):
             self.observer.k = self._pj("k_obs_1_s")
-        elif name.startswith("friction_"):
-            self._load_friction()
+        elif name.startswith("friction_") or name == "sg_fusion_s":
+            self._load_observer_model()
         elif name == "reflex_strategy":
             self.strategy = int(self.pv[name])
         elif name == "e2e_error_limit":

@@ -27,9 +27,10 @@ SG_RAIL_HIGH = 65535  # a strain-gauge ADC at a rail (0 or this) is a broken wir
 SENSOR_RX = ("ALIVE", "MOTOR_COUNTS", "LINK_COUNTS", "ENC_MOTOR_ERR", "ENC_LINK_ERR", "DRIVER_FAULT")
 AUX_RX = ("ALIVE", "STRAIN_ADC", "FLT_OVERTEMP", "FLT_GATE_DRIVER", "FLT_OVERCURRENT", "FLT_CMD_TIMEOUT")
 # ji: per-joint receive and supervision state (int64, a row per joint); -1 in SG_ADC, LAST_JUMP, PREV_RAW: none yet
+# (SG_FUSED: the strain-gauge fusion has its first sample)
 (MOTOR_RAW, LINK_RAW, ENC_ERR, DRV_FAULT, FRESH, MISSING, EVER, SG_ADC, SG_FRESH, SG_BAD, AUX_AGE, LAST_JUMP,
- PREV_RAW, ACC, MOTOR_ZERO) = range(15)
-JI_COLS = 15
+ PREV_RAW, ACC, MOTOR_ZERO, SG_FUSED) = range(16)
+JI_COLS = 16
 JI_NONE = (SG_ADC, LAST_JUMP, PREV_RAW)
 # jf: per-joint constants (float64)
 JF_MOTOR_SCALE, JF_LINK_SCALE, JF_LINK_OFFSET, JF_CENTRE, JF_SG_GAIN, JF_SG_OFFSET = range(6)
@@ -453,13 +454,15 @@ def encode_telemetry(r, tau_J, q, dq, ji, li, lf, length, protected, crc, phys, 
     return mask
 
 
-# est: the estimates `sense` writes, a row each
-EST_Q, EST_DQ, EST_THETA, EST_DTHETA, EST_TAU_J = range(5)
+# est: the estimates `sense` writes, a row each: tau_J is the observer's joint torque, TAU_ENC the
+# double-encoder one (K (theta - q) + D (theta' - q')), SG_BIAS the strain-gauge fusion's correction
+EST_Q, EST_DQ, EST_THETA, EST_DTHETA, EST_TAU_J, EST_TAU_ENC, EST_SG_BIAS = range(7)
+EST_ROWS = 7
 
 
 @njit
-def sense(first, obs_reset, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffness, damping, est,
-          mi, mf, grav, k_obs, fric, dt_s, fr, vec, mat, M, st, ctq):
+def sense(first, obs_reset, F, Kss, x, z, pred, q_meas, theta_meas, ji, jf, sg_alpha, sg_max, stiffness, damping,
+          est, mi, mf, grav, k_obs, fric, dt_s, fr, vec, mat, M, st, ctq):
     """Estimation and the observer for one tick, from the measured angles (kernels.front).
 
     The Kalman filter starts at the readings (first), else predicts and corrects: a joint without a fresh
@@ -467,7 +470,10 @@ def sense(first, obs_reset, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffnes
     model) and from the second on holds its last good reading at rest, so a joint that stays silent is
     never extrapolated. tau_J = K (theta - q) + D (theta' - q'): the spring from the measured (not
     filtered) angles, the double-encoder measurement itself, and its damping from the estimated rates.
-    The observer starts over at (q, q') when obs_reset."""
+    With sg_alpha > 0 the strain gauge corrects it at low frequency: on each fresh, plausible reading
+    the correction b follows tau_SG - tau_enc through a first-order filter (b = tau_SG - K (theta - q) at
+    the first reading), bounded by +-sg_max, and tau_J = tau_enc + b. The observer starts over at (q, q')
+    when obs_reset."""
     n = q_meas.shape[0]
     for j in range(n):
         z[j] = q_meas[j]
@@ -501,7 +507,22 @@ def sense(first, obs_reset, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffnes
         est[EST_DQ, j] = x[1, j]
         est[EST_THETA, j] = x[0, n + j]
         est[EST_DTHETA, j] = x[1, n + j]
-        est[EST_TAU_J, j] = stiffness[j] * (theta_meas[j] - q_meas[j]) + damping[j] * (x[1, n + j] - x[1, j])
+        tau_enc = stiffness[j] * (theta_meas[j] - q_meas[j]) + damping[j] * (x[1, n + j] - x[1, j])
+        est[EST_TAU_ENC, j] = tau_enc
+        if sg_alpha > 0.0:
+            adc = ji[j, SG_ADC]
+            if ji[j, SG_FRESH] and ji[j, SG_BAD] == 0 and jf[j, JF_SG_GAIN] > 0.0 and 0 < adc < SG_RAIL_HIGH:
+                tau_sg = (adc - jf[j, JF_SG_OFFSET]) / jf[j, JF_SG_GAIN]
+                if ji[j, SG_FUSED] == 0:  # the first reading, against the spring alone: the rates still settle
+                    est[EST_SG_BIAS, j] = tau_sg - stiffness[j] * (theta_meas[j] - q_meas[j])
+                    ji[j, SG_FUSED] = 1
+                else:
+                    est[EST_SG_BIAS, j] += sg_alpha * (tau_sg - tau_enc - est[EST_SG_BIAS, j])
+                # bounded: a drifting gauge (the plausibility check allows it 15 Nm by default) moves r by sg_max
+                est[EST_SG_BIAS, j] = min(sg_max, max(-sg_max, est[EST_SG_BIAS, j]))
+            est[EST_TAU_J, j] = tau_enc + est[EST_SG_BIAS, j]
+        else:
+            est[EST_TAU_J, j] = tau_enc
     if obs_reset:
         observer_reset(mi, mf, grav, q_meas, est[EST_DQ], est[EST_TAU_J], fric, fr, vec, mat, M, st, ctq)
     else:
@@ -685,8 +706,8 @@ QT_RECEIVED, QT_SENSED, QT_DETECTED, QT_DONE = range(4)
 @njit
 def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
                ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes,
-               F, Kss, x, z, pred, stiffness, damping, est, mi, mf, grav, k_obs, fric, dt_s, fr, vec, mat, M, st,
-               ctq, timeout, c_thr, x_thr, debounce, isolation_fraction, det, det_out,
+               F, Kss, x, z, pred, sg_alpha, sg_max, stiffness, damping, est, mi, mf, grav, k_obs, fric, dt_s, fr,
+               vec, mat, M, st, ctq, timeout, c_thr, x_thr, debounce, isolation_fraction, det, det_out,
                tr, q0, q1, q_ref, dq_ref, ddq_ref, kp, kd, cfr, cvec, cmat, cg, target,
                tau_prev, tau_max, dtau_max, pending, tau_out, alive, fd, li, lf, length, ccrc, cphys, cout, ids,
                tx_ids, tx_len, tx_fd, tx_data, tx_count, flags):
@@ -703,8 +724,8 @@ def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li,
                ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes)
     if g[G_HOST] != 0 or fs[FS_RAISED] != 0 or fs[FS_MEASURED] == 0:
         return QT_RECEIVED
-    sense(False, False, F, Kss, x, z, pred, q_meas, theta_meas, ji, stiffness, damping, est, mi, mf, grav, k_obs,
-          fric, dt_s, fr, vec, mat, M, st, ctq)
+    sense(False, False, F, Kss, x, z, pred, q_meas, theta_meas, ji, jf, sg_alpha, sg_max, stiffness, damping, est,
+          mi, mf, grav, k_obs, fric, dt_s, fr, vec, mat, M, st, ctq)
     if fs[FS_MAX_MISSING] >= timeout:
         return QT_SENSED
     detect(st[ST_R], c_thr, x_thr, debounce, isolation_fraction, det, det_out)

@@ -117,6 +117,13 @@ _per_joint("friction_coulomb_Nm", 0x0160, "Nm", 0.0, 0.0, 50.0, NO,
            "Link-side Coulomb friction f_c in the observer's model (configured: the arm description's value).")
 _p("friction_smooth_rad_s", 0x0170, "rad/s", 0.01, 0.001, 1.0, NO,
    "Velocity scale v_smooth of the observer's Coulomb term f_c tanh(q'/v_smooth).")
+_p("sg_fusion_s", 0x0171, "s", 0.0, 0.0, 100.0, NO,
+   "Strain-gauge fusion: the double-encoder joint torque is corrected by the strain gauge's reading "
+   "through a first-order filter of this time constant (a stiffness calibration error goes; the gauge's "
+   "own low-frequency error comes in); 0: off, the default (docs/FIRMWARE.md).")
+_p("sg_fusion_max_Nm", 0x0172, "Nm", 2.0, 0.0, 50.0, NO,
+   "Largest correction the strain-gauge fusion applies: what a drifting gauge can move the residual by "
+   "before the plausibility check (torque_plausibility_Nm) faults it.")
 _p("debounce_samples", 0x0200, "samples", 3, 1, 50, NO,
    "Consecutive ticks above a threshold before contact/collision is declared.", Kind.INT)
 _p("isolation_fraction", 0x0201, "", 0.5, 0.05, 1.0, NO,

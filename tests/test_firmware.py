@@ -132,6 +132,27 @@ def test_an_encoder_jump_faults():
     _expect_fault(rig, FaultCode.ENCODER_JUMP, 4)
 
 
+def test_a_strain_gauge_drifting_slowly_is_followed_by_the_fusion_but_still_faults_past_the_limit():
+    # GIVEN the fusion on (0.2 s, its correction bounded to the default 2 Nm) and joint 2's bridge offset
+    # drifting at 10 Nm/s
+    rig = _operational_rig(params={"sg_fusion_s": 0.2})
+    from joint_firmware import kernels
+    for k in range(3000):
+        rig.elec.mods[1].faults.strain_gauge_offset_Nm = 0.01 * k
+        rig.tick()
+        if k == 1000:  # 10 Nm of drift: under the 15 Nm limit; the fused torque followed it to its 2 Nm bound,
+            # so the residual moved by no more than that and nothing was declared
+            assert rig.fw.state is State.OPERATIONAL and not [e for e in rig.fw.events if e[1] in ("contact", "collision")]
+            assert rig.fw._est[kernels.EST_SG_BIAS, 1] == pytest.approx(2.0)
+            assert abs(rig.fw.r[1]) < 2.2
+        if rig.fw.state is State.FAULT:
+            break
+    # THEN the plausibility check, which compares the gauge with the double-encoder torque, faults once the
+    # drift passes its 15 Nm
+    _expect_fault(rig, FaultCode.TORQUE_PLAUSIBILITY, 2)
+    assert 1500 <= k < 1700, k
+
+
 def test_a_deflection_beyond_the_springs_range_faults():
     # the strain gauge would saturate first on a stiff joint (and report a rail); check deflection alone
     rig = _operational_rig(params={"strain_gauge_check": 0})
@@ -143,8 +164,10 @@ def test_a_deflection_beyond_the_springs_range_faults():
     _expect_fault(rig, FaultCode.DEFLECTION_LIMIT, 2)
 
 
-def test_strain_gauge_disagreement_and_a_broken_wire_fault_as_torque_plausibility():
-    rig = _operational_rig()
+@pytest.mark.parametrize("fusion_s", [0.0, 0.2])
+def test_strain_gauge_disagreement_and_a_broken_wire_fault_as_torque_plausibility(fusion_s):
+    # (with the strain-gauge fusion on too: the check compares the gauge with the double-encoder torque)
+    rig = _operational_rig(params={"sg_fusion_s": fusion_s})
     rig.elec.mods[1].faults.strain_gauge_offset_Nm = 20.0  # joint 2's bridge offset drifted by 20 Nm (limit: 15 Nm)
     for _ in range(60):
         rig.tick()
@@ -152,7 +175,7 @@ def test_strain_gauge_disagreement_and_a_broken_wire_fault_as_torque_plausibilit
             break
     _expect_fault(rig, FaultCode.TORQUE_PLAUSIBILITY, 2)
 
-    rig = _operational_rig()
+    rig = _operational_rig(params={"sg_fusion_s": fusion_s})
     rig.elec.mods[5].faults.strain_gauge_wire_break = True
     rig.run(12)
     _expect_fault(rig, FaultCode.TORQUE_PLAUSIBILITY, 6)

@@ -19,6 +19,7 @@ from hil_sim import scenario
 from hil_sim.contacts import ForceProfile
 from hil_sim.loop import Loop
 from hil_sim.scenario import HostCommand
+from joint_firmware import kernels
 from joint_firmware.observer import MomentumObserver
 
 STEPS = [(2, 10.0), (4, 10.0), (6, 5.0)]
@@ -101,16 +102,18 @@ def test_the_firmware_residual_settles_on_the_step_without_a_friction_or_damping
     assert res["end"] == pytest.approx(1.0, abs=0.01), res
 
 
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-17: max error 7.3-10.9 % of the step, leakage 4.0-22.4 %, "
-                   "63.2 % point 8.1-11.4 ms: the link velocity estimated from the 20-bit link encoder (its "
-                   "quantization and 0.3-count noise, against the estimator's lag) is the rest; the same observer "
-                   "fed the true state meets 3 % (the test above); docs/FIRMWARE.md")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-17, 0.3-count noise: max error 7.3-10.9 % of the step, "
+                   "leakage 4.0-22.4 %, 63.2 % point 8.1-11.4 ms; noise-free encoders: 6.1-12.9 %, 4.3-29.5 %, "
+                   "8.5-11.3 ms. The link velocity estimated from the 20-bit link encoder (its quantization and "
+                   "noise, against the estimator's lag) is the rest: the same observer fed the true state meets 1 % "
+                   "(the test above); docs/FIRMWARE.md")
 @pytest.mark.parametrize("mode", ["hold", "moving"])
-def test_the_firmware_residual_meets_the_5_percent_targets_on_default_sensing(mode):
+@pytest.mark.parametrize("noise, limit", [(0.3, 0.05), (0.0, 0.03)])
+def test_the_firmware_residual_meets_the_targets_on_real_sensing(mode, noise, limit):
     for joint, amp in STEPS:
-        res = _response(mode, joint, amp, 0.3, which=0)
-        assert res["err"] < 0.05 and res["leak"] < 0.05, (joint, res)
-        assert res["tau_s"] == pytest.approx(res["tau_model_s"], rel=0.05), (joint, res)
+        res = _response(mode, joint, amp, noise, which=0)
+        assert res["err"] < limit and res["leak"] < limit, (joint, res)
+        assert res["tau_s"] == pytest.approx(res["tau_model_s"], rel=limit), (joint, res)
 
 
 def _friction_run(joint: int, v_rad_s: float, delta_rad: float) -> tuple[np.ndarray, np.ndarray]:
@@ -150,3 +153,29 @@ def test_link_friction_identified_from_constant_velocity_moves_is_the_arm_descri
     robot = scenario.load("free_motion").robot
     assert f_v == pytest.approx(robot.array("friction_viscous_link_Nms_rad")[joint - 1], rel=0.10)
     assert f_c == pytest.approx(robot.array("friction_coulomb_link_Nm")[joint - 1], rel=0.10)
+
+
+def _held_residual(over: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The PD holding the ready pose for 2.5 s: mean r and the double-encoder torque over the last 0.5 s."""
+    sc = scenario.load("free_motion", {"duration_s": "2.5", "bus.model": "timed", **over})
+    sc.commands = [c for c in sc.commands if c.cmd == "enable"]
+    loop = Loop(sc)
+    rs, tau = [], []
+
+    def on(lp):
+        rs.append(lp.fw.r.copy())
+        tau.append(lp.fw._est[kernels.EST_TAU_ENC].copy())
+    loop.run(on_tick=on)
+    return np.mean(rs[-500:], axis=0), np.mean(tau[-500:], axis=0)
+
+
+def test_the_strain_gauge_fusion_takes_a_stiffness_calibration_error_out_of_the_residual():
+    # GIVEN joint stiffnesses calibrated 3 % high: the double-encoder torque is 3 % high, and a held arm's r
+    # carries minus that share of each joint's load (joint 4 holds about 19 Nm)
+    r_off, tau = _held_residual({"sensors.stiffness_cal_error": "0.03"})
+    assert r_off[3] == pytest.approx(-0.03 / 1.03 * tau[3], rel=0.1) and abs(r_off[3]) > 0.4
+    # WHEN the strain-gauge fusion corrects the torque (0.2 s time constant)
+    r_on, _ = _held_residual({"sensors.stiffness_cal_error": "0.03", "sg_fusion_s": "0.2"})
+    # THEN that bias is gone from every joint, to within the gauge's own drift (its gain follows the
+    # module's temperature) and noise
+    assert np.all(np.abs(r_on) < 0.05), r_on
