@@ -68,7 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-verdict-exit", action="store_true", help="exit 0 also when a safety check of the verdict "
                    "fails (default: exit 5), for scripts that only want the data")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario number (duration_s, seed, ...) or a firmware parameter")
+                   help="override a firmware parameter (collision_nominal_Nm_j3=12) or any key of the scenario "
+                   "file as a dotted path, entries of [[...]] counted from 1 (obstacle.1.region=face, "
+                   "command.2.q_deg=[...]), checked as the file is")
     s = sub.add_parser("serve", help="the loop paced to the wall clock, its bus open to other processes")
     s.add_argument("scenario", nargs="?", default="hand_impact")
     s.add_argument("--host", default="127.0.0.1", help="address the python-can-remote server binds "

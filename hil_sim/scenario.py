@@ -399,11 +399,88 @@ def _fault(r: _Reader, sc: "Scenario", k: int) -> FaultSpec:
     return f
 
 
+ARRAYS_OF_TABLES = ("obstacle", "force", "command", "fault")
+
+
 def parse(text: str, path: Path | None = None, overrides: dict[str, str] | None = None) -> Scenario:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(path, "", None, f"valid TOML ({e})") from None
+    overrides = dict(overrides or {})
+    in_file = {}  # --set keys put into the document: the file's name for each -> (--set key, value)
+    for key in [k for k in overrides if not _set_on_scenario(k)]:
+        in_file[_set_in_document(data, key, overrides[key])] = (key, overrides[key])
+    try:
+        sc = _build(data, path, {k: v for k, v in overrides.items() if _set_on_scenario(k)})
+    except ConfigError as e:  # a value from --set is refused as the file's would be, under its --set name
+        hit = in_file.get(e.key)
+        if hit is None:
+            raise
+        raise ConfigError("--set", hit[0], hit[1], e.allowed) from None
+    if overrides:
+        sc.overrides = overrides
+    return sc
+
+
+def _set_on_scenario(key: str) -> bool:
+    """The --set keys apply_overrides sets on the parsed scenario (their own checks and messages); every
+    other key is a path into the scenario file's document, checked by the parser as the file is."""
+    return (key in SET_BOUNDS or key in fw_params.BY_NAME or key in _SCENARIO_SET
+            or (key.startswith("sensors.") and key[8:] in _SENSOR_FIELDS))
+
+
+def _set_value(raw: str):
+    """A --set value as TOML reads one (number, boolean, array, quoted string); a bare word is a string."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def _set_in_document(doc: dict, key: str, raw: str) -> str:
+    """--set KEY=VALUE into the TOML document: KEY is a dotted path through its tables, an array of tables'
+    entries counted from 1 as the file counts them (obstacle.1.region). Returns the key as the parser's
+    errors name it (obstacle[1].region)."""
+    parts = key.split(".")
+    if any(not p for p in parts):
+        raise ConfigError("--set", key, raw, "a dotted key such as obstacle.1.region or command.2.q_deg")
+    node, shown, i = doc, [], 0
+    while i < len(parts) - 1:
+        name = parts[i]
+        child = node.get(name)
+        if _tables(child) or (child is None and not shown and name in ARRAYS_OF_TABLES):
+            count = len(child or [])
+            idx = parts[i + 1]
+            if count == 0:
+                raise ConfigError("--set", key, raw, f"an entry the file has: it has no [[{name}]]")
+            if not idx.isdigit() or not 1 <= int(idx) <= count or i + 2 >= len(parts):
+                raise ConfigError("--set", key, raw, f"{name}.N.KEY with N from 1 to {count} "
+                                                     f"(the file's [[{name}]] entries, counted from 1)")
+            node = child[int(idx) - 1]
+            shown.append(f"{name}[{idx}]")
+            i += 2
+            continue
+        if child is None:
+            child = node[name] = {}  # a table the file leaves out: its defaults, and this key
+        elif not isinstance(child, dict):
+            raise ConfigError("--set", key, raw, f"a key inside a table ({'.'.join(parts[:i + 1])} is a value)")
+        node = child
+        shown.append(name)
+        i += 1
+    leaf = parts[i]
+    if isinstance(node.get(leaf), dict) or _tables(node.get(leaf)):
+        raise ConfigError("--set", key, raw, f"a value, not the table {key}: name a key inside it")
+    node[leaf] = _set_value(raw)
+    return ".".join(shown + [leaf])
+
+
+def _tables(v) -> bool:
+    """An array of tables ([[obstacle]]), not an array of values (q_deg = [...])."""
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def _build(data: dict, path: Path | None, overrides: dict[str, str]) -> Scenario:
     r = _Reader(path, data)
     r.unknown(TOP_KEYS)
     robot = _robot(r, path)
@@ -522,6 +599,8 @@ def _sensor_bounds(f: dataclasses.Field) -> tuple[type, float, float]:
     return float, (-1.0 if f.name in ("stiffness_cal_error", "link_offset_rad") else 0.0), 1e6
 
 
+# --set keys with their own handling on the parsed scenario (besides SET_BOUNDS, sensors.* and parameters)
+_SCENARIO_SET = {"bus.model", "bus.bitrate", "bus.data_bitrate", "firmware_model.mass_scale"}
 # --set bounds of the top-level numbers, as parse() reads them from a file: (low, high, whole number)
 SET_BOUNDS = {"duration_s": (0.0, 3600.0, False), "dt_s": (1e-4, 0.01, False), "seed": (0, 2 ** 32 - 1, True),
               "substeps": (1, 64, True)}
@@ -536,7 +615,8 @@ def parse_set(items: list[str]) -> dict[str, str]:
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise ConfigError("--set", item, None, "KEY=VALUE (a scenario number or a firmware parameter)")
+            raise ConfigError("--set", item, None, "KEY=VALUE (a firmware parameter, a scenario number, or any "
+                                                   "key of the scenario file as a dotted path: obstacle.1.region)")
         out[key.strip()] = value.strip()
     return out
 

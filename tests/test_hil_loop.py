@@ -379,6 +379,20 @@ def test_bad_input_to_run_is_a_clear_message_not_a_traceback(tmp_path):
         assert p.returncode == 2 and "argument --duration: -1 s: expected a finite duration > 0 s" in p.stderr
 
 
+def test_run_takes_any_scenario_key_by_its_dotted_path_and_refuses_a_bad_one_clearly():
+    # GIVEN hand_impact with its hand replaced by a face through --set
+    p = hil("run", "hand_impact", "--duration", "1.0", "--out", "", "--json", "--no-verdict-exit",
+            "--set", "obstacle.1.region=face")
+    assert p.returncode == 0, p.stderr
+    (c,) = json.loads(p.stdout)["contacts"]
+    # THEN the run met a face: its region and its ISO/TS 15066 limits
+    assert c["region"] == "face" and c["limit_quasi_static_N"] == 65
+    # and a region that does not exist is a usage error naming the key and the regions, before any run
+    p = hil("run", "hand_impact", "--out", "", "--set", "obstacle.1.region=elbow")
+    assert p.returncode == 3 and "--set: obstacle.1.region = 'elbow': expected one of 'skull', 'face'" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
 # ---- serve: a real server process and real clients in other processes
 
 @pytest.fixture

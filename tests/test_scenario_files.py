@@ -61,8 +61,48 @@ def test_set_overrides_reach_the_scenario_and_are_checked():
     assert sc.duration_s == 1.5 and sc.firmware_params["collision_nominal_Nm_j4"] == 7.0
     with pytest.raises(ConfigError, match=r"--set: k_obs_1_s_j1 = '9000': expected 9000 outside the allowed range"):
         scenario.load("hand_impact", {"k_obs_1_s_j1": "9000"})
-    with pytest.raises(ConfigError, match="expected duration_s, seed"):
+    with pytest.raises(ConfigError, match=r"--set: colour = '1': expected one of the keys bus, command, "):
         scenario.load("hand_impact", {"colour": "1"})
+
+
+def test_set_reaches_every_key_of_the_file_by_its_dotted_path_as_the_file_would():
+    # GIVEN hand_impact and the same changes made once with --set and once in the file's text
+    text = scenario.SCENARIOS_DIR.joinpath("hand_impact.toml").read_text()
+    for old, new in (('region = "hand"', 'region = "face"'), ("offset_m = [0.04, 0.0, 0.1]", "offset_m = [0.0, 0.0, 0.1]")):
+        assert text.count(old) == 1
+        text = text.replace(old, new)
+    assert "[host]" not in text
+    text += "\n[host]\nheartbeat_period_ms = 100\n"
+    moves = [i for i, c in enumerate(scenario.load("hand_impact").commands, start=1) if c.cmd == "move"]
+    set_sc = scenario.load("hand_impact", {"obstacle.1.region": "face", "obstacle.1.offset_m": "[0, 0, 0.1]",
+                                           "host.heartbeat_period_ms": "100",
+                                           f"command.{moves[0]}.q_deg": "[10, -10, 30, -100, 40, 120, 90]"})
+    file_sc = scenario.parse(text)
+    # THEN the scenario is the one the edited file gives (a table the file leaves out is made: [host])
+    (a,), (b,) = set_sc.obstacles, file_sc.obstacles
+    assert a.region.key == b.region.key == "face" and np.array_equal(a.point.offset_m, b.point.offset_m)
+    assert np.array_equal(a.surface_m, b.surface_m)  # placed where the new point is, as from the file
+    assert set_sc.host_heartbeat_period_s == file_sc.host_heartbeat_period_s == 0.1
+    move = [c for c in set_sc.commands if c.cmd == "move"][0]
+    assert np.allclose(np.rad2deg(move.q_rad), [10, -10, 30, -100, 40, 120, 90])
+    assert set_sc.overrides["obstacle.1.region"] == "face"  # recorded with the run, as every --set
+
+
+@pytest.mark.parametrize("key, value, says", [
+    ("obstacle.1.region", "elbow", "--set: obstacle.1.region = 'elbow': expected one of 'skull', 'face'"),
+    ("obstacle.2.region", "face", "obstacle.N.KEY with N from 1 to 1 (the file's [[obstacle]] entries"),
+    ("obstacle.1.colour", "red", "--set: obstacle.1.colour = 'red': expected one of the keys damping_ratio"),
+    ("obstacle.1.offset_m", "[0, 0]", "--set: obstacle.1.offset_m = '[0, 0]': expected a list of 3 finite numbers"),
+    ("obstacle.1.link", "9", "--set: obstacle.1.link = '9': expected an integer in [1, 7]"),
+    ("force.1.amplitude", "3", "expected an entry the file has: it has no [[force]]"),
+    ("initial.q_deg.2", "1", "expected a key inside a table (initial.q_deg is a value)"),
+    ("obstacle.1", "x", "obstacle.N.KEY with N from 1 to 1"),
+    ("obstacle..region", "x", "expected a dotted key"),
+])
+def test_a_bad_dotted_set_is_refused_naming_the_key_and_what_is_allowed(key, value, says):
+    with pytest.raises(ConfigError) as e:
+        scenario.load("hand_impact", {key: value})
+    assert says in str(e.value)
 
 
 def test_place_at_q_puts_the_body_surface_where_the_link_point_is_at_that_pose():
