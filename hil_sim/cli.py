@@ -105,7 +105,55 @@ def build_parser() -> argparse.ArgumentParser:
     rr.add_argument("--ids", type=lambda x: set(hex_ids(x)), default=None, help="comma-separated hex IDs to keep")
     rr.add_argument("--channel", dest="log_channel", default=None, help="channel of a multi-channel log to use")
     rr.add_argument("--json", action="store_true", help="the report as JSON")
+    c = sub.add_parser("campaign", help="many runs of a scenario over grid and random axes (a spec TOML), on a "
+                       "process pool or a Dask cluster; one row per run in DIR/results.parquet; resumes")
+    c.add_argument("spec", help="campaign spec (TOML; shipped ones in hil_sim/campaigns/)")
+    c.add_argument("--out", required=True, metavar="DIR", help="results folder (the same DIR resumes)")
+    c.add_argument("--workers", type=positive_int, default=None, metavar="N", help="processes (default: one per "
+                   "core)")
+    c.add_argument("--dask", action="store_true", help="a local Dask cluster (127.0.0.1) instead of the process pool")
+    c.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786", help="an existing Dask cluster's "
+                   "scheduler (its workers need this package)")
+    c.add_argument("--json", action="store_true", help="print the summary as JSON")
     return ap
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 1") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 1")
+    return v
+
+
+def cmd_campaign(args) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from .campaign import load_spec, run_campaign
+    spec = load_spec(args.spec)
+    console = Console(stderr=True)
+    bar = Progress(TextColumn("campaign"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[failed]} failed"), TimeRemainingColumn(), console=console)
+    task = bar.add_task("runs", total=spec.total, failed=0)
+    first = []
+
+    def progress(done: int, total: int, failed: int) -> None:
+        if not first:
+            first.append(done)
+            if done:
+                console.print(f"hil-sim campaign: {done} of {total} done, resuming")
+        bar.update(task, completed=done, failed=failed)
+    with bar:
+        summary = run_campaign(spec, Path(args.out), args.workers, args.scheduler, args.dask, progress)
+    summary["results"] = str(Path(args.out) / "results.parquet")
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"campaign {spec.path.name}: {summary['total']} runs, {summary['done_before']} done before, "
+              f"{summary['ran']} run now, {summary['failed']} failed; results in {summary['results']}")
+    return 1 if summary["failed"] else 0
 
 
 
@@ -372,6 +420,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.verb == "rerun":
             from .rerun import cmd_rerun
             return cmd_rerun(args)
+        if args.verb == "campaign":
+            return cmd_campaign(args)
         return cmd_scenarios(args)
     except ConfigError as e:
         print(f"hil-sim: {e}", file=sys.stderr)

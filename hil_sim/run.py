@@ -292,8 +292,9 @@ def _stamped(msg: can.Message, epoch_s: float) -> can.Message:
 
 
 def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
-                 progress=None) -> RunResult:
-    """Run lockstep to the end; write the MCAP (and a python-can log) and return the summary."""
+                 progress=None, on_tick=None) -> RunResult:
+    """Run lockstep to the end; write the MCAP (and a python-can log) and return the summary.
+    on_tick(loop, k), if given, after each tick k (campaigns take their per-tick maxima there)."""
     loop = Loop(sc)
     res = RunResult(sc.name, sc.seed, sc.duration_s)
     collector = RunCollector(sc, res)
@@ -330,6 +331,8 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
             for c in truths:
                 forces[c.name].append(c.force_mag_N)
             watch.after_tick(t)
+            if on_tick is not None:
+                on_tick(loop, k)
             if rec is not None:
                 rec.truth(t, loop.plant.tau_ext_Nm, truths)
                 while logged < len(injector.log):

@@ -1,0 +1,165 @@
+"""Campaigns through the real CLI: a spec's runs on the process pool and on a local Dask cluster give the
+same table; a killed campaign resumes; bad specs are refused before any run; a failed run is a row."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from arm_description import ConfigError
+from hil_sim.campaign import Journal, load_spec, run_campaign, run_one
+
+ROOT = Path(__file__).resolve().parents[1]
+HIL = [sys.executable, "-m", "hil_sim.cli"]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+SMALL = """
+scenario = "hand_impact"
+runs = 2
+seed = 7
+[grid]
+"obstacle.1.link" = [5, 7]
+duration_s = [1.0]
+[random]
+"sensors.encoder_noise_counts" = { normal = [0.3, 0.05] }
+"obstacle.1.region" = { choice = ["hand", "chest"] }
+"""
+
+
+def _spec(tmp_path: Path, text: str = SMALL, name: str = "small.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def _campaign(spec: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run(HIL + ["campaign", str(spec), "--out", str(out), "--json", *extra], capture_output=True,
+                          text=True, env=ENV, timeout=300)
+
+
+def _table(out: Path) -> list[dict]:
+    return pq.read_table(out / "results.parquet").to_pylist()
+
+
+def _interrupt_after_two_rows(spec: Path, out: Path, workers: str, sig: int) -> subprocess.Popen:
+    """The campaign in its own process group, sent `sig` once two runs are in its journal; waited for."""
+    proc = subprocess.Popen(HIL + ["campaign", str(spec), "--out", str(out), "--workers", workers], env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    journal = out / "runs.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (journal.exists() and journal.read_text().count("\n") >= 2):
+        time.sleep(0.05)
+    os.killpg(proc.pid, sig)
+    proc.wait(60)
+    return proc
+
+
+def test_a_campaign_on_the_process_pool_and_on_a_local_dask_cluster_gives_the_same_rows(tmp_path):
+    # GIVEN a spec of 2 links x 2 random draws (encoder noise, body region)
+    spec = _spec(tmp_path)
+    pool = _campaign(spec, tmp_path / "pool", "--workers", "2")
+    dask = _campaign(spec, tmp_path / "dask", "--dask", "--workers", "2")
+    assert pool.returncode == 0, pool.stderr
+    assert dask.returncode == 0, dask.stderr
+    assert json.loads(pool.stdout)["ran"] == 4 and json.loads(dask.stdout)["ran"] == 4
+    rows = _table(tmp_path / "pool")
+    # THEN both executors give the same table, one row per run in run order ...
+    assert rows == _table(tmp_path / "dask")
+    assert [r["run"] for r in rows] == [0, 1, 2, 3]
+    # ... each row is the run its index names (grid point i // runs, draws from (seed, i)), whoever ran it
+    assert rows[3] == run_one(load_spec(spec), 3)
+    assert [r["obstacle.1.link"] for r in rows] == [5, 5, 7, 7] and {r["contact_link"] for r in rows} == {5, 7}
+    assert len({r["sensors.encoder_noise_counts"] for r in rows}) == 4
+    for r in rows:
+        assert r["error"] is None and r["contact_region"] == r["obstacle.1.region"]
+        # the hand impact at the wrist's speed is detected within milliseconds, and free motion raised nothing
+        assert r["detected"] and 0 < r["delay_ms"] < 20 and r["false_alarms"] == 0
+        # ISO/TS 15066 Annex A: hand and chest both 140 N quasi-static, twice that transient
+        assert r["peak_force_N"] > 10 and r["limit_quasi_static_N"] == 140 and r["limit_transient_N"] == 280
+        assert all(r[f"max_r_contact_Nm_j{j}"] >= 0 for j in range(1, 8))
+        # the residual with nothing touching stays below the contact threshold in force on every joint
+        assert all(r[f"max_r_free_Nm_j{j}"] < r[f"contact_nominal_Nm_j{j}"] for j in range(1, 8))
+
+
+def test_a_killed_campaign_resumes_where_it_stopped_and_ends_with_the_same_table(tmp_path):
+    spec = _spec(tmp_path, SMALL.replace("runs = 2", "runs = 3"))
+    whole = _campaign(spec, tmp_path / "whole", "--workers", "1")
+    assert whole.returncode == 0, whole.stderr
+    # GIVEN the same campaign killed (SIGKILL) once a run is in its journal
+    out = tmp_path / "killed"
+    _interrupt_after_two_rows(spec, out, "1", signal.SIGKILL)
+    journal = out / "runs.jsonl"
+    done = journal.read_text().count("\n")
+    assert 2 <= done < 6, done
+    with open(journal, "a") as f:  # and a row cut off in the middle of its line, as a kill can leave one
+        f.write('{"run": 5, "error": nu')
+    # WHEN the same command runs again
+    again = _campaign(spec, out, "--workers", "1")
+    assert again.returncode == 0, again.stderr
+    # THEN it says how far the first got, runs the rest (the cut-off row again) and ends with the same table
+    assert f"{done} of 6 done, resuming" in again.stderr
+    assert json.loads(again.stdout)["ran"] == 6 - done
+    assert _table(out) == _table(tmp_path / "whole")
+
+
+def test_a_run_that_fails_is_a_row_with_its_error_and_the_campaign_exits_1(tmp_path):
+    # substeps = 1 is refused for the 7-DoF arm when the loop is built (its wrist mode needs two)
+    spec = _spec(tmp_path, 'scenario = "hand_impact"\n[grid]\nsubsteps = [1, 2]\nduration_s = [0.3]\n')
+    p = _campaign(spec, tmp_path / "out")
+    assert p.returncode == 1 and json.loads(p.stdout)["failed"] == 1
+    bad, good = _table(tmp_path / "out")
+    assert "substep" in bad["error"] and bad["verdict_ok"] is None
+    assert good["error"] is None and good["verdict_ok"] is True
+
+
+@pytest.mark.parametrize("text, says", [
+    ('scenario = "hand_impact"\ncolour = 1\n', "colour = 1: expected one of the keys description, grid, random"),
+    ('runs = 2\n', "scenario: expected a shipped scenario's name or a scenario file"),
+    ('scenario = "hand_impact"\n[random]\nseed = { poisson = [1] }\n', "random.seed"),
+    ('scenario = "hand_impact"\nruns = 0\n[random]\nseed = { choice = [1, 2] }\n', "runs = 0: expected a whole number"),
+    ('scenario = "hand_impact"\nruns = 5\n[grid]\nseed = [1, 2]\n', "runs = 5: expected omitted, or the grid's size (2)"),
+    ('scenario = "hand_impact"\n[grid]\n"obstacle.1.region" = ["hand", "elbow"]\n',
+     "grid.obstacle.1.region = 'elbow': expected one of 'skull', 'face'"),
+    ('scenario = "hand_impact"\nruns = 50\n[random]\n"sensors.encoder_noise_counts" = { normal = [0.0, 1.0] }\n',
+     "random.sensors.encoder_noise_counts"),
+    ('scenario = "no_such"\n', "scenario = 'no_such': expected a scenario that loads"),
+])
+def test_a_bad_spec_is_refused_before_any_run_naming_the_key(tmp_path, text, says):
+    spec = _spec(tmp_path, text)
+    with pytest.raises(ConfigError) as e:
+        run_campaign(load_spec(spec), tmp_path / "out")
+    assert says in str(e.value)
+    assert not (tmp_path / "out").exists()  # refused before anything was run or written
+
+
+def test_the_cli_refuses_a_bad_spec_with_exit_3_and_no_traceback(tmp_path):
+    spec = _spec(tmp_path, 'scenario = "hand_impact"\n[grid]\n"obstacle.1.region" = ["hand", "elbow"]\n')
+    p = _campaign(spec, tmp_path / "out")
+    assert p.returncode == 3 and "grid.obstacle.1.region = 'elbow': expected one of 'skull'" in p.stderr
+    assert "[run 1 (obstacle.1.region=elbow)]" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_results_folder_of_another_spec_is_refused(tmp_path):
+    first = _spec(tmp_path, 'scenario = "sea_impact"\n[grid]\nduration_s = [0.2]\n', "a.toml")
+    assert _campaign(first, tmp_path / "out").returncode == 0
+    other = _spec(tmp_path, 'scenario = "sea_impact"\n[grid]\nduration_s = [0.3]\n', "b.toml")
+    p = _campaign(other, tmp_path / "out")
+    assert p.returncode == 3 and "an empty folder or one of this campaign's" in p.stderr
+    assert len(Journal(tmp_path / "out", load_spec(first)).rows()) == 1  # what was there is untouched
+
+
+def test_ctrl_c_stops_a_campaign_with_exit_130_and_a_readable_table_of_what_finished(tmp_path):
+    spec = _spec(tmp_path, SMALL.replace("runs = 2", "runs = 20"))
+    out = tmp_path / "out"
+    proc = _interrupt_after_two_rows(spec, out, "2", signal.SIGINT)  # as a terminal's Ctrl-C: the whole group
+    err = proc.stderr.read()
+    assert proc.returncode == 130 and "hil-sim: interrupted" in err and "Traceback" not in err
+    rows = _table(out)
+    assert 2 <= len(rows) < 40 and len(rows) == len(Journal(out, load_spec(spec)).rows())
