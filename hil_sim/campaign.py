@@ -193,7 +193,7 @@ def _cell(v: str):
 def _measure(sc) -> dict:
     from .run import run_scenario
     n = sc.robot.n
-    free = np.zeros(n)
+    free = np.zeros((2, n))  # nothing touching: constant velocity or standstill (0), accelerating (1)
     touching = np.zeros(n)
     dt = sc.dt_s
     state = {"last_touch": -math.inf, "flags": []}
@@ -205,7 +205,8 @@ def _measure(sc) -> dict:
             np.maximum(touching, np.abs(loop.fw.r), out=touching)
             state["flags"].append(True)
         elif t - state["last_touch"] > FREE_AFTER_RELEASE_S:
-            np.maximum(free, np.abs(loop.fw.r), out=free)
+            row = free[1 if loop.fw.accelerating else 0]
+            np.maximum(row, np.abs(loop.fw.r), out=row)
             state["flags"].append(False)
         else:
             state["flags"].append(True)
@@ -238,7 +239,9 @@ def _measure(sc) -> dict:
     values = fw_params.defaults(n)
     values.update(sc.firmware_params)
     for j in range(n):
-        row[f"max_r_free_Nm_j{j + 1}"] = float(free[j])
+        row[f"max_r_free_Nm_j{j + 1}"] = float(free[:, j].max())
+        row[f"max_r_free_nominal_Nm_j{j + 1}"] = float(free[0, j])  # the phases the thresholds distinguish
+        row[f"max_r_free_accel_Nm_j{j + 1}"] = float(free[1, j])
         row[f"max_r_contact_Nm_j{j + 1}"] = float(touching[j]) if c is not None and c.onset_s is not None else None
         for name in THRESHOLDS:
             row[f"{name}_j{j + 1}"] = float(values[f"{name}_j{j + 1}"])

@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.add_argument("--no-verdict-exit", action="store_true", help="exit 0 also when a safety check of the verdict "
                    "fails (default: exit 5), for scripts that only want the data")
+    r.add_argument("--params", default=None, metavar="FILE.toml", help="firmware parameters from a file (names as "
+                   "in docs/PARAMETERS.md; hil-sim tune writes one); --set wins over it")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a firmware parameter (collision_nominal_Nm_j3=12) or any key of the scenario "
                    "file as a dotted path, entries of [[...]] counted from 1 (obstacle.1.region=face, "
@@ -115,7 +117,65 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786", help="an existing Dask cluster's "
                    "scheduler (its workers need this package)")
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
+    t = sub.add_parser("tune", help="per-joint thresholds from a false-alarm campaign's free-motion residuals, what "
+                       "they would do on an impact campaign, as a parameter file for run --params")
+    t.add_argument("dir", help="a campaign's results folder with free-motion runs (hil_sim/campaigns/false_alarm.toml)")
+    t.add_argument("--margin", type=positive_float, default=1.5, help="thresholds = margin x the largest free-motion "
+                   "|r| per joint and phase (default 1.5)")
+    t.add_argument("--floor", type=positive_float, default=0.5, metavar="NM", help="no contact threshold below this "
+                   "(default 0.5 Nm: a joint the motion never loads is not tuned to its noise)")
+    t.add_argument("--impacts", default=None, metavar="DIR", help="an impact campaign's results to evaluate them on")
+    t.add_argument("--out", default="thresholds.toml", metavar="FILE.toml", help="the parameter file to write")
+    t.add_argument("--json", action="store_true", help="print the thresholds and the evaluation as JSON")
     return ap
+
+
+def positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
+    return v
+
+
+def cmd_tune(args) -> int:
+    from .tune import in_force, joints_of, propose, read_rows, would_declare, write_params
+    rows = read_rows(Path(args.dir))
+    values = propose(rows, args.margin, args.floor)
+    free = [r for r in rows if r.get("error") is None and r.get("onset_s") is None]
+    n = joints_of(free)
+    report = {"free_runs": len(free), "margin": args.margin, "floor_Nm": args.floor, "thresholds": values}
+    if args.impacts:
+        hits = [r for r in read_rows(Path(args.impacts)) if r.get("error") is None and r.get("onset_s") is not None]
+        if not hits:
+            raise ConfigError(str(args.impacts), "", None, "an impact campaign's results (runs with a contact)")
+        report["impacts"] = {"runs": len(hits), "detected_now": sum(1 for r in hits if r["detected"]),
+                             "declared_by_maxima_now": sum(1 for r in hits if would_declare(r, in_force(r, n), n)),
+                             "declared_by_maxima_proposed": sum(1 for r in hits if would_declare(r, values, n))}
+    header = (f"per-joint thresholds proposed by hil-sim tune from {args.dir}: {len(free)} free-motion runs,\n"
+              f"contact = max({args.margin:g} x the largest free-motion |r| in that phase, {args.floor:g} Nm), "
+              f"collision = 2 x contact")
+    try:
+        write_params(Path(args.out), values, header)
+    except OSError as e:
+        print(f"hil-sim: {args.out}: {e.strerror or e}", file=sys.stderr)
+        return EXIT_IO
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(f"{len(free)} free-motion runs, margin {args.margin:g}, floor {args.floor:g} Nm")
+    print("joint  contact nominal/accel  collision nominal/accel  (Nm)")
+    for j in range(1, n + 1):
+        print(f"  {j}    {values[f'contact_nominal_Nm_j{j}']:7.3f} {values[f'contact_accel_Nm_j{j}']:7.3f}"
+              f"        {values[f'collision_nominal_Nm_j{j}']:7.3f} {values[f'collision_accel_Nm_j{j}']:7.3f}")
+    if "impacts" in report:
+        i = report["impacts"]
+        print(f"on {i['runs']} impacts: detected {i['detected_now']} with the thresholds they ran with; by the "
+              f"recorded maxima {i['declared_by_maxima_now']} then and {i['declared_by_maxima_proposed']} with these")
+    print(f"written: {args.out} (hil-sim run --params {args.out}, or a scenario's [firmware] table)")
+    return 0
 
 
 def positive_int(text: str) -> int:
@@ -329,7 +389,11 @@ def cmd_run(args) -> int:
     from . import scenario as scn
     from .run import run_scenario
     console = Console(stderr=args.json)
-    over = scn.parse_set(args.set)
+    over = {}
+    if args.params:
+        from .tune import read_params
+        over.update(read_params(args.params))
+    over.update(scn.parse_set(args.set))
     if args.seed is not None:
         over["seed"] = str(args.seed)
     if args.duration is not None:
@@ -422,6 +486,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_rerun(args)
         if args.verb == "campaign":
             return cmd_campaign(args)
+        if args.verb == "tune":
+            return cmd_tune(args)
         return cmd_scenarios(args)
     except ConfigError as e:
         print(f"hil-sim: {e}", file=sys.stderr)

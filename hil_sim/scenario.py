@@ -31,7 +31,7 @@ SCENARIOS_DIR = Path(__file__).with_name("scenarios")
 COMMANDS = ("enable", "disable", "stop", "move", "strategy", "ack", "reset", "param", "heartbeat")
 TOP_KEYS = {"name", "description", "robot", "urdf", "joint_params", "duration_s", "seed", "dt_s", "substeps",
             "command_frames", "initial", "sensors", "firmware", "firmware_model", "obstacle", "force", "command",
-            "telemetry", "bus", "fault", "host"}
+            "telemetry", "bus", "fault", "host", "workload"}
 NODE_KEYS = {"sample_to_send_us", "receive_to_act_us", "compute_us", "tx_queue_frames", "auto_recovery"}
 
 
@@ -552,9 +552,47 @@ def _build(data: dict, path: Path | None, overrides: dict[str, str]) -> Scenario
     if overrides:
         apply_overrides(sc, overrides)
         sc.overrides = dict(overrides)
+    _workload(_Reader(path, r.table("workload"), "workload."), sc)  # after --set: its duration, seed, limits
     _check_param_commands(sc)
     _check_heartbeat(sc)
     return sc
+
+
+WORKLOAD_KINDS = ("random_moves",)
+
+
+def _workload(r: _Reader, sc: Scenario) -> None:
+    """[workload] kind = "random_moves": point-to-point moves to random targets, one after the other from
+    start_s until until_s (default: the run's end), each as fast as the firmware's v_max and a_max allow
+    (its own minimum duration), dwell_s apart; targets uniform in the middle range_fraction of each joint's
+    range, drawn from the scenario's seed. The moves are host MOVE commands added to the [[command]]s."""
+    if not r.t:
+        return
+    r.unknown({"kind", "start_s", "until_s", "range_fraction", "dwell_s"})
+    r.string("kind", choices=WORKLOAD_KINDS)
+    start = r.num("start_s", 0.2, lo=0.0, hi=3600.0)
+    until = r.num("until_s", sc.duration_s, lo=0.0, hi=3600.0)
+    frac = r.num("range_fraction", 0.7, lo=0.0, hi=1.0, lo_open=True)
+    dwell = r.num("dwell_s", 0.0, lo=0.0, hi=60.0)
+    from joint_firmware.trajectory import PointToPoint
+    n = sc.robot.n
+    values = fw_params.defaults(n)
+    values.update(sc.firmware_params)
+    v_max = np.array(fw_params.per_joint(values, "v_max_rad_s", n))
+    a_max = np.array(fw_params.per_joint(values, "a_max_rad_s2", n))
+    lo, hi = sc.robot.array("q_min_rad"), sc.robot.array("q_max_rad")
+    mid, half = (lo + hi) / 2, (hi - lo) / 2 * frac
+    rng = np.random.default_rng([sc.seed, 0x6D6F7665])  # the workload's own stream of the scenario's seed
+    q, t = np.asarray(sc.q0_rad, float), start
+    entry = len(sc.commands)
+    while t < until:
+        target = mid + half * rng.uniform(-1.0, 1.0, n)
+        entry += 1
+        sc.commands.append(HostCommand(t, "move", [float(x) for x in target], entry=entry))
+        # the next one after this move has ended (its minimum duration, and a tick or two to start it)
+        t += PointToPoint.min_duration_s(q, target, v_max, a_max) + dwell + 0.01
+        q = target
+    sc.commands.sort(key=lambda c: c.t_s)
 
 
 def _check_heartbeat(sc: Scenario) -> None:

@@ -163,3 +163,47 @@ def test_ctrl_c_stops_a_campaign_with_exit_130_and_a_readable_table_of_what_fini
     assert proc.returncode == 130 and "hil-sim: interrupted" in err and "Traceback" not in err
     rows = _table(out)
     assert 2 <= len(rows) < 40 and len(rows) == len(Journal(out, load_spec(spec)).rows())
+
+
+def test_tune_proposes_thresholds_from_the_free_motion_maxima_and_run_takes_its_file(tmp_path):
+    import tomllib
+    # GIVEN a small false-alarm campaign (random moves, exact and 5 % heavier model) and a small impact one
+    fa = _spec(tmp_path, 'scenario = "free_motion_long"\n[grid]\nduration_s = [3.0]\n'
+                         '"firmware_model.mass_scale" = [1.0, 1.05]\n', "fa.toml")
+    imp = _spec(tmp_path, 'scenario = "hand_impact"\n[grid]\nduration_s = [1.0]\n"obstacle.1.link" = [5, 7]\n',
+                "imp.toml")
+    assert _campaign(fa, tmp_path / "fa").returncode == 0 and _campaign(imp, tmp_path / "imp").returncode == 0
+    # WHEN tune proposes thresholds with a margin of 2
+    out = tmp_path / "th.toml"
+    p = subprocess.run(HIL + ["tune", str(tmp_path / "fa"), "--margin", "2", "--impacts", str(tmp_path / "imp"),
+                              "--out", str(out), "--json"], capture_output=True, text=True, env=ENV, timeout=120)
+    assert p.returncode == 0, p.stderr
+    report = json.loads(p.stdout)
+    # THEN each contact threshold is twice the largest free-motion |r| of its joint and phase (0.5 Nm at least),
+    # the accelerating one at least the constant-velocity one, each collision threshold twice its contact one
+    rows = _table(tmp_path / "fa")
+    got = tomllib.loads(out.read_text())
+    assert got == report["thresholds"] and report["free_runs"] == 2
+    for j in range(1, 8):
+        nom = max(r[f"max_r_free_nominal_Nm_j{j}"] for r in rows)
+        acc = max(nom, max(r[f"max_r_free_accel_Nm_j{j}"] for r in rows))
+        assert got[f"contact_nominal_Nm_j{j}"] == pytest.approx(max(2 * nom, 0.5), abs=1e-3)
+        assert got[f"contact_accel_Nm_j{j}"] == pytest.approx(max(2 * acc, 0.5), abs=1e-3)
+        assert got[f"collision_nominal_Nm_j{j}"] == pytest.approx(2 * got[f"contact_nominal_Nm_j{j}"], abs=2e-3)
+    assert got["contact_nominal_Nm_j2"] > 0.5  # joint 2 carries the motion: above the floor
+    # and on the impacts: both were declared with the thresholds they ran with, by the recorded maxima too
+    assert report["impacts"] == {"runs": 2, "detected_now": 2, "declared_by_maxima_now": 2,
+                                 "declared_by_maxima_proposed": 2}
+    # a run takes the file: its thresholds are the firmware's (the free motion stays quiet with them)
+    from hil_sim import scenario
+    from hil_sim.loop import firmware_config
+    from hil_sim.tune import read_params
+    values = firmware_config(scenario.load("free_motion_long", read_params(out))).values()
+    assert all(values[k] == v for k, v in got.items())
+    p = subprocess.run(HIL + ["run", "free_motion_long", "--duration", "3", "--params", str(out), "--out", "",
+                              "--json"], capture_output=True, text=True, env=ENV, timeout=120)
+    assert p.returncode == 0 and json.loads(p.stdout)["detections"] == [], p.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("contact_nominal_Nm_j1 = 1.0\ncontact_nominal_Nm_j9 = 2.0\n")
+    p = subprocess.run(HIL + ["run", "--params", str(bad), "--out", ""], capture_output=True, text=True, env=ENV)
+    assert p.returncode == 3 and "contact_nominal_Nm_j9 = 2.0: expected a firmware parameter name" in p.stderr

@@ -253,3 +253,39 @@ def test_a_scripted_host_heartbeat_slower_than_the_firmware_timeout_is_refused(t
     assert scenario.load(f, {"heartbeat_timeout_ms": "1000"}).host_heartbeat_period_s == 0.6
     with pytest.raises(ConfigError, match=r"--set: heartbeat_timeout_ms = 400"):
         scenario.load(f, {"heartbeat_timeout_ms": "400"})
+
+
+def test_a_random_moves_workload_fills_the_run_with_moves_at_the_firmwares_limits():
+    from joint_firmware import params as P
+    from joint_firmware.trajectory import PointToPoint
+    sc = scenario.load("free_motion_long")
+    moves = [c for c in sc.commands if c.cmd == "move"]
+    lo, hi = sc.robot.array("q_min_rad"), sc.robot.array("q_max_rad")
+    mid, half = (lo + hi) / 2, (hi - lo) / 2 * 0.7
+    v = np.array(P.per_joint(P.defaults(), "v_max_rad_s", 7))
+    a = np.array(P.per_joint(P.defaults(), "a_max_rad_s2", 7))
+    # every target inside the middle 70 % of each joint's range, each move sent once the one before has
+    # had its minimum duration at the firmware's limits, until the run's end
+    assert len(moves) > 20 and moves[0].t_s == pytest.approx(0.2) and 55.0 < moves[-1].t_s < 60.0
+    q = sc.q0_rad
+    for prev, nxt in zip(moves, moves[1:]):
+        assert np.all(np.abs(np.array(prev.q_rad) - mid) <= half + 1e-12)
+        gap = nxt.t_s - prev.t_s
+        assert gap == pytest.approx(PointToPoint.min_duration_s(q, prev.q_rad, v, a) + 0.01)
+        q = prev.q_rad
+    # the targets come from the seed (and --set seed changes them), the duration from --set as well
+    again = scenario.load("free_motion_long")
+    other = scenario.load("free_motion_long", {"seed": "2", "duration_s": "10"})
+    assert [c.q_rad for c in again.commands] == [c.q_rad for c in sc.commands]
+    assert other.commands[1].q_rad != sc.commands[1].q_rad and max(c.t_s for c in other.commands) < 10.0
+
+
+def test_the_arm_keeps_moving_for_the_whole_workload_and_nothing_is_declared():
+    from hil_sim.loop import Loop
+    sc = scenario.load("free_motion_long", {"duration_s": "12"})
+    loop = Loop(sc)
+    speeds = []
+    loop.run(on_tick=lambda lp: speeds.append(float(np.max(np.abs(lp.plant.dq)))))
+    windows = np.array(speeds[500:]).reshape(-1, 500).max(axis=1)  # every half second from 0.5 s on
+    assert np.all(windows > 0.2), windows  # never at rest for half a second
+    assert not [e for e in loop.fw.events if e[1] in ("contact", "collision")]
