@@ -196,7 +196,10 @@ def _measure(sc) -> dict:
     free = np.zeros((2, n))  # nothing touching: constant velocity or standstill (0), accelerating (1)
     touching = np.zeros(n)
     dt = sc.dt_s
-    state = {"last_touch": -math.inf, "flags": []}
+    state = {"last_touch": -math.inf, "flags": [], "worst": (0.0, 0, None, None)}
+    values = fw_params.defaults(n)
+    values.update(sc.firmware_params)
+    contact_thr = np.array([fw_params.per_joint(values, name, n) for name in ("contact_nominal_Nm", "contact_accel_Nm")])
 
     def on_tick(loop, k):
         t = (k + 1) * dt
@@ -205,8 +208,13 @@ def _measure(sc) -> dict:
             np.maximum(touching, np.abs(loop.fw.r), out=touching)
             state["flags"].append(True)
         elif t - state["last_touch"] > FREE_AFTER_RELEASE_S:
-            row = free[1 if loop.fw.accelerating else 0]
-            np.maximum(row, np.abs(loop.fw.r), out=row)
+            phase = 1 if loop.fw.accelerating else 0
+            r = np.abs(loop.fw.r)
+            np.maximum(free[phase], r, out=free[phase])
+            ratio = r / contact_thr[phase]
+            j = int(np.argmax(ratio))
+            if ratio[j] > state["worst"][0]:  # the closest free motion came to a contact: where and when
+                state["worst"] = (float(ratio[j]), j + 1, t, loop.plant.q.copy())
             state["flags"].append(False)
         else:
             state["flags"].append(True)
@@ -235,9 +243,13 @@ def _measure(sc) -> dict:
         "isolated_link": after[0]["isolated_link"] if after else None,
         "false_alarms": int(false_alarms),
         "faults": len(res.faults),
+        "sim_s": float(sc.duration_s),
+        "free_s": float(dt * (len(flags) - sum(flags))),  # simulated time with nothing touching
     }
-    values = fw_params.defaults(n)
-    values.update(sc.firmware_params)
+    ratio, joint, t_worst, q_worst = state["worst"]
+    row.update(worst_free_ratio=ratio, worst_free_joint=joint or None,
+               worst_free_t_s=round(t_worst, 6) if t_worst is not None else None,
+               worst_free_q_deg=[round(float(x), 3) for x in np.rad2deg(q_worst)] if q_worst is not None else None)
     for j in range(n):
         row[f"max_r_free_Nm_j{j + 1}"] = float(free[:, j].max())
         row[f"max_r_free_nominal_Nm_j{j + 1}"] = float(free[0, j])  # the phases the thresholds distinguish
@@ -267,6 +279,7 @@ class Journal:
                                       f"{got.get('spec', 'another spec')})")
             else:
                 self.meta.write_text(json.dumps({"spec": str(spec.path), "spec_digest": spec.digest,
+                                                 "scenario": spec.base_path(), "axes": spec.axes(),
                                                  "runs": spec.total}, indent=1), encoding="utf-8")
         except (OSError, ValueError) as e:
             if isinstance(e, ConfigError):
@@ -314,7 +327,8 @@ def write_parquet(rows: list[dict], columns: list[str], path: Path) -> None:
 def columns(spec: Spec) -> list[str]:
     return ["run", *spec.axes(), "seed", "error", "verdict_ok", "contact_link", "contact_region", "onset_s",
             "speed_at_onset_m_s", "peak_force_N", "limit_transient_N", "quasi_static_force_N", "limit_quasi_static_N",
-            "detected", "delay_ms", "isolated_link", "false_alarms", "faults"]
+            "detected", "delay_ms", "isolated_link", "false_alarms", "faults", "sim_s", "free_s", "worst_free_ratio",
+            "worst_free_joint", "worst_free_t_s", "worst_free_q_deg"]
 
 
 def run_campaign(spec: Spec, out: Path, workers: int | None = None, scheduler: str | None = None,

@@ -117,6 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786", help="an existing Dask cluster's "
                    "scheduler (its workers need this package)")
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
+    rp = sub.add_parser("report", help="a campaign's results as an HTML page with its plots (and the PNGs)")
+    rp.add_argument("dirs", nargs="+", metavar="DIR", help="campaign results folders (impacts, free motion, or both)")
+    rp.add_argument("--out", default=None, metavar="DIR", help="where to write report.html and the PNGs (default: "
+                    "the first DIR's report/)")
     t = sub.add_parser("tune", help="per-joint thresholds from a false-alarm campaign's free-motion residuals, what "
                        "they would do on an impact campaign, as a parameter file for run --params")
     t.add_argument("dir", help="a campaign's results folder with free-motion runs (hil_sim/campaigns/false_alarm.toml)")
@@ -488,6 +492,11 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_campaign(args)
         if args.verb == "tune":
             return cmd_tune(args)
+        if args.verb == "report":
+            from .report import build
+            out = Path(args.out) if args.out else Path(args.dirs[0]) / "report"
+            print(f"written: {build([Path(d) for d in args.dirs], out)}")
+            return 0
         return cmd_scenarios(args)
     except ConfigError as e:
         print(f"hil-sim: {e}", file=sys.stderr)

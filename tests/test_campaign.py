@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -203,7 +204,33 @@ def test_tune_proposes_thresholds_from_the_free_motion_maxima_and_run_takes_its_
     p = subprocess.run(HIL + ["run", "free_motion_long", "--duration", "3", "--params", str(out), "--out", "",
                               "--json"], capture_output=True, text=True, env=ENV, timeout=120)
     assert p.returncode == 0 and json.loads(p.stdout)["detections"] == [], p.stderr
+    # the report of both campaigns: the counts, the worst free-motion margin, the plots in the page and beside it
+    p = subprocess.run(HIL + ["report", str(tmp_path / "imp"), str(tmp_path / "fa"), "--out", str(tmp_path / "rep")],
+                       capture_output=True, text=True, env=ENV, timeout=120)
+    assert p.returncode == 0, p.stderr
+    page = (tmp_path / "rep" / "report.html").read_text()
+    assert "2 runs with a contact: 2 declared a collision, 0 missed" in page
+    worst = max(rows, key=lambda r: r["worst_free_ratio"])
+    assert f"{worst['worst_free_ratio'] * 100:.1f} % of joint {worst['worst_free_joint']}'s contact threshold" in page
+    assert page.count("data:image/png;base64,") == 4
+    for name in ("detection", "delay", "forces", "roc"):
+        assert (tmp_path / "rep" / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     bad = tmp_path / "bad.toml"
     bad.write_text("contact_nominal_Nm_j1 = 1.0\ncontact_nominal_Nm_j9 = 2.0\n")
     p = subprocess.run(HIL + ["run", "--params", str(bad), "--out", ""], capture_output=True, text=True, env=ENV)
     assert p.returncode == 3 and "contact_nominal_Nm_j9 = 2.0: expected a firmware parameter name" in p.stderr
+
+
+def test_the_report_names_the_command_that_repeats_a_run_and_its_roc_falls_as_the_threshold_rises():
+    from hil_sim.report import reproduce, roc
+    meta = {"scenario": "hand_impact", "axes": ["obstacle.1.link", "obstacle.1.offset_m", "seed"]}
+    row = {"obstacle.1.link": 4, "obstacle.1.offset_m": [0.0, 0.0, 0.1], "seed": 3}
+    assert reproduce(row, meta) == ("hil-sim run hand_impact --set obstacle.1.link=4 "
+                                    "--set 'obstacle.1.offset_m=[0.0, 0.0, 0.1]' --set seed=3")
+    impacts = [{"max_r_contact_Nm_j1": x} for x in (2.0, 4.0, 8.0)]
+    free = [{"max_r_free_Nm_j1": x} for x in (1.0, 3.0)]
+    thr, p, fa = roc(impacts, free, 1, free_hours=0.5)
+    assert p[0] == 1.0 and fa[0] == 4.0  # at 0 Nm: every impact, and both runs twice an hour
+    assert np.all(np.diff(p) <= 0) and np.all(np.diff(fa) <= 0) and p[-1] == 0.0 and fa[-1] == 0.0
+    i = np.searchsorted(thr, 3.5)  # between the free runs' 3 Nm and the impacts' 4 Nm
+    assert p[i] == pytest.approx(2 / 3) and fa[i] == 0.0
