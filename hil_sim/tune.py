@@ -4,8 +4,6 @@ would have done on an impact campaign, and a parameter file that `hil-sim run --
 [firmware] table take."""
 from __future__ import annotations
 
-import math
-import tomllib
 from pathlib import Path
 
 from arm_description import ConfigError
@@ -65,28 +63,9 @@ def in_force(row: dict, n: int) -> dict[str, float]:
 
 
 def write_params(path: Path, values: dict[str, float], header: str) -> None:
-    lines = [f"# {line}" for line in header.splitlines()] + [f"{k} = {v!r}" for k, v in values.items()]
-    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    Path(path).write_text(fw_params.file_text(values, header), encoding="utf-8")
 
 
 def read_params(path: Path | str) -> dict[str, str]:
-    """A parameter file (TOML, names as in the parameter table) as --set values, each checked by name."""
-    path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise ConfigError(str(path), "", None, f"a readable parameter file ({e.strerror})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(str(path), "", None, f"valid TOML ({e})") from None
-    out = {}
-    for k, v in doc.items():
-        p = fw_params.BY_NAME.get(k)
-        if p is None:
-            raise ConfigError(str(path), k, v, "a firmware parameter name (docs/PARAMETERS.md)")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ConfigError(str(path), k, v, "a number")
-        reason = p.check(float(v))
-        if reason:
-            raise ConfigError(str(path), k, v, reason.split(": ", 1)[1])
-        out[k] = repr(float(v))
-    return out
+    """A parameter file (joint_firmware.params.read_file) as --set values."""
+    return {k: repr(v) for k, v in fw_params.read_file(path).items()}

@@ -15,6 +15,7 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 
 import can
 
@@ -300,6 +301,10 @@ def cmd_param(client: HostClient, args) -> dict | list:
                 row["changed"] = resp["VALUE"] != P.lookup(p.name).default
             rows.append(row)
         return rows
+    if args.param_verb == "load":
+        return _param_load(client, args.values)
+    if args.param_verb == "save":
+        return _param_save(client, args.file)
     p = _lookup_param(args.name)
     if args.param_verb == "get":
         return _param(client, p.name)
@@ -383,6 +388,59 @@ def cmd_send(bus: can.BusABC, msg: can.Message, args) -> int:
             return EXIT_OK
     print(f"jointctl: no answer (0x{want:03X}) within {args.timeout:g} s", file=sys.stderr)
     return EXIT_NO_ANSWER
+
+
+def _load_file(path: str) -> dict[str, float]:
+    """A parameter file's values, every one writable and in range, or Usage naming the first that is not."""
+    from arm_description import ConfigError
+    try:
+        values = P.read_file(path)
+    except ConfigError as e:
+        raise Usage(f"refused before sending: {e}") from None
+    for name, value in values.items():
+        reason = _write_refusal(P.BY_NAME[name], value)
+        if reason:
+            raise Usage(f"refused before sending: {path}: {reason}")
+    return values
+
+
+def _param_load(client: HostClient, values: dict[str, float]) -> dict:
+    """Write the values in the file's order; the first the firmware refuses stops the load, saying how far it
+    got (the ones before it are written: the controller's state is what `param list` then shows)."""
+    done = []
+    for name, value in values.items():
+        resp = client.request(lambda s, name=name, value=value: builders.param_write(s, name, value), is_param=True)
+        if resp["STATUS"] != Status.OK:
+            raise Rejected(_reason(resp, f"param load: {name}") + f"; {len(done)} of {len(values)} written before it" + (
+                " (a safety parameter: load the file with the arm disabled)"
+                if resp["STATUS"] == Status.NOT_ALLOWED else ""))
+        done.append(name)
+    return {"written": len(done), "params": values}
+
+
+def _param_save(client: HostClient, path: str) -> dict:
+    values = {}
+    for p in P.TABLE:
+        if p.write is P.Write.READ_ONLY:
+            continue
+        resp = client.request(lambda s, p=p: builders.param_read(s, p.name), is_param=True)
+        if resp["STATUS"] == Status.NO_SUCH_JOINT:
+            continue
+        if resp["STATUS"] != Status.OK:
+            raise Rejected(_reason(resp, f"param save: {p.name}"))
+        values[p.name] = float(resp["VALUE"])
+    try:
+        Path(path).write_text(P.file_text(values, "firmware parameters saved by jointctl param save (jointctl param "
+                                                  "load and hil-sim run --params read them)"), encoding="utf-8")
+    except OSError as e:
+        raise Usage(f"{path}: cannot be written ({e.strerror})") from None
+    return {"saved": len(values), "file": path}
+
+
+def check_save_target(path: str) -> None:
+    folder = Path(path).resolve().parent
+    if not folder.is_dir():
+        raise Usage(f"{path}: expected a file in an existing folder")
 
 
 def _write_refusal(p: P.Param, value: float) -> str | None:
@@ -833,7 +891,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("strategy", help="choose the reflex strategy")
     s.add_argument("name", choices=[x.name.lower() for x in Strategy])
     p = sub.add_parser("param", help="list, get or set firmware parameters")
-    psub = p.add_subparsers(dest="param_verb", metavar="list|get|set", required=True)
+    psub = p.add_subparsers(dest="param_verb", metavar="list|get|set|load|save", required=True)
     pl = psub.add_parser("list", help="the controller's parameters and values, those changed from the default "
                          "marked (--defaults: the table alone, no controller needed)")
     pl.add_argument("--defaults", action="store_true", help="the parameter table with its defaults; opens no bus")
@@ -842,6 +900,12 @@ def build_parser() -> argparse.ArgumentParser:
     st = psub.add_parser("set")
     st.add_argument("name")
     st.add_argument("value")
+    ld = psub.add_parser("load", help="write every parameter of a file (TOML name = value, as param save and "
+                         "hil-sim tune write), each checked against the table before anything is sent")
+    ld.add_argument("file")
+    sv = psub.add_parser("save", help="the controller's writable parameters into a file that param load and "
+                         "hil-sim run --params read")
+    sv.add_argument("file")
     mon = sub.add_parser("monitor", help="live table: state, residual bars, frame rates, E2E errors")
     mon.add_argument("--duration", type=_SECONDS, default=None)
     snd = sub.add_parser("send", help="send one frame, can-utils cansend syntax (123#DEADBEEF); a protected frame "
@@ -932,7 +996,11 @@ def _main(args, ap) -> int:
             check_record_target(args.out)
             if args.joints is not None and not 1 <= args.joints <= protocol.MAX_JOINTS:
                 raise Usage(f"--joints {args.joints}: expected 1 to {protocol.MAX_JOINTS}")
-        if args.verb == "param" and args.param_verb != "list":  # a name is checked before the bus is opened
+        if args.verb == "param" and args.param_verb == "load":  # the whole file is checked before the bus opens
+            args.values = _load_file(args.file)
+        if args.verb == "param" and args.param_verb == "save":
+            check_save_target(args.file)
+        if args.verb == "param" and args.param_verb in ("get", "set"):  # a name is checked before the bus opens
             p = _lookup_param(args.name)
         if args.verb == "param" and args.param_verb == "set":
             try:

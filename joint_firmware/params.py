@@ -253,6 +253,41 @@ def lookup(key: str | int) -> Param:
     raise KeyError(key)
 
 
+def read_file(path) -> dict[str, float]:
+    """A parameter file: TOML, `name = value` with the table's names (hil-sim tune and jointctl param save
+    write one), each value checked against the table. Raises arm_description.ConfigError naming the file,
+    the key and what is allowed."""
+    import tomllib
+    from pathlib import Path
+
+    from arm_description import ConfigError
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise ConfigError(str(path), "", None, f"a readable parameter file ({e.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(str(path), "", None, f"a TOML file of name = value ({e})") from None
+    out = {}
+    for k, v in doc.items():
+        p = BY_NAME.get(k)
+        if p is None:
+            raise ConfigError(str(path), k, v, "a firmware parameter name (docs/PARAMETERS.md)")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(str(path), k, v, "a number")
+        reason = p.check(float(v))
+        if reason:
+            raise ConfigError(str(path), k, v, reason.split(": ", 1)[1])
+        out[k] = float(v)
+    return out
+
+
+def file_text(values: dict[str, float], header: str = "") -> str:
+    """A parameter file's text (read back by read_file; repr keeps every float's bits)."""
+    lines = [f"# {line}" for line in header.splitlines()] + [f"{k} = {float(v)!r}" for k, v in values.items()]
+    return "\n".join(lines) + "\n"
+
+
 def defaults(n_joints: int = MAX_JOINTS) -> dict[str, float]:
     return {p.name: p.default for p in TABLE if p.joint <= n_joints}
 

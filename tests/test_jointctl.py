@@ -21,6 +21,7 @@ from hil_sim.serve import SharedBus, serve
 from host_tools import builders
 from host_tools.cli import main as jointctl_main, parse_cansend
 from joint_firmware import e2e, protocol
+from joint_firmware import params as P
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 ROOT = Path(__file__).resolve().parents[1]
@@ -441,3 +442,56 @@ def test_a_jointctl_move_killed_mid_move_stops_the_arm_after_the_heartbeat_timeo
     assert [code for _, code in faults] == ["HEARTBEAT_TIMEOUT"]
     last = max(t for t in hb if t < faults[0][0])
     assert 0.5 <= faults[0][0] - last <= 0.502 + 0.001, (last, faults)
+
+
+def test_param_save_and_load_round_trip_a_controllers_parameters_and_load_is_refused_while_operational(
+        capsys, tmp_path):
+    # GIVEN a served 1-joint controller on the in-process virtual bus
+    channel = f"params-{time.monotonic_ns()}"
+    sc = scenario.load("sea_impact")
+    sc.commands = []
+    shared = SharedBus(can.Bus(interface="virtual", channel=channel))
+    stop = threading.Event()
+    th = threading.Thread(target=serve, args=(Loop(sc), shared, 1000.0, 0.5, None, stop), daemon=True)
+    th.start()
+    bus = ["-i", "virtual", "-c", channel, "--timeout", "1.0"]
+
+    def run(*args):
+        capsys.readouterr()
+        rc = jointctl_main(bus + list(args))
+        cap = capsys.readouterr()
+        return rc, cap.out, cap.err
+    try:
+        _wait_state(bus, "DISABLED", runner=lambda a: json.loads(run(*a[len(bus):])[1] or "null"))
+        # WHEN a file of thresholds is loaded into the disabled arm and the controller's parameters saved
+        mine = tmp_path / "mine.toml"
+        mine.write_text("collision_nominal_Nm_j1 = 12.5\ncontact_nominal_Nm_j1 = 4.25\ndebounce_samples = 4\n")
+        rc, out, err = run("--json", "param", "load", str(mine))
+        assert rc == 0 and json.loads(out)["written"] == 3, err
+        saved = tmp_path / "saved.toml"
+        rc, out, err = run("--json", "param", "save", str(saved))
+        assert rc == 0, err
+        # THEN the saved file has every writable parameter of this controller with the loaded values, and
+        # hil-sim run --params reads it as it is
+        values = P.read_file(saved)
+        assert values["collision_nominal_Nm_j1"] == 12.5 and values["contact_nominal_Nm_j1"] == 4.25
+        assert values["debounce_samples"] == 4 and "aux_period_ticks" not in values  # read-only: not saved
+        assert "collision_nominal_Nm_j2" not in values  # a 1-joint controller has no joint 2
+        assert json.loads(out)["saved"] == len(values)
+        from hil_sim.tune import read_params
+        assert scenario.load("sea_impact", read_params(saved)).firmware_params["collision_nominal_Nm_j1"] == 12.5
+        # a bad file is refused before anything is sent, naming the key
+        bad = tmp_path / "bad.toml"
+        bad.write_text("contact_nominal_Nm_j1 = 3.0\naux_period_ticks = 5\n")
+        rc, _, err = run("param", "load", str(bad))
+        assert rc == 2 and "refused before sending" in err and "aux_period_ticks is read-only" in err
+        assert P.read_file(saved)["contact_nominal_Nm_j1"] == 4.25
+        # and while the arm is enabled the firmware refuses the safety parameters: the load stops at once
+        assert run("enable")[0] == 0
+        _wait_state(bus, "OPERATIONAL", runner=lambda a: json.loads(run(*a[len(bus):])[1] or "null"))
+        rc, _, err = run("param", "load", str(mine))
+        assert rc == 1 and "0 of 3 written before it" in err and "load the file with the arm disabled" in err
+    finally:
+        stop.set()
+        th.join(10)
+        shared.bus.shutdown()
