@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from netutil import free_port, wait_for_port
 
 from arm_description import ConfigError
 from hil_sim.campaign import Journal, load_spec, run_campaign, run_one
@@ -62,7 +63,7 @@ def _interrupt_after_two_rows(spec: Path, out: Path, workers: str, sig: int) -> 
     return proc
 
 
-def test_a_campaign_on_the_process_pool_and_on_a_local_dask_cluster_gives_the_same_rows(tmp_path):
+def test_a_campaign_on_the_process_pool_and_on_dask_clusters_gives_the_same_rows(tmp_path):
     # GIVEN a spec of 2 links x 2 random draws (encoder noise, body region)
     spec = _spec(tmp_path)
     pool = _campaign(spec, tmp_path / "pool", "--workers", "2")
@@ -70,9 +71,25 @@ def test_a_campaign_on_the_process_pool_and_on_a_local_dask_cluster_gives_the_sa
     assert pool.returncode == 0, pool.stderr
     assert dask.returncode == 0, dask.stderr
     assert json.loads(pool.stdout)["ran"] == 4 and json.loads(dask.stdout)["ran"] == 4
+    # ... and on a Dask cluster the test starts on 127.0.0.1 (a scheduler and two workers, no dashboards)
+    port = free_port()
+    dask_bin = str(Path(sys.executable).with_name("dask"))
+    cluster = [subprocess.Popen([dask_bin, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                                env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        assert wait_for_port(port, 60), "the Dask scheduler did not start"
+        cluster.append(subprocess.Popen([dask_bin, "worker", f"tcp://127.0.0.1:{port}", "--host", "127.0.0.1",
+                                         "--nworkers", "2", "--nthreads", "1", "--no-dashboard"], env=ENV,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        remote = _campaign(spec, tmp_path / "remote", "--scheduler", f"tcp://127.0.0.1:{port}")
+    finally:
+        for proc in reversed(cluster):
+            proc.terminate()
+            proc.wait(30)
+    assert remote.returncode == 0, remote.stderr
     rows = _table(tmp_path / "pool")
-    # THEN both executors give the same table, one row per run in run order ...
-    assert rows == _table(tmp_path / "dask")
+    # THEN every executor gives the same table, one row per run in run order ...
+    assert rows == _table(tmp_path / "dask") == _table(tmp_path / "remote")
     assert [r["run"] for r in rows] == [0, 1, 2, 3]
     # ... each row is the run its index names (grid point i // runs, draws from (seed, i)), whoever ran it
     assert rows[3] == run_one(load_spec(spec), 3)
