@@ -128,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "|r| per joint and phase (default 1.5)")
     t.add_argument("--floor", type=positive_float, default=0.5, metavar="NM", help="no contact threshold below this "
                    "(default 0.5 Nm: a joint the motion never loads is not tuned to its noise)")
-    t.add_argument("--impacts", default=None, metavar="DIR", help="an impact campaign's results to evaluate them on")
+    t.add_argument("--impacts", default=None, metavar="DIR", help="an impact campaign's results to evaluate them on "
+                   "(besides DIR's own runs with a contact)")
     t.add_argument("--out", default="thresholds.toml", metavar="FILE.toml", help="the parameter file to write")
     t.add_argument("--json", action="store_true", help="print the thresholds and the evaluation as JSON")
     return ap
@@ -151,10 +152,14 @@ def cmd_tune(args) -> int:
     free = [r for r in rows if r.get("error") is None and r.get("onset_s") is None]
     n = joints_of(free)
     report = {"free_runs": len(free), "margin": args.margin, "floor_Nm": args.floor, "thresholds": values}
+    # the impacts to evaluate them on: this folder's own runs with a contact, and those of --impacts
+    hits = [r for r in rows if r.get("error") is None and r.get("onset_s") is not None]
     if args.impacts:
-        hits = [r for r in read_rows(Path(args.impacts)) if r.get("error") is None and r.get("onset_s") is not None]
-        if not hits:
+        more = [r for r in read_rows(Path(args.impacts)) if r.get("error") is None and r.get("onset_s") is not None]
+        if not more:
             raise ConfigError(str(args.impacts), "", None, "an impact campaign's results (runs with a contact)")
+        hits += more
+    if hits:
         report["impacts"] = {"runs": len(hits), "detected_now": sum(1 for r in hits if r["detected"]),
                              "declared_by_maxima_now": sum(1 for r in hits if would_declare(r, in_force(r, n), n)),
                              "declared_by_maxima_proposed": sum(1 for r in hits if would_declare(r, values, n))}
