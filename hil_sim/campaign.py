@@ -333,7 +333,8 @@ def columns(spec: Spec) -> list[str]:
 
 def run_campaign(spec: Spec, out: Path, workers: int | None = None, scheduler: str | None = None,
                  local_dask: bool = False, progress=None) -> dict:
-    """Run every run not yet in DIR; returns {"total", "done_before", "ran", "failed"}."""
+    """Run every run not yet in DIR (workers: processes, default one per core; 0: in this process);
+    returns {"total", "done_before", "ran", "failed"}."""
     check(spec)
     journal = Journal(out, spec)
     done = {r["run"] for r in journal.rows()}
@@ -363,6 +364,9 @@ def run_campaign(spec: Spec, out: Path, workers: int | None = None, scheduler: s
         if todo:
             if scheduler or local_dask:
                 _run_dask(spec, todo, completed, workers, scheduler)
+            elif workers == 0:  # in this process, one after the other (debugging, profiling)
+                for i in todo:
+                    completed(run_one(spec, i))
             else:
                 _run_pool(spec, todo, completed, workers)
     finally:

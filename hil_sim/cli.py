@@ -111,8 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "process pool or a Dask cluster; one row per run in DIR/results.parquet; resumes")
     c.add_argument("spec", help="campaign spec (TOML; shipped ones in hil_sim/campaigns/)")
     c.add_argument("--out", required=True, metavar="DIR", help="results folder (the same DIR resumes)")
-    c.add_argument("--workers", type=positive_int, default=None, metavar="N", help="processes (default: one per "
-                   "core)")
+    c.add_argument("--workers", type=whole_number, default=None, metavar="N", help="processes (default: one per "
+                   "core; 0: in this process, one run after the other)")
     c.add_argument("--dask", action="store_true", help="a local Dask cluster (127.0.0.1) instead of the process pool")
     c.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786", help="an existing Dask cluster's "
                    "scheduler (its workers need this package)")
@@ -133,6 +133,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default="thresholds.toml", metavar="FILE.toml", help="the parameter file to write")
     t.add_argument("--json", action="store_true", help="print the thresholds and the evaluation as JSON")
     return ap
+
+
+def whole_number(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 0") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 0")
+    return v
 
 
 def positive_float(text: str) -> float:
@@ -185,16 +195,6 @@ def cmd_tune(args) -> int:
               f"recorded maxima {i['declared_by_maxima_now']} then and {i['declared_by_maxima_proposed']} with these")
     print(f"written: {args.out} (hil-sim run --params {args.out}, or a scenario's [firmware] table)")
     return 0
-
-
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 1") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 1")
-    return v
 
 
 def cmd_campaign(args) -> int:

@@ -17,6 +17,7 @@ from netutil import free_port, wait_for_port
 
 from arm_description import ConfigError
 from hil_sim.campaign import Journal, load_spec, run_campaign, run_one
+from hil_sim.cli import main as hil_main
 
 ROOT = Path(__file__).resolve().parents[1]
 HIL = [sys.executable, "-m", "hil_sim.cli"]
@@ -108,8 +109,7 @@ def test_a_campaign_on_the_process_pool_and_on_dask_clusters_gives_the_same_rows
 
 def test_a_killed_campaign_resumes_where_it_stopped_and_ends_with_the_same_table(tmp_path):
     spec = _spec(tmp_path, SMALL.replace("runs = 2", "runs = 3"))
-    whole = _campaign(spec, tmp_path / "whole", "--workers", "1")
-    assert whole.returncode == 0, whole.stderr
+    whole = [run_one(load_spec(spec), i) for i in range(6)]  # what each run gives, run here
     # GIVEN the same campaign killed (SIGKILL) once a run is in its journal
     out = tmp_path / "killed"
     _interrupt_after_two_rows(spec, out, "1", signal.SIGKILL)
@@ -124,7 +124,7 @@ def test_a_killed_campaign_resumes_where_it_stopped_and_ends_with_the_same_table
     # THEN it says how far the first got, runs the rest (the cut-off row again) and ends with the same table
     assert f"{done} of 6 done, resuming" in again.stderr
     assert json.loads(again.stdout)["ran"] == 6 - done
-    assert _table(out) == _table(tmp_path / "whole")
+    assert _table(out) == whole
 
 
 def test_a_run_that_fails_is_a_row_with_its_error_and_the_campaign_exits_1(tmp_path):
@@ -166,7 +166,7 @@ def test_the_cli_refuses_a_bad_spec_with_exit_3_and_no_traceback(tmp_path):
 
 def test_a_results_folder_of_another_spec_is_refused(tmp_path):
     first = _spec(tmp_path, 'scenario = "sea_impact"\n[grid]\nduration_s = [0.2]\n', "a.toml")
-    assert _campaign(first, tmp_path / "out").returncode == 0
+    assert run_campaign(load_spec(first), tmp_path / "out", workers=0)["ran"] == 1
     other = _spec(tmp_path, 'scenario = "sea_impact"\n[grid]\nduration_s = [0.3]\n', "b.toml")
     p = _campaign(other, tmp_path / "out")
     assert p.returncode == 3 and "an empty folder or one of this campaign's" in p.stderr
@@ -183,20 +183,21 @@ def test_ctrl_c_stops_a_campaign_with_exit_130_and_a_readable_table_of_what_fini
     assert 2 <= len(rows) < 40 and len(rows) == len(Journal(out, load_spec(spec)).rows())
 
 
-def test_tune_proposes_thresholds_from_the_free_motion_maxima_and_run_takes_its_file(tmp_path):
+def test_tune_proposes_thresholds_from_the_free_motion_maxima_and_run_takes_its_file(tmp_path, capsys):
     import tomllib
     # GIVEN a small false-alarm campaign (random moves, exact and 5 % heavier model) and a small impact one
     fa = _spec(tmp_path, 'scenario = "free_motion_long"\n[grid]\nduration_s = [3.0]\n'
                          '"firmware_model.mass_scale" = [1.0, 1.05]\n', "fa.toml")
     imp = _spec(tmp_path, 'scenario = "hand_impact"\n[grid]\nduration_s = [1.0]\n"obstacle.1.link" = [5, 7]\n',
                 "imp.toml")
-    assert _campaign(fa, tmp_path / "fa").returncode == 0 and _campaign(imp, tmp_path / "imp").returncode == 0
+    for spec, folder in ((fa, "fa"), (imp, "imp")):  # in this process: the executors are tested above
+        assert run_campaign(load_spec(spec), tmp_path / folder, workers=0)["failed"] == 0
     # WHEN tune proposes thresholds with a margin of 2
     out = tmp_path / "th.toml"
-    p = subprocess.run(HIL + ["tune", str(tmp_path / "fa"), "--margin", "2", "--impacts", str(tmp_path / "imp"),
-                              "--out", str(out), "--json"], capture_output=True, text=True, env=ENV, timeout=120)
-    assert p.returncode == 0, p.stderr
-    report = json.loads(p.stdout)
+    capsys.readouterr()
+    assert hil_main(["tune", str(tmp_path / "fa"), "--margin", "2", "--impacts", str(tmp_path / "imp"),
+                     "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
     # THEN each contact threshold is twice the largest free-motion |r| of its joint and phase (0.5 Nm at least),
     # the accelerating one at least the constant-velocity one, each collision threshold twice its contact one
     rows = _table(tmp_path / "fa")
@@ -222,9 +223,7 @@ def test_tune_proposes_thresholds_from_the_free_motion_maxima_and_run_takes_its_
                               "--json"], capture_output=True, text=True, env=ENV, timeout=120)
     assert p.returncode == 0 and json.loads(p.stdout)["detections"] == [], p.stderr
     # the report of both campaigns: the counts, the worst free-motion margin, the plots in the page and beside it
-    p = subprocess.run(HIL + ["report", str(tmp_path / "imp"), str(tmp_path / "fa"), "--out", str(tmp_path / "rep")],
-                       capture_output=True, text=True, env=ENV, timeout=120)
-    assert p.returncode == 0, p.stderr
+    assert hil_main(["report", str(tmp_path / "imp"), str(tmp_path / "fa"), "--out", str(tmp_path / "rep")]) == 0
     page = (tmp_path / "rep" / "report.html").read_text()
     assert "2 runs with a contact: 2 declared a collision, 0 missed" in page
     worst = max(rows, key=lambda r: r["worst_free_ratio"])
