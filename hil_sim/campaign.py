@@ -38,7 +38,7 @@ from joint_firmware import params as fw_params
 
 from . import scenario as scn
 
-SPEC_KEYS = {"scenario", "description", "runs", "seed", "grid", "random"}
+SPEC_KEYS = {"scenario", "description", "runs", "seed", "set", "grid", "random"}
 DISTRIBUTIONS = ("uniform", "normal", "choice")
 FREE_AFTER_RELEASE_S = 0.2  # a residual this long after a release still belongs to the contact
 THRESHOLDS = ("contact_nominal_Nm", "collision_nominal_Nm", "contact_accel_Nm", "collision_accel_Nm")
@@ -53,6 +53,7 @@ class Spec:
     grid: dict  # key -> list of values
     random: dict  # key -> (distribution, parameters)
     digest: str  # of the spec's text: a results folder belongs to one spec
+    fixed: dict = None  # key -> value, the same in every run ([set])
 
     @property
     def grid_points(self) -> list[dict]:
@@ -67,8 +68,9 @@ class Spec:
         return list(self.grid) + [k for k in self.random if k not in self.grid]
 
     def overrides(self, i: int) -> dict[str, str]:
-        """Run i's --set values (grid point i // runs, draw i % runs)."""
-        values = dict(self.grid_points[i // self.runs])
+        """Run i's --set values ([set], grid point i // runs, draw i % runs)."""
+        values = dict(self.fixed or {})
+        values.update(self.grid_points[i // self.runs])
         rng = np.random.default_rng([self.seed, i])
         for key, (dist, p) in self.random.items():
             if dist == "uniform":
@@ -116,19 +118,24 @@ def load_spec(path: Path | str) -> Spec:
     seed = doc.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 32:
         raise ConfigError(path, "seed", seed, "an integer in [0, 4294967295]")
+    fixed = doc.get("set", {})
+    if not isinstance(fixed, dict):
+        raise ConfigError(path, "set", fixed, "a table of KEY = value set in every run")
     grid = doc.get("grid", {})
     if not isinstance(grid, dict):
         raise ConfigError(path, "grid", grid, "a table of KEY = [values]")
     for k, v in grid.items():
         if not isinstance(v, list) or not v:
             raise ConfigError(path, f"grid.{k}", v, "a non-empty list of values")
+        if k in fixed:
+            raise ConfigError(path, f"grid.{k}", v, "a key that is not also in [set]")
     rnd = {}
     table = doc.get("random", {})
     if not isinstance(table, dict):
         raise ConfigError(path, "random", table, "a table of KEY = { uniform = [lo, hi] } (or normal, choice)")
     for k, v in table.items():
-        if k in grid:
-            raise ConfigError(path, f"random.{k}", v, "a key that is not also a grid axis")
+        if k in grid or k in fixed:
+            raise ConfigError(path, f"random.{k}", v, "a key that is not also a grid axis or in [set]")
         if not isinstance(v, dict) or len(v) != 1 or next(iter(v)) not in DISTRIBUTIONS:
             raise ConfigError(path, f"random.{k}", v, "one of { uniform = [lo, hi] }, { normal = [mean, sigma] }, "
                                                       "{ choice = [values] }")
@@ -150,7 +157,7 @@ def load_spec(path: Path | str) -> Spec:
         if runs is not None and runs != points:
             raise ConfigError(path, "runs", runs, f"omitted, or the grid's size ({points}) when there is no [random]")
         runs = 1
-    return Spec(path, base, runs, seed, grid, rnd, hashlib.sha256(text.encode()).hexdigest()[:16])
+    return Spec(path, base, runs, seed, grid, rnd, hashlib.sha256(text.encode()).hexdigest()[:16], fixed)
 
 
 def check(spec: Spec) -> None:
@@ -162,7 +169,7 @@ def check(spec: Spec) -> None:
         except ConfigError as e:
             where = f"run {i} ({', '.join(f'{k}={v}' for k, v in over.items())})"
             if e.path == "--set":
-                section = "grid" if e.key in spec.grid else "random"
+                section = "grid" if e.key in spec.grid else ("random" if e.key in spec.random else "set")
                 raise ConfigError(spec.path, f"{section}.{e.key}", e.value, f"{e.allowed} [{where}]") from None
             raise ConfigError(spec.path, "scenario", spec.scenario, f"a scenario that loads: {e} [{where}]") from None
 
@@ -172,7 +179,7 @@ def check(spec: Spec) -> None:
 def run_one(spec: Spec, i: int) -> dict:
     """Run i of the campaign, as a result row. Never raises: a failure is a row with its error."""
     over = spec.overrides(i)
-    row = {"run": i, **{k: _cell(v) for k, v in over.items()}, "error": None}
+    row = {"run": i, **{k: _cell(v) for k, v in over.items() if k not in (spec.fixed or {})}, "error": None}
     try:
         sc = scn.load(spec.base_path(), over)
         row["seed"] = sc.seed
@@ -280,6 +287,7 @@ class Journal:
             else:
                 self.meta.write_text(json.dumps({"spec": str(spec.path), "spec_digest": spec.digest,
                                                  "scenario": spec.base_path(), "axes": spec.axes(),
+                                                 "set": {k: _as_set(v) for k, v in (spec.fixed or {}).items()},
                                                  "runs": spec.total}, indent=1), encoding="utf-8")
         except (OSError, ValueError) as e:
             if isinstance(e, ConfigError):

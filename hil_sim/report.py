@@ -30,6 +30,8 @@ def _meta(folder: Path) -> dict:
 def reproduce(row: dict, meta: dict) -> str:
     """The hil-sim run command line that repeats this run."""
     parts = ["hil-sim", "run", meta.get("scenario", "SCENARIO")]
+    for key, v in meta.get("set", {}).items():
+        parts += ["--set", f"{key}={v}"]
     for key in meta.get("axes", []):
         v = row.get(key)
         if v is not None:

@@ -202,7 +202,34 @@ def _place(robot: Robot, point: LinkPoint, q_rad: np.ndarray) -> np.ndarray:
     return oMi.act(np.asarray(point.offset_m, float))
 
 
-def _obstacle(r: _Reader, robot: Robot, k: int):
+def _travel(robot: Robot, point: LinkPoint, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+    """The link point's direction of travel at q1 along the joint-space line from q0 (the path a
+    point-to-point move follows): J_point(q1) (q1 - q0)."""
+    model = robot.model
+    data = model.createData()
+    J = pin.computeJointJacobian(model, data, q1, point.link)  # the joint frame's, in that frame
+    pin.forwardKinematics(model, data, q1)
+    R = data.oMi[point.link].rotation
+    v = J[:3] + np.cross(J[3:].T, np.asarray(point.offset_m, float)).T  # the point's, in the joint frame
+    return R @ (v @ (np.asarray(q1, float) - np.asarray(q0, float)))
+
+
+def _check_outside(path, k: int, obs, robot: Robot, q0: np.ndarray) -> None:
+    """An obstacle the arm's point starts inside of (more than 1 mm) is refused: the run would begin with
+    the whole penetration as a contact force (thousands of newtons) instead of an impact."""
+    p = _place(robot, obs.point, q0)
+    if isinstance(obs, SphereContact):
+        depth = obs.radius_m - float(np.linalg.norm(p - obs.center_m))
+    else:
+        depth = -obs.gap_m(p)
+    if depth > 1e-3:
+        raise ConfigError(path, f"obstacle[{k + 1}]", obs.name,
+                          f"an obstacle the arm starts outside of: link {obs.point.link}'s point is {depth * 1e3:.0f} "
+                          f"mm inside it at the initial pose (a body placed with place_at_q_deg faces the arm's "
+                          f"approach with normal = \"against_travel\")")
+
+
+def _obstacle(r: _Reader, robot: Robot, k: int, q0: np.ndarray):
     n = robot.n
     kind = r.string("kind", choices=("body_region", "wall", "sphere"))
     name = r.string("name", f"obstacle{k + 1}")
@@ -211,13 +238,25 @@ def _obstacle(r: _Reader, robot: Robot, k: int):
     at_q = _angles(r, n, "place_at_q")
     gap = r.num("gap_m", 0.0, lo=-0.05, hi=1.0)
 
-    def surface():
+    def normal_of() -> np.ndarray:
+        if r.t.get("normal") == "against_travel":  # facing the point as the first move brings it there
+            if at_q is None:
+                raise ConfigError(r.path, r.key("normal"), "against_travel", "a vector, or 'against_travel' with "
+                                                                             "place_at_q_deg (the point's travel there)")
+            v = _travel(robot, point, q0, at_q)
+            if np.linalg.norm(v) < 1e-9:
+                raise ConfigError(r.path, r.key("normal"), "against_travel", "a vector: the point does not travel "
+                                                                             "between the initial pose and place_at_q")
+            return -v / np.linalg.norm(v)
+        normal = r.vector("normal", 3)
+        if np.linalg.norm(normal) < 1e-9:
+            raise ConfigError(r.path, r.key("normal"), r.t["normal"], "a non-zero vector")
+        return normal
+
+    def surface(normal):
         if at_q is not None:
             if r.has("surface_m"):
                 raise ConfigError(r.path, r.key("surface_m"), r.t["surface_m"], "either surface_m or place_at_q_*, not both")
-            normal = r.vector("normal", 3)
-            if np.linalg.norm(normal) < 1e-9:
-                raise ConfigError(r.path, r.key("normal"), r.t["normal"], "a non-zero vector")
             return _place(robot, point, at_q) - gap * normal / np.linalg.norm(normal)
         return r.vector("surface_m", 3)
 
@@ -225,21 +264,17 @@ def _obstacle(r: _Reader, robot: Robot, k: int):
         r.unknown(common | {"region", "mode", "surface_m", "normal", "damping_ratio", "return_stiffness_N_m",
                             "robot_mass_kg"})
         region = r.string("region", choices=tuple(REGIONS))
-        normal = r.vector("normal", 3)
-        if np.linalg.norm(normal) < 1e-9:
-            raise ConfigError(r.path, r.key("normal"), r.t["normal"], "a non-zero vector")
+        normal = normal_of()
         return BodyRegionContact(
-            name=name, point=point, region=REGIONS[region], surface_m=surface(), normal=normal,
+            name=name, point=point, region=REGIONS[region], surface_m=surface(normal), normal=normal,
             mode=r.string("mode", "transient", choices=("transient", "clamping")),
             damping_ratio=r.num("damping_ratio", 0.2, lo=0.0, hi=2.0),
             return_stiffness_N_m=r.num("return_stiffness_N_m", 200.0, lo=0.0, hi=1e5),
             robot_mass_kg=r.num("robot_mass_kg", 2.0, lo=0.0, hi=1000.0, lo_open=True))
     if kind == "wall":
         r.unknown(common | {"surface_m", "normal", "stiffness_N_m", "damping_Ns_m"})
-        normal = r.vector("normal", 3)
-        if np.linalg.norm(normal) < 1e-9:
-            raise ConfigError(r.path, r.key("normal"), r.t["normal"], "a non-zero vector")
-        return WallContact(name=name, point=point, surface_m=surface(), normal=normal,
+        normal = normal_of()
+        return WallContact(name=name, point=point, surface_m=surface(normal), normal=normal,
                            stiffness_N_m=r.num("stiffness_N_m", 1e5, lo=0.0, hi=1e8, lo_open=True),
                            damping_Ns_m=r.num("damping_Ns_m", 200.0, lo=0.0, hi=1e6))
     r.unknown(common | {"center_m", "radius_m", "stiffness_N_m", "damping_Ns_m"})
@@ -533,7 +568,9 @@ def _build(data: dict, path: Path | None, overrides: dict[str, str]) -> Scenario
     fm.unknown({"mass_scale"})
     sc.firmware_mass_scale = fm.num("mass_scale", 1.0, lo=0.5, hi=2.0)
     for k, t in enumerate(r.tables("obstacle")):
-        sc.obstacles.append(_obstacle(_Reader(path, t, f"obstacle[{k + 1}]."), robot, k))
+        sc.obstacles.append(_obstacle(_Reader(path, t, f"obstacle[{k + 1}]."), robot, k, sc.q0_rad))
+    for k, obs in enumerate(sc.obstacles):
+        _check_outside(path, k, obs, robot, sc.q0_rad)
     for k, t in enumerate(r.tables("force")):
         sc.forces.append(_force(_Reader(path, t, f"force[{k + 1}]."), n, k))
     names = [o.name for o in sc.obstacles] + [f.name for f in sc.forces]

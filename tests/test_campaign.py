@@ -219,6 +219,9 @@ def test_tune_proposes_thresholds_from_the_free_motion_maxima_and_run_takes_its_
     from hil_sim.tune import read_params
     values = firmware_config(scenario.load("free_motion_long", read_params(out))).values()
     assert all(values[k] == v for k, v in got.items())
+    # and so does a scenario's [firmware] table, the file pasted under it
+    text = scenario.SCENARIOS_DIR.joinpath("free_motion_long.toml").read_text() + "\n[firmware]\n" + out.read_text()
+    assert all(scenario.parse(text).firmware_params[k] == v for k, v in got.items())
     p = subprocess.run(HIL + ["run", "free_motion_long", "--duration", "3", "--params", str(out), "--out", "",
                               "--json"], capture_output=True, text=True, env=ENV, timeout=120)
     assert p.returncode == 0 and json.loads(p.stdout)["detections"] == [], p.stderr
@@ -250,3 +253,22 @@ def test_the_report_names_the_command_that_repeats_a_run_and_its_roc_falls_as_th
     assert np.all(np.diff(p) <= 0) and np.all(np.diff(fa) <= 0) and p[-1] == 0.0 and fa[-1] == 0.0
     i = np.searchsorted(thr, 3.5)  # between the free runs' 3 Nm and the impacts' 4 Nm
     assert p[i] == pytest.approx(2 / 3) and fa[i] == 0.0
+
+
+def test_a_spec_sets_keys_for_every_run_which_the_rows_leave_out_and_the_reproduce_command_keeps(tmp_path):
+    from hil_sim.report import reproduce
+    spec = load_spec(_spec(tmp_path, 'scenario = "hand_impact"\n[set]\n"obstacle.1.normal" = "against_travel"\n'
+                                     'duration_s = 0.9\n[grid]\n"obstacle.1.link" = [3, 4]\n'))
+    assert spec.total == 2 and spec.overrides(1) == {"obstacle.1.normal": "against_travel", "duration_s": "0.9",
+                                                     "obstacle.1.link": "4"}
+    out = tmp_path / "out"
+    run_campaign(spec, out, workers=0)
+    rows = _table(out)
+    assert "obstacle.1.normal" not in rows[0] and [r["obstacle.1.link"] for r in rows] == [3, 4]
+    assert all(r["error"] is None and r["sim_s"] == 0.9 for r in rows)
+    meta = json.loads((out / "campaign.json").read_text())
+    assert reproduce(rows[1], meta) == ("hil-sim run hand_impact --set obstacle.1.normal=against_travel "
+                                        "--set duration_s=0.9 --set obstacle.1.link=4")
+    with pytest.raises(ConfigError, match=r"grid.duration_s.*expected a key that is not also in \[set\]"):
+        load_spec(_spec(tmp_path, 'scenario = "hand_impact"\n[set]\nduration_s = 1.0\n[grid]\nduration_s = [2.0]\n',
+                        "bad.toml"))

@@ -289,3 +289,32 @@ def test_the_arm_keeps_moving_for_the_whole_workload_and_nothing_is_declared():
     windows = np.array(speeds[500:]).reshape(-1, 500).max(axis=1)  # every half second from 0.5 s on
     assert np.all(windows > 0.2), windows  # never at rest for half a second
     assert not [e for e in loop.fw.events if e[1] in ("contact", "collision")]
+
+
+def test_a_body_placed_against_the_points_travel_faces_its_approach_and_one_the_arm_starts_in_is_refused():
+    import pinocchio as pin
+    # GIVEN hand_impact's hand moved to link 3, whose point (off the link's axis) lies behind the base axis
+    # and so travels the other way under the base rotation: with hand_impact's own normal the arm would
+    # start 133 mm inside the hand
+    with pytest.raises(ConfigError, match=r"obstacle\[1\] = 'hand': expected an obstacle the arm starts outside of: "
+                                          r"link 3's point is 133 mm inside it at the initial pose"):
+        scenario.load("hand_impact", {"obstacle.1.link": "3"})
+    # WHEN the normal is 'against_travel'
+    sc = scenario.load("hand_impact", {"obstacle.1.link": "3", "obstacle.1.normal": "against_travel"})
+    (hand,) = sc.obstacles
+    # THEN it is minus the point's velocity along the joint-space line from the start to place_at_q (finite
+    # differences of Pinocchio's forward kinematics), and the point starts outside the hand
+    model, data = sc.robot.model, sc.robot.model.createData()
+    q0, q1 = sc.q0_rad, np.deg2rad([30, -45, 0, -135, 0, 90, 45])
+
+    def point(q):
+        pin.forwardKinematics(model, data, q)
+        return data.oMi[3].act(hand.point.offset_m)
+    h = 1e-6
+    v = (point(q1 + h * (q1 - q0)) - point(q1 - h * (q1 - q0))) / (2 * h)
+    assert np.allclose(hand.normal, -v / np.linalg.norm(v), atol=1e-8)
+    assert hand.gap_m(point(q0)) > 0.01
+    text = scenario.SCENARIOS_DIR.joinpath("hand_impact.toml").read_text()
+    text = text.replace("place_at_q_deg = [30, -45, 0, -135, 0, 90, 45]", "surface_m = [0.5, 0.3, 0.6]")
+    with pytest.raises(ConfigError, match="'against_travel' with place_at_q_deg"):
+        scenario.parse(text, overrides={"obstacle.1.normal": "against_travel"})
