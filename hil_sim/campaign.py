@@ -326,7 +326,14 @@ def write_parquet(rows: list[dict], columns: list[str], path: Path) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
     cols = columns + sorted({k for r in rows for k in r} - set(columns))
-    table = pa.table({c: [r.get(c) for r in rows] for c in cols})
+    arrays = {}
+    for c in cols:
+        values = [r.get(c) for r in rows]
+        try:
+            arrays[c] = pa.array(values)
+        except (pa.ArrowInvalid, pa.ArrowTypeError):  # an axis of mixed kinds (choice = [3, "x"]): as text
+            arrays[c] = pa.array([None if v is None else str(v) for v in values])
+    table = pa.table(arrays)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     pq.write_table(table, tmp)
     os.replace(tmp, path)
@@ -420,7 +427,10 @@ def _run_dask(spec: Spec, todo: list[int], completed, workers: int | None, sched
     from distributed import Client, LocalCluster, as_completed
     cluster = None
     if scheduler:
-        client = Client(scheduler, timeout="10s")
+        try:
+            client = Client(scheduler, timeout="5s")
+        except (OSError, ValueError) as e:  # unreachable, or not an address
+            raise ConfigError("--scheduler", scheduler, None, f"a reachable Dask scheduler, tcp://HOST:PORT ({e})") from None
     else:  # a local cluster on this machine only
         cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
                                host="127.0.0.1", dashboard_address=None)

@@ -272,3 +272,18 @@ def test_a_spec_sets_keys_for_every_run_which_the_rows_leave_out_and_the_reprodu
     with pytest.raises(ConfigError, match=r"grid.duration_s.*expected a key that is not also in \[set\]"):
         load_spec(_spec(tmp_path, 'scenario = "hand_impact"\n[set]\nduration_s = 1.0\n[grid]\nduration_s = [2.0]\n',
                         "bad.toml"))
+
+
+def test_an_axis_of_mixed_kinds_and_an_unreachable_scheduler(tmp_path, capsys):
+    # a choice of a number and a name (pfl_region takes both) ends as a text column, the table readable
+    spec = load_spec(_spec(tmp_path, 'scenario = "sea_impact"\nruns = 4\nseed = 3\n[set]\nduration_s = 0.2\n'
+                                     '[random]\npfl_region = { choice = [0, "hand"] }\n'))
+    run_campaign(spec, tmp_path / "out", workers=0)
+    rows = _table(tmp_path / "out")
+    assert {r["pfl_region"] for r in rows} == {"0", "hand"} and all(r["error"] is None for r in rows)
+    # a scheduler nobody listens on: a usage error naming it, no traceback
+    port = free_port()
+    assert hil_main(["campaign", str(spec.path), "--out", str(tmp_path / "o2"),
+                     "--scheduler", f"tcp://127.0.0.1:{port}"]) == 3
+    err = capsys.readouterr().err
+    assert f"--scheduler: tcp://127.0.0.1:{port}: expected a reachable Dask scheduler" in err
