@@ -135,24 +135,21 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def whole_number(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 0") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 0")
-    return v
+def _number_arg(cast, ok, allowed: str):
+    """An argparse type: text cast to a number that `ok` accepts, else the error naming what is allowed."""
+    def parse(text: str):
+        try:
+            v = cast(text)
+        except ValueError:
+            v = None
+        if v is None or not ok(v):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {allowed}")
+        return v
+    return parse
 
 
-def positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
-    return v
+whole_number = _number_arg(int, lambda v: v >= 0, "a whole number >= 0")
+positive_float = _number_arg(float, lambda v: 0 < v < float("inf"), "a number > 0")
 
 
 def cmd_tune(args) -> int:
