@@ -165,6 +165,7 @@ class Firmware:
         jf[:, kernels.JF_LINK_OFFSET], jf[:, kernels.JF_CENTRE] = se.link_offset, se.centre
         jf[:, kernels.JF_SG_GAIN] = cfg.array("sg_gain_counts_per_Nm")
         jf[:, kernels.JF_SG_OFFSET] = cfg.array("sg_offset_counts")
+        jf[:, kernels.JF_STIFFNESS], jf[:, kernels.JF_DAMPING] = self.K, self.D
         self._fs = np.zeros(kernels.FS_LEN, dtype=np.int64)
         self._fs[kernels.FS_SENS_LEN], self._fs[kernels.FS_AUX_LEN] = sens[0].length, aux[0].length
         self._ff = np.zeros(kernels.FF_LEN)
@@ -424,7 +425,7 @@ class Firmware:
         """kernels.front_rows' arguments after the frames."""
         return (self._stream_of, self._meta, self._blob, self._host_rows, self._g, self._sens_li, self._sens_lf,
                 self._aux_li, self._aux_lf, self._crc, self._mon, self._ji, self._jf, self._fs, self._ff, _FRONT_CODES,
-                _E2E_CODES, self.q, self.dq, self.theta, self.dtheta, self._est[kernels.EST_TAU_ENC], self._phys,
+                _E2E_CODES, self.q, self.dq, self.theta, self.dtheta, self._phys,
                 self._q_meas, self._theta_meas, self._causes)
 
     def _received(self, rows: np.ndarray, data: np.ndarray, msgs: list[can.Message] | None, bad_before: int) -> None:

@@ -65,10 +65,12 @@ TABLE: tuple[FaultRule, ...] = (
               "the measured deflection is beyond the limit",
               "nothing to clear"),
     FaultRule(FaultCode.TORQUE_PLAUSIBILITY,
-              f"the strain-gauge ADC at a rail (a broken wire), or {SG_PLAUSIBILITY_SAMPLES} consecutive aux "
-              "samples whose strain-gauge torque differs from the double-encoder torque by more than "
+              "the strain-gauge ADC at a rail while the double-encoder torque of the same sample is more than "
+              "torque_plausibility_Nm inside the gauge's full scale (a broken wire; a rail the encoders' torque "
+              f"reaches is saturation, not a fault), or {SG_PLAUSIBILITY_SAMPLES} consecutive aux samples whose "
+              "strain-gauge torque differs from the same sample's double-encoder torque by more than "
               "torque_plausibility_Nm (strain_gauge_check = 1)",
-              "the latest aux sample is at a rail or disagrees",
+              "the latest aux sample is at a rail not explained by the load, or disagrees",
               "nothing to clear"),
     FaultRule(FaultCode.HEARTBEAT_TIMEOUT,
               "enabled, the host supervised (from its first HEARTBEAT until its goodbye or a fault; with "

@@ -27,14 +27,14 @@ SG_RAIL_HIGH = 65535  # a strain-gauge ADC at a rail (0 or this) is a broken wir
 SENSOR_RX = ("ALIVE", "MOTOR_COUNTS", "LINK_COUNTS", "ENC_MOTOR_ERR", "ENC_LINK_ERR", "DRIVER_FAULT")
 AUX_RX = ("ALIVE", "STRAIN_ADC", "FLT_OVERTEMP", "FLT_GATE_DRIVER", "FLT_OVERCURRENT", "FLT_CMD_TIMEOUT")
 # ji: per-joint receive and supervision state (int64, a row per joint); -1 in SG_ADC, LAST_JUMP, PREV_RAW: none yet
-# (SG_FUSED: the strain-gauge fusion has its first sample)
+# (SG_FUSED: the strain-gauge fusion has its first sample; SG_SAT: the gauge's rail reading is saturation)
 (MOTOR_RAW, LINK_RAW, ENC_ERR, DRV_FAULT, FRESH, MISSING, EVER, SG_ADC, SG_FRESH, SG_BAD, AUX_AGE, LAST_JUMP,
- PREV_RAW, ACC, MOTOR_ZERO, SG_FUSED) = range(16)
-JI_COLS = 16
+ PREV_RAW, ACC, MOTOR_ZERO, SG_FUSED, SG_SAT) = range(17)
+JI_COLS = 17
 JI_NONE = (SG_ADC, LAST_JUMP, PREV_RAW)
 # jf: per-joint constants (float64)
-JF_MOTOR_SCALE, JF_LINK_SCALE, JF_LINK_OFFSET, JF_CENTRE, JF_SG_GAIN, JF_SG_OFFSET = range(6)
-JF_COLS = 6
+JF_MOTOR_SCALE, JF_LINK_SCALE, JF_LINK_OFFSET, JF_CENTRE, JF_SG_GAIN, JF_SG_OFFSET, JF_STIFFNESS, JF_DAMPING = range(8)
+JF_COLS = 8
 # fs: the core's integer state and settings that `front` reads or writes
 (FS_REJECTED, FS_FRAMES_BAD, FS_INIT, FS_SENSORS_VALID, FS_TICK, FS_TIMEOUT, FS_AUX_STREAM, FS_AUX_PERIOD,
  FS_SG_CHECK, FS_N_CAUSES, FS_RAISED, FS_RAISED_JOINT, FS_MEASURED, FS_SENS_LEN, FS_AUX_LEN,
@@ -217,22 +217,22 @@ def gather(count, rows, data, late, stream_of, n, meta, blob, host, g):
 
 @njit
 def front_rows(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
-               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes):
+               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, phys, q_meas, theta_meas, causes):
     """gather, then front on what it sorted: the receive of a tick in one call."""
     n = ji.shape[0]
     gather(count, rows, data, late, stream_of, n, meta, blob, host, g)
     front(meta[:2 * g[G_META]], blob[:g[G_BLOB]], sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff, codes,
-          e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes)
+          e2e_codes, q, dq, theta, dtheta, phys, q_meas, theta_meas, causes)
 
 
 @njit
 def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff, codes, e2e_codes,
-          q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes):
+          q, dq, theta, dtheta, phys, q_meas, theta_meas, causes):
     """The tick up to the fault decision: receive, supervise the streams, measure, check every fault.
 
     meta: (stream, length) per frame in arrival order, late frames first; stream j is joint j's
     JOINT_SENSORS, n + j its JOINT_AUX, 2n + j a late JOINT_SENSORS (E2E-checked, data unused).
-    blob: their payloads back to back. q .. tau_J: the estimates of the last tick. Writes ji, mon,
+    blob: their payloads back to back. q .. dtheta: the estimates of the last tick. Writes ji, mon,
     fs (rejected, bad frames, the causes' count, the first condition that raises a fault now) and,
     once every joint has been heard (fs[FS_MEASURED] = 1), q_meas and theta_meas."""
     n = ji.shape[0]
@@ -377,10 +377,22 @@ def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff
             adc = ji[j, SG_ADC]
             if jf[j, JF_SG_GAIN] <= 0 or adc < 0:
                 continue
+            tau_sg = (adc - jf[j, JF_SG_OFFSET]) / jf[j, JF_SG_GAIN]
+            # the double-encoder torque of the instant the gauge was sampled (the modules sample both at
+            # once): this tick's angles, the last tick's deflection rate
+            tau_enc = jf[j, JF_STIFFNESS] * (theta_meas[j] - q_meas[j]) \
+                + jf[j, JF_DAMPING] * (dtheta[j] - dq[j])
             rail = adc <= 0 or adc >= SG_RAIL_HIGH
+            if ji[j, SG_FRESH]:
+                # a rail reading means "at least full scale": saturation when the encoders see that load
+                # (a stiff impact on a wrist joint), a broken wire when they do not
+                ji[j, SG_SAT] = 1 if rail and valid and (tau_enc >= tau_sg - ff[FF_PLAUSIBILITY] if adc > 0
+                                                         else tau_enc <= tau_sg + ff[FF_PLAUSIBILITY]) else 0
+            if rail and ji[j, SG_SAT]:
+                ji[j, SG_BAD] = 0  # unused, as every rail reading is
+                continue
             if ji[j, SG_FRESH] and valid and not rail:
-                tau_sg = (adc - jf[j, JF_SG_OFFSET]) / jf[j, JF_SG_GAIN]
-                ji[j, SG_BAD] = ji[j, SG_BAD] + 1 if abs(tau_sg - tau_J[j]) > ff[FF_PLAUSIBILITY] else 0
+                ji[j, SG_BAD] = ji[j, SG_BAD] + 1 if abs(tau_sg - tau_enc) > ff[FF_PLAUSIBILITY] else 0
             if rail or ji[j, SG_BAD]:
                 _cause(causes, fs, codes[C_TORQUE], j + 1)
                 if rail or ji[j, SG_BAD] >= SG_PLAUSIBILITY_SAMPLES:
@@ -705,7 +717,7 @@ QT_RECEIVED, QT_SENSED, QT_DETECTED, QT_DONE = range(4)
 
 @njit
 def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
-               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes,
+               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, phys, q_meas, theta_meas, causes,
                F, Kss, x, z, pred, sg_alpha, sg_max, stiffness, damping, est, mi, mf, grav, k_obs, fric, dt_s, fr,
                vec, mat, M, st, ctq, timeout, c_thr, x_thr, debounce, isolation_fraction, det, det_out,
                tr, q0, q1, q_ref, dq_ref, ddq_ref, kp, kd, cfr, cvec, cmat, cg, target,
@@ -721,7 +733,7 @@ def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li,
     silent joint (QT_SENSED), a detection that found something (QT_DETECTED). QT_DONE: tx_count in
     flags[2]."""
     front_rows(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
-               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, tau_J, phys, q_meas, theta_meas, causes)
+               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, phys, q_meas, theta_meas, causes)
     if g[G_HOST] != 0 or fs[FS_RAISED] != 0 or fs[FS_MEASURED] == 0:
         return QT_RECEIVED
     sense(False, False, F, Kss, x, z, pred, q_meas, theta_meas, ji, jf, sg_alpha, sg_max, stiffness, damping, est,

@@ -181,6 +181,31 @@ def test_strain_gauge_disagreement_and_a_broken_wire_fault_as_torque_plausibilit
     _expect_fault(rig, FaultCode.TORQUE_PLAUSIBILITY, 6)
 
 
+def test_a_gauge_saturated_by_a_load_the_encoders_see_is_not_a_broken_wire():
+    # GIVEN joint 6's spring deflected until its torque is 1.2 times the gauge's full scale (a stiff impact
+    # on the wrist: seen on the impact grid, link 7 against the skull at 0.55 m/s), the rotor moved slowly
+    from joint_firmware import kernels
+    rig = _operational_rig()
+    fw, j = rig.fw, 5
+    full_scale_Nm = (kernels.SG_RAIL_HIGH - fw._jf[j, kernels.JF_SG_OFFSET]) / fw._jf[j, kernels.JF_SG_GAIN]
+    target_rad = 1.2 * full_scale_Nm / fw.K[j]
+    assert target_rad < fw.pv["deflection_limit_rad"]  # a legal deflection, not DEFLECTION_LIMIT's business
+    railed = 0
+    for k in range(120):
+        rig.theta = rig.theta + np.eye(7)[j] * min(target_rad / 40, target_rad - (rig.theta[j] - rig.q[j]))
+        rig.tick()
+        railed += int(fw._ji[j, kernels.SG_FRESH] and fw._ji[j, kernels.SG_ADC] == kernels.SG_RAIL_HIGH)
+    # THEN the gauge read its upper rail, and the firmware took it as saturation: no fault, no cause
+    assert railed >= 5, railed
+    assert fw.state is not State.FAULT and fw.fault_code is FaultCode.NONE, (fw.state, fw.fault_code)
+    assert not fw.causes
+    # AND the same rail with the spring back at its holding load is a broken wire: fault at the next reading
+    rig.theta = rig.theta - np.eye(7)[j] * (rig.theta[j] - rig.q[j])  # within encoder_jump_rad
+    rig.elec.mods[j].faults.strain_gauge_wire_break = True
+    rig.run(12)
+    _expect_fault(rig, FaultCode.TORQUE_PLAUSIBILITY, 6)
+
+
 def test_a_driver_fault_and_an_encoder_error_fault():
     rig = _operational_rig()
     rig.elec.mods[0].faults.driver_fault = True
