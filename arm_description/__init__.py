@@ -23,6 +23,7 @@ import pinocchio as pin
 
 
 ROBOTS_DIR = Path(__file__).with_name("robots")
+LINK_COUNTS_BITS = 24  # the width of the sensor frame's LINK_COUNTS signal (the DBC; a test checks they agree)
 
 
 class ConfigError(ValueError):
@@ -163,9 +164,9 @@ def _drive(name: str, table: dict, where: str, path: Path) -> JointDrive:
         raise ConfigError(path, f"{where}.q_max_rad", vals["q_max_rad"], f"a number > q_min_rad ({vals['q_min_rad']})")
     for key in ("motor_encoder_cpr", "link_encoder_bits"):
         vals[key] = int(vals[key])
-    if not 8 <= vals["link_encoder_bits"] <= 20:
+    if not 8 <= vals["link_encoder_bits"] <= LINK_COUNTS_BITS:
         raise ConfigError(path, f"{where}.link_encoder_bits", vals["link_encoder_bits"],
-                          "8..20 (the LINK_COUNTS signal has 20 bits)")
+                          f"8..{LINK_COUNTS_BITS} (the LINK_COUNTS signal has {LINK_COUNTS_BITS} bits)")
     if "current_max_A" not in vals:
         vals["current_max_A"] = 1.25 * vals["tau_max_Nm"] / (vals["gear_ratio"] * vals["motor_kt_Nm_A"])
     return JointDrive(name=name, **vals)

@@ -2,7 +2,7 @@
 
 Per joint module, seeded and deterministic:
 - motor-side incremental encoder on the rotor: counts = round(N theta CPR / 2 pi) + zero,
-  wrapping modulo 2^24 (the MOTOR_COUNTS field);
+  wrapping modulo 2^23 (the MOTOR_COUNTS field);
 - link-side absolute single-turn encoder of `link_encoder_bits` bits;
 - Gaussian encoder noise (sigma in counts) before quantization;
 - strain-gauge channel: bridge + amplifier gain/offset into a 16-bit ADC, with

@@ -313,7 +313,7 @@ def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff
                 raw = ji[j, MOTOR_RAW]
                 prev = ji[j, PREV_RAW]
                 if prev < 0:
-                    # first reading after start/reset: the counter is within +-2^23 of its zero reference
+                    # first reading after start/reset: the counter is within half its modulo of its zero reference
                     d = (raw - ji[j, MOTOR_ZERO]) % MOTOR_MOD
                     ji[j, ACC] = d - MOTOR_MOD if d >= MOTOR_HALF else d
                 else:

@@ -461,7 +461,7 @@ def _build(db) -> tuple[dict[str, FrameCodec], dict[int, FrameCodec]]:
 
 DATABASE = load_database()
 CODECS, CODECS_BY_ID = _build(DATABASE)
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4  # the DBC's PROTOCOL_VERSION comment says which change each version made
 HEARTBEAT_GOODBYE = 1  # HOST_REQ HEARTBEAT's ARG_U8: the host ends its supervision (0: it is here)
 
 

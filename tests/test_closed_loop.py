@@ -74,6 +74,16 @@ def test_free_motion_with_an_exact_model_and_noise_free_20_bit_encoders_keeps_r_
     assert np.all(worst < 0.05), worst
 
 
+def test_free_motion_with_an_exact_model_and_24_bit_link_encoders_keeps_r_below_5_percent():
+    # GIVEN free_motion as shipped (0.3-count noise, the plant's link friction) with 24-bit link encoders
+    sc = scenario.load("free_motion")
+    sc.robot = override_drives(sc.robot, dict(link_encoder_bits=24))
+    worst, _ = _worst_ratio(sc)
+    # THEN the motion leaves |r| below 5 % of the active collision threshold on every joint (measured
+    # 2026-12-17: at most 2.7 %, joint 2; 14.5 % with the default 20 bits)
+    assert np.all(worst < 0.05), worst
+
+
 def test_free_motion_with_5_percent_mass_error_stays_below_the_thresholds_at_default_settings():
     worst, loop = _worst_ratio(scenario.load("model_error"))
     assert np.all(worst < 1.0), worst

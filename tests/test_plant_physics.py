@@ -203,8 +203,9 @@ def test_emitted_encoder_counts_reproduce_the_true_angles_within_one_count():
         q = rng.uniform(robot.array("q_min_rad"), robot.array("q_max_rad"))
         theta = q + rng.normal(0, 0.003, 7)
         motor, link = _decode_counts(elec.on_sync(0.0, q, theta, np.zeros(7), np.zeros(7)), 7)
-        rotor_counts = (motor - 123456) % (1 << 24)
-        rotor_counts = np.where(rotor_counts >= 1 << 23, rotor_counts - (1 << 24), rotor_counts)
+        mod = protocol.MOTOR_COUNTS_MODULO
+        rotor_counts = (motor - 123456) % mod
+        rotor_counts = np.where(rotor_counts >= mod // 2, rotor_counts - mod, rotor_counts)
         theta_meas = rotor_counts * 2 * math.pi / (N * cpr)
         # single-turn reading mapped into the turn centred on the joint's range (joint 6 spans > pi)
         centre = 0.5 * (robot.array("q_min_rad") + robot.array("q_max_rad"))

@@ -9,6 +9,7 @@ import cantools
 import pytest
 from hypothesis import given, settings, strategies as st
 
+import arm_description
 from joint_firmware import e2e, protocol
 from joint_firmware.protocol import (CrcError, FrameLengthError, SignalRangeError, SignalSetError,
                                      UnknownFrameError)
@@ -58,13 +59,19 @@ def test_crc_covers_the_id_as_two_little_endian_bytes_then_the_payload():
 
 
 def test_hand_worked_sensor_frame_bytes():
-    # MOTOR_COUNTS 0x123456 in bits 0..23 -> 56 34 12; LINK_COUNTS 0xABCDE in bits 24..43 -> DE BC 0A (low nibble);
-    # flags DRIVER_ENABLED (bit 46) -> byte 5 bit 6 = 0x40, so byte 5 = 0x4A; ALIVE 5 in bits 52..55 -> byte 6 = 0x50.
+    # MOTOR_COUNTS 0x123456 in bits 0..22 -> 56 34, then its 7 high bits 0x12 in byte 2; LINK_COUNTS 0xABCDEF in
+    # bits 23..46: its bit 0 (1) is byte 2's bit 7 -> 0x92, bits 1..8 -> 0xF7, bits 9..16 -> 0xE6, bits 17..23
+    # (0x55) in byte 5 below ENC_MOTOR_ERR (bit 47, 0); DRIVER_ENABLED (bit 49) -> byte 6 bit 1, ALIVE 5 in bits
+    # 52..55 -> byte 6 = 0x52.
     data = protocol.codec("JOINT_SENSORS_3").encode(dict(
-        MOTOR_COUNTS=0x123456, LINK_COUNTS=0xABCDE, ENC_MOTOR_ERR=0, ENC_LINK_ERR=0,
+        MOTOR_COUNTS=0x123456, LINK_COUNTS=0xABCDEF, ENC_MOTOR_ERR=0, ENC_LINK_ERR=0,
         DRIVER_ENABLED=1, BRAKE_ENGAGED=0, DRIVER_FAULT=0, ALIVE=5))
-    body = bytes([0x56, 0x34, 0x12, 0xDE, 0xBC, 0x4A, 0x50])
+    body = bytes([0x56, 0x34, 0x92, 0xF7, 0xE6, 0x55, 0x52])
     assert data == body + bytes([e2e.crc8_sae_j1850(b"\x13\x01" + body)])
+
+
+def test_the_link_encoder_bound_of_the_robot_description_is_the_link_counts_signal_width():
+    assert protocol.codec("JOINT_SENSORS_1").signal("LINK_COUNTS").length == arm_description.LINK_COUNTS_BITS
 
 
 def test_hand_worked_command_frame_bytes():
