@@ -47,6 +47,7 @@ _NO_DATA = bytes(64)
 TX_ROWS = 64  # frames one tick can send: commands (1 or n), n + 1 telemetry, responses and events
 DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX = 1, 2, 3
 MOVING_RAD_S = 1e-3  # a reference speed above this is a move driving the arm on (escalation)
+QUIET_NO, QUIET_MOVE, QUIET_HOLD = range(3)  # which tick kernels.quiet_tick covers (Firmware._quiet)
 MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
 # the fault a stream's last E2E error stands for (an OK result has no fault: E2E_CRC keeps the table total)
 E2E_FAULT = {E2eResult.CRC: FaultCode.E2E_CRC, E2eResult.COUNTER_REPEATED: FaultCode.E2E_COUNTER,
@@ -548,27 +549,38 @@ class Firmware:
                   msgs: list[can.Message] | None) -> None:
         """The receive and the tick: in one compiled call when nothing is going on (kernels.quiet_tick),
         else, or from where that call stopped, step by step."""
-        if self.quiet_path and self._quiet():
-            self._quiet_tick(count, rows, data, late, msgs)
+        quiet = self._quiet() if self.quiet_path else QUIET_NO
+        if quiet:
+            self._quiet_tick(count, rows, data, late, msgs, quiet == QUIET_HOLD)
         else:
             self._receive(count, rows, data, late, msgs)
             self._tick()
 
-    def _quiet(self) -> bool:
-        """An enabled arm with its estimator and observer running, on which nothing is going on: no
-        contact, collision or isolation episode open, no reset pending, no heartbeat about to lapse, no
-        speed limiter or Cartesian threshold to apply (kernels.quiet_tick covers exactly this tick)."""
+    def _quiet(self) -> int:
+        """Whether kernels.quiet_tick covers exactly this tick: QUIET_MOVE for an enabled arm with its
+        estimator and observer running on which nothing is going on (no contact, collision or isolation
+        episode open, no reset pending, no heartbeat about to lapse, no speed limiter or Cartesian threshold
+        to apply); QUIET_HOLD for the arm in HOLD with nothing going on (the episode that led there stays
+        latched: in HOLD the detection only reports contacts, which leave the quiet path, and auto-recovery's
+        timer is left to the Python side); else QUIET_NO."""
         st, pv = self.sm.state, self.pv
-        return ((st is State.OPERATIONAL or st is State.CONTACT) and self.sensors_valid and self.observer.initialized
-                and self.pending_reset is None and not self.host_queue and not self.event_tx
-                and not self.contact_flag and not self.collision_latched_mask and not self.collision_joint
-                and not self.isolated_link and self.driven_since_tick is None and self.pfl_scale == 1.0
-                and not pv["pfl_region"] and not (pv["cart_contact_force_N"] or pv["cart_collision_force_N"]
-                                                  or pv["cart_contact_moment_Nm"] or pv["cart_collision_moment_Nm"])
-                and not self._heartbeat_lapsed())
+        if not (self.sensors_valid and self.observer.initialized and self.pending_reset is None
+                and not self.host_queue and not self.event_tx and not self.contact_flag
+                and self.driven_since_tick is None
+                and not (pv["cart_contact_force_N"] or pv["cart_collision_force_N"]
+                         or pv["cart_contact_moment_Nm"] or pv["cart_collision_moment_Nm"])
+                and not self._heartbeat_lapsed()):
+            return QUIET_NO
+        if st is State.HOLD:
+            return QUIET_NO if pv["auto_recovery"] else QUIET_HOLD
+        if ((st is State.OPERATIONAL or st is State.CONTACT) and not self.collision_latched_mask
+                and not self.collision_joint and not self.isolated_link and self.pfl_scale == 1.0
+                and not pv["pfl_region"]):
+            return QUIET_MOVE
+        return QUIET_NO
 
     def _quiet_tick(self, count: int, rows: np.ndarray, data: np.ndarray, late: np.ndarray,
-                    msgs: list[can.Message] | None) -> None:
+                    msgs: list[can.Message] | None, hold: bool = False) -> None:
         if count > self._rx_cap:
             self._grow_rx(count)
         n, ob, fm, est, det = self.n, self.observer, self.observer.flat, self.estimator, self.detector
@@ -581,7 +593,8 @@ class Firmware:
             self.pv["sg_fusion_max_Nm"], self.K, self.D, self._est,
             fm.mi, fm.mf, fm.grav, ob.k, ob.fric, ob.dt, *ob.work.arrays[:3], ob.M, ob.st, ob.ctq,
             int(self.pv["sensor_timeout_cycles"]), c_thr, x_thr, int(self.pv["debounce_samples"]),
-            float(self.pv["isolation_fraction"]), det.counters, det.out, tr.tr, tr.q0, tr.q1, q_ref, dq_ref, ddq_ref,
+            float(self.pv["isolation_fraction"]), det.counters, det.out, tr.tr, tr.q0, tr.q1, hold, self.hold_q,
+            hold and self.brake_in_hold, q_ref, dq_ref, ddq_ref,
             self._pj("kp_Nm_rad"), self._pj("kd_Nms_rad"), *self._ctl_work.arrays[:3], self._ctl_g, target,
             self.tau_cmd, self._pj("tau_max_Nm"), self._pj("dtau_max_Nm_s"), self.brake_release_pending, tau,
             self._cmd_alive, self.fd_bus, self._cmd_li, self._cmd_lf, self._cmd_len, self._cmd_crc, self._cmd_phys,
@@ -595,9 +608,14 @@ class Firmware:
         _, self.causes = self._check_faults()
         self._sensed(self._q_meas.copy(), self._theta_meas.copy())
         self.det = Detection(0, 0, 0, 0)
-        self.pfl_scale = 1.0
-        self.q_ref, self.dq_ref, self.accelerating = q_ref, dq_ref, bool(fl[3])
-        self.brake_release_pending = bool(fl[0])
+        if hold:  # as _control in HOLD: q_ref stays the reaction's, nothing accelerates
+            self.accelerating = False
+            if not self.brake_in_hold:
+                self.brake_release_pending = bool(fl[0])
+        else:
+            self.pfl_scale = 1.0
+            self.q_ref, self.dq_ref, self.accelerating = q_ref, dq_ref, bool(fl[3])
+            self.brake_release_pending = bool(fl[0])
         if fl[1]:
             self.counters["values_saturated"] += 1
         self.tau_cmd = tau

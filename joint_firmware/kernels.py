@@ -720,18 +720,19 @@ def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li,
                ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, phys, q_meas, theta_meas, causes,
                F, Kss, x, z, pred, sg_alpha, sg_max, stiffness, damping, est, mi, mf, grav, k_obs, fric, dt_s, fr,
                vec, mat, M, st, ctq, timeout, c_thr, x_thr, debounce, isolation_fraction, det, det_out,
-               tr, q0, q1, q_ref, dq_ref, ddq_ref, kp, kd, cfr, cvec, cmat, cg, target,
+               tr, q0, q1, hold, hold_q, brake, q_ref, dq_ref, ddq_ref, kp, kd, cfr, cvec, cmat, cg, target,
                tau_prev, tau_max, dtau_max, pending, tau_out, alive, fd, li, lf, length, ccrc, cphys, cout, ids,
                tx_ids, tx_len, tx_fd, tx_data, tx_count, flags):
     """The firmware's tick of a moving or standing arm on which nothing happens, in one call: the receive
     (front_rows), sensing and the observer (sense), detection (detect), the trajectory (sample_profile),
     the PD with gravity (pd_gravity) and the command frames (command_tick), as Firmware._tick runs them one
-    by one. The caller takes this path only for an enabled arm (OPERATIONAL or CONTACT) whose estimator
+    by one. The caller takes this path only for an enabled arm (OPERATIONAL, CONTACT or HOLD) whose estimator
     and observer run, with no episode open (no contact, collision or isolation), no reset pending and no
     heartbeat due to lapse; it stops, returning how far it got, at whatever needs the Python side: a host
     request, a fault raised, a tick without a measurement (QT_RECEIVED), the detection gated off by a
     silent joint (QT_SENSED), a detection that found something (QT_DETECTED). QT_DONE: tx_count in
-    flags[2]."""
+    flags[2]. hold: the arm in HOLD, the PD holding hold_q (the trajectory's clock stands still), brake: the
+    brake engaged meanwhile (a STOP reaction's hold)."""
     front_rows(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
                ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, phys, q_meas, theta_meas, causes)
     if g[G_HOST] != 0 or fs[FS_RAISED] != 0 or fs[FS_MEASURED] == 0:
@@ -743,9 +744,14 @@ def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li,
     detect(st[ST_R], c_thr, x_thr, debounce, isolation_fraction, det, det_out)
     if det_out[0] != 0 or det_out[1] != 0 or det_out[2] != 0 or det_out[3] != 0:
         return QT_DETECTED
-    flags[3] = 1 if sample_profile(tr, q0, q1, dt_s, q_ref, dq_ref, ddq_ref) else 0
+    if hold:
+        for j in range(q_ref.shape[0]):
+            q_ref[j], dq_ref[j], ddq_ref[j] = hold_q[j], 0.0, 0.0
+        flags[3] = 0
+    else:
+        flags[3] = 1 if sample_profile(tr, q0, q1, dt_s, q_ref, dq_ref, ddq_ref) else 0
     pd_gravity(mi, mf, grav, q_ref, dq_ref, theta, dtheta, stiffness, kp, kd, cfr, cvec, cmat, cg, target)
-    flags[2] = command_tick(target, True, False, False, tau_prev, tau_max, dtau_max, dt_s, True, pending, tau_out,
+    flags[2] = command_tick(target, True, brake, False, tau_prev, tau_max, dtau_max, dt_s, True, pending, tau_out,
                             alive, fd, li, lf, length, ccrc, cphys, cout, ids, tx_ids, tx_len, tx_fd, tx_data, tx_count,
                             flags)
     return QT_DONE

@@ -6,6 +6,7 @@ import random
 
 import can
 import numpy as np
+import pytest
 
 from hil_sim import canbus, scenario
 from hil_sim.canbus import TimedBus
@@ -133,6 +134,42 @@ def test_the_firmware_steps_the_same_on_rows_as_on_messages():
     loop.run()
     assert compared > 1000 and twin.state == loop.fw.state and twin.counters == loop.fw.counters
     assert any(e[1].startswith("collision") for e in twin.events)
+
+
+@pytest.mark.parametrize("strategy", ["REFLEX", "STOP"])  # STOP holds on the brakes
+def test_the_firmware_quiet_path_sends_what_its_step_by_step_path_sends_through_impact_reaction_and_hold(strategy):
+    """Two cores on one closed loop's controller frames, one with the compiled quiet tick (kernels.quiet_tick),
+    one without (each step from Python): identical frames and residuals tick by tick through enable, a move,
+    the impact, the reaction and the HOLD after it; the quiet path taken while moving and while holding."""
+    from joint_firmware.core import QUIET_HOLD, QUIET_MOVE, Firmware
+    from joint_firmware.protocol import Strategy
+    from hil_sim.loop import firmware_config
+    sc = scenario.load("hand_impact", {"duration_s": "1.6", "reflex_strategy": str(int(Strategy[strategy]))})
+    loop = Loop(sc)
+    twin = Firmware(firmware_config(sc))
+    twin.quiet_path = False
+    taken = {QUIET_MOVE: 0, QUIET_HOLD: 0}
+    orig = loop.fw.step_rows
+
+    def both(count, rows, data, late, tick):
+        twin.step_rows(count, rows, data, late, tick)
+        quiet = loop.fw._quiet()
+        orig(count, rows, data, late, tick)
+        if quiet:
+            taken[quiet] += 1
+        a, b = loop.fw, twin
+        assert a.tx_count == b.tx_count, tick
+        c = a.tx_count
+        assert (a.tx_ids[:c].tolist(), a.tx_len[:c].tolist(), a.tx_data[:c].tolist()) == \
+            (b.tx_ids[:c].tolist(), b.tx_len[:c].tolist(), b.tx_data[:c].tolist()), tick
+        assert a.r.tolist() == b.r.tolist() and a.state is b.state, tick
+
+    loop.fw.step_rows = both
+    loop.run()
+    states = [s.name for _, s in twin.sm.history]
+    assert "REACTION" in states and states[-1] == "HOLD" and twin.counters == loop.fw.counters
+    assert taken[QUIET_MOVE] > 300 and taken[QUIET_HOLD] > 400, taken
+    assert twin.brake_in_hold is (strategy == "STOP")
 
 
 def test_the_loop_runs_the_same_on_row_nodes_as_on_python_nodes():
