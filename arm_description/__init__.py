@@ -3,10 +3,12 @@ controller and its simulator): the rigid link chain as a Pinocchio model plus ea
 Neither participant's internals live here, only data and its loader.
 
 Two sources:
-- a built-in robot file (`hil_sim/robots/NAME.toml`: modified DH, link
-  inertials and drive data per joint, each number with its source there);
+- a built-in robot file (`arm_description/robots/NAME.toml`: modified DH, link
+  inertials and drive data per joint, each number with its source there), or a
+  user's file of the same format (`load_robot_file`);
 - a user's URDF plus a joint-parameter TOML file with one `[joint.NAME]`
-  table per movable URDF joint (`load_urdf_robot`).
+  table per movable URDF joint, some joints locked (`load_urdf_robot`).
+docs/ROBOTS.md has every key.
 
 Missing inertias or drive fields are errors that name the joint and field.
 """
@@ -24,6 +26,7 @@ import pinocchio as pin
 
 ROBOTS_DIR = Path(__file__).with_name("robots")
 LINK_COUNTS_BITS = 24  # the width of the sensor frame's LINK_COUNTS signal (the DBC; a test checks they agree)
+MOTOR_COUNTS_BITS = 23  # and of its MOTOR_COUNTS signal, the rotor counter that wraps
 
 
 class ConfigError(ValueError):
@@ -167,6 +170,14 @@ def _drive(name: str, table: dict, where: str, path: Path) -> JointDrive:
     if not 8 <= vals["link_encoder_bits"] <= LINK_COUNTS_BITS:
         raise ConfigError(path, f"{where}.link_encoder_bits", vals["link_encoder_bits"],
                           f"8..{LINK_COUNTS_BITS} (the LINK_COUNTS signal has {LINK_COUNTS_BITS} bits)")
+    # the firmware places the rotor's wrapping counter within half its modulo of the zero reference at start-up:
+    # the joint's whole range must fit in that, or a legal start pose would be read a whole wrap off
+    reach_rad = math.pi * (1 << MOTOR_COUNTS_BITS) / (vals["gear_ratio"] * vals["motor_encoder_cpr"])
+    for key in ("q_min_rad", "q_max_rad"):
+        if abs(vals[key]) >= reach_rad:
+            raise ConfigError(path, f"{where}.{key}", vals[key], f"|q| < {reach_rad:.3g} rad: the rotor counter "
+                              f"({MOTOR_COUNTS_BITS} bits, {vals['motor_encoder_cpr']} counts a turn, gear ratio "
+                              f"{vals['gear_ratio']:g}) reaches that far from zero")
     if "current_max_A" not in vals:
         vals["current_max_A"] = 1.25 * vals["tau_max_Nm"] / (vals["gear_ratio"] * vals["motor_kt_Nm_A"])
     return JointDrive(name=name, **vals)
@@ -246,8 +257,72 @@ def load_builtin(name: str) -> Robot:
     return load_robot_file(path)
 
 
-def load_urdf_robot(urdf_path: Path, params_path: Path) -> Robot:
-    """A user's URDF (revolute joints, with inertias) plus a joint-parameter TOML file."""
+_REVOLUTE = {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned"}
+_PRISMATIC = {"JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned"}
+_CONTINUOUS = {"JointModelRUBX", "JointModelRUBY", "JointModelRUBZ", "JointModelRevoluteUnboundedUnaligned"}
+
+
+def _lock(model: pin.Model, lock, urdf_path: Path) -> pin.Model:
+    """The model with the joints of `lock` fixed: a list of names (each at 0, or at the limit nearest 0) or a
+    table name -> position (m or rad). A locked joint's link is welded to its parent (Pinocchio's
+    buildReducedModel): its mass stays, its motion goes (grippers, fingers, a tool changer)."""
+    import difflib
+    if not lock:
+        return model
+    if isinstance(lock, (list, tuple)):
+        lock = {str(name): None for name in lock}
+    if not isinstance(lock, dict):
+        raise ConfigError(urdf_path, "lock_joints", lock, "a list of joint names, or a table name = position")
+    q = pin.neutral(model)
+    ids = []
+    for name, pos in lock.items():
+        if not model.existJointName(name) or name == "universe":
+            near = difflib.get_close_matches(name, list(model.names[1:]), n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise ConfigError(urdf_path, f"lock_joints.{name}", None,
+                              f"a joint of the URDF: {', '.join(model.names[1:])}{hint}")
+        jid = model.getJointId(name)
+        j = model.joints[jid]
+        lo, hi = model.lowerPositionLimit[j.idx_q], model.upperPositionLimit[j.idx_q]
+        if j.nq != 1:
+            raise ConfigError(urdf_path, f"lock_joints.{name}", pos, "a 1-DoF joint (this one has "
+                              f"{j.nq} position coordinates)")
+        if pos is None:
+            pos = min(max(0.0, lo), hi) if lo <= hi else 0.0
+        elif not isinstance(pos, (int, float)) or isinstance(pos, bool) or not math.isfinite(pos):
+            raise ConfigError(urdf_path, f"lock_joints.{name}", pos, "a position (m or rad)")
+        elif lo <= hi and not lo <= pos <= hi:
+            raise ConfigError(urdf_path, f"lock_joints.{name}", pos, f"a position within the joint's limits "
+                              f"[{lo:g}, {hi:g}]")
+        q[j.idx_q] = float(pos)
+        ids.append(jid)
+    return pin.buildReducedModel(model, ids, q)
+
+
+def _check_joints(model: pin.Model, urdf_path: Path) -> None:
+    """Every movable joint a revolute 1-DoF one (the elastic joint this simulator models), 1 to 7 of them;
+    each refusal names the joint, its type and what to do."""
+    for jid in range(1, model.njoints):
+        name, kind = model.names[jid], model.joints[jid].shortname()
+        if kind in _PRISMATIC:
+            raise ConfigError(urdf_path, f"joint {name}", "prismatic",
+                              f"a revolute joint: the plant models elastic revolute joints; a gripper's or a "
+                              f"finger's slide can be fixed with lock_joints = [\"{name}\"] in the scenario")
+        if kind in _CONTINUOUS:
+            raise ConfigError(urdf_path, f"joint {name}", "continuous",
+                              "a revolute joint with <limit lower=... upper=...>: Pinocchio gives a continuous joint "
+                              "two position coordinates (cos, sin), which the compiled kernels do not take; a range "
+                              "of more than one turn is fine (the firmware counts the link encoder's turns)")
+        if kind not in _REVOLUTE:
+            raise ConfigError(urdf_path, f"joint {name}", kind, "a revolute 1-DoF joint (or lock_joints for it)")
+    if not 1 <= model.nv <= 7:
+        raise ConfigError(urdf_path, "", model.nv, f"1 to 7 movable joints (this URDF has {model.nv}: "
+                          f"{', '.join(model.names[1:])}; lock_joints fixes the ones that are not arm joints)")
+
+
+def load_urdf_robot(urdf_path: Path, params_path: Path, lock=None) -> Robot:
+    """A user's URDF (revolute joints, with inertias) plus a joint-parameter TOML file; lock: the
+    scenario's lock_joints (see _lock)."""
     urdf_path, params_path = Path(urdf_path), Path(params_path)
     if not urdf_path.exists():
         raise ConfigError(urdf_path, "", None, "an existing URDF file")
@@ -261,8 +336,8 @@ def load_urdf_robot(urdf_path: Path, params_path: Path) -> Robot:
         raise ConfigError(params_path, "", None, f"a readable joint-parameter file ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(params_path, "", None, f"valid TOML ({e})") from None
-    if model.nq != model.nv or not 1 <= model.nv <= 7:
-        raise ConfigError(urdf_path, "", model.nv, "1 to 7 revolute (1-DoF) joints")
+    model = _lock(model, lock, urdf_path)
+    _check_joints(model, urdf_path)
     _known(params, {"joint"}, "", params_path)
     jtables = params.get("joint", {})
     _known(jtables, set(model.names[1:]), "joint", params_path)  # a table for a joint the URDF lacks

@@ -29,7 +29,7 @@ from arm_description import Robot, builtin_robots, load_builtin, load_robot_file
 
 SCENARIOS_DIR = Path(__file__).with_name("scenarios")
 COMMANDS = ("enable", "disable", "stop", "move", "strategy", "ack", "reset", "param", "heartbeat")
-TOP_KEYS = {"name", "description", "robot", "urdf", "joint_params", "duration_s", "seed", "dt_s", "substeps",
+TOP_KEYS = {"name", "description", "robot", "urdf", "joint_params", "lock_joints", "duration_s", "seed", "dt_s", "substeps",
             "command_frames", "initial", "sensors", "firmware", "firmware_model", "obstacle", "force", "command",
             "telemetry", "bus", "fault", "host", "workload"}
 NODE_KEYS = {"sample_to_send_us", "receive_to_act_us", "compute_us", "tx_queue_frames", "auto_recovery"}
@@ -173,24 +173,68 @@ def _angles(r: _Reader, n: int, base: str, required: bool = False) -> np.ndarray
     return None
 
 
+def _package_path(uri: str, path: Path | None, key: str) -> Path:
+    """package://PKG/rest as ROS resolves it: PKG in a cmeel prefix on sys.path (pip's example-robot-data,
+    pin), on ROS_PACKAGE_PATH, or in an AMENT_PREFIX_PATH prefix's share/."""
+    import os
+    import sys
+    pkg, _, rest = uri[len("package://"):].partition("/")
+    roots = [Path(p) / "cmeel.prefix" / "share" for p in sys.path if p]
+    roots += [Path(p) for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
+    roots += [Path(p) / "share" for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    for root in roots:
+        if (root / pkg).is_dir():
+            return root / pkg / rest
+    raise ConfigError(path, key, uri, f"a package:// path to an installed package (no {pkg!r} in a cmeel prefix on "
+                      "sys.path, on ROS_PACKAGE_PATH or under AMENT_PREFIX_PATH; for example-robot-data: "
+                      "pip install example-robot-data)")
+
+
 def _robot(r: _Reader, path: Path | None) -> Robot:
     base = path.parent if path else Path.cwd()
     if r.has("urdf"):
-        urdf = base / r.string("urdf")
+        if r.has("robot"):
+            raise ConfigError(path, "robot", r.t["robot"], "either robot (a built-in arm or a robot .toml file) or "
+                              "urdf with joint_params, not both")
+        given = r.string("urdf")
+        urdf = _package_path(given, path, "urdf") if given.startswith("package://") else base / given
         if not r.has("joint_params"):
             raise ConfigError(path, "joint_params", None, "a joint-parameter TOML file to go with the URDF")
-        return load_urdf_robot(urdf, base / r.string("joint_params"))
+        return load_urdf_robot(urdf, base / r.string("joint_params"), r.t.get("lock_joints"))
+    for key in ("joint_params", "lock_joints"):
+        if r.has(key):
+            raise ConfigError(path, key, r.t[key], "no such key without urdf (it belongs to a URDF robot)")
     name = r.string("robot", "lwr7")
     if name in builtin_robots():
         return load_builtin(name)
     candidate = base / name
     if candidate.suffix == ".toml" and candidate.exists():
         return load_robot_file(candidate)
-    raise ConfigError(path, "robot", name, f"one of {', '.join(builtin_robots())}, or the path of a robot .toml file")
+    hint = " (a URDF goes in the urdf key, with joint_params)" if name.endswith(".urdf") else ""
+    raise ConfigError(path, "robot", name, f"one of {', '.join(builtin_robots())}, or the path of a robot .toml "
+                      f"file{hint}")
 
 
-def _link_point(r: _Reader, n: int) -> LinkPoint:
-    return LinkPoint(link=r.integer("link", lo=1, hi=n), offset_m=r.vector("offset_m", 3, [0.0, 0.0, 0.0]))
+def _link_point(r: _Reader, robot: Robot) -> LinkPoint:
+    """A point on a link: `link = k` (the moving link k, an offset in its joint's frame) or `frame = "NAME"`
+    (any frame of the model, a fixed link's included: a hand, a flange, a tool; the offset in that frame),
+    kept as the link that carries it and the offset in that link's joint frame."""
+    offset = r.vector("offset_m", 3, [0.0, 0.0, 0.0])
+    if r.has("frame"):
+        if r.has("link"):
+            raise ConfigError(r.path, r.key("frame"), r.t["frame"], "either link or frame, not both")
+        import difflib
+        model, name = robot.model, r.string("frame")
+        names = [f.name for f in model.frames if f.name != "universe"]
+        if name not in names:
+            near = difflib.get_close_matches(name, names, n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise ConfigError(r.path, r.key("frame"), name, f"a frame of the robot: {', '.join(names)}{hint}")
+        fr = model.frames[model.getFrameId(name)]
+        if fr.parentJoint == 0:
+            raise ConfigError(r.path, r.key("frame"), name, "a frame on a moving link (this one is fixed to the base)")
+        return LinkPoint(link=int(fr.parentJoint), offset_m=list(fr.placement.act(np.asarray(offset, float))))
+    return LinkPoint(link=r.integer("link", lo=1, hi=robot.n), offset_m=offset)
 
 
 def _place(robot: Robot, point: LinkPoint, q_rad: np.ndarray) -> np.ndarray:
@@ -233,8 +277,8 @@ def _obstacle(r: _Reader, robot: Robot, k: int, q0: np.ndarray):
     n = robot.n
     kind = r.string("kind", choices=("body_region", "wall", "sphere"))
     name = r.string("name", f"obstacle{k + 1}")
-    point = _link_point(r, n)
-    common = {"name", "kind", "link", "offset_m", "place_at_q_deg", "place_at_q_rad", "gap_m"}
+    point = _link_point(r, robot)
+    common = {"name", "kind", "link", "frame", "offset_m", "place_at_q_deg", "place_at_q_rad", "gap_m"}
     at_q = _angles(r, n, "place_at_q")
     gap = r.num("gap_m", 0.0, lo=-0.05, hi=1.0)
 
@@ -284,19 +328,22 @@ def _obstacle(r: _Reader, robot: Robot, k: int, q0: np.ndarray):
                          damping_Ns_m=r.num("damping_Ns_m", 200.0, lo=0.0, hi=1e6))
 
 
-def _force(r: _Reader, n: int, k: int) -> ForceProfile:
-    r.unknown({"name", "shape", "start_s", "amplitude", "duration_s", "joint", "link", "offset_m", "direction"})
+def _force(r: _Reader, robot: Robot, k: int) -> ForceProfile:
+    n = robot.n
+    r.unknown({"name", "shape", "start_s", "amplitude", "duration_s", "joint", "link", "frame", "offset_m",
+               "direction"})
     shape = r.string("shape", choices=("step", "ramp", "pulse"))
     fp = ForceProfile(name=r.string("name", f"force{k + 1}"), shape=shape, start_s=r.num("start_s", lo=0.0),
                       amplitude=r.num("amplitude"), duration_s=r.num("duration_s", 0.0, lo=0.0))
     if shape == "pulse" and fp.duration_s <= 0:
         raise ConfigError(r.path, r.key("duration_s"), r.t.get("duration_s"), "a duration > 0 for a pulse")
-    if r.has("joint") == r.has("link"):
-        raise ConfigError(r.path, r.key("joint"), r.t.get("joint"), "exactly one of joint (a torque) or link (a force)")
+    if r.has("joint") == (r.has("link") or r.has("frame")):
+        raise ConfigError(r.path, r.key("joint"), r.t.get("joint"),
+                          "exactly one of joint (a torque) or link or frame (a force)")
     if r.has("joint"):
         fp.joint = r.integer("joint", lo=1, hi=n)
     else:
-        fp.point = _link_point(r, n)
+        fp.point = _link_point(r, robot)
         d = r.vector("direction", 3, [0.0, 0.0, -1.0])
         if np.linalg.norm(d) < 1e-9:
             raise ConfigError(r.path, r.key("direction"), r.t["direction"], "a non-zero vector")
@@ -527,9 +574,6 @@ def _build(data: dict, path: Path | None, overrides: dict[str, str]) -> Scenario
                   dt_s=r.num("dt_s", 0.001, lo=1e-4, hi=0.01),
                   substeps=r.integer("substeps", 2, lo=1, hi=64),
                   command_frames=r.string("command_frames", "classic", choices=("classic", "fd")))
-    if sc.command_frames == "fd" and n != 7:
-        # the FD layout carries exactly 7 joints; fewer joints use the classic frames
-        raise ConfigError(path, "command_frames", "fd", f"'classic' for a {n}-joint arm (JOINT_CMD_FD carries 7)")
     ini = _Reader(path, r.table("initial"), "initial.")
     ini.unknown({"q_deg", "q_rad"})
     q0 = _angles(ini, n, "q")
@@ -572,7 +616,7 @@ def _build(data: dict, path: Path | None, overrides: dict[str, str]) -> Scenario
     for k, obs in enumerate(sc.obstacles):
         _check_outside(path, k, obs, robot, sc.q0_rad)
     for k, t in enumerate(r.tables("force")):
-        sc.forces.append(_force(_Reader(path, t, f"force[{k + 1}]."), n, k))
+        sc.forces.append(_force(_Reader(path, t, f"force[{k + 1}]."), robot, k))
     names = [o.name for o in sc.obstacles] + [f.name for f in sc.forces]
     if len(set(names)) != len(names):
         raise ConfigError(path, "obstacle/force name", names, "unique names")

@@ -167,6 +167,7 @@ class Firmware:
         jf[:, kernels.JF_SG_GAIN] = cfg.array("sg_gain_counts_per_Nm")
         jf[:, kernels.JF_SG_OFFSET] = cfg.array("sg_offset_counts")
         jf[:, kernels.JF_STIFFNESS], jf[:, kernels.JF_DAMPING] = self.K, self.D
+        jf[:, kernels.JF_MULTITURN] = cfg.array("q_max_rad") - cfg.array("q_min_rad") > 2 * math.pi
         self._fs = np.zeros(kernels.FS_LEN, dtype=np.int64)
         self._fs[kernels.FS_SENS_LEN], self._fs[kernels.FS_AUX_LEN] = sens[0].length, aux[0].length
         self._ff = np.zeros(kernels.FF_LEN)

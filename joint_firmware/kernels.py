@@ -33,8 +33,10 @@ AUX_RX = ("ALIVE", "STRAIN_ADC", "FLT_OVERTEMP", "FLT_GATE_DRIVER", "FLT_OVERCUR
 JI_COLS = 17
 JI_NONE = (SG_ADC, LAST_JUMP, PREV_RAW)
 # jf: per-joint constants (float64)
-JF_MOTOR_SCALE, JF_LINK_SCALE, JF_LINK_OFFSET, JF_CENTRE, JF_SG_GAIN, JF_SG_OFFSET, JF_STIFFNESS, JF_DAMPING = range(8)
-JF_COLS = 8
+# (JF_MULTITURN: 1 for a joint whose range exceeds one turn: its link reading's turn is the rotor's)
+(JF_MOTOR_SCALE, JF_LINK_SCALE, JF_LINK_OFFSET, JF_CENTRE, JF_SG_GAIN, JF_SG_OFFSET, JF_STIFFNESS, JF_DAMPING,
+ JF_MULTITURN) = range(9)
+JF_COLS = 9
 # fs: the core's integer state and settings that `front` reads or writes
 (FS_REJECTED, FS_FRAMES_BAD, FS_INIT, FS_SENSORS_VALID, FS_TICK, FS_TIMEOUT, FS_AUX_STREAM, FS_AUX_PERIOD,
  FS_SG_CHECK, FS_N_CAUSES, FS_RAISED, FS_RAISED_JOINT, FS_MEASURED, FS_SENS_LEN, FS_AUX_LEN,
@@ -323,6 +325,11 @@ def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff
             theta_meas[j] = ji[j, ACC] * jf[j, JF_MOTOR_SCALE]
             q_meas[j] = link_angle(float(ji[j, LINK_RAW]), jf[j, JF_LINK_SCALE], jf[j, JF_LINK_OFFSET],
                                    jf[j, JF_CENTRE])
+            if jf[j, JF_MULTITURN] != 0.0:
+                # a range of more than one turn: the single-turn reading in the turn the rotor is in (the
+                # rotor counter is counted from its zero reference since start-up, and the spring's
+                # deflection is far below half a turn), as a multi-turn encoder counts turns from a known start
+                q_meas[j] += TWO_PI * math.floor((theta_meas[j] - q_meas[j]) / TWO_PI + 0.5)
     # ---- the fault checks (joint_firmware/faults.py has the table); each runs every tick, in FAULT too
     fs[FS_N_CAUSES] = 0
     fs[FS_RAISED] = 0

@@ -132,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("-i", "--interface", default=None, help="python-can interface (virtual, socketcan, remote, ...)")
     ap.add_argument("-c", "--channel", default=None, help="python-can channel (e.g. vcan0, or ws://127.0.0.1:54701/)")
     ap.add_argument("-b", "--bitrate", type=int, default=None)
-    ap.add_argument("--fd", action="store_true", help="CAN FD: one JOINT_CMD_FD frame for all 7 joints")
+    ap.add_argument("--fd", action="store_true", help="CAN FD: one JOINT_CMD_FD frame for all joints (up to 7)")
     ap.add_argument("--robot", default="lwr7", help="built-in arm description (lwr7, sea1) or a robot .toml file")
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
@@ -153,8 +153,6 @@ def main(argv: list[str] | None = None) -> int:
             overrides[key] = float(value)
         cfg = FirmwareConfig.from_description(robot, dt_s=1.0 / args.rate_hz,
                                               command_frames="fd" if args.fd else "classic", param_values=overrides)
-        if cfg.command_frames == "fd" and cfg.n != 7:
-            raise ConfigError("--fd", args.robot, None, "a 7-joint arm (JOINT_CMD_FD carries 7 joints)")
         from arm_description import jit
         from .warmup import warm_firmware
         jit.ensure_compiled(warm_firmware)  # before the first paced cycle

@@ -70,8 +70,10 @@ def test_hand_worked_sensor_frame_bytes():
     assert data == body + bytes([e2e.crc8_sae_j1850(b"\x13\x01" + body)])
 
 
-def test_the_link_encoder_bound_of_the_robot_description_is_the_link_counts_signal_width():
-    assert protocol.codec("JOINT_SENSORS_1").signal("LINK_COUNTS").length == arm_description.LINK_COUNTS_BITS
+def test_the_encoder_bounds_of_the_robot_description_are_the_sensor_frame_signal_widths():
+    c = protocol.codec("JOINT_SENSORS_1")
+    assert c.signal("LINK_COUNTS").length == arm_description.LINK_COUNTS_BITS
+    assert c.signal("MOTOR_COUNTS").length == arm_description.MOTOR_COUNTS_BITS
 
 
 def test_hand_worked_command_frame_bytes():

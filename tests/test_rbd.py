@@ -1,7 +1,8 @@
 """The compiled rigid-body kernels against Pinocchio, the oracle, on 1000 random states per robot.
 
-Robots: the shipped lwr7 and sea1, and tests/data/tree_arm.urdf (a tree with two branches, joints about
-X, Y, Z and unaligned axes, rotated placements, a fixed tool link). External forces are random spatial
+Robots: the shipped lwr7 and sea1, tests/data/tree_arm.urdf (a tree with two branches, joints about
+X, Y, Z and unaligned axes, rotated placements, a fixed tool link), and example-robot-data's Panda (its
+fingers locked) and UR5. External forces are random spatial
 forces on every body, given to Pinocchio in each joint's frame and to the kernels in world coordinates.
 """
 from __future__ import annotations
@@ -21,10 +22,19 @@ REL = 1e-9
 
 
 def _robots():
+    from hil_sim.scenario import _package_path
+    ex = DATA.parent.parent / "examples"
+    erd = "package://example-robot-data/robots/"
     return {
         "lwr7": load_builtin("lwr7").model,
         "sea1": load_builtin("sea1").model,
         "tree_arm": load_urdf_robot(DATA / "tree_arm.urdf", DATA / "tree_arm_joints.toml").model,
+        # example-robot-data's Panda (fingers locked: welded to the hand) and UR5 (axes about Y and Z)
+        "panda": load_urdf_robot(_package_path(erd + "panda_description/urdf/panda.urdf", None, "urdf"),
+                                 ex / "panda" / "panda_joints.toml",
+                                 ["panda_finger_joint1", "panda_finger_joint2"]).model,
+        "ur5": load_urdf_robot(_package_path(erd + "ur_description/urdf/ur5_robot.urdf", None, "urdf"),
+                               ex / "ur5" / "ur5_joints.toml").model,
     }
 
 

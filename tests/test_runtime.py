@@ -78,9 +78,13 @@ def test_the_runtime_cli_refuses_a_bad_bus_with_a_clear_message():
                         "--duration", "0.1"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 3
     assert "cannot open the bus" in p.stderr and "Traceback" not in p.stderr
-    p = subprocess.run([sys.executable, "-m", "joint_firmware", "--robot", "sea1", "--fd"], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "joint_firmware", "--robot", "no_such_arm.toml"], capture_output=True,
                        text=True, timeout=60)
-    assert p.returncode == 2 and "7-joint arm" in p.stderr
+    assert p.returncode == 2 and "no_such_arm.toml" in p.stderr and "Traceback" not in p.stderr
+    # a 1-joint arm on CAN FD: its command in the FD frame's first slot (any joint count since issue 21)
+    p = subprocess.run([sys.executable, "-m", "joint_firmware", "--robot", "sea1", "--fd", "-i", "virtual", "-c",
+                        f"rt-fd-{time.monotonic_ns()}", "--duration", "0.05"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and "1 joints at 1000 Hz" in p.stderr, p.stderr
 
 
 def test_a_sensor_frame_after_its_deadline_is_late_in_the_next_cycle_and_a_host_request_is_not():
