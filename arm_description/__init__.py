@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from . import surfaces as surf
+
 
 
 ROBOTS_DIR = Path(__file__).with_name("robots")
@@ -94,6 +96,9 @@ class Robot:
     drives: list[JointDrive]
     link_frames: list[int] = field(default_factory=list)  # frame id of each moving link's joint frame
     description: str = ""
+    # each moving link's collision primitives in its joint frame (arm_description.surfaces), and where from
+    surfaces: list = field(default_factory=list)
+    surface_source: str = ""
 
     @property
     def n(self) -> int:
@@ -108,7 +113,8 @@ class Robot:
         for i in range(1, model.njoints):
             I = model.inertias[i]
             model.inertias[i] = pin.Inertia(I.mass * factor, I.lever.copy(), I.inertia * factor)
-        return Robot(self.name + f"*{factor:g}", model, list(self.drives), list(self.link_frames), self.description)
+        return replace(self, name=self.name + f"*{factor:g}", model=model, drives=list(self.drives),
+                       link_frames=list(self.link_frames))
 
 
 def _known(table, allowed, where: str, path: Path) -> None:
@@ -220,11 +226,11 @@ def load_robot_file(path: Path) -> Robot:
     model.name = str(data.get("name", path.stem))
     g = data.get("gravity_m_s2", [0.0, 0.0, -9.81])
     model.gravity.linear = np.array(g, dtype=float)
-    drives, frames = [], []
+    drives, frames, surfaces = [], [], []
     parent = 0
     for k, jt in enumerate(joints):
         where = f"joint[{k + 1}]"  # counted as the file counts its [[joint]] tables, from 1
-        _known(jt, {"name", "dh", "link", *DRIVE_FIELDS}, where, path)
+        _known(jt, {"name", "dh", "link", "surface", *DRIVE_FIELDS}, where, path)
         name = str(jt.get("name", f"joint{k + 1}"))
         dh = _need(jt, "dh", where, path)
         _known(dh, _DH_KEYS, where + ".dh", path)
@@ -240,10 +246,40 @@ def load_robot_file(path: Path) -> Robot:
         model.appendBodyToJoint(jid, inertia, pin.SE3.Identity())
         frames.append(model.addFrame(pin.Frame(f"link{k + 1}", jid, 0, pin.SE3.Identity(), pin.FrameType.BODY)))
         drives.append(drive)
+        surfaces.append(_surface(jt.get("surface"), where, path))
         parent = jid
     flange = float(data.get("flange_m", 0.0))
     model.addFrame(pin.Frame("flange", parent, 0, pin.SE3(np.eye(3), np.array([0, 0, flange])), pin.FrameType.OP_FRAME))
-    return Robot(model.name, model, drives, frames, str(data.get("description", "")))
+    if any(not prims for prims in surfaces):
+        missing = [k for k, prims in enumerate(surfaces) if not prims]
+        for k in missing:
+            surfaces[k] = [surf.fallback_capsule(model, k + 1)]
+        source = (f"the file's surface tables; a {surf.FALLBACK_RADIUS_M * 100:g} cm capsule along the link for "
+                  f"joint(s) {', '.join(str(k + 1) for k in missing)}")
+    else:
+        source = "the file's surface tables"
+    return Robot(model.name, model, drives, frames, str(data.get("description", "")), surfaces, source)
+
+
+def _surface(table, where: str, path: Path) -> list:
+    """A joint's `surface = [{ a_m = [x, y, z], b_m = [x, y, z], radius_m = r }, ...]`: capsules in the
+    joint frame (m)."""
+    if table is None:
+        return []
+    if not isinstance(table, list):
+        raise ConfigError(path, f"{where}.surface", table, "a list of capsules { a_m, b_m, radius_m }")
+    out = []
+    for i, cap in enumerate(table):
+        w = f"{where}.surface[{i + 1}]"
+        _known(cap, {"a_m", "b_m", "radius_m"}, w, path)
+        ends = []
+        for key in ("a_m", "b_m"):
+            v = _need(cap, key, w, path)
+            if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) for x in v)):
+                raise ConfigError(path, f"{w}.{key}", v, "a list of 3 numbers (m)")
+            ends.append(v)
+        out.append(surf.capsule(ends[0], ends[1], _num(cap, "radius_m", w, path, positive=True)))
+    return out
 
 
 def builtin_robots() -> list[str]:
@@ -359,10 +395,10 @@ def load_urdf_robot(urdf_path: Path, params_path: Path, lock=None) -> Robot:
         drives.append(_drive(name, table, f"joint.{name}", params_path))
         frames.append(model.addFrame(pin.Frame(f"link{jid}", jid, 0, pin.SE3.Identity(), pin.FrameType.BODY)))
     model.addFrame(pin.Frame("flange", model.njoints - 1, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
-    return Robot(urdf_path.stem, model, drives, frames, f"URDF {urdf_path.name}")
+    surfaces, source = surf.from_urdf(urdf_path, model)
+    return Robot(urdf_path.stem, model, drives, frames, f"URDF {urdf_path.name}", surfaces, source)
 
 
 def override_drives(robot: Robot, changes: dict[str, float]) -> Robot:
     """Copy with the same drive field changed on every joint (e.g. damping 0 for energy tests)."""
-    return Robot(robot.name, robot.model, [replace(d, **changes) for d in robot.drives], robot.link_frames,
-                 robot.description)
+    return replace(robot, drives=[replace(d, **changes) for d in robot.drives])

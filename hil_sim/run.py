@@ -187,6 +187,8 @@ class RunCollector:
     def __init__(self, sc: Scenario, result: RunResult):
         self.sc, self.res = sc, result
         self.ev_id = protocol.codec("TELEM_EVENT").frame_id
+        self.ct_id, self.cf_id = protocol.codec("TELEM_CONTACT").frame_id, protocol.codec("TELEM_CONTACT_FORCE").frame_id
+        self._contact: dict | None = None  # TELEM_CONTACT waiting for its TELEM_CONTACT_FORCE
         self.tj = {protocol.joint_frame("TELEM_JOINT", j).frame_id: j - 1 for j in range(1, sc.robot.n + 1)}
         self.ts_id = protocol.codec("TELEM_STATE").frame_id
         result.series = {"t_r": [], "r": [], "t_state": [], "state": [], "t_f": [], "force": [], "accel": []}
@@ -196,7 +198,7 @@ class RunCollector:
     @property
     def ids(self) -> frozenset[int]:
         """The frames it reads (the bus calls it for these only; the frame count comes from the bus)."""
-        return frozenset((self.ev_id, self.ts_id, *self.tj))
+        return frozenset((self.ev_id, self.ts_id, self.ct_id, self.cf_id, *self.tj))
 
     def __call__(self, msg: can.Message, sender: str) -> None:
         res = self.res
@@ -217,6 +219,27 @@ class RunCollector:
                     res.reflex.append([t, _STATE.get(v["STATE"], str(v["STATE"]))])
                 elif kind == "FAULT":
                     res.faults.append({"t_s": t, "code": _FAULT.get(v["CODE"], str(v["CODE"])), "joint": v["JOINT"]})
+            elif fid == self.ct_id:
+                v = protocol.codec_for_id(fid).decode(msg.data)
+                if v["REPEAT"]:
+                    return  # the episode's identification again, for late listeners
+                tick = int(msg.timestamp / self.sc.dt_s + 1e-9)  # sent in the tick it was made
+                self._contact = {"identified_link": v["LINK"],
+                                 "candidate_links": [k + 1 for k in range(7) if v["CANDIDATES"] >> k & 1],
+                                 "contact_point_m": [round(v[f"POINT_{a}"], 4) for a in "XYZ"],
+                                 "identified_at_s": round((tick - v["AGE"]) * self.sc.dt_s, 6)}
+            elif fid == self.cf_id and self._contact is not None:
+                v = protocol.codec_for_id(fid).decode(msg.data)
+                force = [round(v[f"FORCE_{a}"], 1) for a in "XYZ"]
+                ident = dict(self._contact, force_N=force, force_norm_N=round(float(np.linalg.norm(force)), 1),
+                             misfit_Nm=round(v["MISFIT"], 2))
+                self._contact = None
+                # the episode's first detection: the first after the last one identified, at or before the fit
+                done = max((i for i, d in enumerate(res.detections) if "identified_link" in d), default=-1)
+                for d in res.detections[done + 1:]:
+                    if d["t_s"] <= ident["identified_at_s"]:
+                        d.update(ident)
+                        break
             elif fid in self.tj:
                 self._row[self.tj[fid]] = protocol.codec_for_id(fid).decode(msg.data)["RESIDUAL"]
                 if len(self._row) == self.sc.robot.n:

@@ -167,7 +167,12 @@ def cmd_status(client: HostClient, args) -> dict:
                        "level": "collision" if abs(v["RESIDUAL"]) > collision else
                        "contact" if abs(v["RESIDUAL"]) > contact else "free"})
     state = STATES.get(int(resp["VALUE"]), str(resp["VALUE"]))
-    return {"state": state, "fault": FAULTS.get(st.get("FAULT_CODE", 0), "?"), "fault_joint": st.get("FAULT_JOINT", 0),
+    c = tel.contact
+    ident = None if not c or "FORCE_X" not in c else {
+        "link": c["LINK"], "candidate_links": [k + 1 for k in range(7) if c["CANDIDATES"] >> k & 1],
+        "point_m": [c["POINT_X"], c["POINT_Y"], c["POINT_Z"]], "force_N": [c["FORCE_X"], c["FORCE_Y"], c["FORCE_Z"]],
+        "force_norm_N": math.sqrt(c["FORCE_X"] ** 2 + c["FORCE_Y"] ** 2 + c["FORCE_Z"] ** 2), "misfit_Nm": c["MISFIT"]}
+    return {"state": state, "identified_contact": ident, "fault": FAULTS.get(st.get("FAULT_CODE", 0), "?"), "fault_joint": st.get("FAULT_JOINT", 0),
             "collision_joint": st.get("COLLISION_JOINT", 0), "collision_mask": st.get("COLLISION_MASK", 0),
             "contact_mask": st.get("CONTACT_MASK", 0), "isolated_link": st.get("ISOLATED_LINK", 0),
             "strategy": STRATEGIES.get(st.get("STRATEGY", 0), "?"), "phase": phase, "joints": joints}
@@ -194,6 +199,12 @@ def print_status(doc: dict) -> None:
     if doc["collision_joint"]:
         head += f", [red]collision on joint {doc['collision_joint']}[/red] (isolated link >= {doc['isolated_link']})"
     con.print(head + f", strategy {doc['strategy']}, thresholds: {doc['phase']}")
+    c = doc.get("identified_contact")
+    if c:
+        p, f = c["point_m"], c["force_N"]
+        con.print(f"identified contact: link {c['link']} (candidates {', '.join(map(str, c['candidate_links'])) or 'none'}), "
+                  f"point [{p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}] m in its frame, force {c['force_norm_N']:.1f} N "
+                  f"[{f[0]:.1f}, {f[1]:.1f}, {f[2]:.1f}] (base frame), fit {c['misfit_Nm']:.2f} Nm")
     t = Table()
     for col in ("joint", "q (deg)", "tau_J (Nm)", "residual (Nm)", "contact / collision (Nm)", "detected", "now"):
         t.add_column(col)

@@ -18,6 +18,7 @@ HOST_RESP = protocol.codec("HOST_RESP")
 PARAM_RESP = protocol.codec("PARAM_RESP")
 TELEM_STATE = protocol.codec("TELEM_STATE")
 TELEM_EVENT = protocol.codec("TELEM_EVENT")
+TELEM_CONTACT, TELEM_CONTACT_FORCE = protocol.codec("TELEM_CONTACT"), protocol.codec("TELEM_CONTACT_FORCE")
 TELEM_JOINT_IDS = {protocol.joint_frame("TELEM_JOINT", j).frame_id: j for j in range(1, protocol.MAX_JOINTS + 1)}
 
 
@@ -31,6 +32,7 @@ class Telemetry:
     joints: dict[int, dict] = field(default_factory=dict)
     events: list[dict] = field(default_factory=list)
     frames: int = 0
+    contact: dict | None = None  # the last identification heard (TELEM_CONTACT, then its TELEM_CONTACT_FORCE)
 
     def take(self, msg: can.Message) -> None:
         self.frames += 1
@@ -42,6 +44,10 @@ class Telemetry:
                 self.joints[TELEM_JOINT_IDS[fid]] = protocol.codec_for_id(fid).decode(msg.data)
             elif fid == TELEM_EVENT.frame_id:
                 self.events.append(TELEM_EVENT.decode(msg.data))
+            elif fid == TELEM_CONTACT.frame_id:
+                self.contact = dict(TELEM_CONTACT.decode(msg.data))
+            elif fid == TELEM_CONTACT_FORCE.frame_id and self.contact is not None:
+                self.contact.update(TELEM_CONTACT_FORCE.decode(msg.data))
         except protocol.ProtocolError:
             pass  # a damaged telemetry frame is not an answer; the next one will be
 
@@ -103,7 +109,7 @@ class HostClient:
         or what arrived before `seconds` ran out."""
         deadline = time.monotonic() + seconds
         tel = self.telemetry
-        tel.state, tel.joints = None, {}
+        tel.state, tel.joints, tel.contact = None, {}, None
         first = None
         while time.monotonic() < deadline:
             msg = self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))

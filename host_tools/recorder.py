@@ -8,6 +8,8 @@ Topics:
   parameter values, tracked through acknowledged PARAM_REQ writes, and TELEM_STATE's phase bit);
 - /firmware/state: reflex state, fault code and joint, collision joint, isolated link, strategy (TELEM_STATE);
 - /firmware/events: TELEM_EVENT frames as they happen;
+- /firmware/contact: each identification (TELEM_CONTACT with its TELEM_CONTACT_FORCE): the most likely
+  link, the candidates, the contact point in that link's frame, the force (base frame) and the fit;
 - /sim/truth: the plant's ground truth each tick: true external joint torque, each contact's force
   vector, magnitude and link;
 - /bus/stats: every stats period, the bus load over that window (mean and peak cycle), frames,
@@ -58,6 +60,13 @@ SCHEMAS = {
         "t_s": {"type": "number"}, "tick": {"type": "integer"}, "event": {"type": "string"},
         "state": {"type": "string"}, "code": {"type": "string"}, "joint": {"type": "integer"},
         "isolated_link": {"type": "integer"}}},
+    "/firmware/contact": {"type": "object", "title": "FirmwareContact", "properties": {
+        "t_s": {"type": "number"}, "link": {"type": "integer"},
+        "candidate_links": {"type": "array", "items": {"type": "integer"}},
+        "point_m": {"type": "array", "items": {"type": "number"}, "description": "in the link's joint frame"},
+        "force_N": {"type": "array", "items": {"type": "number"}, "description": "base frame"},
+        "force_norm_N": {"type": "number"}, "misfit_Nm": {"type": "number"},
+        "age_ticks": {"type": "integer", "description": "ticks since the residual that was fitted"}}},
     "/sim/truth": {"type": "object", "title": "SimTruth", "properties": {
         "t_s": {"type": "number"}, "tau_ext_Nm": {"type": "array", "items": {"type": "number"}},
         "contacts": {"type": "array", "items": {"type": "object", "properties": {
@@ -169,7 +178,9 @@ class McapRecorder:
         self._telem: dict[int, dict] = {}
         self._phase_accel = False
         self._pending_writes: dict[int, tuple[str, float]] = {}
-        self.ids = {name: protocol.codec(name).frame_id for name in ("TELEM_STATE", "TELEM_EVENT", "PARAM_REQ",
+        self._contact: dict | None = None  # a TELEM_CONTACT waiting for its TELEM_CONTACT_FORCE
+        self.ids = {name: protocol.codec(name).frame_id for name in ("TELEM_STATE", "TELEM_EVENT", "TELEM_CONTACT",
+                                                                     "TELEM_CONTACT_FORCE", "PARAM_REQ",
                                                                      "PARAM_RESP")}
         self.telem_joint = {protocol.joint_frame("TELEM_JOINT", j).frame_id: j - 1 for j in range(1, n_joints + 1)}
         self.messages = 0
@@ -199,6 +210,17 @@ class McapRecorder:
                 self._on_telem_state(t, protocol.codec_for_id(fid).decode(data))
             elif fid == self.ids["TELEM_EVENT"]:
                 self._on_event(t, protocol.codec_for_id(fid).decode(data))
+            elif fid == self.ids["TELEM_CONTACT"]:
+                v = protocol.codec_for_id(fid).decode(data)
+                self._contact = None if v["REPEAT"] else v  # a repeat for late listeners: already recorded
+            elif fid == self.ids["TELEM_CONTACT_FORCE"] and self._contact is not None:
+                c, v = self._contact, protocol.codec_for_id(fid).decode(data)
+                self._contact = None
+                force = [v["FORCE_X"], v["FORCE_Y"], v["FORCE_Z"]]
+                self._put("/firmware/contact", t, json.dumps({
+                    "t_s": t, "link": c["LINK"], "candidate_links": [k + 1 for k in range(7) if c["CANDIDATES"] >> k & 1],
+                    "point_m": [c["POINT_X"], c["POINT_Y"], c["POINT_Z"]], "force_N": force,
+                    "force_norm_N": sum(x * x for x in force) ** 0.5, "misfit_Nm": v["MISFIT"], "age_ticks": c["AGE"]}))
             elif fid == self.ids["PARAM_REQ"]:
                 v = protocol.codec_for_id(fid).decode(data)
                 if v["OP"] == protocol.ParamOp.WRITE and v["INDEX"] in P.BY_INDEX:

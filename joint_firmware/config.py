@@ -43,6 +43,8 @@ class FirmwareConfig:
     kalman_jerk_psd: float = 1.0e3
     encoder_noise_counts: float = 0.3  # expected encoder noise (sigma), for the estimator's R
     aux_stream: bool = True  # the joint modules send JOINT_AUX (every aux_period_ticks): supervise it
+    # the links' surface points (arm_description.surfaces.Samples) identification fits forces on; None: none
+    surface: object = None
 
     @property
     def n(self) -> int:
@@ -89,8 +91,10 @@ class FirmwareConfig:
         for j, d in enumerate(robot.drives, start=1):  # the arm's identified link friction, unless set
             values.setdefault(f"friction_viscous_Nms_rad_j{j}", d.friction_viscous_link_Nms_rad)
             values.setdefault(f"friction_coulomb_Nm_j{j}", d.friction_coulomb_link_Nm)
+        from arm_description import surfaces
+        surface = surfaces.sample(robot.surfaces) if getattr(robot, "surfaces", None) else None
         return FirmwareConfig(model=model_robot.model, joints=joints, dt_s=dt_s, command_frames=command_frames,
-                              param_values=values, encoder_noise_counts=noise, aux_stream=aux > 0)
+                              param_values=values, encoder_noise_counts=noise, aux_stream=aux > 0, surface=surface)
 
     def array(self, attr: str) -> np.ndarray:
         return np.array([getattr(j, attr) for j in self.joints], dtype=float)

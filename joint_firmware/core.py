@@ -47,6 +47,7 @@ _NO_DATA = bytes(64)
 TX_ROWS = 64  # frames one tick can send: commands (1 or n), n + 1 telemetry, responses and events
 DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX = 1, 2, 3
 MOVING_RAD_S = 1e-3  # a reference speed above this is a move driving the arm on (escalation)
+ID_IDLE, ID_WINDOW, ID_SEARCH, ID_DONE = range(4)  # identification: none yet, collecting r, fitting, done
 QUIET_NO, QUIET_MOVE, QUIET_HOLD = range(3)  # which tick kernels.quiet_tick covers (Firmware._quiet)
 MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
 # the fault a stream's last E2E error stands for (an OK result has no fault: E2E_CRC keeps the table total)
@@ -87,6 +88,15 @@ class Firmware:
         self.quiet_path = True
         # Cartesian thresholds: the flange wrench estimate [F (3), M (3), |F|, |M|] and its debounce counters
         self._cart_work, self._cart_J, self._cart_A = rbd.Work(n), np.zeros((6, n)), np.zeros((6, 7))
+        # identification (kernels.identify_link): the links' surface points, the window's residual and pose
+        sf = cfg.surface
+        self._id_pts = np.ascontiguousarray(sf.pts) if sf is not None else np.zeros((0, 3))
+        self._id_nrm = np.ascontiguousarray(sf.nrm) if sf is not None else np.zeros((0, 3))
+        self._id_start = np.asarray(sf.start, np.int64) if sf is not None else np.zeros(n + 1, np.int64)
+        self._id_work, self._id_J, self._id_best = rbd.Work(n), np.zeros((3, n)), np.zeros((n, kernels.ID_COLS))
+        self._id_phase, self._id_end_tick, self._id_link = ID_IDLE, 0, 0
+        self._id_r, self._id_q, self._id_r_tick = np.zeros(n), np.zeros(n), 0
+        self.identification: dict | None = None  # the last one: see _identified
         self.wrench = np.zeros(8)
         self._cart_up_x = self._cart_up_c = self._cart_down_c = 0
         self.cart_contact = False
@@ -226,6 +236,7 @@ class Firmware:
         self._answer_alive = {self.host_resp.frame_id: 0, self.param_resp.frame_id: 0}
         self.events: list[tuple[int, str, int, int]] = []  # (tick, kind, joint, isolated_link), also sent
         self.telem_event = protocol.codec("TELEM_EVENT")
+        self.telem_contact, self.telem_contact_force = protocol.codec("TELEM_CONTACT"), protocol.codec("TELEM_CONTACT_FORCE")
         self.event_tx: list[can.Message] = []
 
     def _load_observer_model(self) -> None:
@@ -507,6 +518,7 @@ class Firmware:
             self.brake_in_hold = self.strategy == Strategy.STOP
             self.quiet_since_tick = None
         elif new is State.DISABLED or new is State.FAULT:
+            self._id_phase = ID_IDLE  # an identification under way is dropped: its data is not to be trusted
             self.traj.stop_at(self.q)
             self.tau_cmd = np.zeros(self.n)
             if new is State.DISABLED:
@@ -528,6 +540,71 @@ class Firmware:
         self.collision_latched_mask = 0
         self.collision_joint = 0
         self.isolated_link = 0
+        if self._id_phase == ID_DONE:
+            self._id_phase = ID_IDLE  # the episode is over: the next one is identified again
+
+    # ---- identification: which link, where, how hard (kernels.identify_link)
+    def _identify_start(self) -> None:
+        """An episode's first contact or collision: collect the residual over ident_window_ms."""
+        if self._id_phase != ID_IDLE or self.pv["ident_window_ms"] <= 0 or self._id_pts.shape[0] == 0:
+            return
+        self._id_phase = ID_WINDOW
+        self._id_end_tick = self.tick + max(1, int(round(self.pv["ident_window_ms"] * 1e-3 / self.dt)))
+        self._id_r[:] = self.r
+        self._id_q[:] = self.q
+        self._id_r_tick = self.tick
+
+    def _identify_tick(self) -> None:
+        """Keep the window's residual of largest norm (and the pose it came with); after the window, fit one
+        link a tick (bounded work: that link's surface points), then publish."""
+        if self._id_phase == ID_WINDOW:
+            if float(self.r @ self.r) > float(self._id_r @ self._id_r):
+                self._id_r[:] = self.r
+                self._id_q[:] = self.q
+                self._id_r_tick = self.tick
+            if self.tick >= self._id_end_tick:
+                self._id_phase, self._id_link = ID_SEARCH, 0
+        elif self._id_phase == ID_SEARCH:
+            k, fm, st = self._id_link, self.observer.flat, self._id_start
+            kernels.identify_link(fm.mi, fm.mf, self._id_q, self._id_r, k, self._id_pts, self._id_nrm, int(st[k]),
+                                  int(st[k + 1]), self.pv["ident_mu"], *self._id_work.arrays[:3], self._id_J,
+                                  self._id_best[k])
+            self._id_link = k + 1
+            if self._id_link == self.n:
+                self._identified()
+
+    def _identified(self) -> None:
+        """The links whose best fit explains r to within the tolerance are the candidates; the most likely is
+        the one that explains it best among them. Sent as TELEM_CONTACT and TELEM_CONTACT_FORCE."""
+        best = self._id_best
+        misfit = best[:, kernels.ID_MISFIT]
+        tol = max(self.pv["ident_tol_Nm"], self.pv["ident_tol_fraction"] * float(np.linalg.norm(self._id_r)))
+        cand = [k for k in range(self.n) if misfit[k] <= tol]
+        k = min(cand or range(self.n), key=lambda i: misfit[i])
+        row = int(best[k, kernels.ID_POINT])
+        force = best[k, kernels.ID_FX:kernels.ID_FZ + 1].copy()
+        point = self._id_pts[row].copy() if row >= 0 else np.zeros(3)
+        mask = sum(1 << c for c in cand)
+        # into the frames' ranges (a force fitted near a joint axis can be large; nothing here may raise)
+        point = np.clip(np.nan_to_num(point), -3.2768, 3.2766)
+        force = np.clip(np.nan_to_num(force), -3276.8, 3276.7)
+        self.identification = {
+            "tick": self.tick, "r_tick": self._id_r_tick, "link": k + 1, "point_m": point.tolist(), "force_N": force.tolist(),
+            "force_norm_N": float(np.linalg.norm(force)), "misfit_Nm": float(misfit[k]),
+            "candidates": [c + 1 for c in cand]}
+        self._id_frames = (k + 1, mask, point, force, float(np.clip(np.nan_to_num(misfit[k], nan=655.35), 0.0, 655.35)))
+        self._id_phase = ID_DONE
+        self.events.append((self.tick, "identified", k + 1, mask))
+        self.event_tx.extend(self._contact_frames(repeat=False))
+
+    def _contact_frames(self, repeat: bool) -> list[can.Message]:
+        """TELEM_CONTACT and TELEM_CONTACT_FORCE of the episode's identification."""
+        link, mask, point, force, misfit = self._id_frames
+        return [self._msg(self.telem_contact, self._encode(self.telem_contact, {
+                    "LINK": link, "CANDIDATES": mask, "POINT_X": point[0], "POINT_Y": point[1], "POINT_Z": point[2],
+                    "AGE": min(127, self.tick - self._id_r_tick), "REPEAT": int(repeat)})),
+                self._msg(self.telem_contact_force, self._encode(self.telem_contact_force, {
+                    "FORCE_X": force[0], "FORCE_Y": force[1], "FORCE_Z": force[2], "MISFIT": misfit}))]
 
     # ---- the tick
     def step(self, rx_frames, tick: int, late_frames=()) -> list[can.Message]:
@@ -567,6 +644,7 @@ class Firmware:
         st, pv = self.sm.state, self.pv
         if not (self.sensors_valid and self.observer.initialized and self.pending_reset is None
                 and not self.host_queue and not self.event_tx and not self.contact_flag
+                and self._id_phase != ID_WINDOW and self._id_phase != ID_SEARCH
                 and self.driven_since_tick is None
                 and not (pv["cart_contact_force_N"] or pv["cart_collision_force_N"]
                          or pv["cart_contact_moment_Nm"] or pv["cart_collision_moment_Nm"])
@@ -677,6 +755,8 @@ class Firmware:
         if (self.sensors_valid and self.sm.state is not State.FAULT
                 and self._fs[kernels.FS_MAX_MISSING] < int(self.pv["sensor_timeout_cycles"])):
             self._detect(detected)
+            if self._id_phase == ID_WINDOW or self._id_phase == ID_SEARCH:
+                self._identify_tick()
         if self.sm.state is State.INIT and self.sensors_valid and not self.causes:
             self._fire(Event.SENSORS_READY)
         self._timers()
@@ -749,6 +829,7 @@ class Firmware:
                 self.collision_latched_mask = det.collision_mask
                 self.collision_joint = det.first_collision_joint
                 self._event(EventKind.COLLISION, det.first_collision_joint, self.isolated_link)
+                self._identify_start()
             # every tick the collision lasts: a strategy chosen while it lasts (NONE -> REFLEX) still reacts
             self._fire(Event.COLLISION)
         if det.contact_mask and not self.contact_flag:
@@ -756,6 +837,7 @@ class Firmware:
             j = int(np.argmax(np.abs(self.r) / c_thr)) + 1
             self.contact_since_tick, self.contact_joint = self.tick, j
             self._event(EventKind.CONTACT, j, self.isolated_link)
+            self._identify_start()
             self._fire(Event.CONTACT_ON)
         elif not det.contact_mask and self.contact_flag:
             self.contact_flag = False
@@ -943,6 +1025,9 @@ class Firmware:
         if clipped:
             self.counters["values_saturated"] += bin(clipped).count("1")  # one per signal that was clipped
         self._tx_block(self._tel_ids, self._tel_out, self.fd_bus)
+        if self._id_phase == ID_DONE and (self.collision_latched_mask or self.contact_flag
+                                          or self.sm.state in (State.REACTION, State.HOLD)):
+            self._tx(self._contact_frames(repeat=True))  # for a host that listens from now on
 
     # ---- 3. host service
     def _host(self, msg: can.Message) -> can.Message | None:

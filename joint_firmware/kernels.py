@@ -762,3 +762,80 @@ def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li,
                             alive, fd, li, lf, length, ccrc, cphys, cout, ids, tx_ids, tx_len, tx_fd, tx_data, tx_count,
                             flags)
     return QT_DONE
+
+
+# ---- identification: the point force on one link's surface that best explains the residual
+# best: misfit |r - J^T F| (Nm), the point's row, the force F (world, N)
+ID_MISFIT, ID_POINT, ID_FX, ID_FY, ID_FZ = range(5)
+ID_COLS = 5
+
+
+@njit
+def identify_link(mi, mf, q, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J, best):
+    """Over the surface points p0:p1 of `body` (0-based; joint-frame points and outward normals), the point
+    force F that best explains r = J_p^T F in least squares, F pushing into the surface within the friction
+    cone |F_t| <= mu F_n (the unconstrained optimum projected on the cone: along the normal alone when it
+    pulls). best <- the smallest misfit |r - J_p^T F|, its point and F. Bounded work: p1 - p0 points, each a
+    3-column Jacobian, a 3x3 solve and an n-vector misfit."""
+    rbd.placements(mi, mf, q, fr, vec, mat)
+    n = q.shape[0]
+    R = fr[body]
+    best[ID_MISFIT] = np.inf
+    best[ID_POINT] = -1.0
+    for i in range(p0, p1):
+        lx, ly, lz = pts[i, 0], pts[i, 1], pts[i, 2]
+        px = R[9] + R[0] * lx + R[1] * ly + R[2] * lz
+        py = R[10] + R[3] * lx + R[4] * ly + R[5] * lz
+        pz = R[11] + R[6] * lx + R[7] * ly + R[8] * lz
+        ux, uy, uz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+        # the inward direction in the world: minus the outward normal
+        dx = -(R[0] * ux + R[1] * uy + R[2] * uz)
+        dy = -(R[3] * ux + R[4] * uy + R[5] * uz)
+        dz = -(R[6] * ux + R[7] * uy + R[8] * uz)
+        rbd.point_jacobian(mi, vec, body, px, py, pz, J)
+        # normal equations (J J^T + eps) F = J r, solved by Cramer's rule (3x3)
+        a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+        for c in range(n):
+            j0, j1, j2 = J[0, c], J[1, c], J[2, c]
+            a00 += j0 * j0
+            a01 += j0 * j1
+            a02 += j0 * j2
+            a11 += j1 * j1
+            a12 += j1 * j2
+            a22 += j2 * j2
+            b0 += j0 * r[c]
+            b1 += j1 * r[c]
+            b2 += j2 * r[c]
+        eps = 1e-9 * (a00 + a11 + a22) + 1e-12
+        a00 += eps
+        a11 += eps
+        a22 += eps
+        c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+        det = a00 * c00 + a01 * c01 + a02 * c02
+        fx = (c00 * b0 + c01 * b1 + c02 * b2) / det
+        fy = (c01 * b0 + (a00 * a22 - a02 * a02) * b1 + (a02 * a01 - a00 * a12) * b2) / det
+        fz = (c02 * b0 + (a01 * a02 - a00 * a12) * b1 + (a00 * a11 - a01 * a01) * b2) / det
+        fn = fx * dx + fy * dy + fz * dz
+        if fn <= 0.0:
+            # it would pull: the best push along the normal alone (none if that pulls too)
+            num = dx * b0 + dy * b1 + dz * b2
+            den = 0.0
+            for c in range(n):
+                t = J[0, c] * dx + J[1, c] * dy + J[2, c] * dz
+                den += t * t
+            f = num / den if den > 1e-18 and num > 0.0 else 0.0
+            fx, fy, fz = f * dx, f * dy, f * dz
+        else:
+            tx, ty, tz = fx - fn * dx, fy - fn * dy, fz - fn * dz
+            tn = math.sqrt(tx * tx + ty * ty + tz * tz)
+            if tn > mu * fn:
+                k = mu * fn / tn
+                fx, fy, fz = fn * dx + k * tx, fn * dy + k * ty, fn * dz + k * tz
+        err = 0.0
+        for c in range(n):
+            e = r[c] - (J[0, c] * fx + J[1, c] * fy + J[2, c] * fz)
+            err += e * e
+        err = math.sqrt(err)
+        if err < best[ID_MISFIT]:
+            best[ID_MISFIT], best[ID_POINT] = err, float(i)
+            best[ID_FX], best[ID_FY], best[ID_FZ] = fx, fy, fz

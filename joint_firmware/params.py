@@ -139,6 +139,17 @@ _p("cart_contact_moment_Nm", 0x0204, "Nm", 0.0, 0.0, 500.0, NO,
    "Cartesian contact threshold on the flange moment estimate; 0: off (free motion: at most 0.41 Nm).")
 _p("cart_collision_moment_Nm", 0x0205, "Nm", 0.0, 0.0, 500.0, NO,
    "Cartesian collision threshold on the flange moment estimate; 0: off.")
+_p("ident_window_ms", 0x0206, "ms", 10.0, 0.0, 100.0, NO,
+   "Identification: after an episode's first contact or collision, the residual of largest norm over this "
+   "window is fitted with a point force on each link's surface (one link per tick after the window); 0: off.")
+_p("ident_mu", 0x0207, "", 0.5, 0.0, 2.0, NO,
+   "Identification: friction coefficient of the contact (the fitted force lies in this cone about the "
+   "surface's inward normal).")
+_p("ident_tol_Nm", 0x0208, "Nm", 1.0, 0.0, 50.0, NO,
+   "Identification: a link is a candidate when its best fit leaves a residual norm under this, or under "
+   "ident_tol_fraction of |r| if larger (the model's and the sensing's error).")
+_p("ident_tol_fraction", 0x0209, "", 0.15, 0.0, 1.0, NO,
+   "Identification: the candidate tolerance relative to |r| (see ident_tol_Nm).")
 
 # --- reaction
 _p("reflex_strategy", 0x0210, "", int(Strategy.REFLEX), 0, max(Strategy), Write.ALWAYS,
