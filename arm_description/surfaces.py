@@ -79,7 +79,7 @@ def _sample_local(prim: Primitive) -> tuple[np.ndarray, np.ndarray]:
     """Points and outward normals in the primitive's own frame."""
     if prim.kind in ("capsule", "cylinder"):
         r, length = prim.dims
-        rings = max(2, int(math.ceil(length / SPACING_M)) + 1)
+        rings = max(2, int(math.ceil(length / SPACING_M)) + 1) if length > 1e-9 else 1  # 1: a ball
         parts = [_ring(r, z, AROUND) for z in np.linspace(-length / 2, length / 2, rings)]
         ends = [_cap(r, -length / 2, -1.0), _cap(r, length / 2, 1.0)] if prim.kind == "capsule" \
             else [_disc(r, -length / 2, -1.0), _disc(r, length / 2, 1.0)]
@@ -114,15 +114,25 @@ class Samples:
     start: np.ndarray
 
 
+INSIDE_M = 1e-3  # a sample point this far inside another primitive of its link is not on the link's surface
+
+
 def sample(surfaces: list[list[Primitive]]) -> Samples:
+    """The points of each link's surface: of each primitive, those not inside another of the same link
+    (where two overlap, the hidden faces are not where a body can touch)."""
     pts, nrm, start = [], [], [0]
     for prims in surfaces:
-        for prim in prims:
+        count = 0
+        for i, prim in enumerate(prims):
             p, n = _sample_local(prim)
             R, o = prim.T[:3, :3], prim.T[:3, 3]
-            pts.append(p @ R.T + o)
-            nrm.append(n @ R.T)
-        start.append(start[-1] + sum(len(_sample_local(p)[0]) for p in prims))
+            p, n = p @ R.T + o, n @ R.T
+            others = prims[:i] + prims[i + 1:]
+            keep = [k for k in range(len(p)) if not others or distance_m(others, p[k]) > -INSIDE_M]
+            pts.append(p[keep])
+            nrm.append(n[keep])
+            count += len(keep)
+        start.append(start[-1] + count)
     P = np.concatenate(pts) if pts else np.zeros((0, 3))
     N = np.concatenate(nrm) if nrm else np.zeros((0, 3))
     return Samples(np.ascontiguousarray(P), np.ascontiguousarray(N), np.array(start, dtype=np.int64))
@@ -208,3 +218,68 @@ def fallback_capsule(model: pin.Model, jid: int) -> Primitive:
     if np.linalg.norm(tip) < 1e-6:
         tip = np.array([0.0, 0.0, 0.1])
     return capsule([0.0, 0.0, 0.0], tip, FALLBACK_RADIUS_M)
+
+
+def project(prims: list[Primitive], point) -> np.ndarray:
+    """The point of the primitives' surface nearest to `point` (joint frame, m): where a contact given near
+    a link sits on it. A point inside goes out to the nearest surface, one outside comes in."""
+    x = np.asarray(point, float)
+    best, out = math.inf, x.copy()
+    for prim in prims:
+        R, o = prim.T[:3, :3], prim.T[:3, 3]
+        p = R.T @ (x - o)
+        if prim.kind in ("capsule", "sphere"):
+            r, length = (prim.dims[0], prim.dims[1] if prim.kind == "capsule" else 0.0)
+            axis = np.array([0.0, 0.0, min(max(p[2], -length / 2), length / 2)])
+            v = p - axis
+            nv = float(np.linalg.norm(v))
+            if nv < 1e-12:  # on the axis: any radial direction
+                v, nv = np.array([1.0, 0.0, 0.0]), 1.0
+            q = axis + v * (r / nv)
+        elif prim.kind == "cylinder":
+            r, length = prim.dims
+            rad = math.hypot(p[0], p[1])
+            u = np.array([p[0], p[1], 0.0]) / rad if rad > 1e-12 else np.array([1.0, 0.0, 0.0])
+            side = np.array([u[0] * r, u[1] * r, min(max(p[2], -length / 2), length / 2)])
+            cap_z = length / 2 if p[2] >= 0 else -length / 2
+            cap = np.array([p[0], p[1], cap_z]) if rad <= r else np.array([u[0] * r, u[1] * r, cap_z])
+            q = side if np.linalg.norm(side - p) <= np.linalg.norm(cap - p) else cap
+        else:
+            half = np.asarray(prim.dims, float) / 2
+            q = np.clip(p, -half, half)
+            if np.all(np.abs(p) <= half):  # inside: out through the nearest face
+                k = int(np.argmin(half - np.abs(p)))
+                q[k] = half[k] if p[k] >= 0 else -half[k]
+        d = float(np.linalg.norm(q - p))
+        if d < best:
+            best, out = d, R @ q + o
+    return out
+
+
+def support(prims: list[Primitive], point, u) -> np.ndarray:
+    """Where a plane that comes in along -u (joint-frame unit vector u: from the link toward the plane) first
+    touches the primitive nearest to `point`: the surface point whose outward normal is u, near `point`
+    (a capsule's or a cylinder's side where u is across the axis: at the point's place along it). A contact
+    there is physical: the body's surface is tangent to the link's, and its force pushes into the link."""
+    x, u = np.asarray(point, float), np.asarray(u, float) / np.linalg.norm(u)
+    prim = min(prims, key=lambda p: abs(distance_m([p], x)))
+    R, o = prim.T[:3, :3], prim.T[:3, 3]
+    p, w = R.T @ (x - o), R.T @ u
+    if prim.kind in ("capsule", "sphere", "cylinder"):
+        r = prim.dims[0]
+        length = prim.dims[1] if prim.kind != "sphere" else 0.0
+        radial = np.array([w[0], w[1], 0.0])
+        if prim.kind == "cylinder" and abs(w[2]) > np.linalg.norm(radial):
+            q = np.array([p[0], p[1], math.copysign(length / 2, w[2])])  # the flat end faces the plane
+        elif prim.kind == "cylinder":
+            q = radial / np.linalg.norm(radial) * r + [0.0, 0.0, min(max(p[2], -length / 2), length / 2)]
+        else:
+            # the segment point that is extreme along w (the point's own place where w is across the axis)
+            z = min(max(p[2], -length / 2), length / 2) if abs(w[2]) < 1e-6 else math.copysign(length / 2, w[2])
+            q = np.array([0.0, 0.0, z]) + r * w
+    else:
+        half = np.asarray(prim.dims, float) / 2
+        k = int(np.argmax(np.abs(w)))
+        q = np.clip(p, -half, half)
+        q[k] = math.copysign(half[k], w[k])
+    return R @ q + o

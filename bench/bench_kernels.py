@@ -137,9 +137,35 @@ def firmware_figures() -> list[tuple[str, float, float]]:
     aba_best = interleaved({
         "kernel": lambda: rbd.aba(fw.mi, fw.mf, fw.grav, q, dq, tau, fext, *ws.arrays, ddq),
         "pin": lambda: pin.aba(model, data, q, dq, tau, fext_pin)}, 10000)
+    # identification: one link's fit over its surface points (the firmware does one link a tick); the peer
+    # does the same unconstrained fit with Pinocchio's joint Jacobian and numpy over all the points at once
+    from arm_description import surfaces
+    robot = load_builtin("lwr7")
+    sm = surfaces.sample(robot.surfaces)
+    best, Jb = np.zeros(fk.ID_COLS), np.zeros((3, 7))
+    r_id = np.array([1.0, -2.0, 0.5, 1.5, -0.3, 0.4, 0.1])
+    id_rows = []
+    for link in (1, 7):
+        p0, p1 = int(sm.start[link - 1]), int(sm.start[link])
+
+        def id_kernel():
+            fk.identify_link(fm.mi, fm.mf, q, dq, r_id, link - 1, sm.pts, sm.nrm, p0, p1, 0.5, *w.arrays[:3], Jb, best)
+
+        def id_pin():
+            pin.forwardKinematics(model, data, q)
+            J = pin.computeJointJacobian(model, data, q, link)
+            R = data.oMi[link].rotation
+            P = sm.pts[p0:p1] @ R.T  # (m, 3)
+            Jv, Jw = R @ J[:3], R @ J[3:]
+            Jp = Jv[None] - np.cross(P[:, :, None], Jw[None], axis=1)  # (m, 3, 7)
+            F = np.linalg.solve(Jp @ Jp.transpose(0, 2, 1) + 1e-9 * np.eye(3), Jp @ r_id)
+            return np.argmin(np.linalg.norm(r_id - np.einsum("mij,mi->mj", Jp, F), axis=1))
+
+        b = interleaved({"kernel": id_kernel, "pin": id_pin}, 2000)
+        id_rows.append((f"identification: one link's fit, link {link} ({p1 - p0} surface points)", b["kernel"], b["pin"]))
     return [("observer: M, C^T q', g and the update (7 joints)", obs_best["kernel"], obs_best["pin"]),
             ("PD with gravity of the reference (7 joints)", pd_best["kernel"], pd_best["pin"]),
-            ("one ABA call from Python, with external forces", aba_best["kernel"], aba_best["pin"])]
+            ("one ABA call from Python, with external forces", aba_best["kernel"], aba_best["pin"]), *id_rows]
 
 
 def electronics_figure() -> float:

@@ -253,6 +253,7 @@ def _measure(sc) -> dict:
         "sim_s": float(sc.duration_s),
         "free_s": float(dt * (len(flags) - sum(flags))),  # simulated time with nothing touching
     }
+    row.update(_identification(sc, res, c))
     ratio, joint, t_worst, q_worst = state["worst"]
     row.update(worst_free_ratio=ratio, worst_free_joint=joint or None,
                worst_free_t_s=round(t_worst, 6) if t_worst is not None else None,
@@ -265,6 +266,32 @@ def _measure(sc) -> dict:
         for name in THRESHOLDS:
             row[f"{name}_j{j + 1}"] = float(values[f"{name}_j{j + 1}"])
     return row
+
+
+def _identification(sc, res, c) -> dict:
+    """The firmware's identification of the body contact against the truth: the link, whether the candidate set
+    holds the true link, the contact point's distance from the true one (in the link's frame, when the link is
+    right) and the force magnitude against the true force at the instant of the residual it fitted."""
+    out = dict.fromkeys(("identified_link", "identified_ok", "candidates_ok", "candidate_links", "point_error_m",
+                         "force_id_N", "force_true_N", "force_error_rel"))
+    ident = [d for d in res.detections if "identified_link" in d and c is not None and c.onset_s is not None
+             and d["t_s"] >= c.onset_s]
+    if not ident:
+        return out
+    d = ident[0]
+    out.update(identified_link=d["identified_link"], identified_ok=d["identified_link"] == c.link,
+               candidates_ok=c.link in d["candidate_links"], candidate_links=list(d["candidate_links"]),
+               force_id_N=d["force_norm_N"])
+    obs = next((o for o in sc.obstacles if o.name == c.name), None)
+    if out["identified_ok"] and obs is not None:
+        out["point_error_m"] = float(np.linalg.norm(np.asarray(d["contact_point_m"]) - np.asarray(obs.point.offset_m)))
+    forces = res.series.get("force", {}).get(c.name)
+    k = int(round(d["identified_at_s"] / sc.dt_s)) - 1  # the force at the instant the fitted residual sampled
+    if forces and 0 <= k < len(forces):
+        out["force_true_N"] = float(forces[k])
+        if forces[k] > 0:
+            out["force_error_rel"] = abs(d["force_norm_N"] - forces[k]) / forces[k]
+    return out
 
 
 # ---- the campaign
@@ -342,8 +369,9 @@ def write_parquet(rows: list[dict], columns: list[str], path: Path) -> None:
 def columns(spec: Spec) -> list[str]:
     return ["run", *spec.axes(), "seed", "error", "verdict_ok", "contact_link", "contact_region", "onset_s",
             "speed_at_onset_m_s", "peak_force_N", "limit_transient_N", "quasi_static_force_N", "limit_quasi_static_N",
-            "detected", "delay_ms", "isolated_link", "false_alarms", "faults", "sim_s", "free_s", "worst_free_ratio",
-            "worst_free_joint", "worst_free_t_s", "worst_free_q_deg"]
+            "detected", "delay_ms", "isolated_link", "identified_link", "identified_ok", "candidates_ok",
+            "candidate_links", "point_error_m", "force_id_N", "force_true_N", "force_error_rel", "false_alarms",
+            "faults", "sim_s", "free_s", "worst_free_ratio", "worst_free_joint", "worst_free_t_s", "worst_free_q_deg"]
 
 
 def run_campaign(spec: Spec, out: Path, workers: int | None = None, scheduler: str | None = None,

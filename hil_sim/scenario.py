@@ -25,7 +25,7 @@ from .electronics import SensorSettings
 from .errors import ConfigError
 from .faults import BUS_KINDS, JOINT_KINDS, KINDS as FAULT_KINDS, FaultSpec
 from .iso15066 import REGIONS
-from arm_description import Robot, builtin_robots, load_builtin, load_robot_file, load_urdf_robot
+from arm_description import Robot, builtin_robots, load_builtin, load_robot_file, load_urdf_robot, surfaces
 
 SCENARIOS_DIR = Path(__file__).with_name("scenarios")
 COMMANDS = ("enable", "disable", "stop", "move", "strategy", "ack", "reset", "param", "heartbeat")
@@ -233,8 +233,24 @@ def _link_point(r: _Reader, robot: Robot) -> LinkPoint:
         fr = model.frames[model.getFrameId(name)]
         if fr.parentJoint == 0:
             raise ConfigError(r.path, r.key("frame"), name, "a frame on a moving link (this one is fixed to the base)")
-        return LinkPoint(link=int(fr.parentJoint), offset_m=list(fr.placement.act(np.asarray(offset, float))))
-    return LinkPoint(link=r.integer("link", lo=1, hi=robot.n), offset_m=offset)
+        link, offset = int(fr.parentJoint), fr.placement.act(np.asarray(offset, float))
+    else:
+        link = r.integer("link", lo=1, hi=robot.n)
+    # on_surface: the given point says where on the link; the contact is the surface point nearest to it
+    if _on_surface(r, robot):
+        offset = surfaces.project(robot.surfaces[link - 1], offset)
+    return LinkPoint(link=link, offset_m=np.asarray(offset, float))
+
+
+def _on_surface(r: _Reader, robot: Robot) -> bool:
+    """The `on_surface` key of an obstacle or a force (default false: the point as given, which may lie off
+    the link's surface, as the shipped scenarios' points were measured with)."""
+    if not r.has("on_surface"):
+        return False
+    v = r.t["on_surface"]
+    if not isinstance(v, bool):
+        raise ConfigError(r.path, r.key("on_surface"), v, "true or false")
+    return v and bool(robot.surfaces)
 
 
 def _place(robot: Robot, point: LinkPoint, q_rad: np.ndarray) -> np.ndarray:
@@ -278,7 +294,7 @@ def _obstacle(r: _Reader, robot: Robot, k: int, q0: np.ndarray):
     kind = r.string("kind", choices=("body_region", "wall", "sphere"))
     name = r.string("name", f"obstacle{k + 1}")
     point = _link_point(r, robot)
-    common = {"name", "kind", "link", "frame", "offset_m", "place_at_q_deg", "place_at_q_rad", "gap_m"}
+    common = {"name", "kind", "link", "frame", "offset_m", "on_surface", "place_at_q_deg", "place_at_q_rad", "gap_m"}
     at_q = _angles(r, n, "place_at_q")
     gap = r.num("gap_m", 0.0, lo=-0.05, hi=1.0)
 
@@ -304,11 +320,25 @@ def _obstacle(r: _Reader, robot: Robot, k: int, q0: np.ndarray):
             return _place(robot, point, at_q) - gap * normal / np.linalg.norm(normal)
         return r.vector("surface_m", 3)
 
+    def touch(normal) -> None:
+        """An obstacle placed at place_at_q: its surface meets the link where the link's surface faces it
+        (surfaces.support), near the given point."""
+        nonlocal point
+        if at_q is None or not _on_surface(r, robot):
+            return
+        model = robot.model
+        data = model.createData()
+        pin.forwardKinematics(model, data, at_q)
+        u = data.oMi[point.link].rotation.T @ (-np.asarray(normal, float) / np.linalg.norm(normal))
+        offset = surfaces.support(robot.surfaces[point.link - 1], point.offset_m, u)
+        point = LinkPoint(link=point.link, offset_m=np.asarray(offset, float))
+
     if kind == "body_region":
         r.unknown(common | {"region", "mode", "surface_m", "normal", "damping_ratio", "return_stiffness_N_m",
                             "robot_mass_kg"})
         region = r.string("region", choices=tuple(REGIONS))
         normal = normal_of()
+        touch(normal)
         return BodyRegionContact(
             name=name, point=point, region=REGIONS[region], surface_m=surface(normal), normal=normal,
             mode=r.string("mode", "transient", choices=("transient", "clamping")),
@@ -318,6 +348,7 @@ def _obstacle(r: _Reader, robot: Robot, k: int, q0: np.ndarray):
     if kind == "wall":
         r.unknown(common | {"surface_m", "normal", "stiffness_N_m", "damping_Ns_m"})
         normal = normal_of()
+        touch(normal)
         return WallContact(name=name, point=point, surface_m=surface(normal), normal=normal,
                            stiffness_N_m=r.num("stiffness_N_m", 1e5, lo=0.0, hi=1e8, lo_open=True),
                            damping_Ns_m=r.num("damping_Ns_m", 200.0, lo=0.0, hi=1e6))
@@ -331,7 +362,7 @@ def _obstacle(r: _Reader, robot: Robot, k: int, q0: np.ndarray):
 def _force(r: _Reader, robot: Robot, k: int) -> ForceProfile:
     n = robot.n
     r.unknown({"name", "shape", "start_s", "amplitude", "duration_s", "joint", "link", "frame", "offset_m",
-               "direction"})
+               "on_surface", "direction"})
     shape = r.string("shape", choices=("step", "ramp", "pulse"))
     fp = ForceProfile(name=r.string("name", f"force{k + 1}"), shape=shape, start_s=r.num("start_s", lo=0.0),
                       amplitude=r.num("amplitude"), duration_s=r.num("duration_s", 0.0, lo=0.0))

@@ -95,7 +95,7 @@ class Firmware:
         self._id_start = np.asarray(sf.start, np.int64) if sf is not None else np.zeros(n + 1, np.int64)
         self._id_work, self._id_J, self._id_best = rbd.Work(n), np.zeros((3, n)), np.zeros((n, kernels.ID_COLS))
         self._id_phase, self._id_end_tick, self._id_link = ID_IDLE, 0, 0
-        self._id_r, self._id_q, self._id_r_tick = np.zeros(n), np.zeros(n), 0
+        self._id_r, self._id_q, self._id_dq, self._id_r_tick = np.zeros(n), np.zeros(n), np.zeros(n), 0
         self.identification: dict | None = None  # the last one: see _identified
         self.wrench = np.zeros(8)
         self._cart_up_x = self._cart_up_c = self._cart_down_c = 0
@@ -552,6 +552,7 @@ class Firmware:
         self._id_end_tick = self.tick + max(1, int(round(self.pv["ident_window_ms"] * 1e-3 / self.dt)))
         self._id_r[:] = self.r
         self._id_q[:] = self.q
+        self._id_dq[:] = self.dq  # the rates the contact began with (the reaction changes them next)
         self._id_r_tick = self.tick
 
     def _identify_tick(self) -> None:
@@ -566,7 +567,7 @@ class Firmware:
                 self._id_phase, self._id_link = ID_SEARCH, 0
         elif self._id_phase == ID_SEARCH:
             k, fm, st = self._id_link, self.observer.flat, self._id_start
-            kernels.identify_link(fm.mi, fm.mf, self._id_q, self._id_r, k, self._id_pts, self._id_nrm, int(st[k]),
+            kernels.identify_link(fm.mi, fm.mf, self._id_q, self._id_dq, self._id_r, k, self._id_pts, self._id_nrm, int(st[k]),
                                   int(st[k + 1]), self.pv["ident_mu"], *self._id_work.arrays[:3], self._id_J,
                                   self._id_best[k])
             self._id_link = k + 1

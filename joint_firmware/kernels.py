@@ -768,14 +768,18 @@ def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li,
 # best: misfit |r - J^T F| (Nm), the point's row, the force F (world, N)
 ID_MISFIT, ID_POINT, ID_FX, ID_FY, ID_FZ = range(5)
 ID_COLS = 5
+ID_APPROACH_M_S = 0.01  # a surface point receding faster than this when the contact began did not meet the body
 
 
 @njit
-def identify_link(mi, mf, q, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J, best):
+def identify_link(mi, mf, q, dq, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J, best):
     """Over the surface points p0:p1 of `body` (0-based; joint-frame points and outward normals), the point
     force F that best explains r = J_p^T F in least squares, F pushing into the surface within the friction
     cone |F_t| <= mu F_n (the unconstrained optimum projected on the cone: along the normal alone when it
-    pulls). best <- the smallest misfit |r - J_p^T F|, its point and F. Bounded work: p1 - p0 points, each a
+    pulls). A point whose surface moved away from what it would have met (its velocity at dq, the link rates
+    when the contact began, along the outward normal below -ID_APPROACH_M_S) is no contact point: on a moving
+    arm this tells the side that met the body from the far side a force's line of action also crosses.
+    best <- the smallest misfit |r - J_p^T F|, its point and F. Bounded work: p1 - p0 points, each a
     3-column Jacobian, a 3x3 solve and an n-vector misfit."""
     rbd.placements(mi, mf, q, fr, vec, mat)
     n = q.shape[0]
@@ -793,6 +797,11 @@ def identify_link(mi, mf, q, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J, bes
         dy = -(R[3] * ux + R[4] * uy + R[5] * uz)
         dz = -(R[6] * ux + R[7] * uy + R[8] * uz)
         rbd.point_jacobian(mi, vec, body, px, py, pz, J)
+        approach = 0.0  # the point's velocity along its outward normal
+        for c in range(n):
+            approach -= (J[0, c] * dx + J[1, c] * dy + J[2, c] * dz) * dq[c]
+        if approach < -ID_APPROACH_M_S:
+            continue
         # normal equations (J J^T + eps) F = J r, solved by Cramer's rule (3x3)
         a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
         for c in range(n):

@@ -58,7 +58,11 @@ def test_run_json_summary_has_the_stable_keys_and_the_facts_of_the_default_scena
     assert c["link"] == 7 and c["region"] == "hand" and c["limit_transient_N"] == 280 and c["limit_quasi_static_N"] == 140
     assert 0.5 < c["onset_s"] < 1.0 and c["peak_force_N"] > 20
     kinds = [d["kind"] for d in doc["detections"]]
-    assert "collision" in kinds and all(set(d) == {"t_s", "kind", "joint", "isolated_link"} for d in doc["detections"])
+    base = {"t_s", "kind", "joint", "isolated_link"}
+    ident = {"identified_link", "candidate_links", "contact_point_m", "identified_at_s", "force_N", "force_norm_N",
+             "misfit_Nm"}  # on the episode's first detection, once its identification is done
+    assert "collision" in kinds and all(set(d) in (base, base | ident) for d in doc["detections"])
+    assert set(doc["detections"][0]) == base | ident and sum(set(d) == base | ident for d in doc["detections"]) == 1
     assert 0 < doc["detection_delay_ms"] < 20
     assert [s for _, s in doc["reflex"]][:4] == ["DISABLED", "OPERATIONAL", "CONTACT", "REACTION"]
     assert doc["faults"] == []

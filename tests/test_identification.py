@@ -1,0 +1,176 @@
+"""Identification: which link was hit, where, and how hard (docs/FIRMWARE.md, Identification).
+
+The kernel against Pinocchio on point forces whose torques are exact; the firmware in the closed loop on
+the default impact; the frames, the run JSON, the MCAP topic; the link surfaces it stands on."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from arm_description import load_builtin, rbd, surfaces
+from hil_sim import scenario
+from hil_sim.run import run_scenario
+from joint_firmware import kernels
+
+MU = 0.5
+
+
+def _point_jacobian(model, q, link, point_joint_frame):
+    """J_p (3, n) from Pinocchio: the joint's Jacobian (in its own frame) turned to the world and moved from
+    the joint's origin to the point; and the joint frame's rotation."""
+    data = model.createData()
+    pin.forwardKinematics(model, data, q)
+    J = pin.computeJointJacobian(model, data, q, link)
+    R = data.oMi[link].rotation
+    p = R @ np.asarray(point_joint_frame)  # the point relative to the joint origin, world axes
+    return R @ J[:3] - np.cross(p, (R @ J[3:]).T).T, R
+
+
+def _pinocchio_torque(model, q, link, point_joint_frame, force_world):
+    """tau = J_p^T F, and the joint frame's rotation."""
+    Jp, R = _point_jacobian(model, q, link, point_joint_frame)
+    return Jp.T @ force_world, R
+
+
+def _identify(model, sm, q, dq, r):
+    fm = rbd.FlatModel.from_pinocchio(model)
+    n = model.nv
+    work, J, best = rbd.Work(n), np.zeros((3, n)), np.zeros((n, kernels.ID_COLS))
+    for k in range(n):
+        kernels.identify_link(fm.mi, fm.mf, q, dq, r, k, sm.pts, sm.nrm, int(sm.start[k]), int(sm.start[k + 1]), MU,
+                              *work.arrays[:3], J, best[k])
+    return best
+
+
+def test_a_point_force_on_a_link_surface_is_found_on_that_link_at_that_point():
+    # GIVEN the lwr7 at 40 random poses, a surface sample point of each link 4 to 7 and a force pushing into
+    # the surface there (inside the friction cone), its joint torques from Pinocchio as the residual
+    robot = load_builtin("lwr7")
+    model, sm = robot.model, surfaces.sample(robot.surfaces)
+    rng = np.random.default_rng(3)
+    right = cases = 0
+    for _ in range(40):
+        q = rng.uniform(model.lowerPositionLimit, model.upperPositionLimit)
+        for link in range(4, 8):
+            i = int(rng.integers(sm.start[link - 1], sm.start[link]))
+            _, R = _pinocchio_torque(model, q, link, np.zeros(3), np.zeros(3))
+            inward = -(R @ sm.nrm[i])
+            t = np.cross(inward, rng.normal(size=3))
+            force = 50.0 * inward + 0.3 * 50.0 * t / np.linalg.norm(t)
+            r, _ = _pinocchio_torque(model, q, link, sm.pts[i], force)
+            best = _identify(model, sm, q, np.zeros(7), r)
+            # THEN the true link's best fit is exact: the point itself, the force itself (to the 3x3 solve's
+            # damping, 1e-9 of its trace, which a point close to the joints' axes, ill-conditioned, magnifies)
+            assert best[link - 1, kernels.ID_MISFIT] < 1e-6 * np.linalg.norm(r), best[link - 1]
+            np.testing.assert_allclose(best[link - 1, kernels.ID_FX:], force, atol=1e-3 * np.linalg.norm(force))
+            # AND the most likely link is the true one (a force whose line of action also crosses a distal
+            # link's surface, pushing into it, with no torque on the joints between, is explained there too)
+            cases += 1
+            right += int(np.argmin(best[:, kernels.ID_MISFIT])) == link - 1
+    assert right >= 0.95 * cases, (right, cases)
+
+
+def test_a_force_that_would_pull_is_not_fitted_and_a_receding_side_is_not_a_contact():
+    robot = load_builtin("lwr7")
+    model, sm = robot.model, surfaces.sample(robot.surfaces)
+    q = np.array([0.3, -0.5, 0.2, -2.0, 0.1, 1.6, 0.4])
+    link = 7
+    i = int(sm.start[6]) + 5
+    _, R = _pinocchio_torque(model, q, link, np.zeros(3), np.zeros(3))
+    outward = R @ sm.nrm[i]
+    r, _ = _pinocchio_torque(model, q, link, sm.pts[i], 40.0 * outward)  # pulling the surface out
+    fm = rbd.FlatModel.from_pinocchio(model)
+    work, J, best = rbd.Work(7), np.zeros((3, 7)), np.zeros(kernels.ID_COLS)
+    kernels.identify_link(fm.mi, fm.mf, q, np.zeros(7), r, 6, sm.pts, sm.nrm, i, i + 1, MU, *work.arrays[:3], J, best)
+    # the point alone: no push along its normal explains a pull, so the fit there is no force at all
+    assert best[kernels.ID_FX:].tolist() == [0.0, 0.0, 0.0] and best[kernels.ID_MISFIT] == pytest.approx(np.linalg.norm(r))
+    # a point whose surface moves away (the link rates along its outward normal, 0.2 m/s) is skipped
+    Jp, _ = _point_jacobian(model, q, link, sm.pts[i])
+    dq = np.linalg.pinv(Jp) @ (-0.2 * outward)  # the point moves at 0.2 m/s against its outward normal
+    r_in, _ = _pinocchio_torque(model, q, link, sm.pts[i], -40.0 * outward)
+    kernels.identify_link(fm.mi, fm.mf, q, dq, r_in, 6, sm.pts, sm.nrm, i, i + 1, MU, *work.arrays[:3], J, best)
+    assert best[kernels.ID_POINT] == -1.0 and math.isinf(best[kernels.ID_MISFIT])
+
+
+def test_the_default_impact_is_identified_on_link_7_at_its_point_with_the_body_s_force_direction(tmp_path):
+    # GIVEN hand_impact with its contact on link 7's surface, where that faces the hand, recorded
+    sc = scenario.load("hand_impact", {"obstacle.1.on_surface": "true"})
+    res = run_scenario(sc, out=tmp_path / "run.mcap")
+    (obs,) = sc.obstacles
+    (c,) = res.contacts
+    ident = [d for d in res.to_json()["detections"] if "identified_link" in d]
+    # THEN one identification, on the episode's first detection: link 7 the only candidate, the point within
+    # 3 cm of the true one, the force along the body's normal (within 20 degrees), in the window's 10 ms
+    (d,) = ident
+    assert d == res.to_json()["detections"][0]
+    assert d["identified_link"] == 7 and d["candidate_links"] == [7]
+    assert np.linalg.norm(np.array(d["contact_point_m"]) - obs.point.offset_m) < 0.03, (d, obs.point)
+    f = np.array(d["force_N"])
+    cos = f @ obs.normal / (np.linalg.norm(f) * np.linalg.norm(obs.normal))
+    assert cos > math.cos(math.radians(20)), (f, obs.normal)
+    assert c.onset_s <= d["identified_at_s"] <= d["t_s"] + 0.010 + 1e-9
+    # AND the recording has it once on /firmware/contact (the telemetry's repeats during the hold are not
+    # recorded again), the same as the JSON
+    from hil_sim.recorder import read_messages
+    msgs = [json.loads(data) for topic, _, data in read_messages(tmp_path / "run.mcap") if topic == "/firmware/contact"]
+    assert len(msgs) == 1 and msgs[0]["link"] == 7 and msgs[0]["candidate_links"] == [7]
+    np.testing.assert_allclose(msgs[0]["force_N"], d["force_N"], atol=0.051)
+
+
+def test_the_identification_is_repeated_with_the_telemetry_while_the_episode_lasts():
+    from hil_sim.loop import Loop
+    from joint_firmware import protocol
+    sc = scenario.load("hand_impact")
+    loop = Loop(sc)
+    seen = []
+    codec = protocol.codec("TELEM_CONTACT")
+    loop.bus.add_tap(lambda m, s: seen.append((m.timestamp, codec.decode(m.data))), frozenset({codec.frame_id}))
+    loop.run()
+    first, *repeats = seen
+    assert first[1]["REPEAT"] == 0 and first[1]["LINK"] == 7 and first[1]["AGE"] > 0
+    # every telemetry period (10 ms) from then until the host's acknowledge at 2.5 s ends the episode
+    assert repeats and all(v["REPEAT"] == 1 and v["LINK"] == 7 for _, v in repeats)
+    assert 150 <= len(repeats) <= 180 and repeats[-1][0] < 2.51, (len(repeats), repeats[-1][0])
+
+
+def test_on_surface_puts_a_contact_on_the_link_surface_where_it_faces_the_body():
+    """on_surface: a scenario's link point says where on the link; the contact is the surface point nearest
+    to it, and a body placed with place_at_q meets the link where the link's surface faces it."""
+    robot = load_builtin("lwr7")
+    for name in ("hand_impact", "chest_impact", "clamping", "sea_impact"):
+        plain = scenario.load(name)
+        sc = scenario.load(name, {"obstacle.1.on_surface": "true"})
+        for ob, ob0 in zip(sc.obstacles, plain.obstacles):
+            prims = sc.robot.surfaces[ob.point.link - 1]
+            assert abs(surfaces.distance_m(prims, ob.point.offset_m)) < 1e-9, (name, ob.point)
+            assert ob.point.link == ob0.point.link and not np.allclose(ob0.point.offset_m, ob.point.offset_m)  # moved
+    # the support point faces the body: the link surface's outward normal there is against the body's normal
+    sc = scenario.load("hand_impact", {"obstacle.1.on_surface": "true"})
+    (ob,) = sc.obstacles
+    data = robot.model.createData()
+    pin.forwardKinematics(robot.model, data, np.radians([30, -45, 0, -135, 0, 90, 45]))
+    R = data.oMi[7].rotation
+    p = np.asarray(ob.point.offset_m)
+    out = p - np.array([0.0, 0.0, min(max(p[2], -0.06), 0.08)])  # link 7's main capsule: axis z from -0.06 to 0.08
+    assert (R @ out / np.linalg.norm(out)) @ (-ob.normal / np.linalg.norm(ob.normal)) > 0.999
+
+
+@pytest.mark.parametrize("name", ["lwr7", "sea1"])
+def test_every_link_has_a_sampled_surface_about_2_cm_apart(name):
+    robot = load_builtin(name)
+    sm = surfaces.sample(robot.surfaces)
+    assert len(sm.start) == robot.n + 1 and np.all(np.diff(sm.start) > 50)
+    np.testing.assert_allclose(np.linalg.norm(sm.nrm, axis=1), 1.0, atol=1e-12)
+    for k in range(robot.n):
+        prims = robot.surfaces[k]
+        d = [surfaces.distance_m(prims, p) for p in sm.pts[sm.start[k]:sm.start[k + 1]]]
+        # on the union's surface: none hidden inside another primitive of the link
+        assert -surfaces.INSIDE_M < min(d) and max(d) < 1e-9
+        # the nearest neighbour of each point is at most 3 cm away
+        P = sm.pts[sm.start[k]:sm.start[k + 1]]
+        nearest = np.sort(np.linalg.norm(P[:, None] - P[None], axis=2), axis=1)[:, 1]
+        assert nearest.max() < 0.035, (name, k, nearest.max())
