@@ -105,9 +105,13 @@ def _flow(bus_args, run, runner):
     assert doc["collision_joint"] == 1
     # and its table says so on the joint's row, from the firmware's latched mask, whatever the residual is now
     assert doc["joints"][0]["detected"] == "collision"
+    # with the identified contact (repeated with the telemetry while the episode lasts): the one link, a
+    # point on its surface and a force pushing the pendulum back
+    ident = doc["identified_contact"]
+    assert ident["link"] == 1 and ident["candidate_links"] == [1] and ident["force_norm_N"] > 1.0, ident
     assert run(bus_args + ["ack"])[0] == 0
     doc = _wait_state(bus_args, "OPERATIONAL", runner=runner)
-    assert doc["collision_joint"] == 0
+    assert doc["collision_joint"] == 0 and doc["identified_contact"] is None
 
 
 def _answers_checks(bus_args, run):
