@@ -48,6 +48,7 @@ TX_ROWS = 64  # frames one tick can send: commands (1 or n), n + 1 telemetry, re
 DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX = 1, 2, 3
 MOVING_RAD_S = 1e-3  # a reference speed above this is a move driving the arm on (escalation)
 ID_IDLE, ID_WINDOW, ID_SEARCH, ID_DONE = range(4)  # identification: none yet, collecting r, fitting, done
+RETRACT_SPEED_M_S = 0.25  # the RETRACT reaction's speed: ISO 10218-1's reduced speed (hand guiding, teach)
 QUIET_NO, QUIET_MOVE, QUIET_HOLD = range(3)  # which tick kernels.quiet_tick covers (Firmware._quiet)
 MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
 # the fault a stream's last E2E error stands for (an OK result has no fault: E2E_CRC keeps the table total)
@@ -97,6 +98,7 @@ class Firmware:
         self._id_phase, self._id_end_tick, self._id_link = ID_IDLE, 0, 0
         self._id_r, self._id_q, self._id_dq, self._id_r_tick = np.zeros(n), np.zeros(n), np.zeros(n), 0
         self.identification: dict | None = None  # the last one: see _identified
+        self._retract = None  # RETRACT's plan: (start tick, q0, q1, duration)
         self.wrench = np.zeros(8)
         self._cart_up_x = self._cart_up_c = self._cart_down_c = 0
         self.cart_contact = False
@@ -510,6 +512,7 @@ class Firmware:
             self.brake_in_hold = False
         elif new is State.REACTION:
             self.reaction_start_tick = self.tick
+            self._retract = None  # planned once the episode's identification is there
             self.q_ref = self.q.copy()
             self.traj.stop_at(self.q_ref)
         elif new is State.HOLD:
@@ -992,11 +995,45 @@ class Firmware:
             return self._gravity(self.q).copy()
         if s == Strategy.REFLEX:
             return self._gravity(self.q) + self.pv["k_reflex"] * self.r
+        if s == Strategy.RETRACT:
+            if self._retract is None and self._id_phase == ID_DONE and self.identification is not None:
+                self._retract = self._retract_plan()
+            if self._retract is None:  # the identification is not done yet: yield to the force meanwhile
+                return self._gravity(self.q) + self.pv["k_reflex"] * self.r
+            t0, q0, q1, duration = self._retract
+            x = min(1.0, (self.tick - t0) * self.dt / duration)
+            s5 = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)  # minimum jerk, rest to rest
+            v5 = 30.0 * x * x * (1.0 - x) ** 2 / duration if x < 1.0 else 0.0
+            self.q_ref = q0 + (q1 - q0) * s5
+            return self._pd(self.q_ref, (q1 - q0) * v5)
         if s == Strategy.ADMITTANCE:
             self.q_ref = np.minimum(np.maximum(self.q_ref + self.pv["k_admittance_rad_Nms"] * self.r * self.dt,
                                                self.q_min), self.q_max)
             return self._pd(self.q_ref, self.pv["k_admittance_rad_Nms"] * self.r)
         return self._pd(self.q_ref, np.zeros(n))  # NONE never reacts; kept total for safety
+
+    def _retract_plan(self) -> tuple[int, np.ndarray, np.ndarray, float] | None:
+        """The retraction of the identified contact point: retract_m along the identified force (it pushes
+        the link away from the body), in joint space by damped least squares on the point's Jacobian at the
+        present pose, within the joint limits; (start tick, q0, q1, duration) or None with nothing to go by."""
+        ident = self.identification
+        f = np.asarray(ident["force_N"], float)
+        norm = float(np.linalg.norm(f))
+        if norm < 1e-6 or self.pv["retract_m"] <= 0:
+            return None
+        fm, (fr, vec, mat, _) = self.observer.flat, self._id_work.arrays
+        body = ident["link"] - 1
+        q0 = self.q.copy()
+        rbd.placements(fm.mi, fm.mf, q0, fr, vec, mat)
+        R, o = fr[body, :9].reshape(3, 3), fr[body, 9:12]
+        p = o + R @ np.asarray(ident["point_m"], float)
+        J = np.zeros((3, self.n))
+        rbd.point_jacobian(fm.mi, vec, body, float(p[0]), float(p[1]), float(p[2]), J)
+        dx = self.pv["retract_m"] * f / norm
+        lam2 = 1e-4 * float(np.trace(J @ J.T)) + 1e-12  # damped: a point near a singular pose moves less, safely
+        dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(3), dx)
+        q1 = np.minimum(np.maximum(q0 + dq, self.q_min), self.q_max)
+        return self.tick, q0, q1, max(0.05, self.pv["retract_m"] / RETRACT_SPEED_M_S)
 
     def _encode_commands(self, tau: np.ndarray, enable: bool, brake: bool) -> None:
         if kernels.encode_commands(np.ascontiguousarray(tau, dtype=float), int(enable), int(brake),

@@ -164,6 +164,10 @@ _p("auto_recovery", 0x0214, "", 0, 0, 1, NO,
    "1: a latched collision clears by itself after auto_recovery_delay_s with the residuals below contact level.",
    Kind.BOOL)
 _p("auto_recovery_delay_s", 0x0215, "s", 1.0, 0.1, 60.0, NO, "Quiet time before automatic recovery.")
+_p("retract_m", 0x0218, "m", 0.05, 0.0, 0.3, NO,
+   "RETRACT: how far the reaction moves the identified contact point along the identified force (away from the "
+   "body), at ISO 10218-1's reduced speed of 0.25 m/s; until the identification is done (ident_window_ms and "
+   "a tick a link after the detection) it reacts as REFLEX.")
 _p("pfl_region", 0x0217, "", 0, 0, len(REGIONS), NO,
    "Power and force limiting: the ISO/TS 15066 body region to protect (NONE: off). Each tick of a move the "
    "trajectory is slowed so that every link frame origin moves at most at the permissible speed of Annex A for "

@@ -174,3 +174,50 @@ def test_every_link_has_a_sampled_surface_about_2_cm_apart(name):
         P = sm.pts[sm.start[k]:sm.start[k + 1]]
         nearest = np.sort(np.linalg.norm(P[:, None] - P[None], axis=2), axis=1)[:, 1]
         assert nearest.max() < 0.035, (name, k, nearest.max())
+
+
+def _run_with(name, strategy):
+    sc = scenario.load(name, {"reflex_strategy": strategy})
+    res = run_scenario(sc)
+    (c,) = res.contacts
+    return res, c
+
+
+def test_the_retract_reaction_moves_the_contact_point_away_along_the_identified_force():
+    # GIVEN hand_impact, the hand free to recoil: with REFLEX the arm ends the run still touching it
+    _, c_reflex = _run_with("hand_impact", "REFLEX")
+    assert c_reflex.in_contact_at_end and c_reflex.force_at_end_N > 1.0
+    # WHEN the reaction is RETRACT (REFLEX until the identification, then 5 cm along the identified force)
+    res, c = _run_with("hand_impact", "RETRACT")
+    # THEN the hand is released within 20 ms of the onset and never touched again, at the same peak force
+    assert not c.in_contact_at_end and c.release_s - c.onset_s <= 0.020, (c.onset_s, c.release_s)
+    assert c.peak_force_N == pytest.approx(c_reflex.peak_force_N, rel=1e-6)
+    assert [s for _, s in res.reflex][-3:] == ["REACTION", "HOLD", "OPERATIONAL"] and res.verdict()["ok"]
+
+
+def test_on_the_clamping_scenario_retract_releases_as_reflex_does_and_stops_at_its_distance():
+    # the clamp is released 19 ms after the onset by either (the release comes before the identification,
+    # 10 ms of window and a tick a link after the detection, until which RETRACT reacts as REFLEX), at the
+    # same peak force; RETRACT then moves the point its 5 cm and holds, where REFLEX's excursion is 17 cm
+    from hil_sim.loop import Loop
+    out = {}
+    for strategy in ("REFLEX", "RETRACT"):
+        sc = scenario.load("clamping", {"reflex_strategy": strategy})
+        loop = Loop(sc)
+        (ob,) = sc.obstacles
+        n = ob.normal / np.linalg.norm(ob.normal)
+        gaps, forces = [], []
+
+        def on(lp):
+            data = lp.plant.model.createData()
+            pin.forwardKinematics(lp.plant.model, data, lp.plant.q)
+            gaps.append(float((data.oMi[ob.point.link].act(np.asarray(ob.point.offset_m, float)) - ob.surface_m) @ n))
+            forces.append(lp.plant.truth[ob.name].force_mag_N)
+        loop.run(on_tick=on)
+        f = np.array(forces)
+        touching = np.flatnonzero(f > 0)
+        hold = next(t for t, s in loop.fw.sm.history if s.name == "HOLD")
+        out[strategy] = (touching[-1] - touching[0], f.max(), gaps[hold])
+    (rel_a, peak_a, gap_a), (rel_b, peak_b, gap_b) = out["REFLEX"], out["RETRACT"]
+    assert rel_a == rel_b <= 20 and peak_b == pytest.approx(peak_a, rel=1e-6), out
+    assert 0.04 < gap_b < 0.07 and gap_a > 0.12, out
