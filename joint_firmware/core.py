@@ -589,16 +589,17 @@ class Firmware:
         force = best[k, kernels.ID_FX:kernels.ID_FZ + 1].copy()
         point = self._id_pts[row].copy() if row >= 0 else np.zeros(3)
         mask = sum(1 << c for c in cand)
+        link = k + 1 if row >= 0 else 0  # 0: no surface point of any link could have met the body
         # into the frames' ranges (a force fitted near a joint axis can be large; nothing here may raise)
         point = np.clip(np.nan_to_num(point), -3.2768, 3.2766)
         force = np.clip(np.nan_to_num(force), -3276.8, 3276.7)
         self.identification = {
-            "tick": self.tick, "r_tick": self._id_r_tick, "link": k + 1, "point_m": point.tolist(), "force_N": force.tolist(),
+            "tick": self.tick, "r_tick": self._id_r_tick, "link": link, "point_m": point.tolist(), "force_N": force.tolist(),
             "force_norm_N": float(np.linalg.norm(force)), "misfit_Nm": float(misfit[k]),
             "candidates": [c + 1 for c in cand]}
-        self._id_frames = (k + 1, mask, point, force, float(np.clip(np.nan_to_num(misfit[k], nan=655.35), 0.0, 655.35)))
+        self._id_frames = (link, mask, point, force, float(np.clip(np.nan_to_num(misfit[k], nan=655.35), 0.0, 655.35)))
         self._id_phase = ID_DONE
-        self.events.append((self.tick, "identified", k + 1, mask))
+        self.events.append((self.tick, "identified", link, mask))
         self.event_tx.extend(self._contact_frames(repeat=False))
 
     def _contact_frames(self, repeat: bool) -> list[can.Message]:

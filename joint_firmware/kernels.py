@@ -786,6 +786,7 @@ def identify_link(mi, mf, q, dq, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J,
     R = fr[body]
     best[ID_MISFIT] = np.inf
     best[ID_POINT] = -1.0
+    best[ID_FX], best[ID_FY], best[ID_FZ] = 0.0, 0.0, 0.0  # no point taken: no force
     for i in range(p0, p1):
         lx, ly, lz = pts[i, 0], pts[i, 1], pts[i, 2]
         px = R[9] + R[0] * lx + R[1] * ly + R[2] * lz

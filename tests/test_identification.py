@@ -92,8 +92,11 @@ def test_a_force_that_would_pull_is_not_fitted_and_a_receding_side_is_not_a_cont
     Jp, _ = _point_jacobian(model, q, link, sm.pts[i])
     dq = np.linalg.pinv(Jp) @ (-0.2 * outward)  # the point moves at 0.2 m/s against its outward normal
     r_in, _ = _pinocchio_torque(model, q, link, sm.pts[i], -40.0 * outward)
+    kernels.identify_link(fm.mi, fm.mf, q, np.zeros(7), r_in, 6, sm.pts, sm.nrm, i, i + 1, MU, *work.arrays[:3], J, best)
+    np.testing.assert_allclose(best[kernels.ID_FX:], -40.0 * outward, atol=1e-3)  # at rest: the push is found
     kernels.identify_link(fm.mi, fm.mf, q, dq, r_in, 6, sm.pts, sm.nrm, i, i + 1, MU, *work.arrays[:3], J, best)
     assert best[kernels.ID_POINT] == -1.0 and math.isinf(best[kernels.ID_MISFIT])
+    assert best[kernels.ID_FX:].tolist() == [0.0, 0.0, 0.0]  # nothing left of the call before
 
 
 def test_the_default_impact_is_identified_on_link_7_at_its_point_with_the_body_s_force_direction(tmp_path):
