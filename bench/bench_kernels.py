@@ -158,7 +158,7 @@ def firmware_figures() -> list[tuple[str, float, float]]:
             P = sm.pts[p0:p1] @ R.T  # (m, 3)
             Jv, Jw = R @ J[:3], R @ J[3:]
             Jp = Jv[None] - np.cross(P[:, :, None], Jw[None], axis=1)  # (m, 3, 7)
-            F = np.linalg.solve(Jp @ Jp.transpose(0, 2, 1) + 1e-9 * np.eye(3), Jp @ r_id)
+            F = np.linalg.solve(Jp @ Jp.transpose(0, 2, 1) + 1e-9 * np.eye(3), (Jp @ r_id)[..., None])[..., 0]
             return np.argmin(np.linalg.norm(r_id - np.einsum("mij,mi->mj", Jp, F), axis=1))
 
         b = interleaved({"kernel": id_kernel, "pin": id_pin}, 2000)
