@@ -332,7 +332,8 @@ def test_commands_answer_with_their_sequence_number_and_status():
     assert rig.response()["STATUS"] == Status.BAD_ARGUMENT and rig.response()["DETAIL"] == 3
     rig.send(builders.command(Command.SET_STRATEGY, 21, 9))
     rig.tick()
-    assert rig.response()["STATUS"] == Status.BAD_ARGUMENT and rig.response()["VALUE"] == 4
+    # the largest strategy is the bound: RETRACT (5) since issue 20
+    assert rig.response()["STATUS"] == Status.BAD_ARGUMENT and rig.response()["VALUE"] == max(Strategy) == 5
 
 
 def test_a_safety_parameter_cannot_be_written_while_operational():
