@@ -16,6 +16,7 @@ from netutil import free_port, wait_for_port
 
 from hil_sim import scenario
 from hil_sim.recorder import read_messages
+from host_tools.recorder import SCHEMAS
 from joint_firmware import protocol
 
 HIL = [sys.executable, "-m", "hil_sim.cli"]
@@ -209,8 +210,11 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
     # every recovered message is complete: a JSON object with its topic's fields
     fields = {"/can": "arbitration_id", "/sim/truth": "tau_ext_Nm", "/joint_states": "position",
               "/firmware/residuals": "r_Nm", "/firmware/state": "state", "/firmware/events": "event",
-              "/bus/stats": "load", "/sim/faults": "kind"}
-    assert all(fields[topic] in json.loads(data) for topic, _, data in msgs)
+              "/bus/stats": "load", "/sim/faults": "kind", "/firmware/contact": "force_N"}
+    assert set(fields) == set(SCHEMAS)  # a new topic gets its field here
+    for topic, _, data in msgs:
+        m = json.loads(data)
+        assert fields[topic] in m and set(m) <= set(SCHEMAS[topic]["properties"]), (topic, m)
     times = [t for topic, t, _ in msgs if topic == "/sim/truth"]
     assert times == sorted(times) and len(times) > 100
 
