@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=_seconds, default=None, metavar="S", help="stop after S simulated seconds "
                    "(default: run until SIGINT/SIGTERM)")
     s.add_argument("--out", default=None, metavar="FILE.mcap")
+    s.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None, metavar="[HOST:]PORT",
+                   help="stream the recording's topics (3D included) to Foxglove over its WebSocket protocol "
+                   "(default 127.0.0.1:8765; other interfaces only when named here)")
     s.add_argument("--no-script", action="store_true", help="ignore the scenario's host commands (an external "
                    "host such as jointctl drives the loop)")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")

@@ -5,6 +5,7 @@ python-can message made) and the recorder process on the second core.
 from __future__ import annotations
 
 import atexit
+import json
 import multiprocessing
 import signal
 import sys
@@ -20,6 +21,45 @@ from .canbus import EF_BRS, EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_COLS
 
 
 class McapRecorder(base.McapRecorder):
+    """With `scene` (a Scene3D), the 3D topics too (hil_sim.scene3d); with `live` = (host, port), the same
+    channels also go to a Foxglove WebSocket server on that address (path None: to the server only)."""
+
+    def __init__(self, path: str | Path | None, n_joints: int, param_values: dict[str, float] | None = None,
+                 chunk_size: int = CHUNK_BYTES, metadata: dict[str, str] | None = None, scene=None,
+                 live: tuple[str, int] | None = None):
+        super().__init__(path, n_joints, param_values, chunk_size, metadata)
+        self.scene = scene
+        self.server = None
+        if scene is not None:
+            import foxglove
+            from .scene3d import DESCRIPTION_SCHEMA
+            for c in scene.body_regions:
+                self.contact_limits[c.name] = (c.region.force_transient_N, c.region.force_qs_N)
+            self.add_channel("/robot_description", "json", foxglove.Schema(
+                name=DESCRIPTION_SCHEMA["title"], encoding="jsonschema",
+                data=json.dumps(DESCRIPTION_SCHEMA, sort_keys=True).encode()))
+            for topic, schema in scene.schemas.items():
+                self.add_channel(topic, "protobuf", schema)
+        if live is not None:
+            self.server = start_live_server(self._ctx, *live)
+
+    def on_contact(self, t_s: float, contact: dict, force_N: list[float]) -> None:
+        if self.scene is not None:
+            self.scene.estimate(t_s, contact["LINK"], (contact["POINT_X"], contact["POINT_Y"], contact["POINT_Z"]),
+                                force_N)
+
+    def truth(self, t_s: float, tau_ext_Nm, contacts, q_rad=None) -> None:
+        super().truth(t_s, tau_ext_Nm, contacts, q_rad)
+        if self.scene is not None and q_rad is not None:
+            for topic, t, payload in self.scene.truth(t_s, q_rad, contacts):
+                self._put_bytes(topic, t, payload)
+
+    def close(self) -> None:
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+        super().close()
+
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
         """A timed bus's row-tap batch (TimedBus.add_row_tap): each frame as `frame` records it (the same
         bytes; no python-can message made)."""
@@ -48,19 +88,22 @@ class RecorderProcess:
     opened, the disk fills) are raised in the parent: at start, or at close().
     """
 
-    def __init__(self, path: str | Path, n_joints: int, param_values: dict[str, float] | None = None,
-                 chunk_size: int = CHUNK_BYTES, metadata: dict[str, str] | None = None):
+    def __init__(self, path: str | Path | None, n_joints: int, param_values: dict[str, float] | None = None,
+                 chunk_size: int = CHUNK_BYTES, metadata: dict[str, str] | None = None, scene=None,
+                 live: tuple[str, int] | None = None):
         ctx = multiprocessing.get_context("fork")  # no re-import of the world; callers fork before threads
         self._conn, child = ctx.Pipe(duplex=True)
+        # forked: the scene (a Pinocchio model inside) reaches the child as it is, never pickled
         self._proc = ctx.Process(target=_recorder_child, name="hil-sim recorder", daemon=True, args=(
-            child, self._conn, str(path), n_joints, dict(param_values or {}), chunk_size, metadata))
+            child, self._conn, None if path is None else str(path), n_joints, dict(param_values or {}), chunk_size,
+            metadata, scene, live))
         self._proc.start()
         child.close()
         # a recorder its owner never closed must not hang the interpreter's exit: multiprocessing's own exit
         # handler would SIGTERM the child (which ignores it) and join it forever, the pipe held open by this
         # process. This handler runs first (atexit is last in, first out) and finishes the file.
         atexit.register(self._close_at_exit)
-        self.path = Path(path)
+        self.path = Path(path) if path is not None else None
         self._batch: list[tuple] = []
         self.closed = False
         self.messages = 0
@@ -98,9 +141,10 @@ class RecorderProcess:
         """A row-tap batch (TimedBus.add_row_tap), sent as its arrays' bytes: no message per frame here."""
         self._add((_FRAMES, count, lgi[:count].tobytes(), lgt[:count].tobytes(), lgd[:count].tobytes()))
 
-    def truth(self, t_s: float, tau_ext_Nm, contacts) -> None:
+    def truth(self, t_s: float, tau_ext_Nm, contacts, q_rad=None) -> None:
         self._add((_TRUTH, t_s, [float(x) for x in tau_ext_Nm], [
-            (c.name, c.link, [float(x) for x in c.force_N], c.force_mag_N, c.in_contact) for c in contacts]))
+            (c.name, c.link, [float(x) for x in c.force_N], c.force_mag_N, c.in_contact) for c in contacts],
+            None if q_rad is None else [float(x) for x in q_rad]))
 
     def bus_stats(self, t_s: float, stats: dict) -> None:
         self._add((_STATS, t_s, stats))
@@ -143,24 +187,24 @@ def _apply(rec: McapRecorder, item: tuple) -> None:
         rec.frame_rows(count, np.frombuffer(lgi, dtype=np.int64).reshape(count, LG_COLS), np.frombuffer(lgt),
                        np.frombuffer(lgd, dtype=np.uint8).reshape(count, 64))
     elif kind == _TRUTH:
-        _, t, tau_ext, contacts = item
+        _, t, tau_ext, contacts, q = item
         rec.truth(t, tau_ext, [SimpleNamespace(name=name, link=link, force_N=force, force_mag_N=mag, in_contact=on)
-                               for name, link, force, mag, on in contacts])
+                               for name, link, force, mag, on in contacts], q)
     elif kind == _STATS:
         rec.bus_stats(item[1], item[2])
     else:
         rec.injected_fault(item[1])
 
 
-def _recorder_child(conn, parent_end, path: str, n_joints: int, param_values: dict, chunk_size: int,
-                    metadata) -> None:
+def _recorder_child(conn, parent_end, path: str | None, n_joints: int, param_values: dict, chunk_size: int,
+                    metadata, scene, live) -> None:
     # the forked copy of the parent's end would keep the pipe open: without closing it, the parent's
     # death would never reach recv() as end-of-file
     parent_end.close()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)  # a Ctrl-C reaches the whole process group: the parent decides
     try:
-        rec = McapRecorder(path, n_joints, param_values, chunk_size, metadata)
+        rec = McapRecorder(path, n_joints, param_values, chunk_size, metadata, scene, live)
     except Exception as e:  # noqa: BLE001 (handed to the parent, which raises it)
         conn.send(("error", _portable(e)))
         return
@@ -197,3 +241,29 @@ def _portable(e: Exception) -> Exception:
         return e
     except Exception:  # noqa: BLE001
         return RuntimeError(f"{type(e).__name__}: {e}")
+
+
+LIVE_DEFAULT = ("127.0.0.1", 8765)  # foxglove-sdk's default port, on loopback
+
+
+def parse_live_address(text: str) -> tuple[str, int]:
+    """`[HOST:]PORT` for --foxglove; the host defaults to 127.0.0.1 (ValueError names what is allowed)."""
+    host, _, port = text.rpartition(":")
+    host = host.strip("[]") or LIVE_DEFAULT[0]
+    if not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--foxglove {text!r}: expected [HOST:]PORT with PORT 1 to 65535 (default "
+                         f"{LIVE_DEFAULT[0]}:{LIVE_DEFAULT[1]})")
+    return host, int(port)
+
+
+def start_live_server(context, host: str, port: int):
+    """foxglove-sdk's WebSocket server for `context`'s channels on host:port. An address that cannot be
+    bound is an OSError that names it."""
+    import logging
+
+    import foxglove
+    logging.getLogger("foxglove").setLevel(logging.WARNING)
+    try:
+        return foxglove.start_server(name="hil-sim", host=host, port=port, context=context)
+    except Exception as e:  # noqa: BLE001 (the SDK raises its own type; the caller wants the address)
+        raise OSError(f"the Foxglove live view cannot listen on {host}:{port}: {e}") from None

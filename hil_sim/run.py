@@ -27,6 +27,7 @@ from .contacts import BodyRegionContact
 from .faults import FaultInjector
 from .loop import Loop
 from .recorder import RecorderProcess
+from .scene3d import Scene3D
 from .scenario import Scenario
 
 TRANSIENT_WINDOW_S = 0.5
@@ -333,7 +334,8 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
     logged = 0
     try:
         if out is not None:
-            rec = RecorderProcess(out, sc.robot.n, sc.firmware_params, metadata=run_metadata(sc))
+            rec = RecorderProcess(out, sc.robot.n, sc.firmware_params, metadata=run_metadata(sc),
+                                  scene=Scene3D(sc.robot, sc.obstacles, sc.forces))
             if hasattr(loop.bus, "add_row_tap"):
                 loop.bus.add_row_tap(rec.frame_rows)  # no python-can message per frame in this process
             else:
@@ -357,7 +359,7 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
             if on_tick is not None:
                 on_tick(loop, k)
             if rec is not None:
-                rec.truth(t, loop.plant.tau_ext_Nm, truths)
+                rec.truth(t, loop.plant.tau_ext_Nm, truths, loop.plant.q)
                 while logged < len(injector.log):
                     rec.injected_fault(injector.log[logged])
                     logged += 1

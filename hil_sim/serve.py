@@ -35,7 +35,8 @@ import numpy as np
 from .canbus import EF_ERROR, LG_COLS, LG_FLAGS, LG_SENDER, log_messages
 from .errors import ConfigError
 from .loop import Loop
-from .recorder import McapRecorder, RecorderProcess
+from .recorder import McapRecorder, RecorderProcess, parse_live_address
+from .scene3d import Scene3D
 
 SLEEP_MARGIN_S = 300e-6  # --low-cpu: sleep until this long before a tick, then spin
 YIELD_ABOVE_S = 200e-6  # busy wait: yield the GIL (sleep(0)) until this close to the tick, then pure spin
@@ -396,7 +397,7 @@ def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realt
             loop.bus.send("external", m)
         loop.tick()
         if recorder is not None:
-            recorder.truth(loop.t_s, loop.plant.tau_ext_Nm, list(loop.plant.truth.values()))
+            recorder.truth(loop.t_s, loop.plant.tau_ext_Nm, list(loop.plant.truth.values()), loop.plant.q)
         if flush is not None:
             flush()
         end = time.monotonic()
@@ -437,14 +438,30 @@ def cmd_serve(args) -> int:
     ensure()  # before the loop is paced: a compile inside the first ticks would overrun them all
     loop = Loop(sc)
     server = None
-    # the recorder's process is forked first, before this process has any thread (the server's)
-    recorder = RecorderProcess(Path(args.out), sc.robot.n, sc.firmware_params) if args.out else None
+    live = None
+    if args.foxglove is not None:
+        try:
+            live = parse_live_address(args.foxglove)
+        except ValueError as e:
+            raise ConfigError("--foxglove", "", args.foxglove, "[HOST:]PORT, PORT 1 to 65535") from e
+    # the recorder's process (the MCAP and the live view) is forked first, before this process has any
+    # thread (the server's)
+    recorder = None
+    if args.out or live:
+        try:
+            recorder = RecorderProcess(Path(args.out) if args.out else None, sc.robot.n, sc.firmware_params,
+                                       scene=Scene3D(sc.robot, sc.obstacles, sc.forces, live=live is not None),
+                                       live=live)
+        except OSError as e:
+            print(f"hil-sim serve: {e}", file=sys.stderr)
+            return 4
 
     def give_up(message: str) -> int:
         print(message, file=sys.stderr)
         if recorder is not None:
             recorder.close()
-            Path(args.out).unlink(missing_ok=True)  # nothing was served: leave no empty recording behind
+            if args.out:
+                Path(args.out).unlink(missing_ok=True)  # nothing was served: leave no empty recording behind
         return 4
 
     try:  # until serve's own try/finally takes over: whatever fails here, the recording is closed
@@ -473,8 +490,8 @@ def cmd_serve(args) -> int:
         signal.signal(sig, lambda *_: stop.set())
     rate = 1.0 / sc.dt_s
     print(f"hil-sim serve: {sc.name} at {rate:g} Hz x{args.realtime_factor:g} on {where}; "
-          f"{'scripted host commands' if sc.commands else 'no scripted host (external host)'}", file=sys.stderr,
-          flush=True)
+          f"{'scripted host commands' if sc.commands else 'no scripted host (external host)'}"
+          + (f"; Foxglove live view on ws://{live[0]}:{live[1]}" if live else ""), file=sys.stderr, flush=True)
     # the loop holds the GIL for a whole tick; at Python's default 5 ms switch interval the server's
     # thread (frames to and from clients) would wait that long for it
     switch = sys.getswitchinterval()

@@ -10,8 +10,8 @@ Topics:
 - /firmware/events: TELEM_EVENT frames as they happen;
 - /firmware/contact: each identification (TELEM_CONTACT with its TELEM_CONTACT_FORCE): the most likely
   link, the candidates, the contact point in that link's frame, the force (base frame) and the fit;
-- /sim/truth: the plant's ground truth each tick: true external joint torque, each contact's force
-  vector, magnitude and link;
+- /sim/truth: the plant's ground truth each tick: true external joint torque, true link angles, each
+  contact's force vector, magnitude and link (a body region's with its ISO/TS 15066 limits);
 - /bus/stats: every stats period, the bus load over that window (mean and peak cycle), frames,
   late and error frames so far, and each node's error counters and state (timed bus);
 - /sim/faults: each injected fault as it starts and ends (kind, target).
@@ -72,7 +72,10 @@ SCHEMAS = {
         "contacts": {"type": "array", "items": {"type": "object", "properties": {
             "name": {"type": "string"}, "link": {"type": "integer"},
             "force_N": {"type": "array", "items": {"type": "number"}}, "force_mag_N": {"type": "number"},
-            "in_contact": {"type": "boolean"}}}}}},
+            "in_contact": {"type": "boolean"},
+            "limit_transient_N": {"type": "number", "description": "ISO/TS 15066, a body region's only"},
+            "limit_quasi_static_N": {"type": "number"}}}},
+        "q_rad": {"type": "array", "items": {"type": "number"}, "description": "true link angles"}}},
     "/bus/stats": {"type": "object", "title": "BusStats", "properties": {
         "t_s": {"type": "number"}, "model": {"type": "string"}, "load": {"type": "number"},
         "load_peak": {"type": "number"}, "frames": {"type": "integer"}, "late_frames": {"type": "integer"},
@@ -147,9 +150,9 @@ def _logger(channel):
 class McapRecorder:
     """Frames (python-can messages) in, an MCAP with /can and the decoded topics out."""
 
-    def __init__(self, path: str | Path, n_joints: int, param_values: dict[str, float] | None = None,
+    def __init__(self, path: str | Path | None, n_joints: int, param_values: dict[str, float] | None = None,
                  chunk_size: int = CHUNK_BYTES, metadata: dict[str, str] | None = None):
-        self.path = Path(path)
+        self.path = Path(path) if path is not None else None
         self.n = n_joints
         self.names = [f"joint{j}" for j in range(1, n_joints + 1)]
         self.pv = P.defaults(n_joints)
@@ -157,23 +160,27 @@ class McapRecorder:
         import foxglove  # here, not at import: a process that only forks a recorder never loads it
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-        self._file = _Checked(self.path)  # opened here: a bad path is an OSError that names it
         # a failed write is raised here with its cause (_Checked); the SDK would also log each message it
         # then drops, with a Python traceback in the line
         logging.getLogger("foxglove.log_sink_set").setLevel(logging.ERROR)
-        # a context of its own: no other sink (a live server) sees these channels, none of its sees ours;
-        # zstd on this thread only (the loop has the other core)
+        # a context of its own: no other sink sees these channels, none of its sees ours (a live server
+        # is started on this context: hil_sim.recorder); zstd on this thread only (the loop has the other core)
         self._ctx = foxglove.Context()
-        self.w = foxglove.open_mcap(self._file, context=self._ctx, writer_options=MCAPWriteOptions(
-            compression=MCAPCompression.Zstd, chunk_size=chunk_size, compression_threads=0, profile=""))
-        if metadata:
-            # how to rebuild this run (jointctl replay --offline reads it): before any chunk
-            self.w.write_metadata("hil_sim.run", {k: str(v) for k, v in metadata.items()})
+        self._file = None
+        self.w = None
+        if path is not None:  # None: no file, the channels only (a live view)
+            self._file = _Checked(self.path)  # opened here: a bad path is an OSError that names it
+            self.w = foxglove.open_mcap(self._file, context=self._ctx, writer_options=MCAPWriteOptions(
+                compression=MCAPCompression.Zstd, chunk_size=chunk_size, compression_threads=0, profile=""))
+            if metadata:
+                # how to rebuild this run (jointctl replay --offline reads it): before any chunk
+                self.w.write_metadata("hil_sim.run", {k: str(v) for k, v in metadata.items()})
         self.ch = {}
+        self._log = {}
         for topic, schema in SCHEMAS.items():
-            self.ch[topic] = foxglove.Channel(topic, message_encoding="json", context=self._ctx, schema=foxglove.Schema(
-                name=schema["title"], encoding="jsonschema", data=json.dumps(schema, sort_keys=True).encode()))
-        self._log = {topic: _logger(ch) for topic, ch in self.ch.items()}
+            self.add_channel(topic, "json", foxglove.Schema(name=schema["title"], encoding="jsonschema",
+                                                            data=json.dumps(schema, sort_keys=True).encode()))
+        self.contact_limits: dict[str, tuple[float, float]] = {}  # name: (transient, quasi-static) N
         self.closed = False
         self._telem: dict[int, dict] = {}
         self._phase_accel = False
@@ -185,11 +192,19 @@ class McapRecorder:
         self.telem_joint = {protocol.joint_frame("TELEM_JOINT", j).frame_id: j - 1 for j in range(1, n_joints + 1)}
         self.messages = 0
 
+    def add_channel(self, topic: str, message_encoding: str, schema) -> None:
+        import foxglove
+        self.ch[topic] = foxglove.Channel(topic, message_encoding=message_encoding, context=self._ctx, schema=schema)
+        self._log[topic] = _logger(self.ch[topic])
+
     def _put(self, topic: str, t_s: float, payload: str) -> None:
+        self._put_bytes(topic, t_s, payload.encode())
+
+    def _put_bytes(self, topic: str, t_s: float, payload: bytes) -> None:
         # sequence: per channel, from 1; publish time = log time. The channel's compiled `base.log` takes
         # bytes as they are (Channel.log only checks the type first: 1 us of each of 12k messages a second)
-        self._log[topic](payload.encode(), int(round(t_s * 1e9)))
-        if self._file.error is not None:
+        self._log[topic](payload, int(round(t_s * 1e9)))
+        if self._file is not None and self._file.error is not None:
             raise self._file.error
         self.messages += 1
 
@@ -212,11 +227,14 @@ class McapRecorder:
                 self._on_event(t, protocol.codec_for_id(fid).decode(data))
             elif fid == self.ids["TELEM_CONTACT"]:
                 v = protocol.codec_for_id(fid).decode(data)
-                self._contact = None if v["REPEAT"] else v  # a repeat for late listeners: already recorded
+                self._contact = v
             elif fid == self.ids["TELEM_CONTACT_FORCE"] and self._contact is not None:
                 c, v = self._contact, protocol.codec_for_id(fid).decode(data)
                 self._contact = None
                 force = [v["FORCE_X"], v["FORCE_Y"], v["FORCE_Z"]]
+                self.on_contact(t, c, force)
+                if c["REPEAT"]:
+                    return  # a repeat for late listeners: already recorded
                 self._put("/firmware/contact", t, json.dumps({
                     "t_s": t, "link": c["LINK"], "candidate_links": [k + 1 for k in range(7) if c["CANDIDATES"] >> k & 1],
                     "point_m": [c["POINT_X"], c["POINT_Y"], c["POINT_Z"]], "force_N": force,
@@ -266,12 +284,23 @@ class McapRecorder:
             "collision_threshold_Nm": P.per_joint(self.pv, f"collision_{phase}_Nm", self.n),
             "phase": "accelerating" if self._phase_accel else "nominal"}))
 
+    def on_contact(self, t_s: float, contact: dict, force_N: list[float]) -> None:
+        """Each identification the firmware sends (TELEM_CONTACT, REPEAT or not, with its force): for a
+        subclass that draws it."""
+
     # ---- ground truth from the plant
-    def truth(self, t_s: float, tau_ext_Nm, contacts) -> None:
-        self._put("/sim/truth", t_s, json.dumps({
-            "t_s": t_s, "tau_ext_Nm": [round(float(x), 6) for x in tau_ext_Nm],
-            "contacts": [{"name": c.name, "link": c.link, "force_N": [round(float(x), 6) for x in c.force_N],
-                          "force_mag_N": round(c.force_mag_N, 6), "in_contact": c.in_contact} for c in contacts]}))
+    def truth(self, t_s: float, tau_ext_Nm, contacts, q_rad=None) -> None:
+        entries = []
+        for c in contacts:
+            e = {"name": c.name, "link": c.link, "force_N": [round(float(x), 6) for x in c.force_N],
+                 "force_mag_N": round(c.force_mag_N, 6), "in_contact": c.in_contact}
+            if c.name in self.contact_limits:
+                e["limit_transient_N"], e["limit_quasi_static_N"] = self.contact_limits[c.name]
+            entries.append(e)
+        msg = {"t_s": t_s, "tau_ext_Nm": [round(float(x), 6) for x in tau_ext_Nm], "contacts": entries}
+        if q_rad is not None:
+            msg["q_rad"] = [round(float(x), 9) for x in q_rad]
+        self._put("/sim/truth", t_s, json.dumps(msg))
 
     def bus_stats(self, t_s: float, stats: dict) -> None:
         self._put("/bus/stats", t_s, json.dumps(dict(t_s=t_s, **stats)))
@@ -282,6 +311,8 @@ class McapRecorder:
     def close(self) -> None:
         if not self.closed:
             self.closed = True
+            if self.w is None:
+                return
             try:
                 self.w.close()
             except RuntimeError:

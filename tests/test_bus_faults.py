@@ -126,7 +126,8 @@ def test_every_fault_class_gets_its_documented_reaction(kind, tmp_path):
     assert [f["kind"] for f in doc["injected_faults"]] == [kind]
     topics = {}
     for topic, _, data in read_messages(out):
-        topics.setdefault(topic, []).append(json.loads(data))
+        if topic not in ("/tf", "/scene"):  # the 3D topics are protobuf
+            topics.setdefault(topic, []).append(json.loads(data))
     assert [(e["kind"], e["event"]) for e in topics["/sim/faults"]][0] == (kind, "start")
     faults = [e for e in topics["/firmware/events"] if e["event"] == "FAULT"]
     assert [(e["code"], e["joint"]) for e in faults] == [(code, joint)]

@@ -16,6 +16,7 @@ from netutil import free_port, wait_for_port
 
 from hil_sim import scenario
 from hil_sim.recorder import read_messages
+from hil_sim.scene3d import DESCRIPTION_SCHEMA
 from host_tools.recorder import SCHEMAS
 from joint_firmware import protocol
 
@@ -212,9 +213,12 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path):
               "/firmware/residuals": "r_Nm", "/firmware/state": "state", "/firmware/events": "event",
               "/bus/stats": "load", "/sim/faults": "kind", "/firmware/contact": "force_N"}
     assert set(fields) == set(SCHEMAS)  # a new topic gets its field here
+    fields["/robot_description"] = "data"
     for topic, _, data in msgs:
+        if topic in ("/tf", "/scene"):  # protobuf (tests/test_scene3d.py decodes them)
+            continue
         m = json.loads(data)
-        assert fields[topic] in m and set(m) <= set(SCHEMAS[topic]["properties"]), (topic, m)
+        assert fields[topic] in m and set(m) <= set(SCHEMAS.get(topic, DESCRIPTION_SCHEMA)["properties"]), (topic, m)
     times = [t for topic, t, _ in msgs if topic == "/sim/truth"]
     assert times == sorted(times) and len(times) > 100
 
@@ -237,11 +241,11 @@ def test_the_recorder_process_writes_the_same_bytes_as_the_in_process_recorder(t
                                                dlc=msg.dlc, data=bytes(msg.data)), channel))
             super().frame(msg, channel)
 
-        def truth(self, t_s, tau_ext_Nm, contacts):
+        def truth(self, t_s, tau_ext_Nm, contacts, q_rad=None):
             calls.append(("truth", t_s, list(tau_ext_Nm), [dict(name=c.name, link=c.link, force_N=list(c.force_N),
                                                                 force_mag_N=c.force_mag_N, in_contact=c.in_contact)
-                                                           for c in contacts]))
-            super().truth(t_s, tau_ext_Nm, contacts)
+                                                           for c in contacts], list(q_rad)))
+            super().truth(t_s, tau_ext_Nm, contacts, q_rad)
 
         def bus_stats(self, t_s, stats):
             calls.append(("bus_stats", t_s, json.loads(json.dumps(stats))))
@@ -262,10 +266,11 @@ def test_the_recorder_process_writes_the_same_bytes_as_the_in_process_recorder(t
     assert len(calls) > 1000 and kinds == {"frame_rows", "truth", "bus_stats", "injected_fault"}  # a timed bus
     # WHEN the same calls go to the recorder in this process
     from types import SimpleNamespace
-    rec = McapRecorder(tmp_path / "inproc.mcap", sc.robot.n, sc.firmware_params, metadata=run_mod.run_metadata(sc))
+    rec = McapRecorder(tmp_path / "inproc.mcap", sc.robot.n, sc.firmware_params, metadata=run_mod.run_metadata(sc),
+                       scene=run_mod.Scene3D(sc.robot, sc.obstacles, sc.forces))
     for c in calls:
         if c[0] == "truth":
-            rec.truth(c[1], c[2], [SimpleNamespace(**d) for d in c[3]])
+            rec.truth(c[1], c[2], [SimpleNamespace(**d) for d in c[3]], c[4])
         else:
             getattr(rec, c[0])(*c[1:])
     rec.close()

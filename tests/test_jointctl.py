@@ -436,6 +436,8 @@ def test_a_jointctl_move_killed_mid_move_stops_the_arm_after_the_heartbeat_timeo
     import base64
     hb, faults = [], []
     for topic, t_ns, data in read_messages(out):
+        if topic in ("/tf", "/scene"):  # the 3D topics are protobuf
+            continue
         m = json.loads(data)
         if topic == "/can" and m["arbitration_id"] == 0x601:
             raw = base64.b64decode(m["data"])
