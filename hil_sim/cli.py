@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -351,54 +352,6 @@ def _bus_table(b: dict):
     return t
 
 
-def _plot(res, sc, path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    from joint_firmware import params as P
-    n = sc.robot.n
-    pv = P.defaults(n)
-    pv.update(sc.firmware_params)
-    fig, axes = plt.subplots(n + 2, 1, figsize=(9, 1.6 * (n + 2)), sharex=True)
-    t = np.array(res.series["t_r"])
-    r = np.array(res.series["r"]) if res.series["r"] else np.zeros((0, n))
-    acc = np.array(res.series["accel"], dtype=bool)
-    for j in range(n):
-        ax = axes[j]
-        if len(t):
-            ax.plot(t, np.abs(r[:, j]), lw=0.8, label="|r|")
-            for kind, color in (("contact", "tab:orange"), ("collision", "tab:red")):
-                lo = np.where(acc, pv[f"{kind}_accel_Nm_j{j + 1}"], pv[f"{kind}_nominal_Nm_j{j + 1}"])
-                ax.step(t, lo, where="post", color=color, lw=0.7, label=kind)
-        ax.set_ylabel(f"j{j + 1} Nm")
-    axes[0].legend(loc="upper right", fontsize=7, ncol=3)
-    ax = axes[n]
-    if res.series["t_state"]:
-        ax.step(res.series["t_state"], res.series["state"], where="post")
-    ax.set_yticks(list(protocol_states().keys()))
-    ax.set_yticklabels(list(protocol_states().values()), fontsize=6)
-    ax.set_ylabel("state")
-    ax = axes[n + 1]
-    for c in res.contacts:
-        ax.plot(res.series["t_f"], res.series["force"][c.name], lw=0.8, label=f"{c.name} force")
-        if c.limit_quasi_static_N is not None:
-            ax.axhline(c.limit_quasi_static_N, color="tab:orange", lw=0.7, ls="--", label="ISO quasi-static")
-            ax.axhline(c.limit_transient_N, color="tab:red", lw=0.7, ls="--", label="ISO transient")
-    ax.set_ylabel("N")
-    ax.set_xlabel("t (s)")
-    if res.contacts:
-        ax.legend(loc="upper right", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def protocol_states() -> dict[int, str]:
-    from joint_firmware import protocol
-    return protocol.choices("TELEM_STATE", "STATE")
-
-
 def cmd_run(args) -> int:
     from rich.console import Console
     from . import scenario as scn
@@ -431,17 +384,22 @@ def cmd_run(args) -> int:
     ensure()  # compiles on the first run after an install, saying so on stderr
     progress = None
     show_bar = sys.stderr.isatty() and not args.json and sc.duration_s > 1.0
+    trace = None
+    if args.plot:
+        from .plot import TickTrace
+        trace = TickTrace(sc.robot.n, int(math.floor(sc.duration_s / sc.dt_s + 1e-9)), sc.dt_s)
     started = time.perf_counter()
     if show_bar:
         from rich.progress import Progress
         with Progress(console=Console(stderr=True), transient=True) as bar:
             task = bar.add_task(f"{sc.name}", total=int(sc.duration_s / sc.dt_s))
-            res = run_scenario(sc, out, log, lambda k, n: bar.update(task, completed=k))
+            res = run_scenario(sc, out, log, lambda k, n: bar.update(task, completed=k), on_tick=trace)
     else:
-        res = run_scenario(sc, out, log, progress)
+        res = run_scenario(sc, out, log, progress, on_tick=trace)
     wall = time.perf_counter() - started
     if args.plot:
-        _plot(res, sc, Path(args.plot))
+        from .plot import plot_run
+        plot_run(res, sc, trace, Path(args.plot))
     if args.json:
         doc = res.to_json()
         doc["wall_s"] = round(wall, 3)
