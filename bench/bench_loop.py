@@ -6,7 +6,8 @@ Run: .venv/bin/python bench/bench_loop.py [--serve-seconds 60] [--rounds 3]
   recording; best of interleaved rounds;
 - serve: `hil-sim serve` in a subprocess (python-can-remote server included) for --serve-seconds of wall
   time at 1x, once alone and once with `python -m can.logger -i remote` attached as a client writing an
-  ASC log: its own statistics, median and p99 lateness of tick starts against the schedule, overruns.
+  ASC log, and once with the Foxglove live view on (--foxglove) and a WebSocket viewer (Python, on this
+  machine) subscribed to the topics of the shipped layout: its own statistics, median and p99 lateness of tick starts against the schedule, overruns.
 The serve floor runs serve's own pacing around a constant spin as long as hand_impact's median tick
 work, with nothing else: the overruns this shared VM causes by itself (stalls of the guest).
 Targets (issue 15): hand_impact >= 20x unrecorded, >= 10x with MCAP; sea_impact >= 50x / >= 25x; serve
@@ -44,24 +45,74 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def serve(name: str, seconds: float, logger: bool) -> dict:
-    port = free_port()
-    p = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", "serve", name, "--port", str(port), "--json",
-                          "--duration", str(seconds)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    log = None
+VIEWER = """
+import json, sys, time
+from websockets.sync.client import connect
+count, subscribed = 0, 0
+TOPICS = set(json.loads(sys.argv[3]))
+deadline = time.time() + float(sys.argv[2])
+with connect(sys.argv[1], subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=30,
+             max_size=None) as ws:
+    while time.time() < deadline:
+        try:
+            msg = ws.recv(timeout=1.0)
+        except TimeoutError:
+            continue
+        except Exception:
+            break  # the server stopped
+        if isinstance(msg, str):
+            doc = json.loads(msg)
+            if doc.get("op") == "advertise":  # what Foxglove with the shipped layout subscribes to
+                chans = [ch for ch in doc["channels"] if ch["topic"] in TOPICS]
+                subs = [{"id": subscribed + i + 1, "channelId": ch["id"]} for i, ch in enumerate(chans)]
+                subscribed += len(subs)
+                ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        elif msg[0] == 1:
+            count += 1
+print(json.dumps({"channels": subscribed, "messages": count}))
+"""
+
+
+def layout_topics() -> list[str]:
+    """The topics the shipped Foxglove layout shows (docs/foxglove_layout.json)."""
+    import re
+    text = (Path(__file__).resolve().parent.parent / "docs" / "foxglove_layout.json").read_text()
+    return sorted(set(re.findall(r'"(/[a-z_/]+)', text)) | {"/tf"})  # the 3D panel follows /tf by itself
+
+
+def serve(name: str, seconds: float, logger: bool, viewer: bool = False, record: bool = False) -> dict:
+    port, ws_port = free_port(), free_port()
+    cmd = [sys.executable, "-m", "hil_sim.cli", "serve", name, "--port", str(port), "--json", "--duration", str(seconds)]
+    if viewer:
+        cmd += ["--foxglove", str(ws_port)]
+    log = view = None
     with tempfile.TemporaryDirectory() as d:
-        if logger:
+        if record:
+            cmd += ["--out", str(Path(d) / "serve.mcap")]
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        if logger or viewer:
             time.sleep(3.0)  # the server is up
+        if logger:
             log = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "remote", "-c",
                                     f"ws://127.0.0.1:{port}/", "-f", str(Path(d) / "x.asc")],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if viewer:
+            view = subprocess.Popen([sys.executable, "-c", VIEWER, f"ws://127.0.0.1:{ws_port}", str(seconds + 60),
+                                     json.dumps(layout_topics())],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         out, err = p.communicate(timeout=seconds * 3 + 120)
         if log is not None:
             log.send_signal(signal.SIGINT)
             log.wait(30)
+        seen = None
+        if view is not None:
+            vout, verr = view.communicate(timeout=120)
+            seen = json.loads(vout) if view.returncode == 0 and vout.strip() else {"error": verr.strip()[-300:]}
     if p.returncode != 0:
         raise SystemExit(f"serve failed: {err.strip()[-500:]}")
-    return json.loads(out)
+    st = json.loads(out)
+    st["viewer"] = seen
+    return st
 
 
 FLOOR = """
@@ -110,13 +161,22 @@ def main() -> None:
     print(f"{'scenario':<14} {'recording':<10} {'real-time factor':>16} {'us per tick':>12}")
     for (name, record), f in best.items():
         print(f"{name:<14} {'mcap' if record else 'none':<10} {f:16.2f} {1000.0 / f:12.0f}")
-    for name, logger in (("sea_impact", False), ("hand_impact", False), ("hand_impact", True)):
-        st = serve(name, args.serve_seconds, logger)
+    for name, logger, viewer, record in (("sea_impact", False, False, False), ("hand_impact", False, False, False),
+                                         ("hand_impact", True, False, False), ("hand_impact", False, False, True),
+                                         ("hand_impact", False, True, False)):
+        st = serve(name, args.serve_seconds, logger, viewer, record)
         client = "with can.logger attached" if logger else "no client"
+        if record:
+            client = "recording (--out; the recorder process the live view also runs in), no client"
+        if viewer:
+            v = st["viewer"]
+            client = (f"live view on (--foxglove), a WebSocket viewer subscribed to the layout's {v['channels']} topics "
+                      f"received {v['messages']} messages" if "messages" in v else f"live view on, viewer FAILED: {v}")
         print(f"serve {name} 1 kHz x1 for {args.serve_seconds:g} s, {client}: lateness median "
               f"{st['lateness_us']['median']:.0f} us, p99 {st['lateness_us']['p99']:.0f} us, overruns "
               f"{st['overruns']} of {st['ticks']}, tick work median {st['tick_work_us']['median']:.0f} us")
-        work = st["tick_work_us"]["median"]
+        if not (viewer or record):
+            work = st["tick_work_us"]["median"]
     fl = floor(work, args.serve_seconds)
     print(f"serve floor: the same pacing around a constant {work:.0f} us spin per tick for {args.serve_seconds:g} s "
           f"(no simulation, no client): lateness p99 {fl['p99_us']:.0f} us, overruns {fl['overruns']} of {fl['ticks']}")

@@ -197,6 +197,11 @@ class McapRecorder:
         self.ch[topic] = foxglove.Channel(topic, message_encoding=message_encoding, context=self._ctx, schema=schema)
         self._log[topic] = _logger(self.ch[topic])
 
+    def wants(self, topic: str) -> bool:
+        """Whether a message on topic goes anywhere: always into a file; live only, to a viewer subscribed
+        to it (the rest is not even formatted)."""
+        return self.w is not None or self.ch[topic].has_sinks()
+
     def _put(self, topic: str, t_s: float, payload: str) -> None:
         self._put_bytes(topic, t_s, payload.encode())
 
@@ -215,7 +220,8 @@ class McapRecorder:
 
     def _record(self, t: float, fid: int, ext: bool, fd: bool, brs: bool, remote: bool, error: bool, dlc: int,
                 data: bytes, channel: str) -> None:
-        self._put("/can", t, fields_json(float(t), fid, ext, fd, brs, remote, error, dlc, data, channel))
+        if self.w is not None or self.ch["/can"].has_sinks():
+            self._put("/can", t, fields_json(float(t), fid, ext, fd, brs, remote, error, dlc, data, channel))
         if ext or error or remote:
             return
         try:
@@ -290,6 +296,8 @@ class McapRecorder:
 
     # ---- ground truth from the plant
     def truth(self, t_s: float, tau_ext_Nm, contacts, q_rad=None) -> None:
+        if not self.wants("/sim/truth"):
+            return
         entries = []
         for c in contacts:
             e = {"name": c.name, "link": c.link, "force_N": [round(float(x), 6) for x in c.force_N],
