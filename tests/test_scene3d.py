@@ -275,6 +275,15 @@ def test_the_live_view_binds_loopback_by_default_and_a_bad_address_is_a_clear_er
                        capture_output=True, text=True, env=ENV, timeout=120)
     assert p.returncode == 3 and "--foxglove" in p.stderr and "[HOST:]PORT" in p.stderr
     assert "Traceback" not in p.stderr
+    import socket
+    with socket.socket() as taken:  # a port someone else listens on
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        busy = taken.getsockname()[1]
+        p = subprocess.run(HIL + ["serve", "hand_impact", "--duration", "1", "--foxglove", str(busy)], cwd=tmp_path,
+                           capture_output=True, text=True, env=ENV, timeout=120)
+    assert p.returncode == 4 and f"the Foxglove live view cannot listen on 127.0.0.1:{busy}" in p.stderr
+    assert "Address already in use" in p.stderr and "Traceback" not in p.stderr
     from hil_sim.recorder import parse_live_address
     assert parse_live_address("9000") == ("127.0.0.1", 9000)
     assert parse_live_address("0.0.0.0:9000") == ("0.0.0.0", 9000)  # another interface only when named
