@@ -229,6 +229,8 @@ def _ws_client(port: int, topics: set[str], seconds: float):
                 continue
             if isinstance(msg, str):
                 doc = json.loads(msg)
+                if doc.get("op") == "serverInfo":
+                    channels["serverInfo"] = doc
                 if doc.get("op") == "advertise":
                     for ch in doc["channels"]:
                         channels[ch["id"]] = ch
@@ -257,6 +259,9 @@ def test_serve_streams_joint_states_and_transforms_to_a_foxglove_websocket_clien
         proc.terminate()
         _, err = proc.communicate(timeout=30)
     assert f"Foxglove live view on ws://127.0.0.1:{ws_port}" in err and "Traceback" not in err
+    info = channels.pop("serverInfo")
+    # a viewer can only watch: no publishing to the loop, no services, no parameters
+    assert not {"clientPublish", "services", "parameters", "parametersSubscribe"} & set(info.get("capabilities", []))
     by_topic = {ch["topic"]: ch for ch in channels.values()}
     tf = by_topic["/tf"]
     assert tf["encoding"] == "protobuf" and tf["schemaName"] == "foxglove.FrameTransforms"
