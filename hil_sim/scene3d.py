@@ -135,39 +135,60 @@ def robot_urdf(robot) -> str:
     return '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 
 
+_FM = None
+
+
+def _fm():
+    """foxglove.messages, imported on first use: in the recorder's process only (module docstring)."""
+    global _FM
+    if _FM is None:
+        import foxglove.messages as fm
+        _FM = fm
+    return _FM
+
+
 def _quat(R: np.ndarray):
-    from foxglove.messages import Quaternion
     q = pin.Quaternion(np.ascontiguousarray(R)).coeffs()  # x, y, z, w
-    return Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))
+    return _fm().Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))
 
 
 def _vec(v):
-    from foxglove.messages import Vector3
-    return Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+    return _fm().Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
 
 def _pose(p, R):
-    from foxglove.messages import Pose
-    return Pose(position=_vec(p), orientation=_quat(R))
+    return _fm().Pose(position=_vec(p), orientation=_quat(R))
 
 
 def _color(rgba):
-    from foxglove.messages import Color
-    return Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+    return _fm().Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
 
 
 def _stamp(t_s: float):
-    from foxglove.messages import Timestamp
     sec = int(math.floor(t_s))
-    return Timestamp(sec=sec, nsec=min(999_999_999, int(round((t_s - sec) * 1e9))))
+    return _fm().Timestamp(sec=sec, nsec=min(999_999_999, int(round((t_s - sec) * 1e9))))
+
+
+def _cross(a, b) -> np.ndarray:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _along(u: np.ndarray) -> np.ndarray:
     """A rotation whose x axis is the unit vector u (an arrow primitive points along its pose's x)."""
-    x = u / np.linalg.norm(u)
-    y = np.cross([0.0, 0.0, 1.0], x) if abs(x[2]) < 0.9 else np.cross([0.0, 1.0, 0.0], x)
-    y /= np.linalg.norm(y)
-    return np.stack([x, y, np.cross(x, y)], 1)
+    x = np.asarray(u, float) / math.sqrt(float(np.dot(u, u)))
+    y = _cross((0.0, 0.0, 1.0), x) if abs(x[2]) < 0.9 else _cross((0.0, 1.0, 0.0), x)
+    y /= math.sqrt(float(np.dot(y, y)))
+    return np.column_stack((x, y, _cross(x, y)))
+
+
+def _pointing(u: np.ndarray):
+    """The orientation turning x onto the unit vector u, as a quaternion (the shortest arc)."""
+    ux, uy, uz = (float(c) for c in u)
+    w = 1.0 + ux
+    if w < 1e-9:  # u = -x: half a turn about z
+        return _fm().Quaternion(x=0.0, y=0.0, z=1.0, w=0.0)
+    n = math.sqrt(w * w + uz * uz + uy * uy)
+    return _fm().Quaternion(x=0.0, y=-uz / n, z=uy / n, w=w / n)
 
 
 class Scene3D:
@@ -223,7 +244,8 @@ class Scene3D:
 
     # ---- the messages (forwardKinematics done)
     def transforms(self, t_s: float):
-        from foxglove.messages import FrameTransform, FrameTransforms
+        fm = _fm()
+        FrameTransform, FrameTransforms = fm.FrameTransform, fm.FrameTransforms
         stamp = _stamp(t_s)
         tfs = []
         for i in range(1, self.model.njoints):
@@ -272,22 +294,24 @@ class Scene3D:
         return np.asarray(self.data.oMi[link].act(np.asarray(offset_m, float)))
 
     def _arrow(self, t_s: float, eid: str, p: np.ndarray, f: np.ndarray, rgba, label: str):
-        from foxglove.messages import ArrowPrimitive, Duration, KeyValuePair, SceneEntity
-        mag = float(np.linalg.norm(f))
+        fm = _fm()
+        mag = math.sqrt(float(np.dot(f, f)))
         length = max(mag * FORCE_SCALE_M_PER_N, 1e-3)
         u = f / mag if mag > 1e-9 else np.array([0.0, 0.0, -1.0])
         head = min(0.04, 0.4 * length)
         tail = p - u * length  # the head touches the point: the arrow pushes on the arm
-        life = Duration(sec=0, nsec=int(ESTIMATE_SHOWN_S * 1e9)) if eid.startswith("estimate") else None
-        return SceneEntity(timestamp=_stamp(t_s), frame_id=ROOT, id=eid, lifetime=life, arrows=[ArrowPrimitive(
-            pose=_pose(tail, _along(u)), shaft_length=length - head, shaft_diameter=0.012, head_length=head,
-            head_diameter=0.03, color=_color(rgba))], metadata=[KeyValuePair(key="force_N", value=f"{mag:.1f}"),
-                                                                 KeyValuePair(key="what", value=label)])
+        life = fm.Duration(sec=0, nsec=int(ESTIMATE_SHOWN_S * 1e9)) if eid.startswith("estimate") else None
+        return fm.SceneEntity(timestamp=_stamp(t_s), frame_id=ROOT, id=eid, lifetime=life, arrows=[fm.ArrowPrimitive(
+            pose=fm.Pose(position=_vec(tail), orientation=_pointing(u)), shaft_length=length - head,
+            shaft_diameter=0.012, head_length=head, head_diameter=0.03, color=_color(rgba))],
+            metadata=[fm.KeyValuePair(key="force_N", value=f"{mag:.1f}"), fm.KeyValuePair(key="what", value=label)])
 
     def forces(self, t_s: float, contacts):
         """The force arrows now: the true force of each touching contact, the latest identification; None
         when nothing changed (no arrow shown, none to remove)."""
-        from foxglove.messages import SceneEntityDeletion, SceneEntityDeletionType, SceneUpdate
+        fm = _fm()
+        SceneEntityDeletion, SceneEntityDeletionType, SceneUpdate = (fm.SceneEntityDeletion, fm.SceneEntityDeletionType,
+                                                                     fm.SceneUpdate)
         entities, deletions, shown = [], [], set()
         for c in contacts:
             if c.in_contact and c.name in self.points:
