@@ -421,13 +421,23 @@ def test_a_jointctl_move_killed_mid_move_stops_the_arm_after_the_heartbeat_timeo
         assert p.returncode == 0 and json.loads(p.stdout)["supervised"] is True, p.stderr
         time.sleep(1.5)  # three timeouts after its goodbye
         assert _subprocess_runner(bus_args + ["--json", "status"])["state"] == "OPERATIONAL"
-        mover = subprocess.Popen(JOINTCTL + bus_args + ["move", "-40", "--deg", "--duration", "4"],
+        # a slow move (20 s): a loaded machine's slow status calls still find it under way
+        mover = subprocess.Popen(JOINTCTL + bus_args + ["move", "-40", "--deg", "--duration", "20"],
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
-        time.sleep(1.5)
+        # killed once its move is under way (the arm moving), however long a loaded machine takes to start it
+        deadline = time.time() + 30
+        while time.time() < deadline:
+            doc = _subprocess_runner(bus_args + ["--json", "status"])
+            if doc and abs(doc["joints"][0]["dq_rad_s"]) > 0.01:
+                break
+            time.sleep(0.2)
+        else:
+            raise AssertionError(f"the move never started: {doc}")
         assert mover.poll() is None  # still with its move
         mover.kill()
         mover.wait(10)
-        doc = _wait_state(bus_args, "FAULT", seconds=5, runner=_subprocess_runner)
+        # (the fault's timing is asserted from the recording below, to the tick; this wait is only wall time)
+        doc = _wait_state(bus_args, "FAULT", seconds=20, runner=_subprocess_runner)
         assert doc["fault"] == "HEARTBEAT_TIMEOUT"
     finally:
         server.send_signal(signal.SIGTERM)
