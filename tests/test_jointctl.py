@@ -160,7 +160,8 @@ def test_the_host_flow_against_hil_sim_serve_in_a_subprocess(tmp_path):
         assert rc == 0 and "state DISABLED" in out and "residual" in out
         rc, out, _ = run(bus_args + ["dump", "--count", "40"])
         assert rc == 0 and "JOINT_SENSORS_1 MOTOR_COUNTS=" in out and "SYNC SYNC_TICK=" in out
-        rc, out, _ = run(bus_args + ["monitor", "--duration", "2"])
+        # 4 s: on a loaded machine the first second can pass before the remote client hears the loop
+        rc, out, _ = run(bus_args + ["monitor", "--duration", "4"])
         assert rc == 0 and "DISABLED" in out and "frames/s" in out
         # a healthy bus: no E2E error, also not for the frames heard while the thresholds were read
         assert "E2E errors: CRC 0, counter 0, length 0" in out and "{" not in out, out
