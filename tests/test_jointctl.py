@@ -207,6 +207,11 @@ def _record_checks(bus_args, tmp_path):
     # AND until SIGTERM: a clean stop, the file complete (its summary section written)
     proc = subprocess.Popen(JOINTCTL + bus_args + ["record", str(tmp_path / "until.mcap")], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=ENV)
+    # SIGTERM once it records (its file exists: the handler is in place by then), however long a loaded
+    # machine takes to start it; then 2 s of frames
+    deadline = time.time() + 30
+    while not (tmp_path / "until.mcap").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.1)
     time.sleep(2.0)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
