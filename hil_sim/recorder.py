@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import atexit
 import json
+import math
 import multiprocessing
 import signal
 import sys
@@ -20,13 +21,24 @@ from host_tools.recorder import CHUNK_BYTES, SCHEMAS, read_messages  # noqa: F40
 from .canbus import EF_BRS, EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_COLS
 
 
+# a viewer gets the per-tick topics at the telemetry's 100 Hz (the file keeps every tick): at 1 kHz the
+# viewer and the server's encoding took the loop's core from it (bench_loop: serve with the live view)
+LIVE_PERIOD_S = {"/sim/truth": 0.01}
+
+
 class McapRecorder(base.McapRecorder):
     """With `scene` (a Scene3D), the 3D topics too (hil_sim.scene3d); with `live` = (host, port), the same
-    channels also go to a Foxglove WebSocket server on that address (path None: to the server only)."""
+    topics also go to a Foxglove WebSocket server on that address (path None: to the server only), on a
+    context of their own so that a topic of LIVE_PERIOD_S reaches a viewer at that period only."""
 
     def __init__(self, path: str | Path | None, n_joints: int, param_values: dict[str, float] | None = None,
                  chunk_size: int = CHUNK_BYTES, metadata: dict[str, str] | None = None, scene=None,
                  live: tuple[str, int] | None = None):
+        self._live_ctx = None
+        self._live_ch, self._live_log, self._live_next = {}, {}, {}
+        if live is not None:
+            import foxglove
+            self._live_ctx = foxglove.Context()  # before the base's channels: add_channel makes both
         super().__init__(path, n_joints, param_values, chunk_size, metadata)
         self.scene = scene
         self.server = None
@@ -41,7 +53,30 @@ class McapRecorder(base.McapRecorder):
             for topic, schema in scene.schemas.items():
                 self.add_channel(topic, "protobuf", schema)
         if live is not None:
-            self.server = start_live_server(self._ctx, *live)
+            self.server = start_live_server(self._live_ctx, *live)
+
+    def add_channel(self, topic: str, message_encoding: str, schema) -> None:
+        super().add_channel(topic, message_encoding, schema)
+        if self._live_ctx is not None:
+            import foxglove
+            ch = foxglove.Channel(topic, message_encoding=message_encoding, context=self._live_ctx, schema=schema)
+            self._live_ch[topic], self._live_log[topic] = ch, base._logger(ch)
+
+    def _live_due(self, topic: str, t_s: float) -> bool:
+        ch = self._live_ch.get(topic)
+        return ch is not None and ch.has_sinks() and t_s >= self._live_next.get(topic, -math.inf) - 1e-9
+
+    def wants(self, topic: str, t_s: float) -> bool:
+        return self.w is not None or self._live_due(topic, t_s)
+
+    def _put_bytes(self, topic: str, t_s: float, payload: bytes) -> None:
+        if self.w is not None:
+            super()._put_bytes(topic, t_s, payload)
+        if self._live_due(topic, t_s):
+            self._live_log[topic](payload, int(round(t_s * 1e9)))
+            period = LIVE_PERIOD_S.get(topic)
+            if period is not None:
+                self._live_next[topic] = t_s + period
 
     def on_contact(self, t_s: float, contact: dict, force_N: list[float]) -> None:
         if self.scene is not None:

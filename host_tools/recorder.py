@@ -163,8 +163,8 @@ class McapRecorder:
         # a failed write is raised here with its cause (_Checked); the SDK would also log each message it
         # then drops, with a Python traceback in the line
         logging.getLogger("foxglove.log_sink_set").setLevel(logging.ERROR)
-        # a context of its own: no other sink sees these channels, none of its sees ours (a live server
-        # is started on this context: hil_sim.recorder); zstd on this thread only (the loop has the other core)
+        # a context of its own: no other sink sees these channels, none of its sees ours (a live view has
+        # a context of its own too: hil_sim.recorder); zstd on this thread only (the loop has the other core)
         self._ctx = foxglove.Context()
         self._file = None
         self.w = None
@@ -197,9 +197,9 @@ class McapRecorder:
         self.ch[topic] = foxglove.Channel(topic, message_encoding=message_encoding, context=self._ctx, schema=schema)
         self._log[topic] = _logger(self.ch[topic])
 
-    def wants(self, topic: str) -> bool:
-        """Whether a message on topic goes anywhere: always into a file; live only, to a viewer subscribed
-        to it (the rest is not even formatted)."""
+    def wants(self, topic: str, t_s: float) -> bool:
+        """Whether a message on topic at t_s goes anywhere (what goes nowhere is not even formatted): here,
+        into the file, or to another sink of the context; a subclass with a live view adds its own."""
         return self.w is not None or self.ch[topic].has_sinks()
 
     def _put(self, topic: str, t_s: float, payload: str) -> None:
@@ -220,7 +220,7 @@ class McapRecorder:
 
     def _record(self, t: float, fid: int, ext: bool, fd: bool, brs: bool, remote: bool, error: bool, dlc: int,
                 data: bytes, channel: str) -> None:
-        if self.w is not None or self.ch["/can"].has_sinks():
+        if self.wants("/can", t):
             self._put("/can", t, fields_json(float(t), fid, ext, fd, brs, remote, error, dlc, data, channel))
         if ext or error or remote:
             return
@@ -296,7 +296,7 @@ class McapRecorder:
 
     # ---- ground truth from the plant
     def truth(self, t_s: float, tau_ext_Nm, contacts, q_rad=None) -> None:
-        if not self.wants("/sim/truth"):
+        if not self.wants("/sim/truth", t_s):
             return
         entries = []
         for c in contacts:

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -20,6 +21,7 @@ from netutil import free_port, wait_for_port
 from arm_description import load_builtin, load_urdf_robot
 from hil_sim import scenario
 from hil_sim.run import run_scenario
+from joint_firmware import protocol
 from hil_sim.scene3d import FORCE_SCALE_M_PER_N, ROOT, TF_PERIOD_S, Scene3D, link_names, robot_urdf
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -212,9 +214,9 @@ def test_the_shipped_layout_is_the_one_the_code_builds_and_names_only_recorded_t
 
 # ---- live: a served loop, a Foxglove WebSocket client
 
-def _ws_client(port: int, topics: set[str], seconds: float):
-    """Subscribe to `topics` over Foxglove's WebSocket protocol; return {topic: [payload bytes]} and the
-    channels advertised."""
+def _ws_client(port: int, topics: set[str], seconds: float, count: int = 5):
+    """Subscribe to `topics` over Foxglove's WebSocket protocol until each has `count` messages; return
+    {topic: [payload bytes]} and the channels advertised."""
     from websockets.sync.client import connect
     got: dict[str, list[bytes]] = {}
     channels = {}
@@ -242,7 +244,7 @@ def _ws_client(port: int, topics: set[str], seconds: float):
                 sid = int.from_bytes(msg[1:5], "little")
                 topic = list(subscribed)[sid - 1]
                 got.setdefault(topic, []).append(bytes(msg[13:]))
-            if all(len(got.get(t, [])) >= 5 for t in topics):
+            if all(len(got.get(t, [])) >= count for t in topics):
                 break
     return got, channels
 
@@ -273,6 +275,36 @@ def test_serve_streams_joint_states_and_transforms_to_a_foxglove_websocket_clien
     js = [json.loads(p) for p in got["/joint_states"]]
     assert len(js) >= 5 and all(len(j["position"]) == 7 for j in js)
     assert "<robot" in json.loads(got["/robot_description"][0])["data"]  # republished for late viewers
+
+
+def test_a_viewer_gets_the_per_tick_truth_at_100_hz_while_the_file_keeps_every_tick(tmp_path):
+    """The live view's own context: the recording has all 200 ticks' truth, the viewer every tenth."""
+    import threading
+
+    from hil_sim.recorder import McapRecorder
+    port = free_port()
+    rec = McapRecorder(tmp_path / "run.mcap", 2, live=("127.0.0.1", port))
+    got = {}
+    viewer = threading.Thread(target=lambda: got.update(_ws_client(port, {"/sim/truth", "/firmware/state"}, 30,
+                                                                   count=20)[0]))
+    viewer.start()
+    deadline = time.time() + 30
+    while not all(rec._live_ch[t].has_sinks() for t in ("/sim/truth", "/firmware/state")):
+        assert time.time() < deadline, "the viewer never subscribed"
+        time.sleep(0.01)
+    state = protocol.codec("TELEM_STATE")
+    for k in range(200):
+        rec.truth(k * 1e-3, [0.1 * k, 0.0], [], [0.0, 0.0])
+        if k % 10 == 5:  # the telemetry's 100 Hz: every message
+            rec.frame(can.Message(timestamp=k * 1e-3, arbitration_id=state.frame_id, is_extended_id=False,
+                                  data=state.encode(dict.fromkeys(state.signal_names, 0))))
+    viewer.join(30)
+    rec.close()
+    live = [json.loads(p)["t_s"] for p in got["/sim/truth"]]
+    assert live == pytest.approx([k * 0.01 for k in range(20)], abs=1e-12)
+    assert len(got["/firmware/state"]) == 20
+    recorded = [m["t_s"] for topic, _, m in _read(tmp_path / "run.mcap") if topic == "/sim/truth"]
+    assert recorded == pytest.approx([k * 1e-3 for k in range(200)], abs=1e-12)
 
 
 def test_the_live_view_binds_loopback_by_default_and_a_bad_address_is_a_clear_error(tmp_path):
