@@ -7,7 +7,10 @@ Run: .venv/bin/python bench/bench_loop.py [--serve-seconds 60] [--rounds 3]
 - serve: `hil-sim serve` in a subprocess (python-can-remote server included) for --serve-seconds of wall
   time at 1x, once alone and once with `python -m can.logger -i remote` attached as a client writing an
   ASC log, and once with the Foxglove live view on (--foxglove) and a WebSocket viewer (Python, on this
-  machine) subscribed to the topics of the shipped layout: its own statistics, median and p99 lateness of tick starts against the schedule, overruns.
+  machine) subscribed to the topics of the shipped layout, and once recording; then the hand_impact cases
+  again with the loop under `--rt-priority 50` (SCHED_FIFO; this bench runs as root here, a user needs
+  CAP_SYS_NICE or an rtprio limit): its own statistics, median and p99 lateness of tick starts against
+  the schedule, overruns.
 The serve floor runs serve's own pacing around a constant spin as long as hand_impact's median tick
 work, with nothing else: the overruns this shared VM causes by itself (stalls of the guest).
 Targets (issue 15): hand_impact >= 20x unrecorded, >= 10x with MCAP; sea_impact >= 50x / >= 25x; serve
@@ -37,6 +40,9 @@ def rtf(name: str, record: bool) -> float:
         t0 = time.perf_counter()
         run_scenario(sc, Path(d) / "x.mcap" if record else None)
         return sc.duration_s / (time.perf_counter() - t0)
+
+
+RT_PRIORITY = 50  # serve --rt-priority: the loop under SCHED_FIFO (the machine's other processes off its core)
 
 
 def free_port() -> int:
@@ -80,9 +86,12 @@ def layout_topics() -> list[str]:
     return sorted(set(re.findall(r'"(/[a-z_/]+)', text)) | {"/tf"})  # the 3D panel follows /tf by itself
 
 
-def serve(name: str, seconds: float, logger: bool, viewer: bool = False, record: bool = False) -> dict:
+def serve(name: str, seconds: float, logger: bool, viewer: bool = False, record: bool = False,
+          rt_priority: int | None = None) -> dict:
     port, ws_port = free_port(), free_port()
     cmd = [sys.executable, "-m", "hil_sim.cli", "serve", name, "--port", str(port), "--json", "--duration", str(seconds)]
+    if rt_priority is not None:
+        cmd += ["--rt-priority", str(rt_priority)]
     if viewer:
         cmd += ["--foxglove", str(ws_port)]
     log = view = None
@@ -108,6 +117,8 @@ def serve(name: str, seconds: float, logger: bool, viewer: bool = False, record:
         if view is not None:
             vout, verr = view.communicate(timeout=120)
             seen = json.loads(vout) if view.returncode == 0 and vout.strip() else {"error": verr.strip()[-300:]}
+    if p.returncode == 4 and rt_priority is not None:
+        return {"refused": err.strip()[-300:]}  # no real-time priority for this user: said on the page
     if p.returncode != 0:
         raise SystemExit(f"serve failed: {err.strip()[-500:]}")
     st = json.loads(out)
@@ -161,10 +172,14 @@ def main() -> None:
     print(f"{'scenario':<14} {'recording':<10} {'real-time factor':>16} {'us per tick':>12}")
     for (name, record), f in best.items():
         print(f"{name:<14} {'mcap' if record else 'none':<10} {f:16.2f} {1000.0 / f:12.0f}")
-    for name, logger, viewer, record in (("sea_impact", False, False, False), ("hand_impact", False, False, False),
-                                         ("hand_impact", True, False, False), ("hand_impact", False, False, True),
-                                         ("hand_impact", False, True, False)):
-        st = serve(name, args.serve_seconds, logger, viewer, record)
+    cases = [(name, logger, viewer, record, rt) for rt in (None, RT_PRIORITY) for name, logger, viewer, record in (
+        ("sea_impact", False, False, False), ("hand_impact", False, False, False), ("hand_impact", True, False, False),
+        ("hand_impact", False, False, True), ("hand_impact", False, True, False)) if not (rt and name == "sea_impact")]
+    for name, logger, viewer, record, rt in cases:
+        st = serve(name, args.serve_seconds, logger, viewer, record, rt)
+        if "refused" in st:
+            print(f"serve {name} --rt-priority {rt}: refused by the kernel here: {st['refused']}")
+            continue
         client = "with can.logger attached" if logger else "no client"
         if record:
             client = "recording (--out; the recorder process the live view also runs in), no client"
@@ -172,10 +187,12 @@ def main() -> None:
             v = st["viewer"]
             client = (f"live view on (--foxglove), a WebSocket viewer subscribed to the layout's {v['channels']} topics "
                       f"received {v['messages']} messages" if "messages" in v else f"live view on, viewer FAILED: {v}")
+        if rt:
+            client += f", loop under --rt-priority {rt} ({st['scheduler']}; sleeps between ticks)"
         print(f"serve {name} 1 kHz x1 for {args.serve_seconds:g} s, {client}: lateness median "
               f"{st['lateness_us']['median']:.0f} us, p99 {st['lateness_us']['p99']:.0f} us, overruns "
               f"{st['overruns']} of {st['ticks']}, tick work median {st['tick_work_us']['median']:.0f} us")
-        if not (viewer or record):
+        if not (viewer or record or rt):
             work = st["tick_work_us"]["median"]
     fl = floor(work, args.serve_seconds)
     print(f"serve floor: the same pacing around a constant {work:.0f} us spin per tick for {args.serve_seconds:g} s "

@@ -41,6 +41,16 @@ def _carries_fd(sc) -> bool:
     return sc.command_frames == "fd"
 
 
+def _rt_priority(text: str) -> int:
+    try:
+        prio = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a priority (1 to 99)") from None
+    if not 1 <= prio <= 99:
+        raise argparse.ArgumentTypeError(f"{prio}: SCHED_FIFO priorities are 1 to 99")
+    return prio
+
+
 def _seconds(text: str) -> float:
     try:
         s = float(text)
@@ -96,6 +106,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the tick statistics as JSON at the end")
     s.add_argument("--low-cpu", action="store_true", help="sleep between ticks instead of keeping the core busy "
                    "(less CPU, later and slower ticks)")
+    s.add_argument("--rt-priority", type=_rt_priority, default=None, metavar="N",
+                   help="run the loop's thread under SCHED_FIFO at priority N (1 to 99; Linux, as root or with "
+                   "CAP_SYS_NICE or an rtprio limit): other processes on the machine (a viewer, can.logger, the "
+                   "recorder) no longer take its core; implies --low-cpu's sleep between ticks, since the kernel "
+                   "throttles a real-time thread that never sleeps")
     sub.add_parser("scenarios", help="list the shipped scenarios")
     rr = sub.add_parser("rerun", help="re-run a captured log offline through a fresh firmware core and compare its "
                         "outputs with the log's (also `jointctl replay LOG --offline`)")

@@ -346,18 +346,51 @@ def wait_until(deadline: float, low_cpu: bool) -> float:
             time.sleep(0)
 
 
+def realtime_priority(priority: int | None) -> None:
+    """The calling thread under SCHED_FIFO at `priority` (None: back to SCHED_OTHER), children forked
+    after it reset to SCHED_OTHER. An OSError that says what the kernel refused and what would allow it."""
+    if not hasattr(os, "sched_setscheduler"):
+        raise OSError("--rt-priority needs Linux's SCHED_FIFO (os.sched_setscheduler): not on this platform")
+    if priority is None:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except OSError as e:
+        import resource
+        soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+        limit = "unlimited" if soft == resource.RLIM_INFINITY else str(soft)
+        raise OSError(f"--rt-priority {priority}: the kernel refused SCHED_FIFO priority {priority} ({e.strerror}); "
+                      f"run as root, or give this user real-time priority: CAP_SYS_NICE, or an rtprio limit of at "
+                      f"least {priority} in /etc/security/limits.conf (this process's limit, ulimit -r: {limit})") from None
+
+
+def scheduler_name() -> str:
+    """The calling thread's scheduling policy as the kernel reports it (what the loop ran under)."""
+    if not hasattr(os, "sched_getscheduler"):
+        return "unknown"
+    policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    names = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+             if hasattr(os, n)}
+    name = names.get(policy, str(policy))
+    prio = os.sched_getparam(0).sched_priority
+    return f"{name} {prio}" if prio else name
+
+
 OVERRUN_WARN_FRACTION = 0.01  # a one-second window with more overrunning ticks than this gets a live warning
 OVERRUN_WARN_EVERY_S = 10.0  # at most one such warning per this many wall seconds
 
 
-def overrun_advice(work_median_us: float, rate_hz: float, realtime_factor: float) -> str:
-    """What to do about overruns, from the median tick work against the wall period of the factor in use."""
+def overrun_advice(work_median_us: float, rate_hz: float, realtime_factor: float, realtime: bool = False) -> str:
+    """What to do about overruns, from the median tick work against the wall period of the factor in use
+    (realtime: the loop already runs under --rt-priority)."""
     wall_us = 1e6 / (rate_hz * realtime_factor)
     if work_median_us <= 0.7 * wall_us:
         # the typical tick fits: the overruns are stalls (this machine, other processes), not the loop's work
         return (f"the median tick ({work_median_us:.0f} us) fits the {wall_us:.0f} us wall period at "
                 f"x{realtime_factor:g}: the overruns are stalls of the machine or other processes; "
-                f"--realtime-factor {max(0.01, round(realtime_factor / 2, 2)):g} leaves them more margin")
+                + ("" if realtime else "--rt-priority 50 keeps other processes off the loop's core (Linux), ")
+                + f"--realtime-factor {max(0.01, round(realtime_factor / 2, 2)):g} leaves them more margin")
     fit = max(0.01, round(0.7e6 / (work_median_us * rate_hz), 2))  # median work at 70 % of the wall period
     return (f"median work {work_median_us:.0f} us per {wall_us:.0f} us wall period at x{realtime_factor:g}: "
             f"try --realtime-factor {fit:g}")
@@ -365,7 +398,7 @@ def overrun_advice(work_median_us: float, rate_hz: float, realtime_factor: float
 
 def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realtime_factor: float,
           duration_s: float | None, stop: threading.Event, recorder: McapRecorder | RecorderProcess | None = None,
-          low_cpu: bool = False) -> dict:
+          low_cpu: bool = False, realtime: bool = False) -> dict:
     dt_wall = 1.0 / rate_hz / realtime_factor
     # a timed bus hands every tick's frames over as arrays (its row tap): no python-can message per frame
     # in the paced process, for the server process and for the recorder
@@ -409,7 +442,7 @@ def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realt
             late, n = overruns - window_overruns, k - window_k
             if late > OVERRUN_WARN_FRACTION * n and end - last_warning >= OVERRUN_WARN_EVERY_S:
                 print(f"hil-sim serve: {late} of the last {n} ticks overran (at t = {k / rate_hz:.1f} s simulated); "
-                      f"{overrun_advice(work.percentile_us(0.5), rate_hz, realtime_factor)}",
+                      f"{overrun_advice(work.percentile_us(0.5), rate_hz, realtime_factor, realtime)}",
                       file=sys.stderr, flush=True)
                 last_warning = end
             window_t, window_k, window_overruns = end, k, overruns
@@ -434,6 +467,13 @@ def cmd_serve(args) -> int:
         raise ConfigError("--realtime-factor", "", args.realtime_factor, "a factor in [0.01, 100]")
     if args.no_script:
         sc.commands = []
+    if args.rt_priority is not None:
+        try:  # asked once here, before anything is built or bound, and given back until the loop starts
+            realtime_priority(args.rt_priority)
+            realtime_priority(None)
+        except OSError as e:
+            print(f"hil-sim serve: {e}", file=sys.stderr)
+            return 4
     from .warmup import ensure
     ensure()  # before the loop is paced: a compile inside the first ticks would overrun them all
     loop = Loop(sc)
@@ -491,7 +531,9 @@ def cmd_serve(args) -> int:
     rate = 1.0 / sc.dt_s
     print(f"hil-sim serve: {sc.name} at {rate:g} Hz x{args.realtime_factor:g} on {where}; "
           f"{'scripted host commands' if sc.commands else 'no scripted host (external host)'}"
-          + (f"; Foxglove live view on ws://{live[0]}:{live[1]}" if live else ""), file=sys.stderr, flush=True)
+          + (f"; Foxglove live view on ws://{live[0]}:{live[1]}" if live else "")
+          + (f"; loop under SCHED_FIFO priority {args.rt_priority}" if args.rt_priority is not None else ""),
+          file=sys.stderr, flush=True)
     # the loop holds the GIL for a whole tick; at Python's default 5 ms switch interval the server's
     # thread (frames to and from clients) would wait that long for it
     switch = sys.getswitchinterval()
@@ -501,8 +543,14 @@ def cmd_serve(args) -> int:
     gc.collect()
     gc.freeze()
     try:
-        stats = serve(loop, shared, rate, args.realtime_factor, args.duration, stop, recorder, args.low_cpu)
+        if args.rt_priority is not None:
+            realtime_priority(args.rt_priority)  # the kernel granted it above
+        rt = args.rt_priority is not None
+        stats = serve(loop, shared, rate, args.realtime_factor, args.duration, stop, recorder, args.low_cpu or rt, rt)
+        stats["scheduler"] = scheduler_name()
     finally:
+        if args.rt_priority is not None:
+            realtime_priority(None)  # closing the recorder and the server is no real-time work
         sys.setswitchinterval(switch)
         if recorder is not None:
             recorder.close()
@@ -521,5 +569,6 @@ def cmd_serve(args) -> int:
               f"{stats['overruns']} overruns", file=sys.stderr)
     if stats["ticks"] and stats["overruns"] > 0.01 * stats["ticks"]:
         print(f"hil-sim serve: the loop could not keep up ({stats['overruns']} of {stats['ticks']} ticks overran); "
-              f"{overrun_advice(stats['tick_work_us']['median'], rate, args.realtime_factor)}", file=sys.stderr)
+              f"{overrun_advice(stats['tick_work_us']['median'], rate, args.realtime_factor, args.rt_priority is not None)}",
+              file=sys.stderr)
     return 0

@@ -575,6 +575,42 @@ def test_serve_overrun_advice_follows_the_wall_period_of_the_factor_in_use():
     at_half = overrun_advice(770.0, 1000.0, 0.5)
     assert "fits the 2000 us wall period at x0.5" in at_half and "--realtime-factor 0.25" in at_half
     assert "try --realtime-factor 0.42" in overrun_advice(168.0, 10000.0, 1.0)
+    # stalls: a real-time priority first, unless the loop has it already
+    assert "--rt-priority 50" in at_half and "--rt-priority" not in overrun_advice(770.0, 1000.0, 0.5, realtime=True)
+
+
+def test_serve_runs_its_loop_under_sched_fifo_when_the_kernel_grants_it_and_names_what_it_needs_when_not(tmp_path):
+    """--rt-priority: granted (root here, or an rtprio limit), the loop runs under SCHED_FIFO as the kernel
+    reports it during the run, sleeping between ticks; refused (CAP_SYS_NICE dropped and an rtprio limit of 0:
+    the kernel itself says no), exit 4 before anything is served, with what would allow it; out of range: a
+    usage error naming 1 to 99."""
+    import resource
+    import shutil
+    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    if os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= 10:
+        p = hil("serve", "hand_impact", "--port", "0", "--duration", "0.3", "--rt-priority", "10", "--json",
+                timeout=120)
+        assert p.returncode == 0, p.stderr
+        stats = json.loads(p.stdout)
+        assert stats["scheduler"] == "SCHED_FIFO 10" and stats["low_cpu"] is True and stats["ticks"] == 300
+        assert "loop under SCHED_FIFO priority 10" in p.stderr
+    drop = []
+    if os.geteuid() == 0:  # root may always: take the capability away first
+        if shutil.which("setpriv") is None:
+            pytest.skip("setpriv (util-linux) is needed to take CAP_SYS_NICE from root")
+        drop = ["setpriv", "--inh-caps=-sys_nice", "--bounding-set=-sys_nice"]
+    p = subprocess.run(drop + [sys.executable, "-m", "hil_sim.cli", "serve", "hand_impact", "--port", "0",
+                               "--duration", "0.3", "--rt-priority", "10", "--out", "x.mcap"],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                       preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)))
+    assert p.returncode == 4, p.stderr
+    assert "--rt-priority 10: the kernel refused SCHED_FIFO priority 10 (Operation not permitted)" in p.stderr
+    assert "CAP_SYS_NICE" in p.stderr and "ulimit -r: 0" in p.stderr and "Traceback" not in p.stderr
+    assert "python-can-remote" not in p.stderr and not (tmp_path / "x.mcap").exists()  # before anything was served
+    for bad in ("0", "100", "high"):
+        p = hil("serve", "hand_impact", "--duration", "0.3", "--rt-priority", bad, timeout=60)
+        assert p.returncode == 2 and "--rt-priority" in p.stderr and "Traceback" not in p.stderr, p.stderr
+        assert "1 to 99" in p.stderr
 
 
 def test_serve_warns_while_it_overruns_and_advises_a_factor_from_its_own_figures():
