@@ -38,6 +38,13 @@ def warm_firmware() -> None:
     # the speed limiter (off by default: pfl_region NONE), called as _pfl_scale calls it
     kernels.pfl_scale(fm.mi, fm.mf, q, np.zeros(n) + 0.1, *fw._pfl_work.arrays[:3], fw._pfl_M, fw._pfl_L, fw._pfl_J,
                       fw._pfl_y, 130.0, 1.5e5, 4.4)
+    # the identification's fit, called as _identify_tick calls it (only after a detection: without this its
+    # first call in a served loop loads it from the cache at the impact, a 7.5 ms tick measured)
+    st = fw._id_start
+    kernels.identify_link(fm.mi, fm.mf, fw._id_q, fw._id_dq, fw._id_r, 0, fw._id_pts, fw._id_nrm, int(st[0]),
+                          int(st[1]), fw.pv["ident_mu"], *fw._id_work.arrays[:3], fw._id_J, fw._id_best[0])
+    from .iso15066 import REGIONS
+    next(iter(REGIONS.values())).permissible_speed_m_s(5.0)  # a contact's onset (the run's collector, PFL)
     kernels.limit_torque(np.zeros(n), np.zeros(n), np.ones(n), np.ones(n), 0.001, True, False, np.zeros(n))
     fw.traj.sample(0.001)
     # the quiet tick, as step_rows calls it (it stops at once here: no frames), and through step
