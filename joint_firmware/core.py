@@ -219,6 +219,10 @@ class Firmware:
         # and the last tick a contact was seen (the episode ends after contact_escalation_s without one)
         self.driven_since_tick: int | None = None
         self.contact_seen_tick = 0
+        # the episode's identified contact (body 0-based, point in its joint frame, unit force in the base frame):
+        # a press there that no joint threshold sees still counts (contact_point_force_N)
+        self._press: tuple[int, np.ndarray, np.ndarray] | None = None
+        self.press_force_N = 0.0
         self.contact_joint = 0
         self.collision_latched_mask = 0
         self.collision_joint = 0
@@ -497,6 +501,7 @@ class Firmware:
         if new not in (State.OPERATIONAL, State.CONTACT):
             self.pending_target = None  # targets belong to a MOVE of the operational arm
             self.driven_since_tick = None  # and so does a press to escalate
+            self._press = None
         if new is State.OPERATIONAL and old in (State.DISABLED, State.HOLD):
             self.q_ref = self.q.copy()
             self.traj.stop_at(self.q_ref)
@@ -552,6 +557,7 @@ class Firmware:
         if self._id_phase != ID_IDLE or self.pv["ident_window_ms"] <= 0 or self._id_pts.shape[0] == 0:
             return
         self._id_phase = ID_WINDOW
+        self._press = None  # a new episode's identification replaces the last one's point
         self._id_end_tick = self.tick + max(1, int(round(self.pv["ident_window_ms"] * 1e-3 / self.dt)))
         self._id_r[:] = self.r
         self._id_q[:] = self.q
@@ -598,6 +604,11 @@ class Firmware:
             "force_norm_N": float(np.linalg.norm(force)), "misfit_Nm": float(misfit[k]),
             "candidates": [c + 1 for c in cand]}
         self._id_frames = (link, mask, point, force, float(np.clip(np.nan_to_num(misfit[k], nan=655.35), 0.0, 655.35)))
+        # a press at the point is looked for only where a point force explains r (some link within the
+        # tolerance): a torque no point on the arm explains (a joint's own, the fit's 232 N at a 3 cm lever
+        # measured) would turn the residual's noise into tens of newtons there
+        norm = float(np.linalg.norm(force))
+        self._press = (k, point, force / norm) if link and norm > 0.0 and cand else None
         self._id_phase = ID_DONE
         self.events.append((self.tick, "identified", link, mask))
         self.event_tx.extend(self._contact_frames(repeat=False))
@@ -887,26 +898,45 @@ class Firmware:
         contact_escalation_s. A contact
         while the arm stands still (someone leaning on it) is never driven: it stays a contact."""
         esc = self.pv["contact_escalation_s"]
+        pressing = self.contact_flag
         if self.contact_flag:
             self.contact_seen_tick = self.tick
             if (self.driven_since_tick is None and self.traj.active
                     and float(np.max(np.abs(self.dq_ref))) > MOVING_RAD_S):
                 self.driven_since_tick = self.tick
         elif self.driven_since_tick is not None:
-            if np.any(np.abs(self.r) > self._pj("contact_nominal_Nm")):
+            pressing = self._pressed_at_point()
+            if pressing or np.any(np.abs(self.r) > self._pj("contact_nominal_Nm")):
                 self.contact_seen_tick = self.tick  # still pressing, under the raised (accelerating) thresholds
             elif (self.tick - self.contact_seen_tick) * self.dt >= esc:
                 self.driven_since_tick = None  # the episode is over: quiet for as long as it may last
-        if (self.driven_since_tick is None or not self.contact_flag or esc <= 0
-                or self.sm.state is not State.CONTACT or self.collision_latched_mask):
+                self._press = None
+        if (self.driven_since_tick is None or not pressing or esc <= 0
+                or self.sm.state not in (State.CONTACT, State.OPERATIONAL) or self.collision_latched_mask):
             return  # the common case, every tick: nothing to escalate
         if (self.tick - self.driven_since_tick) * self.dt >= esc:
             self.driven_since_tick = None
+            self._press = None
             self.counters["contact_escalations"] += 1
             self.collision_latched_mask = 1 << (self.contact_joint - 1)
             self.collision_joint = self.contact_joint
             self._event(EventKind.COLLISION, self.contact_joint, self.isolated_link)
             self._fire(Event.COLLISION)
+
+    def _pressed_at_point(self) -> bool:
+        """Whether the residual still shows a press at the episode's identified point, along its identified
+        force, above contact_point_force_N (kernels.point_force_along, on the firmware's model at this pose):
+        a slow press on a proximal link stays under every joint threshold (the elbow's 16 N gives 2.3 Nm on
+        joint 1 against its 3.5 Nm threshold), while the force it implies at the point it was identified at
+        stands above what the motion alone gives there (docs/FIRMWARE.md)."""
+        thr = self.pv["contact_point_force_N"]
+        if self._press is None or thr <= 0.0:
+            return False
+        body, point, direction = self._press
+        fm = self.observer.flat
+        self.press_force_N = kernels.point_force_along(fm.mi, fm.mf, self.q, self.r, body, point, direction,
+                                                       *self._id_work.arrays[:3], self._id_J)
+        return self.press_force_N > thr
 
     def _timers(self) -> None:
         st = self.sm.state

@@ -772,6 +772,27 @@ ID_APPROACH_M_S = 0.01  # a surface point receding faster than this when the con
 
 
 @njit
+def point_force_along(mi, mf, q, r, body, point, direction, fr, vec, mat, J):
+    """The force along the world direction `direction` (a unit vector) at `point` of `body` (0-based; in its
+    joint frame) that explains r best: (a . r) / (a . a) with a = J_p^T direction, the torques a newton there
+    makes. 0 where a newton there moves no joint (|a| < 1 mm): no torque, no evidence."""
+    rbd.placements(mi, mf, q, fr, vec, mat)
+    R = fr[body]
+    lx, ly, lz = point[0], point[1], point[2]
+    px = R[9] + R[0] * lx + R[1] * ly + R[2] * lz
+    py = R[10] + R[3] * lx + R[4] * ly + R[5] * lz
+    pz = R[11] + R[6] * lx + R[7] * ly + R[8] * lz
+    rbd.point_jacobian(mi, vec, body, px, py, pz, J)
+    num = 0.0
+    den = 0.0
+    for c in range(q.shape[0]):
+        a = J[0, c] * direction[0] + J[1, c] * direction[1] + J[2, c] * direction[2]
+        num += a * r[c]
+        den += a * a
+    return num / den if den > 1e-6 else 0.0
+
+
+@njit
 def identify_link(mi, mf, q, dq, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J, best):
     """Over the surface points p0:p1 of `body` (0-based; joint-frame points and outward normals), the point
     force F that best explains r = J_p^T F in least squares, F pushing into the surface within the friction

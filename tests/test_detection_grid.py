@@ -17,7 +17,7 @@ _ROBOT = load_builtin("lwr7")
 PLACE_Q_DEG = [30, -45, 0, -135, 0, 90, 45]
 
 
-def hand_impact(link: int, offset_m: list[float], speed_m_s: float, seed: int = 1):
+def hand_impact(link: int, offset_m: list[float], speed_m_s: float, seed: int = 1, point_force_N: float | None = None):
     """hand_impact with the hand on `link` at `offset_m` (that joint's frame), met at about `speed_m_s`."""
     model, data = _ROBOT.model, _ROBOT.model.createData()
     pin.forwardKinematics(model, data, np.deg2rad(PLACE_Q_DEG))
@@ -31,7 +31,10 @@ def hand_impact(link: int, offset_m: list[float], speed_m_s: float, seed: int = 
                      ("v_max_rad_s_j1 = 2.0", f"v_max_rad_s_j1 = {speed_m_s / r:.6f}")):
         assert old in text
         text = text.replace(old, new)
-    return run_scenario(scenario.parse(text, overrides={"seed": str(seed)}))
+    over = {"seed": str(seed)}
+    if point_force_N is not None:
+        over["contact_point_force_N"] = str(point_force_N)
+    return run_scenario(scenario.parse(text, overrides=over))
 
 
 REACTS = [(7, [0.04, 0.0, 0.1], 0.3), (7, [0.04, 0.0, 0.1], 0.6), (5, [0.0, 0.0, 0.1], 0.3), (5, [0.0, 0.0, 0.1], 0.6)]
@@ -48,16 +51,17 @@ def test_a_hand_met_on_the_distal_links_ends_in_a_reaction(link, offset_m, speed
     assert res.verdict()["ok"]
 
 
-PROXIMAL_REACTION_BOUND_S = 0.6  # measured 2026-12-16: 0.553 and 0.558 s from onset (links 6 and 3; seeds 1 to 3 alike)
+PROXIMAL_REACTION_BOUND_S = 0.3  # measured 2026-12-17: 0.256 and 0.257 s from onset (links 3, 4, 6; seeds 1 to 3 alike)
 
 
-@pytest.mark.parametrize("link, speed", [(3, 0.3), (6, 0.3)])
+@pytest.mark.parametrize("link, speed", [(3, 0.3), (4, 0.3), (6, 0.3)])
 def test_a_hand_pressed_by_a_proximal_link_ends_in_a_reaction_by_escalation(link, speed):
-    """The press after such an impact stays under the collision thresholds: the firmware declares a contact
-    while the move drives the arm into the hand, the thresholds step up while the move decelerates and the
-    contact drops, and when the move has ended the press is declared again and escalated (contact_escalation_s
-    counted from the first driven contact). Link 3's press (about 4.2 Nm on joint 1) needs joint 1's contact
-    threshold of 3.5 Nm; link 6's (7.3 Nm on joint 3) needs the escalation to outlast the move's end."""
+    """The press after such an impact stays under the joint thresholds (the elbow's, link 4's frame origin,
+    16 N: r = [2.3, 2.2, 1.2] Nm on joints 1 to 3, against contact thresholds of 3.5, 5 and 4.5 Nm, and
+    within what model error alone gives there): the impact itself is declared a contact for a few ms,
+    identified, and the force the residual implies at the identified point along the identified force
+    (contact_point_force_N, 10 N) keeps the driven episode pressing, so that contact_escalation_s (0.25 s)
+    after the first driven contact it escalates to a reaction."""
     res = hand_impact(link, [0.0, 0.0, 0.0], speed)
     (c,) = res.contacts
     assert c.speed_at_onset_m_s == pytest.approx(speed, rel=0.1)
@@ -66,18 +70,13 @@ def test_a_hand_pressed_by_a_proximal_link_ends_in_a_reaction_by_escalation(link
     assert res.internal["contact_escalations"] == 1 and res.verdict()["ok"]
 
 
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-16, again 2026-12-17: a hand met at 0.3 m/s by the elbow "
-                   "(link 4's frame origin; the rest of link 4 folds back towards the base axis in this pose) is "
-                   "pressed with 16 N, which gives r = [2.3, 2.2, 1.2] Nm on joints 1 to 3; free motion with a 5 % "
-                   "mass and 20 % friction model error alone gives up to [1.3, 2.3, 1.5] Nm (12 runs; [1.7, 2.6, "
-                   "1.8] before the observer's friction and damping terms) and 1.9 Nm on joint 1 on random moves, "
-                   "so no joint threshold with a margin sees the press: only the impact's 4 ms contact is declared. "
-                   "Needs thresholds at the contact point (identification, issue 20).")
-def test_a_hand_met_by_the_elbow_at_0_3_m_s_ends_in_a_reaction():
-    res = hand_impact(4, [0.0, 0.0, 0.0], 0.3)
+def test_without_the_point_force_the_elbow_s_press_is_never_reacted_to():
+    """The same elbow press with contact_point_force_N = 0 (off): only the impact's few-ms contact is declared,
+    no reaction, the arm goes on pressing: what the point force is for."""
+    res = hand_impact(4, [0.0, 0.0, 0.0], 0.3, point_force_N=0.0)
     (c,) = res.contacts
-    reactions = [t for t, s in res.reflex if s == "REACTION" and t >= c.onset_s]
-    assert reactions and reactions[0] - c.onset_s <= PROXIMAL_REACTION_BOUND_S, (res.detections, res.reflex)
+    assert not [t for t, s in res.reflex if s == "REACTION"] and res.internal["contact_escalations"] == 0
+    assert [d["kind"] for d in res.detections][:1] == ["contact"] and c.onset_s is not None
 
 
 @pytest.mark.parametrize("name", ["free_motion", "model_error"])

@@ -557,7 +557,9 @@ def test_a_value_outside_its_dbc_range_is_saturated_and_counted_never_raised_ins
 def test_the_run_summary_says_how_many_detections_it_does_not_list():
     """GIVEN free motion with contact thresholds far below its residuals (many detections) WHEN the summary
     table is printed THEN it lists the first six and says how many more there are, as many as --json has."""
-    low = [a for j in range(1, 8) for a in ("--set", f"contact_nominal_Nm_j{j}=0.5", "--set", f"contact_accel_Nm_j{j}=0.5")]
+    # 0.3 Nm: at 0.5 the press at an identified point escalates the fourth contact to a reaction and its hold
+    # ends the detections after four (the count this test needs is more than six)
+    low = [a for j in range(1, 8) for a in ("--set", f"contact_nominal_Nm_j{j}=0.3", "--set", f"contact_accel_Nm_j{j}=0.3")]
     base = ["run", "free_motion", "--out", "", "--duration", "1.5", *low]
     doc = json.loads(hil(*base, "--json").stdout)
     n = len(doc["detections"])

@@ -74,6 +74,41 @@ def test_a_point_force_on_a_link_surface_is_found_on_that_link_at_that_point():
     assert right >= 0.95 * cases, (right, cases)
 
 
+def test_the_force_along_the_identified_direction_is_pinocchio_s_point_force_to_rounding():
+    """kernels.point_force_along (the escalation's press at the identified point): for r = J_p^T (f d) from
+    Pinocchio, plus any torque orthogonal to J_p^T d, it returns f; a point on a joint's axis with d along
+    that axis moves nothing (|a| = 0) and gives 0, not a division by zero."""
+    robot = load_builtin("lwr7")
+    model = robot.model
+    fm = rbd.FlatModel.from_pinocchio(model)
+    work, J = rbd.Work(7), np.zeros((3, 7))
+    rng = np.random.default_rng(11)
+    exact = 0
+    for _ in range(200):
+        q = rng.uniform(model.lowerPositionLimit, model.upperPositionLimit)
+        link = int(rng.integers(1, 8))
+        point = rng.uniform(-0.1, 0.1, 3)
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        f = float(rng.uniform(-80.0, 80.0))
+        a, _ = _pinocchio_torque(model, q, link, point, d)
+        other = rng.normal(size=7)
+        other -= (other @ a) / (a @ a) * a  # no component along a
+        r = f * a + other
+        got = kernels.point_force_along(fm.mi, fm.mf, q, r, link - 1, point, d, *work.arrays[:3], J)
+        if a @ a <= 1e-6:  # a newton there moves less than 1 mm of lever: no evidence, by definition 0
+            assert got == 0.0
+            continue
+        assert got == pytest.approx(f, rel=1e-9, abs=1e-12 / float(a @ a)), (link, a)
+        exact += 1
+    assert exact >= 190
+    # joint 1's axis is the base z: a point on it, pushed along it, turns no joint
+    _, R = _pinocchio_torque(model, np.zeros(7), 1, np.zeros(3), np.zeros(3))
+    axis = R @ np.array([0.0, 0.0, 1.0])
+    assert kernels.point_force_along(fm.mi, fm.mf, np.zeros(7), np.ones(7), 0, np.zeros(3), axis,
+                                     *work.arrays[:3], J) == 0.0
+
+
 def test_a_force_that_would_pull_is_not_fitted_and_a_receding_side_is_not_a_contact():
     robot = load_builtin("lwr7")
     model, sm = robot.model, surfaces.sample(robot.surfaces)
