@@ -12,6 +12,8 @@ data ended, so a tool can report both what was read and where it stopped.
 """
 from __future__ import annotations
 
+import atexit
+
 import base64
 import binascii
 import json
@@ -82,6 +84,9 @@ class McapCanWriter(MessageWriter):
         self._ch = self._w.register_channel(topic=CAN_TOPIC, message_encoding="json", schema_id=sid)
         self._seq = 0
         self._stopped = False
+        # python-can's logger stops the bus before the writer, in a finally: a bus whose shutdown raises (a
+        # remote bus at Ctrl-C) would leave the file without its last chunk and footer; at exit it is finished
+        atexit.register(self.stop)
 
     def on_message_received(self, msg: can.Message) -> None:
         t = int(round(msg.timestamp * 1e9))
@@ -94,6 +99,7 @@ class McapCanWriter(MessageWriter):
     def stop(self) -> None:
         if not self._stopped:
             self._stopped = True
+            atexit.unregister(self.stop)
             self._w.finish()
             if self._own:
                 self.file.close()

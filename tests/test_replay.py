@@ -17,6 +17,7 @@ from netutil import free_port, wait_for_port
 from host_tools.cli import main as jointctl_main
 from hil_sim import scenario
 from hil_sim.loop import firmware_config
+from host_tools.mcap_io import McapLogError
 from host_tools.replay import classify, read_log, schedule
 from hil_sim.rerun import rerun
 from joint_firmware.core import Firmware
@@ -73,18 +74,35 @@ def test_python_can_logger_writes_mcap_from_a_live_bus(tmp_path):
         assert wait_for_port(port), "hil-sim serve did not start"
         out = tmp_path / "live.mcap"
         logger = subprocess.Popen([PY, "-m", "can.logger", "-i", "remote", "-c", f"ws://127.0.0.1:{port}/",
-                                   "-f", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                   "-f", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         time.sleep(4)
         logger.send_signal(signal.SIGINT)
-        logger.wait(30)
+        _, err = logger.communicate(timeout=30)
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(30)
-    frames = list(can.LogReader(str(out)))
-    assert len(frames) > 50
+    try:
+        frames = list(can.LogReader(str(out)))  # the whole file: a truncated one raises McapLogError
+    except McapLogError as e:
+        pytest.fail(f"{e}; can.logger exit {logger.returncode}, stderr: {err[-2000:]}")
+    assert len(frames) > 50, err
     db = cantools.database.load_file(str(protocol.DBC_PATH))
     assert any("MOTOR_COUNTS" in db.decode_message(m.arbitration_id, m.data) for m in frames
                if m.arbitration_id == 0x111)
+
+
+def test_an_mcap_writer_never_stopped_is_finished_at_exit(tmp_path):
+    """python-can's logger stops the bus before the writer: a process that dies of an exception in between
+    (never calling stop) still leaves a complete file, every frame readable."""
+    out = tmp_path / "x.mcap"
+    code = (f"import can\nw = can.Logger({str(out)!r})\n"
+            "for k in range(5000):\n"
+            "    w(can.Message(timestamp=k * 1e-3, arbitration_id=0x111, is_extended_id=False, data=bytes([k % 256] * 8)))\n"
+            "raise RuntimeError('the bus would not shut down')\n")
+    p = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=60, env=ENV)
+    assert p.returncode == 1 and "the bus would not shut down" in p.stderr
+    frames = list(can.LogReader(str(out)))  # a file without its footer would raise McapLogError here
+    assert [m.data[0] for m in frames] == [k % 256 for k in range(5000)]
 
 
 def test_offline_rerun_of_a_hil_sim_log_is_bit_identical(run_logs, tmp_path):
