@@ -158,9 +158,13 @@ class RecorderProcess:
     def _add(self, item: tuple) -> None:
         self._batch.append(item)
         if len(self._batch) >= _BATCH_ITEMS:
-            self._flush()
+            self.flush()
 
-    def _flush(self) -> None:
+    def flush(self) -> None:
+        """Hand over what is batched. A paced loop calls it every tick: a full batch (256 items, about 80
+        ticks of hand_impact) took 0.8 to 1.2 ms to pickle and write, which overran the tick it fell in;
+        one tick's items take about 50 us (serve hand_impact recording under --rt-priority, 20 s, three
+        interleaved pairs: 17, 52, 686 overruns against 217, 834, 921 with whole batches)."""
         if self._batch:
             try:
                 self._conn.send(self._batch)
@@ -198,7 +202,7 @@ class RecorderProcess:
             return
         self.closed = True
         atexit.unregister(self._close_at_exit)
-        self._flush()
+        self.flush()
         try:
             self._conn.send(None)
         except (BrokenPipeError, ConnectionResetError):

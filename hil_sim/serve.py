@@ -409,6 +409,7 @@ def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realt
     else:
         loop.bus.add_tap(shared.publish)
     flush = getattr(shared, "flush", None)  # a server process takes each tick's frames in one batch
+    handover = getattr(recorder, "flush", None)  # so does the recorder's process
     if recorder is not None:
         if rows:
             loop.bus.add_row_tap(recorder.frame_rows)
@@ -431,6 +432,8 @@ def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realt
         loop.tick()
         if recorder is not None:
             recorder.truth(loop.t_s, loop.plant.tau_ext_Nm, list(loop.plant.truth.values()), loop.plant.q)
+            if handover is not None:
+                handover()  # this tick's share, not a whole batch in one tick
         if flush is not None:
             flush()
         end = time.monotonic()
