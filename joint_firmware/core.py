@@ -894,8 +894,8 @@ class Firmware:
         pushed with 30 N to the end of the run). The episode is counted from the first tick a move drove
         the arm while a contact was seen, and it survives the move's end and the deceleration's raised
         thresholds (a press above the constant-velocity contact thresholds before, during and after the
-        deceleration is one press), until every residual has stayed below those thresholds for
-        contact_escalation_s. A contact
+        deceleration is one press), until every residual has stayed below those thresholds, and no press
+        has shown at the episode's identified point (_pressed_at_point), for contact_escalation_s. A contact
         while the arm stands still (someone leaning on it) is never driven: it stays a contact."""
         esc = self.pv["contact_escalation_s"]
         pressing = self.contact_flag
