@@ -54,15 +54,15 @@ def test_a_hand_met_on_the_distal_links_ends_in_a_reaction(link, offset_m, speed
 PROXIMAL_REACTION_BOUND_S = 0.3  # measured 2026-12-17: 0.256 and 0.257 s from onset (links 3, 4, 6; seeds 1 to 3 alike)
 
 
-@pytest.mark.parametrize("link, speed", [(3, 0.3), (4, 0.3), (6, 0.3)])
-def test_a_hand_pressed_by_a_proximal_link_ends_in_a_reaction_by_escalation(link, speed):
+@pytest.mark.parametrize("link, speed, seed", [(3, 0.3, 1), (4, 0.3, 1), (6, 0.3, 1), (3, 0.3, 2), (4, 0.3, 2)])
+def test_a_hand_pressed_by_a_proximal_link_ends_in_a_reaction_by_escalation(link, speed, seed):
     """The press after such an impact stays under the joint thresholds (the elbow's, link 4's frame origin,
     16 N: r = [2.3, 2.2, 1.2] Nm on joints 1 to 3, against contact thresholds of 3.5, 5 and 4.5 Nm, and
     within what model error alone gives there): the impact itself is declared a contact for a few ms,
     identified, and the force the residual implies at the identified point along the identified force
     (contact_point_force_N, 10 N) keeps the driven episode pressing, so that contact_escalation_s (0.25 s)
     after the first driven contact it escalates to a reaction."""
-    res = hand_impact(link, [0.0, 0.0, 0.0], speed)
+    res = hand_impact(link, [0.0, 0.0, 0.0], speed, seed)
     (c,) = res.contacts
     assert c.speed_at_onset_m_s == pytest.approx(speed, rel=0.1)
     reactions = [t for t, s in res.reflex if s == "REACTION" and t >= c.onset_s]
