@@ -149,7 +149,7 @@ def firmware_figures() -> list[tuple[str, float, float]]:
         p0, p1 = int(sm.start[link - 1]), int(sm.start[link])
 
         def id_kernel():
-            fk.identify_link(fm.mi, fm.mf, q, dq, r_id, link - 1, sm.pts, sm.nrm, p0, p1, 0.5, *w.arrays[:3], Jb, best)
+            fk.identify_link(fm.mi, fm.mf, q, dq, r_id, link - 1, sm.pts, sm.nrm, p0, p1, 0.5, 0.0, *w.arrays[:3], Jb, best)
 
         def id_pin():
             pin.forwardKinematics(model, data, q)

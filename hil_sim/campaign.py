@@ -271,7 +271,8 @@ def _measure(sc) -> dict:
 def _identification(sc, res, c) -> dict:
     """The firmware's identification of the body contact against the truth: the link, whether the candidate set
     holds the true link, the contact point's distance from the true one (in the link's frame, when the link is
-    right) and the force magnitude against the true force at the instant of the residual it fitted."""
+    right) and the force magnitude against the true force at the instant the firmware says its force
+    describes (identified_at_s: TELEM_CONTACT's AGE, docs/FIRMWARE.md)."""
     out = dict.fromkeys(("identified_link", "identified_ok", "candidates_ok", "candidate_links", "point_error_m",
                          "force_id_N", "force_true_N", "force_error_rel"))
     ident = [d for d in res.detections if "identified_link" in d and c is not None and c.onset_s is not None
@@ -286,7 +287,7 @@ def _identification(sc, res, c) -> dict:
     if out["identified_ok"] and obs is not None:
         out["point_error_m"] = float(np.linalg.norm(np.asarray(d["contact_point_m"]) - np.asarray(obs.point.offset_m)))
     forces = res.series.get("force", {}).get(c.name)
-    k = int(round(d["identified_at_s"] / sc.dt_s)) - 1  # the force at the instant the fitted residual sampled
+    k = int(round(d["identified_at_s"] / sc.dt_s)) - 1  # the plant's force after tick k is at (k + 1) dt
     if forces and 0 <= k < len(forces):
         out["force_true_N"] = float(forces[k])
         if forces[k] > 0:

@@ -190,6 +190,7 @@ class RunCollector:
         self.ev_id = protocol.codec("TELEM_EVENT").frame_id
         self.ct_id, self.cf_id = protocol.codec("TELEM_CONTACT").frame_id, protocol.codec("TELEM_CONTACT_FORCE").frame_id
         self._contact: dict | None = None  # TELEM_CONTACT waiting for its TELEM_CONTACT_FORCE
+        self._contact_sent_s = 0.0  # when that TELEM_CONTACT was sent
         self.tj = {protocol.joint_frame("TELEM_JOINT", j).frame_id: j - 1 for j in range(1, sc.robot.n + 1)}
         self.ts_id = protocol.codec("TELEM_STATE").frame_id
         result.series = {"t_r": [], "r": [], "t_state": [], "state": [], "t_f": [], "force": [], "accel": []}
@@ -228,17 +229,19 @@ class RunCollector:
                 self._contact = {"identified_link": v["LINK"],
                                  "candidate_links": [k + 1 for k in range(7) if v["CANDIDATES"] >> k & 1],
                                  "contact_point_m": [round(v[f"POINT_{a}"], 4) for a in "XYZ"],
+                                 # the instant its force describes (docs/FIRMWARE.md); sent in tick `tick`
                                  "identified_at_s": round((tick - v["AGE"]) * self.sc.dt_s, 6)}
+                self._contact_sent_s = tick * self.sc.dt_s
             elif fid == self.cf_id and self._contact is not None:
                 v = protocol.codec_for_id(fid).decode(msg.data)
                 force = [round(v[f"FORCE_{a}"], 1) for a in "XYZ"]
                 ident = dict(self._contact, force_N=force, force_norm_N=round(float(np.linalg.norm(force)), 1),
                              misfit_Nm=round(v["MISFIT"], 2))
                 self._contact = None
-                # the episode's first detection: the first after the last one identified, at or before the fit
+                # the episode's first detection: the first after the last one identified, before the fit was sent
                 done = max((i for i, d in enumerate(res.detections) if "identified_link" in d), default=-1)
                 for d in res.detections[done + 1:]:
-                    if d["t_s"] <= ident["identified_at_s"]:
+                    if d["t_s"] <= self._contact_sent_s:
                         d.update(ident)
                         break
             elif fid in self.tj:

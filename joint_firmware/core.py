@@ -97,6 +97,10 @@ class Firmware:
         self._id_work, self._id_J, self._id_best = rbd.Work(n), np.zeros((3, n)), np.zeros((n, kernels.ID_COLS))
         self._id_phase, self._id_end_tick, self._id_link = ID_IDLE, 0, 0
         self._id_r, self._id_q, self._id_dq, self._id_r_tick = np.zeros(n), np.zeros(n), np.zeros(n), 0
+        # the residuals around the fitted sample (kernels.RS_*: the observer's history, then the ticks after),
+        # for the force's lag-free estimate (kernels.contact_force)
+        self._id_rs, self._id_rows, self._id_force = np.zeros((kernels.RS_ROWS, n)), 0, np.zeros(3)
+        self._id_force_tick = 0  # the instant the identified force describes
         self.identification: dict | None = None  # the last one: see _identified
         self._retract = None  # RETRACT's plan: (start tick, q0, q1, duration)
         self.wrench = np.zeros(8)
@@ -559,29 +563,46 @@ class Firmware:
         self._id_phase = ID_WINDOW
         self._press = None  # a new episode's identification replaces the last one's point
         self._id_end_tick = self.tick + max(1, int(round(self.pv["ident_window_ms"] * 1e-3 / self.dt)))
+        self._id_dq[:] = self.dq  # the rates the contact began with (the reaction changes them next)
+        self._id_sample()
+
+    def _id_sample(self) -> None:
+        """This tick's residual is the one to fit: it, its pose, and the residuals before it (the observer's
+        history, oldest first)."""
         self._id_r[:] = self.r
         self._id_q[:] = self.q
-        self._id_dq[:] = self.dq  # the rates the contact began with (the reaction changes them next)
         self._id_r_tick = self.tick
+        hist = self.observer.st[kernels.ST_HIST:kernels.ST_HIST + kernels.HIST_TICKS]
+        self._id_rs[:kernels.RS_BEFORE] = hist[::-1]
+        self._id_rs[kernels.RS_BEFORE] = self.r
+        self._id_rows = kernels.RS_BEFORE + 1
 
     def _identify_tick(self) -> None:
         """Keep the window's residual of largest norm (and the pose it came with); after the window, fit one
-        link a tick (bounded work: that link's surface points), then publish."""
+        link a tick (bounded work: that link's surface points), then publish. Each tick's residual after the
+        sample's is kept too, up to RS_AFTER of them (a tick without sensing ends that: the ticks must follow
+        each other)."""
+        if self._id_phase == ID_WINDOW and float(self.r @ self.r) > float(self._id_r @ self._id_r):
+            self._id_sample()
+        elif self._id_rows < kernels.RS_ROWS and self.tick == self._id_r_tick + self._id_rows - kernels.RS_BEFORE:
+            self._id_rs[self._id_rows] = self.r
+            self._id_rows += 1
         if self._id_phase == ID_WINDOW:
-            if float(self.r @ self.r) > float(self._id_r @ self._id_r):
-                self._id_r[:] = self.r
-                self._id_q[:] = self.q
-                self._id_r_tick = self.tick
             if self.tick >= self._id_end_tick:
                 self._id_phase, self._id_link = ID_SEARCH, 0
         elif self._id_phase == ID_SEARCH:
             k, fm, st = self._id_link, self.observer.flat, self._id_start
             kernels.identify_link(fm.mi, fm.mf, self._id_q, self._id_dq, self._id_r, k, self._id_pts, self._id_nrm, int(st[k]),
-                                  int(st[k + 1]), self.pv["ident_mu"], *self._id_work.arrays[:3], self._id_J,
+                                  int(st[k + 1]), self.pv["ident_mu"], self._id_lam(), *self._id_work.arrays[:3], self._id_J,
                                   self._id_best[k])
             self._id_link = k + 1
             if self._id_link == self.n:
                 self._identified()
+
+    def _id_lam(self) -> float:
+        """identify_link's prior, (sigma_r / sigma_F)^2 in m^2: ident_tol_Nm against ident_force_prior_N."""
+        f = self.pv["ident_force_prior_N"]
+        return (self.pv["ident_tol_Nm"] / f) ** 2 if f > 0.0 else 0.0
 
     def _identified(self) -> None:
         """The links whose best fit explains r to within the tolerance are the candidates; the most likely is
@@ -596,19 +617,34 @@ class Firmware:
         point = self._id_pts[row].copy() if row >= 0 else np.zeros(3)
         mask = sum(1 << c for c in cand)
         link = k + 1 if row >= 0 else 0  # 0: no surface point of any link could have met the body
+        norm = float(np.linalg.norm(force))
+        direction = force / norm if link and 0.0 < norm < math.inf else None
+        # the fit's force is that of the lagged residual (K_O's 10 ms: a short impact's force has halved by the
+        # residual's peak); it is scaled by what the lag hid along its direction (kernels.contact_force: the
+        # lag-free force over the lagged one, each along the direction at the point, whose lever's size
+        # cancels), and placed at the instant the lag-free estimate describes. Not scaled (the fit's own, at its
+        # sample): a point that moves no joint, a sample whose force along the direction does not push
+        self._id_force_tick = self._id_r_tick
+        if direction is not None:
+            fm, out = self.observer.flat, self._id_force
+            gamma = 1.0 - np.exp(-self.observer.k * self.dt)
+            kernels.contact_force(fm.mi, fm.mf, self._id_q, self._id_rs, self._id_rows, gamma, k, point, direction,
+                                  *self._id_work.arrays[:3], self._id_J, out)
+            if out[1] >= 0.0 and out[0] > 0.0 and out[2] > 0.0:
+                force = force * (out[0] / out[2])
+                self._id_force_tick = self._id_r_tick + int(out[1]) - kernels.RS_BEFORE - kernels.FORCE_LAG_TICKS
         # into the frames' ranges (a force fitted near a joint axis can be large; nothing here may raise)
         point = np.clip(np.nan_to_num(point), -3.2768, 3.2766)
         force = np.clip(np.nan_to_num(force), -3276.8, 3276.7)
         self.identification = {
             "tick": self.tick, "r_tick": self._id_r_tick, "link": link, "point_m": point.tolist(), "force_N": force.tolist(),
             "force_norm_N": float(np.linalg.norm(force)), "misfit_Nm": float(misfit[k]),
-            "candidates": [c + 1 for c in cand]}
+            "force_tick": self._id_force_tick, "candidates": [c + 1 for c in cand]}
         self._id_frames = (link, mask, point, force, float(np.clip(np.nan_to_num(misfit[k], nan=655.35), 0.0, 655.35)))
         # a press at the point is looked for only where a point force explains r (some link within the
         # tolerance): a torque no point on the arm explains (a joint's own, the fit's 232 N at a 3 cm lever
         # measured) would turn the residual's noise into tens of newtons there
-        norm = float(np.linalg.norm(force))
-        self._press = (k, point, force / norm) if link and norm > 0.0 and cand else None
+        self._press = (k, point, direction) if direction is not None and cand else None
         self._id_phase = ID_DONE
         self.events.append((self.tick, "identified", link, mask))
         self.event_tx.extend(self._contact_frames(repeat=False))
@@ -618,7 +654,7 @@ class Firmware:
         link, mask, point, force, misfit = self._id_frames
         return [self._msg(self.telem_contact, self._encode(self.telem_contact, {
                     "LINK": link, "CANDIDATES": mask, "POINT_X": point[0], "POINT_Y": point[1], "POINT_Z": point[2],
-                    "AGE": min(127, self.tick - self._id_r_tick), "REPEAT": int(repeat)})),
+                    "AGE": min(127, max(0, self.tick - self._id_force_tick)), "REPEAT": int(repeat)})),
                 self._msg(self.telem_contact_force, self._encode(self.telem_contact_force, {
                     "FORCE_X": force[0], "FORCE_Y": force[1], "FORCE_Z": force[2], "MISFIT": misfit}))]
 

@@ -85,9 +85,11 @@ def estimator_predict(F, x, out):
         out[c] = F[0, 0] * x[0, c] + F[0, 1] * x[1, c] + F[0, 2] * x[2, c]
 
 
-# st: the observer's state rows
-ST_P0, ST_S, ST_R, ST_G, ST_U = range(5)
-ST_ROWS = 5
+# st: the observer's state rows; ST_HIST to ST_HIST + HIST_TICKS - 1: r one to HIST_TICKS ticks ago, which
+# the identification's force estimate (contact_force) looks back on
+ST_P0, ST_S, ST_R, ST_G, ST_U, ST_HIST = range(6)
+HIST_TICKS = 7
+ST_ROWS = ST_HIST + HIST_TICKS
 # fric: the observer's link-friction model rows (viscous Nm s/rad, Coulomb Nm, smoothing rad/s)
 FR_V, FR_C, FR_VS = range(3)
 
@@ -119,6 +121,8 @@ def observer_reset(mi, mf, grav, q, dq, tau_J, fric, fr, vec, mat, M, st, ctq):
         st[ST_S, i] = 0.0
         st[ST_R, i] = 0.0
         st[ST_U, i] = ctq[i]
+        for h in range(HIST_TICKS):
+            st[ST_HIST + h, i] = 0.0
 
 
 @njit
@@ -128,10 +132,14 @@ def observer_step(mi, mf, grav, k_obs, fric, dt_s, q, dq, tau_J, fr, vec, mat, M
         r_k = K_d (M(q_k) q'_k - p0 - S_k),              K_d = (1 - exp(-K_O dt)) / dt
     The trapezoid keeps the integral of an elastic joint's ringing tau_J (a 100 Hz mode is 0.6 rad a
     tick at 1 kHz) exact to 3 %; K_d puts the discrete pole at exp(-K_O dt), so that r's response to a
-    torque step is the sampled K_O / (s + K_O). Updates st (p0, S, r, g, u) and M; ctq is scratch."""
+    torque step is the sampled K_O / (s + K_O). Updates st (p0, S, r, g, u, r's history) and M; ctq is
+    scratch."""
     n = q.shape[0]
     _observer_terms(mi, mf, grav, q, dq, tau_J, fric, fr, vec, mat, M, st, ctq)
     for i in range(n):
+        for h in range(HIST_TICKS - 1, 0, -1):
+            st[ST_HIST + h, i] = st[ST_HIST + h - 1, i]
+        st[ST_HIST, i] = st[ST_R, i]
         p = 0.0
         for k in range(n):
             p += M[i, k] * dq[k]
@@ -772,10 +780,9 @@ ID_APPROACH_M_S = 0.01  # a surface point receding faster than this when the con
 
 
 @njit
-def point_force_along(mi, mf, q, r, body, point, direction, fr, vec, mat, J):
-    """The force along the world direction `direction` (a unit vector) at `point` of `body` (0-based; in its
-    joint frame) that explains r best: (a . r) / (a . a) with a = J_p^T direction, the torques a newton there
-    makes. 0 where a newton there moves no joint (|a| < 1 mm): no torque, no evidence."""
+def _lever(mi, mf, q, body, point, direction, fr, vec, mat, J):
+    """a = J_p^T direction at `point` of `body` (0-based; in its joint frame), the torques a newton along the
+    world `direction` there makes, left in J's first row; returns a . a."""
     rbd.placements(mi, mf, q, fr, vec, mat)
     R = fr[body]
     lx, ly, lz = point[0], point[1], point[2]
@@ -783,24 +790,91 @@ def point_force_along(mi, mf, q, r, body, point, direction, fr, vec, mat, J):
     py = R[10] + R[3] * lx + R[4] * ly + R[5] * lz
     pz = R[11] + R[6] * lx + R[7] * ly + R[8] * lz
     rbd.point_jacobian(mi, vec, body, px, py, pz, J)
-    num = 0.0
     den = 0.0
     for c in range(q.shape[0]):
         a = J[0, c] * direction[0] + J[1, c] * direction[1] + J[2, c] * direction[2]
-        num += a * r[c]
+        J[0, c] = a  # column c is done with: its first row keeps a
         den += a * a
-    return num / den if den > 1e-6 else 0.0
+    return den
 
 
 @njit
-def identify_link(mi, mf, q, dq, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J, best):
+def point_force_along(mi, mf, q, r, body, point, direction, fr, vec, mat, J):
+    """The force along the world direction `direction` (a unit vector) at `point` of `body` (0-based; in its
+    joint frame) that explains r best: (a . r) / (a . a) with a = J_p^T direction, the torques a newton there
+    makes. 0 where a newton there moves no joint (|a| < 1 mm): no torque, no evidence."""
+    den = _lever(mi, mf, q, body, point, direction, fr, vec, mat, J)
+    num = 0.0
+    for c in range(q.shape[0]):
+        num += J[0, c] * r[c]
+    return num / den if den > 1e-6 else 0.0
+
+
+# contact_force: the residuals it looks at, r of the fitted sample's tick s from s - RS_BEFORE to s + RS_AFTER
+# (rows 0 to RS_ROWS - 1); the force is a FORCE_SPAN-tick mean, centred FORCE_LOOKBACK to 0 ticks before s
+RS_BEFORE, RS_AFTER = HIST_TICKS, 2
+RS_ROWS = RS_BEFORE + 1 + RS_AFTER
+FORCE_SPAN, FORCE_LOOKBACK = 5, 4
+# the instant a FORCE_SPAN mean centred on tick c describes: c - FORCE_LAG_TICKS (tick c's sample is of the
+# plant at tick c's SYNC; its momentum change is over the tick before, and the rate estimate lags it by
+# about half a tick more; measured: the residual's one-tick prediction fits the true external torque best
+# 2.0 to 2.25 ticks before the residual's plant tick, tests/test_identification.py)
+FORCE_LAG_TICKS = 1
+
+
+@njit
+def contact_force(mi, mf, q, rs, rows, gamma, body, point, direction, fr, vec, mat, J, out):
+    """How much of the identified contact's force the observer's lag hid, along `direction` at `point` of
+    `body`: the discrete observer r_k = r_k-1 + gamma (tau_k - r_k-1) (gamma = K_d dt per joint) inverted over
+    FORCE_SPAN ticks gives the mean external torque over them exactly,
+        mean tau = (sum of r_c-3 .. r_c+1 + (r_c+2 - r_c-3) / gamma) / FORCE_SPAN,
+    without differencing single ticks (the residual's noise over one tick, divided by gamma, is tens of
+    newtons at a distal point). rs: the residuals around the fitted sample (RS_* rows, the first `rows` of
+    them valid). Of the centres FORCE_LOOKBACK to 0 ticks before the sample whose span is in rs, the one
+    whose mean torque implies the largest force along `direction` at the point, (a . tau) / (a . a).
+    out <- [that force N, centre's row in rs, the same for the fitted sample's residual itself];
+    [0, -1, 0] when no centre's span is there or the point moves no joint."""
+    out[0], out[1], out[2] = 0.0, -1.0, 0.0
+    den = _lever(mi, mf, q, body, point, direction, fr, vec, mat, J)
+    if den <= 1e-6:
+        return
+    n = q.shape[0]
+    num = 0.0
+    for j in range(n):
+        num += J[0, j] * rs[RS_BEFORE, j]
+    out[2] = num / den
+    half = FORCE_SPAN // 2
+    first = True
+    for c in range(RS_BEFORE - FORCE_LOOKBACK, RS_BEFORE + 1):
+        if c + half >= rows:
+            break
+        num = 0.0
+        for j in range(n):
+            s = 0.0
+            for k in range(c - half - 1, c + half):
+                s += rs[k, j]
+            tau = (s + (rs[c + half, j] - rs[c - half - 1, j]) / gamma[j]) / FORCE_SPAN
+            num += J[0, j] * tau
+        f = num / den
+        if first or f > out[0]:
+            out[0], out[1] = f, float(c)
+            first = False
+
+
+@njit
+def identify_link(mi, mf, q, dq, r, body, pts, nrm, p0, p1, mu, lam, fr, vec, mat, J, best):
     """Over the surface points p0:p1 of `body` (0-based; joint-frame points and outward normals), the point
     force F that best explains r = J_p^T F in least squares, F pushing into the surface within the friction
     cone |F_t| <= mu F_n (the unconstrained optimum projected on the cone: along the normal alone when it
     pulls). A point whose surface moved away from what it would have met (its velocity at dq, the link rates
     when the contact began, along the outward normal below -ID_APPROACH_M_S) is no contact point: on a moving
     arm this tells the side that met the body from the far side a force's line of action also crosses.
-    best <- the smallest misfit |r - J_p^T F|, its point and F. Bounded work: p1 - p0 points, each a
+    lam (m^2): a prior on the force's size, (sigma_r / sigma_F)^2: each point's F minimises |r - J_p^T F|^2 +
+    lam |F|^2, and the point taken is the one where that is least (the most likely point force, a Gaussian
+    prior of scale sigma_F on F and residual noise sigma_r). On a link that moves fewer joints than a point
+    force has unknowns, a whole family of points explains r exactly, down to points near a joint axis that
+    need kilonewtons; the prior takes the one needing the least force. lam = 0: least squares alone.
+    best <- that point's misfit |r - J_p^T F|, the point and F. Bounded work: p1 - p0 points, each a
     3-column Jacobian, a 3x3 solve and an n-vector misfit."""
     rbd.placements(mi, mf, q, fr, vec, mat)
     n = q.shape[0]
@@ -808,6 +882,7 @@ def identify_link(mi, mf, q, dq, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J,
     best[ID_MISFIT] = np.inf
     best[ID_POINT] = -1.0
     best[ID_FX], best[ID_FY], best[ID_FZ] = 0.0, 0.0, 0.0  # no point taken: no force
+    best_score = np.inf
     for i in range(p0, p1):
         lx, ly, lz = pts[i, 0], pts[i, 1], pts[i, 2]
         px = R[9] + R[0] * lx + R[1] * ly + R[2] * lz
@@ -824,7 +899,7 @@ def identify_link(mi, mf, q, dq, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J,
             approach -= (J[0, c] * dx + J[1, c] * dy + J[2, c] * dz) * dq[c]
         if approach < -ID_APPROACH_M_S:
             continue
-        # normal equations (J J^T + eps) F = J r, solved by Cramer's rule (3x3)
+        # normal equations (J J^T + lam + eps) F = J r, solved by Cramer's rule (3x3)
         a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
         for c in range(n):
             j0, j1, j2 = J[0, c], J[1, c], J[2, c]
@@ -837,7 +912,7 @@ def identify_link(mi, mf, q, dq, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J,
             b0 += j0 * r[c]
             b1 += j1 * r[c]
             b2 += j2 * r[c]
-        eps = 1e-9 * (a00 + a11 + a22) + 1e-12
+        eps = 1e-9 * (a00 + a11 + a22) + 1e-12 + lam
         a00 += eps
         a11 += eps
         a22 += eps
@@ -866,7 +941,8 @@ def identify_link(mi, mf, q, dq, r, body, pts, nrm, p0, p1, mu, fr, vec, mat, J,
         for c in range(n):
             e = r[c] - (J[0, c] * fx + J[1, c] * fy + J[2, c] * fz)
             err += e * e
-        err = math.sqrt(err)
-        if err < best[ID_MISFIT]:
-            best[ID_MISFIT], best[ID_POINT] = err, float(i)
+        score = err + lam * (fx * fx + fy * fy + fz * fz)
+        if score < best_score:
+            best_score = score
+            best[ID_MISFIT], best[ID_POINT] = math.sqrt(err), float(i)
             best[ID_FX], best[ID_FY], best[ID_FZ] = fx, fy, fz

@@ -150,6 +150,10 @@ _p("ident_tol_Nm", 0x0208, "Nm", 1.0, 0.0, 50.0, NO,
    "ident_tol_fraction of |r| if larger (the model's and the sensing's error).")
 _p("ident_tol_fraction", 0x0209, "", 0.15, 0.0, 1.0, NO,
    "Identification: the candidate tolerance relative to |r| (see ident_tol_Nm).")
+_p("ident_force_prior_N", 0x020A, "N", 150.0, 0.0, 5000.0, NO,
+   "Identification: the scale of the contact forces expected (a Gaussian prior on the fitted force, against "
+   "ident_tol_Nm's residual error): of the points that explain r about equally, the one needing the least "
+   "force is taken; 0: least squares alone.")
 
 # --- reaction
 _p("reflex_strategy", 0x0210, "", int(Strategy.REFLEX), 0, max(Strategy), Write.ALWAYS,

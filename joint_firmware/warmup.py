@@ -42,8 +42,10 @@ def warm_firmware() -> None:
     # first call in a served loop loads it from the cache at the impact, a 7.5 ms tick measured)
     st = fw._id_start
     kernels.identify_link(fm.mi, fm.mf, fw._id_q, fw._id_dq, fw._id_r, 0, fw._id_pts, fw._id_nrm, int(st[0]),
-                          int(st[1]), fw.pv["ident_mu"], *fw._id_work.arrays[:3], fw._id_J, fw._id_best[0])
+                          int(st[1]), fw.pv["ident_mu"], fw._id_lam(), *fw._id_work.arrays[:3], fw._id_J, fw._id_best[0])
     kernels.point_force_along(fm.mi, fm.mf, fw.q, fw.r, 0, np.zeros(3), np.ones(3), *fw._id_work.arrays[:3], fw._id_J)
+    kernels.contact_force(fm.mi, fm.mf, fw._id_q, fw._id_rs, fw._id_rows, np.ones(n), 0, np.zeros(3), np.ones(3),
+                          *fw._id_work.arrays[:3], fw._id_J, fw._id_force)
     from .iso15066 import REGIONS
     next(iter(REGIONS.values())).permissible_speed_m_s(5.0)  # a contact's onset (the run's collector, PFL)
     kernels.limit_torque(np.zeros(n), np.zeros(n), np.ones(n), np.ones(n), 0.001, True, False, np.zeros(n))

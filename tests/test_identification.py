@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -41,7 +42,7 @@ def _identify(model, sm, q, dq, r):
     n = model.nv
     work, J, best = rbd.Work(n), np.zeros((3, n)), np.zeros((n, kernels.ID_COLS))
     for k in range(n):
-        kernels.identify_link(fm.mi, fm.mf, q, dq, r, k, sm.pts, sm.nrm, int(sm.start[k]), int(sm.start[k + 1]), MU,
+        kernels.identify_link(fm.mi, fm.mf, q, dq, r, k, sm.pts, sm.nrm, int(sm.start[k]), int(sm.start[k + 1]), MU, 0.0,
                               *work.arrays[:3], J, best[k])
     return best
 
@@ -109,6 +110,45 @@ def test_the_force_along_the_identified_direction_is_pinocchio_s_point_force_to_
                                      *work.arrays[:3], J) == 0.0
 
 
+def test_the_force_estimate_inverts_the_discrete_observer_over_five_ticks():
+    """kernels.contact_force: a residual made by the observer's own recursion r_k = r_k-1 + gamma (tau_k -
+    r_k-1), from tau_k = a f_k (a = J_p^T d from Pinocchio), gives back exactly the largest FORCE_SPAN-tick
+    mean of f among the centres FORCE_LOOKBACK to 0 ticks before the sample, where the residual at the sample
+    shows far less of it (the lag); with fewer ticks after the sample only the centres whose span is there
+    count; a point that moves no joint gives nothing."""
+    model = load_builtin("lwr7").model
+    fm = rbd.FlatModel.from_pinocchio(model)
+    work, J, out = rbd.Work(7), np.zeros((3, 7)), np.zeros(3)
+    q, point = np.radians([30, -45, 0, -135, 0, 90, 45]), np.array([0.04, 0.0, 0.1])
+    d = np.array([0.5, -0.866, 0.0]) / np.linalg.norm([0.5, -0.866, 0.0])
+    a, _ = _pinocchio_torque(model, q, 7, point, d)
+    gamma = 1.0 - np.exp(-np.linspace(80.0, 120.0, 7) * 0.001)
+    f = np.zeros(24)
+    f[5:14] = [20.0, 60.0, 95.0, 100.0, 80.0, 55.0, 30.0, 12.0, 4.0]  # an impact of 9 ticks (N)
+    r = np.zeros((24, 7))
+    for k in range(1, 24):
+        r[k] = r[k - 1] + gamma * (a * f[k] - r[k - 1])
+    s = int(np.argmax(np.linalg.norm(r, axis=1)))  # the sample the fit takes: the residual's peak
+    assert 10 <= s <= 14
+    rs = r[s - kernels.RS_BEFORE:s + kernels.RS_AFTER + 1]
+    half = kernels.FORCE_SPAN // 2
+    means = {c: f[c - half:c + half + 1].mean() for c in range(s - kernels.FORCE_LOOKBACK, s + 1)}
+    c = max(means, key=means.get)
+    kernels.contact_force(fm.mi, fm.mf, q, rs, kernels.RS_ROWS, gamma, 6, point, d, *work.arrays[:3], J, out)
+    assert out[0] == pytest.approx(means[c], rel=1e-9) and int(out[1]) == c - s + kernels.RS_BEFORE
+    assert out[2] == pytest.approx((a @ r[s]) / (a @ a), rel=1e-9)
+    assert means[c] > 75.0 and out[2] < 0.6 * out[0]  # the lagged residual says 60 % of it or less
+    # the two ticks after the sample not there: the centres s - 1 and s cannot be formed
+    kernels.contact_force(fm.mi, fm.mf, q, rs, kernels.RS_BEFORE + 1, gamma, 6, point, d, *work.arrays[:3], J, out)
+    early = {k: v for k, v in means.items() if k <= s - 2}
+    assert out[0] == pytest.approx(max(early.values()), rel=1e-9)
+    # joint 1's axis pushed along itself: no lever, no estimate
+    _, R = _pinocchio_torque(model, np.zeros(7), 1, np.zeros(3), np.zeros(3))
+    kernels.contact_force(fm.mi, fm.mf, np.zeros(7), rs, kernels.RS_ROWS, gamma, 0, np.zeros(3),
+                          R @ np.array([0.0, 0.0, 1.0]), *work.arrays[:3], J, out)
+    assert out.tolist() == [0.0, -1.0, 0.0]
+
+
 def test_a_force_that_would_pull_is_not_fitted_and_a_receding_side_is_not_a_contact():
     robot = load_builtin("lwr7")
     model, sm = robot.model, surfaces.sample(robot.surfaces)
@@ -120,16 +160,16 @@ def test_a_force_that_would_pull_is_not_fitted_and_a_receding_side_is_not_a_cont
     r, _ = _pinocchio_torque(model, q, link, sm.pts[i], 40.0 * outward)  # pulling the surface out
     fm = rbd.FlatModel.from_pinocchio(model)
     work, J, best = rbd.Work(7), np.zeros((3, 7)), np.zeros(kernels.ID_COLS)
-    kernels.identify_link(fm.mi, fm.mf, q, np.zeros(7), r, 6, sm.pts, sm.nrm, i, i + 1, MU, *work.arrays[:3], J, best)
+    kernels.identify_link(fm.mi, fm.mf, q, np.zeros(7), r, 6, sm.pts, sm.nrm, i, i + 1, MU, 0.0, *work.arrays[:3], J, best)
     # the point alone: no push along its normal explains a pull, so the fit there is no force at all
     assert best[kernels.ID_FX:].tolist() == [0.0, 0.0, 0.0] and best[kernels.ID_MISFIT] == pytest.approx(np.linalg.norm(r))
     # a point whose surface moves away (the link rates along its outward normal, 0.2 m/s) is skipped
     Jp, _ = _point_jacobian(model, q, link, sm.pts[i])
     dq = np.linalg.pinv(Jp) @ (-0.2 * outward)  # the point moves at 0.2 m/s against its outward normal
     r_in, _ = _pinocchio_torque(model, q, link, sm.pts[i], -40.0 * outward)
-    kernels.identify_link(fm.mi, fm.mf, q, np.zeros(7), r_in, 6, sm.pts, sm.nrm, i, i + 1, MU, *work.arrays[:3], J, best)
+    kernels.identify_link(fm.mi, fm.mf, q, np.zeros(7), r_in, 6, sm.pts, sm.nrm, i, i + 1, MU, 0.0, *work.arrays[:3], J, best)
     np.testing.assert_allclose(best[kernels.ID_FX:], -40.0 * outward, atol=1e-3)  # at rest: the push is found
-    kernels.identify_link(fm.mi, fm.mf, q, dq, r_in, 6, sm.pts, sm.nrm, i, i + 1, MU, *work.arrays[:3], J, best)
+    kernels.identify_link(fm.mi, fm.mf, q, dq, r_in, 6, sm.pts, sm.nrm, i, i + 1, MU, 0.0, *work.arrays[:3], J, best)
     assert best[kernels.ID_POINT] == -1.0 and math.isinf(best[kernels.ID_MISFIT])
     assert best[kernels.ID_FX:].tolist() == [0.0, 0.0, 0.0]  # nothing left of the call before
 
@@ -151,12 +191,55 @@ def test_the_default_impact_is_identified_on_link_7_at_its_point_with_the_body_s
     cos = f @ obs.normal / (np.linalg.norm(f) * np.linalg.norm(obs.normal))
     assert cos > math.cos(math.radians(20)), (f, obs.normal)
     assert c.onset_s <= d["identified_at_s"] <= d["t_s"] + 0.010 + 1e-9
+    # AND its magnitude within 20 % of the true force at the instant the firmware says it describes (the
+    # plant's force after tick k is at (k + 1) dt): 104 N against 101 N, where the fit of the lagged residual
+    # alone gave 44 N (measured 2026-12-17)
+    true_N = res.series["force"][obs.name][int(round(d["identified_at_s"] / sc.dt_s)) - 1]
+    assert d["force_norm_N"] == pytest.approx(true_N, rel=0.2), (d, true_N)
     # AND the recording has it once on /firmware/contact (the telemetry's repeats during the hold are not
     # recorded again), the same as the JSON
     from hil_sim.recorder import read_messages
     msgs = [json.loads(data) for topic, _, data in read_messages(tmp_path / "run.mcap") if topic == "/firmware/contact"]
     assert len(msgs) == 1 and msgs[0]["link"] == 7 and msgs[0]["candidate_links"] == [7]
     np.testing.assert_allclose(msgs[0]["force_N"], d["force_N"], atol=0.051)
+
+
+IDENT_SPEC = Path(__file__).resolve().parent.parent / "hil_sim" / "campaigns" / "identification.toml"
+
+
+def _ident_run(spec, link: int, region: str, speed: float, seed: int) -> dict:
+    """The campaign's row of that run (hil_sim.campaign.run_one: the firmware's identification against the
+    plant's truth, the force at the instant the firmware says its estimate describes)."""
+    from hil_sim.campaign import run_one
+    want = {"obstacle.1.link": str(link), "obstacle.1.region": region, "v_max_rad_s_j1": str(speed), "seed": str(seed)}
+    (i,) = [i for i in range(spec.total) if all(spec.overrides(i)[k] == v for k, v in want.items())]
+    row = run_one(spec, i)
+    assert row["error"] is None, row
+    return row
+
+
+@pytest.mark.parametrize("link, region, speed, seed", [(3, "hand", 2.0, 1), (3, "chest", 1.0, 2), (4, "hand", 2.0, 1),
+                                                       (5, "chest", 1.0, 1), (6, "hand", 1.0, 1), (7, "hand", 2.0, 1)])
+def test_the_identification_campaign_s_contacts_get_their_link_point_and_force(link, region, speed, seed):
+    """Runs of the shipped identification campaign (the short hand impacts, whose force has halved by the
+    residual's peak, and slower chest presses; docs/FIRMWARE.md has the whole campaign): the right link, among
+    the candidates, the point within 5 cm, the force within 20 % of the true force at the instant given."""
+    from hil_sim.campaign import load_spec
+    row = _ident_run(load_spec(IDENT_SPEC), link, region, speed, seed)
+    assert row["identified_ok"] and row["candidates_ok"], row
+    assert row["point_error_m"] <= 0.05 and row["force_error_rel"] <= 0.20, row
+
+
+def test_without_the_force_prior_a_link_3_contact_is_placed_where_it_would_need_twice_the_force(tmp_path):
+    """Link 3 moves 3 joints and a point force has 5 unknowns: a family of points explains the residual
+    about equally. Least squares alone (ident_force_prior_N = 0) took one 18 cm off, near an axis, needing
+    1.9 times the true force (measured 2026-12-17); the prior takes the true one (the test above)."""
+    from hil_sim.campaign import load_spec
+    text = IDENT_SPEC.read_text().replace("[set]\n", "[set]\nident_force_prior_N = 0\n")
+    assert "ident_force_prior_N = 0" in text
+    (tmp_path / "ident.toml").write_text(text)
+    row = _ident_run(load_spec(tmp_path / "ident.toml"), 3, "chest", 1.0, 2)
+    assert row["identified_ok"] and row["point_error_m"] > 0.10 and row["force_error_rel"] > 0.5, row
 
 
 def test_the_identification_is_repeated_with_the_telemetry_while_the_episode_lasts():

@@ -102,3 +102,22 @@ def test_a_model_error_shows_up_in_the_residual_but_no_external_torque_does():
     assert np.max(np.abs(rs)) > 0.2  # 5 % mass error is visible (mostly gravity on joints 2 and 4)
     _, rs_exact = _simulate(3, 0.0, 10.0, 0.3)
     assert np.max(np.abs(rs_exact)) < 0.05
+
+
+def test_the_observer_keeps_its_residual_of_the_last_ticks_for_the_force_estimate():
+    """st's history rows (kernels.ST_HIST): after each step, row h holds r of h + 1 ticks before, which the
+    identification's lag-free force estimate looks back on (kernels.contact_force); a reset clears them."""
+    from joint_firmware import kernels
+    model = load_builtin("lwr7").model
+    obs = MomentumObserver(model, np.full(7, K_O), DT)
+    rng = np.random.default_rng(5)
+    q = np.deg2rad([0, -45, 0, -135, 0, 90, 45])
+    seen = [obs.step(q, np.zeros(7), np.zeros(7))]
+    for _ in range(kernels.HIST_TICKS + 3):
+        q = q + rng.normal(0.0, 1e-3, 7)
+        seen.append(obs.step(q, rng.normal(0.0, 0.1, 7), rng.normal(0.0, 5.0, 7)))
+        assert np.abs(seen[-1]).max() > 0.0
+        for h in range(min(kernels.HIST_TICKS, len(seen) - 1)):
+            np.testing.assert_array_equal(obs.st[kernels.ST_HIST + h], seen[-2 - h])
+    obs.reset(q, np.zeros(7), np.zeros(7))
+    assert not obs.st[kernels.ST_HIST:].any()
