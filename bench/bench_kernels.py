@@ -163,6 +163,30 @@ def firmware_figures() -> list[tuple[str, float, float]]:
 
         b = interleaved({"kernel": id_kernel, "pin": id_pin}, 2000)
         id_rows.append((f"identification: one link's fit, link {link} ({p1 - p0} surface points)", b["kernel"], b["pin"]))
+    # the identified force's lag-free magnitude (once per identification, on the last link's tick): the peer
+    # takes Pinocchio's point Jacobian and numpy's 5-tick means
+    rs = np.random.default_rng(2).normal(0.0, 1.0, (fk.RS_ROWS, 7))
+    gamma, point, d, out3 = np.full(7, 1.0 - np.exp(-0.1)), sm.pts[int(sm.start[6])], np.array([0.6, -0.8, 0.0]), np.zeros(3)
+    half, c0 = fk.FORCE_SPAN // 2, fk.RS_BEFORE - fk.FORCE_LOOKBACK
+
+    def cf_kernel():
+        fk.contact_force(fm.mi, fm.mf, q, rs, fk.RS_ROWS, gamma, 6, point, d, *w.arrays[:3], Jb, out3)
+
+    def cf_pin():
+        pin.forwardKinematics(model, data, q)
+        J = pin.computeJointJacobian(model, data, q, 7)
+        R = data.oMi[7].rotation
+        Jv, Jw = R @ J[:3], R @ J[3:]
+        a = d @ (Jv - np.cross(R @ point, Jw.T).T)
+        c = np.arange(c0, fk.RS_BEFORE + 1)
+        sums = np.stack([rs[k - half - 1:k + half].sum(axis=0) for k in c])
+        tau = (sums + (rs[c + half] - rs[c - half - 1]) / gamma) / fk.FORCE_SPAN
+        return (tau @ a).max() / (a @ a)
+
+    cf_kernel()
+    assert np.isclose(cf_pin(), out3[0], rtol=1e-9), (cf_pin(), out3[0])  # the peer computes the same force
+    b = interleaved({"kernel": cf_kernel, "pin": cf_pin}, 2000)
+    id_rows.append(("identification: the force's lag-free magnitude (5 centres, link 7)", b["kernel"], b["pin"]))
     return [("observer: M, C^T q', g and the update (7 joints)", obs_best["kernel"], obs_best["pin"]),
             ("PD with gravity of the reference (7 joints)", pd_best["kernel"], pd_best["pin"]),
             ("one ABA call from Python, with external forces", aba_best["kernel"], aba_best["pin"]), *id_rows]

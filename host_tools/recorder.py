@@ -66,7 +66,7 @@ SCHEMAS = {
         "point_m": {"type": "array", "items": {"type": "number"}, "description": "in the link's joint frame"},
         "force_N": {"type": "array", "items": {"type": "number"}, "description": "base frame"},
         "force_norm_N": {"type": "number"}, "misfit_Nm": {"type": "number"},
-        "age_ticks": {"type": "integer", "description": "ticks since the residual that was fitted"}}},
+        "age_ticks": {"type": "integer", "description": "ticks since the instant the force describes"}}},
     "/sim/truth": {"type": "object", "title": "SimTruth", "properties": {
         "t_s": {"type": "number"}, "tau_ext_Nm": {"type": "array", "items": {"type": "number"}},
         "contacts": {"type": "array", "items": {"type": "object", "properties": {
