@@ -623,9 +623,10 @@ class Firmware:
         # residual's peak); it is scaled by what the lag hid along its direction (kernels.contact_force: the
         # lag-free force over the lagged one, each along the direction at the point, whose lever's size
         # cancels), and placed at the instant the lag-free estimate describes. Not scaled (the fit's own, at its
-        # sample): a point that moves no joint, a sample whose force along the direction does not push
+        # sample): a fit that explains r on no link (no candidate: its lever says nothing), a point that moves
+        # no joint, a sample whose force along the direction does not push
         self._id_force_tick = self._id_r_tick
-        if direction is not None:
+        if direction is not None and cand:
             fm, out = self.observer.flat, self._id_force
             gamma = 1.0 - np.exp(-self.observer.k * self.dt)
             kernels.contact_force(fm.mi, fm.mf, self._id_q, self._id_rs, self._id_rows, gamma, k, point, direction,
