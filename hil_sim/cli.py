@@ -287,8 +287,7 @@ def _print_summary(res, sc, console) -> None:
         p, f = d["contact_point_m"], d["force_N"]
         t.add_row("identified", f"link {d['identified_link']} (candidates {', '.join(map(str, d['candidate_links'])) or 'none'}), "
                   f"point [{p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}] m in its frame, force {d['force_norm_N']:.1f} N "
-                  f"[{f[0]:.1f}, {f[1]:.1f}, {f[2]:.1f}], fit {d['misfit_Nm']:.2f} Nm, from r at "
-                  f"{d['identified_at_s']:.4f} s")
+                  f"[{f[0]:.1f}, {f[1]:.1f}, {f[2]:.1f}] at {d['identified_at_s']:.4f} s, fit {d['misfit_Nm']:.2f} Nm")
     t.add_row("reflex states", " -> ".join(f"{s}@{ts:.3f}" for ts, s in res.reflex) or "-")
     t.add_row("faults", ", ".join(f"{f['code']} j{f['joint']}@{f['t_s']:.3f}" for f in res.faults) or "none")
     v = res.verdict()
