@@ -817,8 +817,9 @@ RS_ROWS = RS_BEFORE + 1 + RS_AFTER
 FORCE_SPAN, FORCE_LOOKBACK = 5, 4
 # the instant a FORCE_SPAN mean centred on tick c describes: c - FORCE_LAG_TICKS (tick c's sample is of the
 # plant at tick c's SYNC; its momentum change is over the tick before, and the rate estimate lags it by
-# about half a tick more; measured: the residual's one-tick prediction fits the true external torque best
-# 2.0 to 2.25 ticks before the residual's plant tick, tests/test_identification.py)
+# about half a tick more; measured on 16 runs of the identification campaign: the residual's one-tick
+# prediction fits the plant's external torque best 2.0 to 2.25 plant ticks before the residual's tick;
+# docs/FIRMWARE.md, and the campaign's force figures, which compare at that instant)
 FORCE_LAG_TICKS = 1
 
 
