@@ -27,10 +27,12 @@ FALLBACK_RADIUS_M = 0.05  # a link without primitives: a capsule of this radius 
 class Primitive:
     """kind: capsule | cylinder | sphere | box; T: placement (4x4) of the primitive in the joint frame (its
     axis z for a cylinder, the segment a -> b for a capsule); dims: (radius, length) for capsule and
-    cylinder, (radius,) for a sphere, (x, y, z) sizes for a box."""
+    cylinder, (radius,) for a sphere, (x, y, z) sizes for a box. guessed: a stand-in for geometry the
+    description does not give (a mesh-only or bare link), where a contact is not moved onto it unasked."""
     kind: str
     T: np.ndarray
     dims: tuple[float, ...]
+    guessed: bool = False
 
 
 def capsule(a_m, b_m, radius_m: float) -> Primitive:
@@ -178,7 +180,7 @@ def from_urdf(urdf_path: Path, model: pin.Model) -> tuple[list[list[Primitive]],
     moved into the joint frame of the joint that carries the link (fixed links, a hand or a tool, included);
     a link without any gets a capsule from its joint to its child joint. Returns (surfaces, source)."""
     root = ET.parse(str(urdf_path)).getroot()
-    per = [[] for _ in range(model.nv)]
+    per, unread = [[] for _ in range(model.nv)], set()
     for link in root.findall("link"):
         name = link.get("name")
         if not model.existFrame(name):
@@ -202,9 +204,13 @@ def from_urdf(urdf_path: Path, model: pin.Model) -> tuple[list[list[Primitive]],
                 per[fr.parentJoint - 1].append(Primitive("sphere", T, (float(shape.get("radius")),)))
             elif shape.tag == "box":
                 per[fr.parentJoint - 1].append(Primitive("box", T, tuple(float(v) for v in shape.get("size").split())))
-    missing = [k for k, prims in enumerate(per) if not prims]
+            else:  # a mesh: not read, so what the primitives give of this link is incomplete
+                unread.add(fr.parentJoint - 1)
+    # a link with no primitive, or with a mesh beside them (UR5's wrist 3 carries a 1 cm box for its
+    # ee_link and a mesh for itself): a stand-in capsule, marked guessed
+    missing = [k for k, prims in enumerate(per) if not prims or k in unread]
     for k in missing:
-        per[k] = [fallback_capsule(model, k + 1)]
+        per[k] = per[k] + [fallback_capsule(model, k + 1)]
     names = ", ".join(model.names[k + 1] for k in missing)
     source = f"URDF <collision> primitives" + (f"; a {FALLBACK_RADIUS_M * 100:g} cm capsule along the link for "
                                                  f"{names} (mesh or no collision element)" if missing else "")
@@ -212,12 +218,18 @@ def from_urdf(urdf_path: Path, model: pin.Model) -> tuple[list[list[Primitive]],
 
 
 def fallback_capsule(model: pin.Model, jid: int) -> Primitive:
-    """From the joint's origin to its (first) child joint's origin, or 10 cm along its axis for the last."""
+    """From the joint's origin to its (first) child joint's origin; for the last joint, to the farthest
+    frame fixed on its link (a flange, a tool: where the link reaches), or 10 cm along z without one."""
     children = [c for c in range(1, model.njoints) if model.parents[c] == jid]
-    tip = model.jointPlacements[children[0]].translation if children else np.array([0.0, 0.0, 0.1])
+    if children:
+        tip = model.jointPlacements[children[0]].translation
+    else:
+        fixed = [f.placement.translation for f in model.frames if f.parentJoint == jid]
+        tip = max(fixed, key=np.linalg.norm, default=np.zeros(3))
     if np.linalg.norm(tip) < 1e-6:
         tip = np.array([0.0, 0.0, 0.1])
-    return capsule([0.0, 0.0, 0.0], tip, FALLBACK_RADIUS_M)
+    prim = capsule([0.0, 0.0, 0.0], tip, FALLBACK_RADIUS_M)
+    return Primitive(prim.kind, prim.T, prim.dims, guessed=True)
 
 
 def project(prims: list[Primitive], point) -> np.ndarray:

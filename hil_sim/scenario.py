@@ -215,7 +215,7 @@ def _robot(r: _Reader, path: Path | None) -> Robot:
                       f"file{hint}")
 
 
-def _link_point(r: _Reader, robot: Robot) -> LinkPoint:
+def _link_point(r: _Reader, robot: Robot, obstacle: bool) -> LinkPoint:
     """A point on a link: `link = k` (the moving link k, an offset in its joint's frame) or `frame = "NAME"`
     (any frame of the model, a fixed link's included: a hand, a flange, a tool; the offset in that frame),
     kept as the link that carries it and the offset in that link's joint frame."""
@@ -237,20 +237,24 @@ def _link_point(r: _Reader, robot: Robot) -> LinkPoint:
     else:
         link = r.integer("link", lo=1, hi=robot.n)
     # on_surface: the given point says where on the link; the contact is the surface point nearest to it
-    if _on_surface(r, robot):
+    if _on_surface(r, robot, link, obstacle):
         offset = surfaces.project(robot.surfaces[link - 1], offset)
     return LinkPoint(link=link, offset_m=np.asarray(offset, float))
 
 
-def _on_surface(r: _Reader, robot: Robot) -> bool:
-    """The `on_surface` key of an obstacle or a force (default false: the point as given, which may lie off
-    the link's surface, as the shipped scenarios' points were measured with)."""
+def _on_surface(r: _Reader, robot: Robot, link: int, obstacle: bool) -> bool:
+    """The `on_surface` key of an obstacle or a force. An obstacle's default is true where the link's
+    surface is the robot's own geometry: a body meets the arm on its surface, and the firmware identifies
+    contacts on those surfaces. It is false on a link whose surface is a stand-in capsule (a URDF link with
+    only meshes: projecting there would move the contact onto a guess) and for a scripted force, which acts
+    where it is given (a tool's point, a handle)."""
+    prims = robot.surfaces[link - 1] if robot.surfaces else []
     if not r.has("on_surface"):
-        return False
+        return obstacle and bool(prims) and not any(p.guessed for p in prims)
     v = r.t["on_surface"]
     if not isinstance(v, bool):
         raise ConfigError(r.path, r.key("on_surface"), v, "true or false")
-    return v and bool(robot.surfaces)
+    return v and bool(prims)
 
 
 def _place(robot: Robot, point: LinkPoint, q_rad: np.ndarray) -> np.ndarray:
@@ -293,12 +297,12 @@ def _obstacle(r: _Reader, robot: Robot, k: int, q0: np.ndarray):
     n = robot.n
     kind = r.string("kind", choices=("body_region", "wall", "sphere"))
     name = r.string("name", f"obstacle{k + 1}")
-    point = _link_point(r, robot)
+    point = _link_point(r, robot, obstacle=True)
     common = {"name", "kind", "link", "frame", "offset_m", "on_surface", "place_at_q_deg", "place_at_q_rad", "gap_m"}
     at_q = _angles(r, n, "place_at_q")
     gap = r.num("gap_m", 0.0, lo=-0.05, hi=1.0)
 
-    def normal_of() -> np.ndarray:
+    def normal_of(point) -> np.ndarray:
         if r.t.get("normal") == "against_travel":  # facing the point as the first move brings it there
             if at_q is None:
                 raise ConfigError(r.path, r.key("normal"), "against_travel", "a vector, or 'against_travel' with "
@@ -320,25 +324,26 @@ def _obstacle(r: _Reader, robot: Robot, k: int, q0: np.ndarray):
             return _place(robot, point, at_q) - gap * normal / np.linalg.norm(normal)
         return r.vector("surface_m", 3)
 
-    def touch(normal) -> None:
-        """An obstacle placed at place_at_q: its surface meets the link where the link's surface faces it
-        (surfaces.support), near the given point."""
+    def touch() -> np.ndarray:
+        """The obstacle's normal ('against_travel': against the travel of the point as given, projected on
+        the surface); one placed at place_at_q on the surface meets the link where the link's surface faces
+        it (surfaces.support), near that point: the body's surface tangent to the link's there."""
         nonlocal point
-        if at_q is None or not _on_surface(r, robot):
-            return
-        model = robot.model
-        data = model.createData()
-        pin.forwardKinematics(model, data, at_q)
+        normal = normal_of(point)
+        if at_q is None or not _on_surface(r, robot, point.link, obstacle=True):
+            return normal
+        data = robot.model.createData()
+        pin.forwardKinematics(robot.model, data, at_q)
         u = data.oMi[point.link].rotation.T @ (-np.asarray(normal, float) / np.linalg.norm(normal))
         offset = surfaces.support(robot.surfaces[point.link - 1], point.offset_m, u)
         point = LinkPoint(link=point.link, offset_m=np.asarray(offset, float))
+        return normal
 
     if kind == "body_region":
         r.unknown(common | {"region", "mode", "surface_m", "normal", "damping_ratio", "return_stiffness_N_m",
                             "robot_mass_kg"})
         region = r.string("region", choices=tuple(REGIONS))
-        normal = normal_of()
-        touch(normal)
+        normal = touch()
         return BodyRegionContact(
             name=name, point=point, region=REGIONS[region], surface_m=surface(normal), normal=normal,
             mode=r.string("mode", "transient", choices=("transient", "clamping")),
@@ -347,8 +352,7 @@ def _obstacle(r: _Reader, robot: Robot, k: int, q0: np.ndarray):
             robot_mass_kg=r.num("robot_mass_kg", 2.0, lo=0.0, hi=1000.0, lo_open=True))
     if kind == "wall":
         r.unknown(common | {"surface_m", "normal", "stiffness_N_m", "damping_Ns_m"})
-        normal = normal_of()
-        touch(normal)
+        normal = touch()
         return WallContact(name=name, point=point, surface_m=surface(normal), normal=normal,
                            stiffness_N_m=r.num("stiffness_N_m", 1e5, lo=0.0, hi=1e8, lo_open=True),
                            damping_Ns_m=r.num("damping_Ns_m", 200.0, lo=0.0, hi=1e6))
@@ -374,7 +378,7 @@ def _force(r: _Reader, robot: Robot, k: int) -> ForceProfile:
     if r.has("joint"):
         fp.joint = r.integer("joint", lo=1, hi=n)
     else:
-        fp.point = _link_point(r, robot)
+        fp.point = _link_point(r, robot, obstacle=False)
         d = r.vector("direction", 3, [0.0, 0.0, -1.0])
         if np.linalg.norm(d) < 1e-9:
             raise ConfigError(r.path, r.key("direction"), r.t["direction"], "a non-zero vector")

@@ -23,12 +23,14 @@ ROOT = Path(__file__).resolve().parents[1]
 HIL = [sys.executable, "-m", "hil_sim.cli"]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
+# links 6 and 7: hand_impact's point on their surfaces meets the body at 0.45 and 0.63 m/s (link 5's
+# surface reaches 0.2 m from the base axis in this pose, so its points meet it at 0.1 m/s or less)
 SMALL = """
 scenario = "hand_impact"
 runs = 2
 seed = 7
 [grid]
-"obstacle.1.link" = [5, 7]
+"obstacle.1.link" = [6, 7]
 duration_s = [1.0]
 [random]
 "sensors.encoder_noise_counts" = { normal = [0.3, 0.05] }
@@ -94,7 +96,7 @@ def test_a_campaign_on_the_process_pool_and_on_dask_clusters_gives_the_same_rows
     assert [r["run"] for r in rows] == [0, 1, 2, 3]
     # ... each row is the run its index names (grid point i // runs, draws from (seed, i)), whoever ran it
     assert rows[3] == run_one(load_spec(spec), 3)
-    assert [r["obstacle.1.link"] for r in rows] == [5, 5, 7, 7] and {r["contact_link"] for r in rows} == {5, 7}
+    assert [r["obstacle.1.link"] for r in rows] == [6, 6, 7, 7] and {r["contact_link"] for r in rows} == {6, 7}
     assert len({r["sensors.encoder_noise_counts"] for r in rows}) == 4
     for r in rows:
         assert r["error"] is None and r["contact_region"] == r["obstacle.1.region"]
@@ -188,7 +190,7 @@ def test_tune_proposes_thresholds_from_the_free_motion_maxima_and_run_takes_its_
     # GIVEN a small false-alarm campaign (random moves, exact and 5 % heavier model) and a small impact one
     fa = _spec(tmp_path, 'scenario = "free_motion_long"\n[grid]\nduration_s = [3.0]\n'
                          '"firmware_model.mass_scale" = [1.0, 1.05]\n', "fa.toml")
-    imp = _spec(tmp_path, 'scenario = "hand_impact"\n[grid]\nduration_s = [1.0]\n"obstacle.1.link" = [5, 7]\n',
+    imp = _spec(tmp_path, 'scenario = "hand_impact"\n[grid]\nduration_s = [1.0]\n"obstacle.1.link" = [6, 7]\n',
                 "imp.toml")
     for spec, folder in ((fa, "fa"), (imp, "imp")):  # in this process: the executors are tested above
         assert run_campaign(load_spec(spec), tmp_path / folder, workers=0)["failed"] == 0

@@ -70,10 +70,10 @@ def test_run_json_summary_has_the_stable_keys_and_the_facts_of_the_default_scena
     assert doc["faults"] == []
 
 
-@pytest.mark.parametrize("seconds", [1.02, 1.2])
+@pytest.mark.parametrize("seconds", [1.03, 1.2])
 def test_a_contact_reports_its_release_only_when_it_no_longer_touches_at_the_end(tmp_path, seconds):
-    # GIVEN the default run ended between the hand's last release (about 0.994 s) and its return against
-    # the stopped arm (about 1.047 s, then resting there), or after that return
+    # GIVEN the default run ended between the hand's last release (1.024 s) and its return against the
+    # stopped arm (1.038 s, then resting there), or after that return
     from hil_sim.run import run_scenario
     res = run_scenario(scenario.load("hand_impact", {"duration_s": str(seconds)}), tmp_path / "r.mcap")
     (c,) = res.to_json()["contacts"]

@@ -175,8 +175,8 @@ def test_a_force_that_would_pull_is_not_fitted_and_a_receding_side_is_not_a_cont
 
 
 def test_the_default_impact_is_identified_on_link_7_at_its_point_with_the_body_s_force_direction(tmp_path):
-    # GIVEN hand_impact with its contact on link 7's surface, where that faces the hand, recorded
-    sc = scenario.load("hand_impact", {"obstacle.1.on_surface": "true"})
+    # GIVEN hand_impact, its contact on link 7's surface where that faces the hand (the default), recorded
+    sc = scenario.load("hand_impact")
     res = run_scenario(sc, out=tmp_path / "run.mcap")
     (obs,) = sc.obstacles
     (c,) = res.contacts
@@ -258,26 +258,42 @@ def test_the_identification_is_repeated_with_the_telemetry_while_the_episode_las
     assert 150 <= len(repeats) <= 180 and repeats[-1][0] < 2.51, (len(repeats), repeats[-1][0])
 
 
-def test_on_surface_puts_a_contact_on_the_link_surface_where_it_faces_the_body():
-    """on_surface: a scenario's link point says where on the link; the contact is the surface point nearest
-    to it, and a body placed with place_at_q meets the link where the link's surface faces it."""
+def test_an_obstacle_sits_on_the_link_surface_by_default_where_it_faces_the_body():
+    """An obstacle's link point says where on the link; by default the contact is the surface point nearest
+    to it, and a body placed with place_at_q meets the link where the link's surface faces it. With
+    on_surface = false the point is the one given."""
+    import tomllib
     robot = load_builtin("lwr7")
     for name in ("hand_impact", "chest_impact", "clamping", "sea_impact"):
-        plain = scenario.load(name)
-        sc = scenario.load(name, {"obstacle.1.on_surface": "true"})
-        for ob, ob0 in zip(sc.obstacles, plain.obstacles):
-            prims = sc.robot.surfaces[ob.point.link - 1]
-            assert abs(surfaces.distance_m(prims, ob.point.offset_m)) < 1e-9, (name, ob.point)
-            assert ob.point.link == ob0.point.link and not np.allclose(ob0.point.offset_m, ob.point.offset_m)  # moved
+        given_m = tomllib.loads(scenario.SCENARIOS_DIR.joinpath(f"{name}.toml").read_text())["obstacle"][0]["offset_m"]
+        off = scenario.load(name, {"obstacle.1.on_surface": "false"})
+        sc = scenario.load(name)
+        (ob,), (ob0,) = sc.obstacles, off.obstacles
+        prims = sc.robot.surfaces[ob.point.link - 1]
+        assert abs(surfaces.distance_m(prims, ob.point.offset_m)) < 1e-9, (name, ob.point)
+        np.testing.assert_allclose(ob0.point.offset_m, given_m, atol=1e-12)
+        assert abs(surfaces.distance_m(prims, given_m)) > 1e-3  # the given point is off the surface: it moved
+        assert ob.point.link == ob0.point.link
     # the support point faces the body: the link surface's outward normal there is against the body's normal
-    sc = scenario.load("hand_impact", {"obstacle.1.on_surface": "true"})
-    (ob,) = sc.obstacles
+    (ob,) = scenario.load("hand_impact").obstacles
     data = robot.model.createData()
     pin.forwardKinematics(robot.model, data, np.radians([30, -45, 0, -135, 0, 90, 45]))
     R = data.oMi[7].rotation
     p = np.asarray(ob.point.offset_m)
     out = p - np.array([0.0, 0.0, min(max(p[2], -0.06), 0.08)])  # link 7's main capsule: axis z from -0.06 to 0.08
     assert (R @ out / np.linalg.norm(out)) @ (-ob.normal / np.linalg.norm(ob.normal)) > 0.999
+
+
+def test_a_scripted_force_acts_where_it_is_given_unless_asked_onto_the_surface():
+    """A [[force]] at a link point (a tool's, a handle's) stays where it is given; on_surface = true moves it
+    to the nearest surface point, as an obstacle's."""
+    text = scenario.SCENARIOS_DIR.joinpath("free_motion.toml").read_text()
+    push = '\n[[force]]\nshape = "step"\nstart_s = 0.5\namplitude = 10\nlink = 7\noffset_m = [0.0, 0.0, 0.1]\n'
+    (f,) = scenario.parse(text + push).forces
+    np.testing.assert_allclose(f.point.offset_m, [0.0, 0.0, 0.1], atol=1e-12)
+    (f,) = scenario.parse(text + push + "on_surface = true\n").forces
+    prims = load_builtin("lwr7").surfaces[6]
+    assert abs(surfaces.distance_m(prims, f.point.offset_m)) < 1e-9 and abs(surfaces.distance_m(prims, [0, 0, 0.1])) > 1e-3
 
 
 @pytest.mark.parametrize("name", ["lwr7", "sea1"])

@@ -295,25 +295,31 @@ def test_a_body_placed_against_the_points_travel_faces_its_approach_and_one_the_
     import pinocchio as pin
     # GIVEN hand_impact's hand moved to link 3, whose point (off the link's axis) lies behind the base axis
     # and so travels the other way under the base rotation: with hand_impact's own normal the arm would
-    # start 133 mm inside the hand
+    # start 79 mm inside the hand (the point on link 3's capsule that faces it; 133 mm at the point as given)
     with pytest.raises(ConfigError, match=r"obstacle\[1\] = 'hand': expected an obstacle the arm starts outside of: "
-                                          r"link 3's point is 133 mm inside it at the initial pose"):
+                                          r"link 3's point is 79 mm inside it at the initial pose"):
         scenario.load("hand_impact", {"obstacle.1.link": "3"})
+    with pytest.raises(ConfigError, match=r"link 3's point is 133 mm inside it"):
+        scenario.load("hand_impact", {"obstacle.1.link": "3", "obstacle.1.on_surface": "false"})
     # WHEN the normal is 'against_travel'
     sc = scenario.load("hand_impact", {"obstacle.1.link": "3", "obstacle.1.normal": "against_travel"})
     (hand,) = sc.obstacles
-    # THEN it is minus the point's velocity along the joint-space line from the start to place_at_q (finite
-    # differences of Pinocchio's forward kinematics), and the point starts outside the hand
+    # THEN it is minus the velocity of the point as given (projected on link 3's surface) along the
+    # joint-space line from the start to place_at_q (finite differences of Pinocchio's forward kinematics),
+    # the contact is the point of link 3's surface that faces the hand, and it starts outside the hand
+    from arm_description import surfaces
     model, data = sc.robot.model, sc.robot.model.createData()
     q0, q1 = sc.q0_rad, np.deg2rad([30, -45, 0, -135, 0, 90, 45])
 
-    def point(q):
+    def point(q, offset_m=hand.point.offset_m):
         pin.forwardKinematics(model, data, q)
-        return data.oMi[3].act(hand.point.offset_m)
+        return data.oMi[3].act(np.asarray(offset_m, float))
+    given = surfaces.project(sc.robot.surfaces[2], [0.04, 0.0, 0.1])
     h = 1e-6
-    v = (point(q1 + h * (q1 - q0)) - point(q1 - h * (q1 - q0))) / (2 * h)
+    v = (point(q1 + h * (q1 - q0), given) - point(q1 - h * (q1 - q0), given)) / (2 * h)
     assert np.allclose(hand.normal, -v / np.linalg.norm(v), atol=1e-8)
-    assert hand.gap_m(point(q0)) > 0.01
+    assert abs(surfaces.distance_m(sc.robot.surfaces[2], hand.point.offset_m)) < 1e-9
+    assert abs(hand.gap_m(point(q1))) < 1e-9 and hand.gap_m(point(q0)) > 0.01
     text = scenario.SCENARIOS_DIR.joinpath("hand_impact.toml").read_text()
     text = text.replace("place_at_q_deg = [30, -45, 0, -135, 0, 90, 45]", "surface_m = [0.5, 0.3, 0.6]")
     with pytest.raises(ConfigError, match="'against_travel' with place_at_q_deg"):

@@ -150,6 +150,27 @@ def test_a_contact_point_on_a_named_frame_is_that_frame_s_point(tmp_path):
             scenario.load(str(_scenario_file(tmp_path, head, OBSTACLE.format(where=where))))
 
 
+def test_a_link_whose_collision_is_partly_a_mesh_gets_a_guessed_capsule_and_keeps_its_given_contact_point(tmp_path):
+    """UR5's wrist 3 has a mesh for itself and a 1 cm box for its ee_link: the box alone would be its whole
+    surface. It gets the stand-in capsule too, from the joint to tool0 (its farthest frame), marked guessed;
+    an obstacle there stays at the point given (on a guess, on_surface is asked, not defaulted)."""
+    from arm_description import surfaces
+    params = EXAMPLES / "ur5" / "ur5_joints.toml"
+    head = f'urdf = "{UR5}"\njoint_params = "{params}"\n[initial]\nq_deg = [200, -90, 90, -90, -90, 0]'
+    sc = scenario.load(str(_scenario_file(tmp_path, head, OBSTACLE.format(where='frame = "tool0"'))))
+    prims = sc.robot.surfaces[5]
+    assert [(p.kind, p.guessed) for p in prims] == [("box", False), ("capsule", True)]
+    X = sc.robot.model.frames[sc.robot.model.getFrameId("tool0")].placement  # in wrist 3's joint frame
+    tool0 = X.translation
+    cap = prims[1]
+    ends = [cap.T[:3, 3] + s * cap.dims[1] / 2 * cap.T[:3, 2] for s in (-1, 1)]
+    np.testing.assert_allclose(sorted(ends, key=np.linalg.norm), [np.zeros(3), tool0], atol=1e-12)
+    (ob,) = sc.obstacles
+    np.testing.assert_allclose(ob.point.offset_m, X.act(np.array([0.0, 0.04, 0.0])), atol=1e-12)
+    asked = scenario.load(str(_scenario_file(tmp_path, head, OBSTACLE.format(where='frame = "tool0"\non_surface = true'))))
+    assert abs(surfaces.distance_m(prims, asked.obstacles[0].point.offset_m)) < 1e-9
+
+
 def test_a_joint_range_the_rotor_counter_cannot_reach_is_refused(tmp_path):
     text = (EXAMPLES / "ur5" / "ur5_joints.toml").read_text().replace(
         "[joint.elbow_joint]\ngear_ratio = 101", "[joint.elbow_joint]\ngear_ratio = 400\nq_min_rad = -6.2\nq_max_rad = 6.2")
