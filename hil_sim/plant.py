@@ -44,14 +44,11 @@ class ContactTruth:
     name: str
     link: int
     force_N: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    force_mag_N: float = 0.0  # |force_N|, the truth kernel's (read every tick by the run: kept, not recomputed)
     in_contact: bool = False
     onset_s: float | None = None  # first onset
     release_s: float | None = None  # last release
     peak_force_N: float = 0.0
-
-    @property
-    def force_mag_N(self) -> float:
-        return float(np.linalg.norm(self.force_N))
 
 
 class FlexibleJointPlant:
@@ -104,6 +101,8 @@ class FlexibleJointPlant:
         for f in self.forces:
             self.truth[f.name] = ContactTruth(f.name, f.point.link if f.point else f.joint)
         self._truth_order = [self.truth[c.name] for c in self.contacts + self.forces]
+        # a torque on a joint has no force vector: its |force_N| is 0 (in_contact still says it acts)
+        self._truth_has_force = [True] * len(self.contacts) + [f.point is not None for f in self.forces]
         self._tau_ext = np.zeros(n)
         self.tau_ext_Nm = np.zeros(n)  # true external joint torque at the end of the last tick
 
@@ -306,6 +305,7 @@ class FlexibleJointPlant:
         for k, tr in enumerate(self._truth_order):
             mag = float(self._truth_mag[k])
             tr.force_N = self._truth_F[k].copy()
+            tr.force_mag_N = mag if self._truth_has_force[k] else 0.0
             was = tr.in_contact
             tr.in_contact = mag > 1e-9
             if tr.in_contact and not was and tr.onset_s is None:

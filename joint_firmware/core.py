@@ -963,8 +963,8 @@ class Firmware:
     def _pressed_at_point(self) -> bool:
         """Whether the residual still shows a press at the episode's identified point, along its identified
         force, above contact_point_force_N (kernels.point_force_along, on the firmware's model at this pose):
-        a slow press on a proximal link stays under every joint threshold (the elbow's 16 N gives 2.3 Nm on
-        joint 1 against its 3.5 Nm threshold), while the force it implies at the point it was identified at
+        a slow press on a proximal link stays under every joint threshold (the elbow's 10 to 13 N gives about
+        1.3 Nm on joint 1 against its 3.5 Nm threshold), while the force it implies at the point it was identified at
         stands above what the motion alone gives there (docs/FIRMWARE.md)."""
         thr = self.pv["contact_point_force_N"]
         if self._press is None or thr <= 0.0:

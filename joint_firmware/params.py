@@ -181,12 +181,13 @@ _p("contact_escalation_s", 0x0216, "s", 0.25, 0.0, 10.0, NO,
    "A contact-level detection that lasts this long while a move drives the arm on escalates to a collision "
    "(the strategy's reaction); 0: never. Default: half the 0.5 s transient phase, so that a press seen only "
    "at contact level is reacted to before its force counts as quasi-static (docs/FIRMWARE.md).")
-_p("contact_point_force_N", 0x0219, "N", 10.0, 0.0, 1000.0, NO,
+_p("contact_point_force_N", 0x0219, "N", 5.0, 0.0, 1000.0, NO,
    "After an episode's identification, the force the residual implies at the identified point along the "
    "identified force, each tick on the firmware's model: above this, the contact counts as still pressing "
-   "(for contact_escalation_s) although no joint threshold sees it; 0: off. Default: above the 2.2 to 9.1 N "
+   "(for contact_escalation_s) although no joint threshold sees it; 0: off. Default: above the 2.2 to 3.3 N "
    "that the same base rotation without a contact gives at the points identified on links 3 and 4 (the "
-   "largest of each run), below the presses measured there (10th percentile 10.4 to 57.8 N; docs/FIRMWARE.md).")
+   "largest of each run, exact model or 5 % heavier), below the presses measured there (10th percentile 7.9 "
+   "to 8.6 N, true press 10 to 15 N; docs/FIRMWARE.md).")
 
 # --- fault handling
 _p("sensor_timeout_cycles", 0x0220, "cycles", 3, 1, 100, NO,

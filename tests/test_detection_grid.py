@@ -67,10 +67,10 @@ PROXIMAL_REACTION_BOUND_S = 0.3  # measured 2026-12-22: 0.256 and 0.257 s from o
 @pytest.mark.parametrize("link, speed, seed", [(3, 0.3, 1), (4, 0.3, 1), (6, 0.3, 1), (3, 0.3, 2), (4, 0.3, 2)])
 def test_a_hand_pressed_by_a_proximal_link_ends_in_a_reaction_by_escalation(link, speed, seed):
     """The press after such an impact stays under the joint thresholds (the elbow's, on link 4's surface by
-    its frame origin, 13 N: r about [-1.0, 1.8, 1.6] Nm on joints 1 to 3 at 1.3 s, against contact thresholds
+    its frame origin, 10 to 13 N: r about [-1.3, 1.0, 1.4] Nm on joints 1 to 3, against contact thresholds
     of 3.5, 5 and 4.5 Nm, and within what model error alone gives there): the impact itself is declared a contact for a few ms,
     identified, and the force the residual implies at the identified point along the identified force
-    (contact_point_force_N, 10 N) keeps the driven episode pressing, so that contact_escalation_s (0.25 s)
+    (contact_point_force_N, 5 N) keeps the driven episode pressing, so that contact_escalation_s (0.25 s)
     after the first driven contact it escalates to a reaction."""
     res = hand_impact(link, [0.0, 0.0, 0.0], speed, seed)
     (c,) = res.contacts

@@ -333,9 +333,9 @@ def test_the_retract_reaction_moves_the_contact_point_away_along_the_identified_
 
 
 def test_on_the_clamping_scenario_retract_releases_as_reflex_does_and_stops_at_its_distance():
-    # the clamp is released 19 ms after the onset by either (the release comes before the identification,
+    # the clamp is released 20 ms after the onset by either (the release comes before the identification,
     # 10 ms of window and a tick a link after the detection, until which RETRACT reacts as REFLEX), at the
-    # same peak force; RETRACT then moves the point its 5 cm and holds, where REFLEX's excursion is 17 cm
+    # same peak force; RETRACT then moves the point its 5 cm and holds, where REFLEX's excursion is 16 cm
     from hil_sim.loop import Loop
     out = {}
     for strategy in ("REFLEX", "RETRACT"):

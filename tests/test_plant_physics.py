@@ -170,6 +170,7 @@ def test_contact_torques_equal_J_transpose_F_from_pinocchios_frame_jacobian(link
     plant.update_truth()
     F = plant.truth["wall"].force_N
     assert np.linalg.norm(F) == pytest.approx(wall.stiffness_N_m * 0.005, rel=1e-6)
+    assert plant.truth["wall"].force_mag_N == pytest.approx(float(np.linalg.norm(F)), rel=1e-12)
     # independent: Pinocchio's frame Jacobian at the contact frame, LOCAL_WORLD_ALIGNED
     J = pin.computeFrameJacobian(plant.model, plant.model.createData(), q, point.frame_id,
                                  pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3]
@@ -282,3 +283,17 @@ def test_joint_modules_drop_bad_commands_and_fall_back_to_the_brake_after_missed
     elec.on_frame(cmd())
     tau, brake = elec.end_cycle(0.001)
     assert m.enabled and brake[0] == 0
+
+
+def test_a_scripted_torque_on_a_joint_acts_and_has_no_force_vector():
+    # GIVEN a 3 Nm step on joint 2 of the 7-DoF arm (a [[force]] with joint =, no point)
+    from hil_sim.contacts import ForceProfile
+    robot = load_builtin("lwr7")
+    plant = FlexibleJointPlant(robot, forces=[ForceProfile(name="lean", shape="step", start_s=0.0, amplitude=3.0,
+                                                           joint=2)])
+    plant.set_state(np.zeros(7))
+    plant.step(0.001, np.zeros(7), np.zeros(7))
+    # THEN it is the true external torque on joint 2 alone, it acts, and its force is none (0 N, a zero vector)
+    tr = plant.truth["lean"]
+    np.testing.assert_allclose(plant.tau_ext_Nm, [0.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0], atol=1e-12)
+    assert tr.in_contact and tr.force_mag_N == 0.0 and not np.any(tr.force_N)
