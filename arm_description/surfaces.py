@@ -28,7 +28,8 @@ class Primitive:
     """kind: capsule | cylinder | sphere | box; T: placement (4x4) of the primitive in the joint frame (its
     axis z for a cylinder, the segment a -> b for a capsule); dims: (radius, length) for capsule and
     cylinder, (radius,) for a sphere, (x, y, z) sizes for a box. guessed: a stand-in for geometry the
-    description does not give (a mesh-only or bare link), where a contact is not moved onto it unasked."""
+    description does not give (a link with a mesh among its collision elements, or none), where a
+    scenario's contact is not moved onto it unasked."""
     kind: str
     T: np.ndarray
     dims: tuple[float, ...]

@@ -245,9 +245,9 @@ def _link_point(r: _Reader, robot: Robot, obstacle: bool) -> LinkPoint:
 def _on_surface(r: _Reader, robot: Robot, link: int, obstacle: bool) -> bool:
     """The `on_surface` key of an obstacle or a force. An obstacle's default is true where the link's
     surface is the robot's own geometry: a body meets the arm on its surface, and the firmware identifies
-    contacts on those surfaces. It is false on a link whose surface is a stand-in capsule (a URDF link with
-    only meshes: projecting there would move the contact onto a guess) and for a scripted force, which acts
-    where it is given (a tool's point, a handle)."""
+    contacts on those surfaces. It is false on a link whose surface has a stand-in capsule (a URDF link with
+    a mesh among its collision elements, or none: projecting there would move the contact onto a guess) and
+    for a scripted force, which acts where it is given (a tool's point, a handle)."""
     prims = robot.surfaces[link - 1] if robot.surfaces else []
     if not r.has("on_surface"):
         return obstacle and bool(prims) and not any(p.guessed for p in prims)
