@@ -112,6 +112,19 @@ def _prune_old() -> None:
         shutil.rmtree(p, ignore_errors=True)
 
 
+def _compiled_in_this_process() -> bool:
+    """Whether a kernel of the three packages was compiled here rather than loaded from the cache (numba
+    counts each signature's cache misses; a slow load on a busy machine is no compile)."""
+    from numba.core.dispatcher import Dispatcher
+
+    for name, mod in list(sys.modules.items()):
+        if name.split(".")[0] in _PACKAGES and mod is not None:
+            for v in list(vars(mod).values()):
+                if isinstance(v, Dispatcher) and v.stats.cache_misses:
+                    return True
+    return False
+
+
 def ensure_compiled(warm, stream=None, split=None) -> float | None:
     """Compile (or load) every kernel before the first tick; say so when it is a compile.
 
@@ -128,7 +141,7 @@ def ensure_compiled(warm, stream=None, split=None) -> float | None:
         t0 = time.perf_counter()
         warm()  # loads from the cache: well under a second
         dt = time.perf_counter() - t0
-        if dt > 3.0:  # numba found a source's timestamp changed (a checkout, a touch) and compiled again
+        if _compiled_in_this_process():  # numba found a source's timestamp changed (a checkout, a touch)
             print(f"compiled simulation kernels again (a source file's timestamp changed) in {dt:.0f} s",
                   file=stream or sys.stderr, flush=True)
             return dt

@@ -10,6 +10,11 @@ Figures are the best of interleaved rounds (this shared 2-core VM drifts by up t
 - one ABA call from Python: numba kernel against pin.aba (a call-overhead comparison: compiling single
   calls gains nothing, whole steps do);
 - the joint modules' SYNC sampling with frame packing (7 sensor frames, aux every 10th);
+- entering a compiled call from Python: the lockstep loop's three big entries (the firmware's quiet tick,
+  the bus run with the modules' sampling, the cycle's end) called with their real arguments, against a
+  no-op compiled function taking the same arguments (what numba's dispatch and the unboxing of each
+  argument cost, whatever the kernel does), a no-op with one array, and a no-op taking the quiet tick's
+  arguments bundled into one numba StructRef (a remedy measured here, not used by the kernels yet);
 - compile: a cold compile of every kernel into an empty cache, then a process that loads them.
 Targets: plant 7-DoF <= 20 us without contact, <= 30 us with one; firmware tick <= 25 us (bench_firmware).
 """
@@ -201,6 +206,79 @@ def electronics_figure() -> float:
     return interleaved({"sync": lambda: e.on_sync(0.0, Q7, th, z, z)}, 5000)["sync"]
 
 
+def _noop(arity: int):
+    """A compiled function of `arity` arguments that does nothing (not cached: made here)."""
+    import numba
+    names = ", ".join(f"a{i}" for i in range(arity))
+    ns: dict = {}
+    exec(f"def noop({names}):\n    return 0\n", ns)
+    return numba.njit(ns["noop"])
+
+
+def _bag(values: tuple):
+    """The values as the fields of one numba StructRef (the proxy's constructor compiles here, uncached)."""
+    from numba import types
+    from numba.experimental import structref
+
+    class BagType(types.StructRef):
+        def preprocess_fields(self, fields):
+            return tuple((name, types.unliteral(typ)) for name, typ in fields)
+
+    class Bag(structref.StructRefProxy):
+        pass
+
+    structref.register(BagType)
+    structref.define_proxy(Bag, BagType, [f"f{i}" for i in range(len(values))])
+    return Bag(*values)
+
+
+def entry_figures() -> tuple[list[tuple[str, int, float, float]], float, float]:
+    """[(entry, arguments, real call us, no-op with the same arguments us)], a no-op with one array, a
+    no-op with the quiet tick's arguments as one StructRef."""
+    from hil_sim import kernels as hk
+    from hil_sim import scenario
+    from hil_sim.loop import Loop
+
+    loop = Loop(scenario.load("hand_impact"))
+    loop.run(0.3)  # moving, nothing going on: the quiet tick covers the firmware's ticks
+    entries = [(hk, "bus_run_sampling", "bus run with the modules' SYNC sampling"),
+               (fk, "quiet_tick", "firmware quiet tick (receive to command frames)"),
+               (hk, "cycle_end", "cycle end (bus, modules' commands, plant tick)")]
+    took: dict[str, list] = {}
+    for mod, name, _ in entries:
+        real = getattr(mod, name)
+
+        def grab(*args, _real=real, _name=name):
+            t0 = time.perf_counter()
+            out = _real(*args)
+            took.setdefault(_name, []).append((time.perf_counter() - t0, args))
+            return out
+        setattr(mod, name, grab)
+    try:
+        loop.run(0.2)
+    finally:
+        for mod, name, _ in entries:
+            setattr(mod, name, getattr(mod, name).__kwdefaults__["_real"])
+    rows = []
+    for _, name, label in entries:
+        calls = took[name]
+        args = calls[-1][1]
+        noop = _noop(len(args))
+        noop(*args)
+        best_noop = interleaved({"noop": lambda: noop(*args)}, 2000)["noop"]
+        real_us = min(t for t, _ in calls) * 1e6  # the best of its 200 calls in the loop (they change state)
+        rows.append((label, len(args), real_us, best_noop))
+    one = _noop(1)
+    x = np.zeros(7)
+    one(x)
+    qt_args = took["quiet_tick"][-1][1]
+    bag = _bag(qt_args)
+    bag_noop = _noop(1)
+    bag_noop(bag)
+    best = interleaved({"one": lambda: one(x), "bag": lambda: bag_noop(bag)}, 5000)
+    return rows, best["one"], best["bag"]
+
+
 WARM = "import time; t = time.perf_counter(); from hil_sim.warmup import ensure; ensure(); " \
        "print(time.perf_counter() - t)"
 
@@ -231,6 +309,13 @@ def main() -> None:
         print(f"{label:<52} {k:9.2f} {p:11.2f} {p / k:6.2f}")
     print()
     print(f"joint modules at SYNC (sample, pack 7 frames + aux/10, can.Message each): {electronics_figure():.1f} us")
+    rows, one_us, bag_us = entry_figures()
+    print()
+    print(f"{'entering a compiled call from Python (per call, us)':<52} {'args':>5} {'call':>7} {'no-op':>7}")
+    for label, n_args, real_us, noop_us in rows:
+        print(f"{label:<52} {n_args:5d} {real_us:7.2f} {noop_us:7.2f}")
+    print(f"a no-op with one array: {one_us:.2f} us; with the quiet tick's {rows[1][1]} arguments in one StructRef: "
+          f"{bag_us:.2f} us")
     cold, warm = compile_figures()
     print(f"kernels: cold compile into an empty cache {cold:.1f} s; a later process loads them in {warm:.2f} s")
 

@@ -785,6 +785,7 @@ class TimedBus:
         self._receivers: dict[int, list[Node]] = {}
         self._watched_ids: set[int] = set()
         # the compiled core's arrays
+        self._run_args: tuple | None = None  # run_arrays()'s, made on first use
         self._pi = np.zeros((0, PI_COLS), dtype=np.int64)
         self._pf = np.zeros(0)
         self._pdata = np.zeros((0, 64), dtype=np.uint8)
@@ -873,6 +874,7 @@ class TimedBus:
         return float(self._bs[B_T_END])
 
     def _grow(self, extra: int) -> None:
+        self._run_args = None
         self._pi = np.concatenate([self._pi, np.zeros((extra, PI_COLS), dtype=np.int64)])
         self._pf = np.concatenate([self._pf, np.zeros(extra)])
         self._pdata = np.concatenate([self._pdata, np.zeros((extra, 64), dtype=np.uint8)])
@@ -880,6 +882,7 @@ class TimedBus:
         self._mseq.extend([-1] * extra)
 
     def _grow_nodes(self, extra: int) -> None:
+        self._run_args = None
         self._ni = np.concatenate([self._ni, np.zeros((extra, NI_COLS), dtype=np.int64)])
         self._nf = np.concatenate([self._nf, np.full((extra, NF_COLS), math.nan)])
         self._acc = np.concatenate([self._acc, np.zeros((extra, N_STD_IDS), dtype=np.uint8)])
@@ -1088,11 +1091,16 @@ class TimedBus:
 
     # ---- time
     def run_arrays(self) -> tuple:
-        """bus_run's arrays after its first three arguments (current: the pending table grows)."""
+        """bus_run's arrays after its first three arguments: one tuple until an array is replaced (the
+        pending table and the node arrays grow, a babbler's template is added), the calls come every tick."""
+        if self._run_args is not None:
+            return self._run_args
         ld = self.load
-        return (self._pi, self._pf, self._pdata, self._ni, self._nf, self._bs, self._bi, self._bab, self._bab_t,
-                self._tpl_i, self._tpl_data, self._ev, self._evt, ld.ring_v, ld.ring_k, ld.tot, ld.cycle_s, self._cnt,
-                self._latmax, self._acc, self._pyn, self._rbi, self._rbt, self._rbd, self._lgi, self._lgt, self._lgd)
+        self._run_args = (
+            self._pi, self._pf, self._pdata, self._ni, self._nf, self._bs, self._bi, self._bab, self._bab_t,
+            self._tpl_i, self._tpl_data, self._ev, self._evt, ld.ring_v, ld.ring_k, ld.tot, ld.cycle_s, self._cnt,
+            self._latmax, self._acc, self._pyn, self._rbi, self._rbt, self._rbd, self._lgi, self._lgt, self._lgd)
+        return self._run_args
 
     @property
     def row_queue_arrays(self) -> tuple:
@@ -1245,6 +1253,7 @@ class TimedBus:
             tpl[P_DLC], tpl[P_N], tpl[P_WATCHED] = len(data), len(data), m.arbitration_id in self._watched_ids
             tpl_data = np.zeros(64, dtype=np.uint8)
             tpl_data[:len(data)] = data
+            self._run_args = None
             self._bab = np.vstack([self._bab, [[node.index, *slots]]]).astype(np.int64)
             self._bab_t = np.vstack([self._bab_t, [[b.start_s, b.end_s]]])
             self._tpl_i = np.vstack([self._tpl_i, tpl[None]])

@@ -256,9 +256,17 @@ class Loop:
         ec, es, _, _, tau, brake = elec.cycle_arrays  # the modules' ei, ef come with the command arrays
         self._end_args = (ec, es, tau, brake)
         self._cmd_args = elec.command_arrays  # fixed arrays, and the settings as taken at construction
-        self._plant_args = self.plant.tick_arrays
+        self._plant_args = pl = self.plant.tick_arrays
         self._cycle_done = np.zeros(1, dtype=np.int64)
-        self._sample_args = (elec.module_arrays, elec.pack_arrays, bus.row_queue_arrays)
+        # cycle_end's arguments around (t0, the IDs) and the plant's clock: made once
+        self._end_rest = (self._todo, *self._cmd_args, self.dt, *self._end_args, *pl[:12])
+        self._end_tail = (self.plant.substeps, *pl[12:], self._cycle_done)
+        # bus_run_sampling's arguments after the bus's own, but for the noise draws and the aux flag (made
+        # once: the plant's state and the modules' arrays are never replaced)
+        p = self.plant
+        self._sample_mid = (*bus.row_queue_arrays, p.q, p.theta, p.dq, p.dtheta, *elec.module_arrays)
+        self._sample_tail = {aux: (*elec.pack_arrays, *self._sample_rows[aux][1:], self._sample_t, self._sampled)
+                             for aux in (False, True)}
         self._tx_nodes = np.full(len(self.fw.tx_ids), self._ctl, dtype=np.int64)
         one_fd = np.full(1, 1 if self.fw.fd_bus else 0, dtype=np.uint8)  # SYNC goes as the controller's frames go
         self._sync_send = (np.full(1, self._ctl, dtype=np.int64), np.full(1, SYNC_ID, dtype=np.int64), one_fd, one_fd,
@@ -294,20 +302,16 @@ class Loop:
     def _run_sampling(self, t_step: float) -> None:
         """The cycle's first window with the modules' SYNC sampling compiled into the bus run
         (kernels.bus_run_sampling); what it cannot do there (the SYNC with other events), _on_sync does."""
-        bus, elec, p = self.bus, self.elec, self.plant
+        bus, elec = self.bus, self.elec
         enc, sg, aux = elec.sample_inputs()
-        _, nodes, ids, fd, brs, lens, lag = self._sample_rows[aux]
-        (ec, es, ei, ef), pack, (ovw, cyc, wat) = self._sample_args
+        mid, tail = self._sample_mid, self._sample_tail[aux]
         sampled = self._sampled
         sampled[0] = 0.0
-        q, theta, dq, dtheta = p.q, p.theta, p.dq, p.dtheta
 
         def run(t_end: float) -> int:
             if self.sync_rx_s is not None:
                 sampled[0] = 1.0  # _on_sync sampled already: the rest of the window is a plain run
-            return hk.bus_run_sampling(t_end, SYNC_ID, *bus.run_arrays(), ovw, cyc, wat, q, theta, dq, dtheta, ec,
-                                       es, ei, ef, enc, sg, aux, *pack, nodes, ids, fd, brs, lens, lag,
-                                       self._sample_t, sampled)
+            return hk.bus_run_sampling(t_end, SYNC_ID, *bus.run_arrays(), *mid, enc, sg, aux, *tail)
 
         bus.run_until(t_step, run)
         if sampled[0] and self.sync_rx_s is None:
@@ -434,12 +438,10 @@ class Loop:
         if bus.rules:
             return False
         bus.prepare_run()
-        pl, done = self._plant_args, self._cycle_done
-        status = hk.cycle_end(t_end, *bus.run_arrays(), *self._cycle_args, t0, SYNC_ID, _CMD_FD_ID, self._todo,
-                              *self._cmd_args, self.dt, *self._end_args, *pl[:12], self.plant.t_s,
-                              self.plant.substeps, *pl[12:], done)
+        status = hk.cycle_end(t_end, *bus.run_arrays(), *self._cycle_args, t0, SYNC_ID, _CMD_FD_ID, *self._end_rest,
+                              self.plant.t_s, *self._end_tail)
         bus.after_run(status)
-        if not done[0]:
+        if not self._cycle_done[0]:
             return False
         self.plant.ticked(self.dt)
         return True

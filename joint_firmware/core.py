@@ -49,6 +49,10 @@ DETAIL_BELOW_MIN, DETAIL_ABOVE_MAX, DETAIL_BAD_INDEX = 1, 2, 3
 MOVING_RAD_S = 1e-3  # a reference speed above this is a move driving the arm on (escalation)
 ID_IDLE, ID_WINDOW, ID_SEARCH, ID_DONE = range(4)  # identification: none yet, collecting r, fitting, done
 RETRACT_SPEED_M_S = 0.25  # the RETRACT reaction's speed: ISO 10218-1's reduced speed (hand guiding, teach)
+# TELEM_STATE's signals in the order Firmware._telemetry fills them
+TELEM_STATE_SIGNALS = ("STATE", "FAULT_CODE", "FAULT_JOINT", "COLLISION_JOINT", "CONTACT_MASK", "PHASE_ACCEL",
+                       "COLLISION_MASK", "STRATEGY", "ISOLATED_LINK", "TICK")
+NO_DETECTION = Detection(0, 0, 0, 0)  # a quiet tick's (never mutated: each tick sets a new one)
 QUIET_NO, QUIET_MOVE, QUIET_HOLD = range(3)  # which tick kernels.quiet_tick covers (Firmware._quiet)
 MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
 # the fault a stream's last E2E error stands for (an OK result has no fault: E2E_CRC keeps the table total)
@@ -166,6 +170,11 @@ class Firmware:
         self._tel_ids = np.array([x.frame_id for x in tel], dtype=np.int64)
         self._tel_phys = np.zeros(len(kernels.TELEM_TX))
         self._tel_out = np.zeros((n, tel[0].length), dtype=np.uint8)
+        # TELEM_STATE packed by wire.pack as well (no python-can message on the way to the tick's rows)
+        self._tstate = wire.Layout.of("TELEM_STATE", TELEM_STATE_SIGNALS)
+        self._tstate_phys = np.zeros(len(TELEM_STATE_SIGNALS))
+        self._tstate_out = np.zeros((1, self._tstate.length), dtype=np.uint8)
+        self._tstate_ids = np.array([self._tstate.frame_id], dtype=np.int64)
         # the compiled front end (kernels.front): layouts from the DBC, the E2E monitors of the 2n streams,
         # the per-joint receive state and the settings it reads, in arrays made here
         sens = [wire.Layout.of(c.name, kernels.SENSOR_RX) for c in self.sens_codecs]
@@ -718,7 +727,7 @@ class Firmware:
         n, ob, fm, est, det = self.n, self.observer, self.observer.flat, self.estimator, self.detector
         bad_before = self._front_settings()
         c_thr, x_thr = self._thresholds()
-        q_ref, dq_ref, ddq_ref, target, tau = (np.empty(n) for _ in range(5))
+        q_ref, dq_ref, ddq_ref, target, tau = np.empty((5, n))  # fresh each tick: the core keeps q_ref, tau_cmd
         fl, tr = self._cmd_flags, self.traj
         stage = kernels.quiet_tick(
             count, rows, data, late, *self._front_args(), est.F, est.K, est.x, self._z, self._pred, self._sg_a,
@@ -739,7 +748,7 @@ class Firmware:
         self.module_reset = False
         _, self.causes = self._check_faults()
         self._sensed(self._q_meas.copy(), self._theta_meas.copy())
-        self.det = Detection(0, 0, 0, 0)
+        self.det = NO_DETECTION
         if hold:  # as _control in HOLD: q_ref stays the reaction's, nothing accelerates
             self.accelerating = False
             if not self.brake_in_hold:
@@ -1119,12 +1128,14 @@ class Firmware:
 
     # ---- 7. telemetry
     def _telemetry(self) -> None:
-        det = self.det
-        self._tx((self._msg(self.telem_state, self._encode(self.telem_state, {
-            "STATE": int(self.sm.state), "FAULT_CODE": int(self.fault_code), "FAULT_JOINT": self.fault_joint,
-            "COLLISION_JOINT": self.collision_joint, "CONTACT_MASK": det.contact_mask,
-            "PHASE_ACCEL": int(self.accelerating), "COLLISION_MASK": self.collision_latched_mask,
-            "STRATEGY": self.strategy, "ISOLATED_LINK": self.isolated_link, "TICK": self.tick & 0xFFFF})),))
+        ts, ph = self._tstate, self._tstate_phys
+        ph[:] = (int(self.sm.state), int(self.fault_code), self.fault_joint, self.collision_joint, self.det.contact_mask,
+                 int(self.accelerating), self.collision_latched_mask, int(self.strategy), self.isolated_link,
+                 self.tick & 0xFFFF)
+        clipped = wire.pack(ts.li, ts.lf, ts.length, ts.protected, ts.crc_state, ph, self._tstate_out[0])
+        if clipped:
+            self.counters["values_saturated"] += bin(clipped).count("1")  # one per signal that was clipped
+        self._tx_block(self._tstate_ids, self._tstate_out, self.fd_bus)
         tl = self._tel
         clipped = kernels.encode_telemetry(self.r, self.tau_J, self.q, self.dq, self._ji, tl.li, tl.lf, tl.length,
                                            tl.protected, self._tel_crc, self._tel_phys, self._tel_out)

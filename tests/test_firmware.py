@@ -702,3 +702,29 @@ def test_the_contact_force_estimate_recovers_a_force_from_its_joint_torques():
         J = pin.computeFrameJacobian(model, model.createData(), q, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3]
         r = J.T @ F
         np.testing.assert_allclose(contact_force_estimate(model, data, q, r, link, offset), F, atol=1e-9)
+
+
+def test_the_state_telemetry_is_the_dbc_s_encoding_of_the_core_s_state_and_a_value_out_of_range_is_clipped():
+    """GIVEN a core with a collision latched on joint 3, contacts on joints 2 and 3, isolation to link 3 WHEN
+    it sends TELEM_STATE (packed by the compiled wire.pack) THEN its bytes are cantools' encoding of those
+    fields; a fault joint outside the signal's 4 bits (9) goes at its bound 7 and is counted, never raised."""
+    import cantools
+    from joint_firmware.detection import Detection
+    db = cantools.database.load_file(str(protocol.DBC_PATH))
+    rig = Rig()
+    rig.to_operational()
+    fw = rig.fw
+    fw.collision_joint, fw.collision_latched_mask, fw.isolated_link = 3, 0b100, 3
+    fw.det = Detection(0b110, 0b100, 3, 3)
+    fw.tick = 70_000  # TICK is 16 bits: 70000 & 0xFFFF = 4464
+    fw.fault_joint = 9
+    saturated = fw.counters["values_saturated"]
+    fw.tx_count = 0
+    fw._telemetry()
+    rows = {int(fw.tx_ids[i]): bytes(fw.tx_data[i, :fw.tx_len[i]]) for i in range(fw.tx_count)}
+    want = db.encode_message("TELEM_STATE", {
+        "STATE": int(fw.sm.state), "FAULT_CODE": int(fw.fault_code), "FAULT_JOINT": 7, "COLLISION_JOINT": 3,
+        "CONTACT_MASK": 0b110, "PHASE_ACCEL": int(fw.accelerating), "COLLISION_MASK": 0b100,
+        "STRATEGY": int(fw.strategy), "ISOLATED_LINK": 3, "TICK": 70_000 & 0xFFFF})
+    assert rows[0x300] == want
+    assert fw.counters["values_saturated"] == saturated + 1

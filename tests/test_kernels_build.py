@@ -41,6 +41,9 @@ def test_cold_compile_cache_load_and_plain_python_record_byte_identical_runs(tmp
         runs[name] = (p.stderr, out.read_bytes(), log.read_bytes(), p.stdout)
     assert MESSAGE in runs["cold"][0] and " done in " in runs["cold"][0]
     assert MESSAGE not in runs["cached"][0] and MESSAGE not in runs["python"][0]
+    # nor that it compiled again (a source's timestamp changed): numba's cache hits say so, not the time the
+    # load took on a busy machine (which printed this once a load passed 3 s)
+    assert "compiled simulation kernels again" not in runs["cached"][0]
     assert b"JOINT_SENSORS" not in runs["cold"][2]  # a raw .log: frames, no names
     assert runs["cold"][1] == runs["cached"][1] == runs["python"][1]
     assert runs["cold"][2] == runs["cached"][2] == runs["python"][2]
