@@ -34,7 +34,8 @@ import can
 import numpy as np
 
 from joint_firmware import kernels as fk, protocol, wire
-from joint_firmware.e2e import E2eMonitor, E2eResult, monitor_bank
+from joint_firmware.e2e import E2eResult
+from joint_firmware.e2e_monitor import E2eMonitor, monitor_bank
 
 from . import kernels as kn
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from arm_description import rbd
 from arm_description.jit import njit
-from joint_firmware import e2e, wire
+from joint_firmware import e2e_monitor as em, wire
 from joint_firmware.kernels import FD_JOINTS
 
 from . import canbus as cb
@@ -432,15 +432,15 @@ def receive_command(fd, data, n_bytes, joint, li, lf, length, crc_state, mon, ei
     j0, j1 = (0, n) if joint < 0 else (joint, joint + 1)
     for j in range(j0, j1):
         if ok != wire.OK:
-            r = e2e.monitor_report(mon, j, np.int64(e2e.R_CRC if ok == wire.BAD_CRC else e2e.R_LENGTH))
+            r = em.monitor_report(mon, j, np.int64(em.R_CRC if ok == wire.BAD_CRC else em.R_LENGTH))
             results[j] = r
             rejected[r] += 1
             ei[j, DROPPED] += 1
             continue
         alive = phys[li.shape[0] - 1]
-        r = e2e.monitor_accept(mon, j, int(alive))
+        r = em.monitor_accept(mon, j, int(alive))
         results[j] = r
-        if r != e2e.R_OK and r != e2e.R_OK_SOME_LOST:
+        if r != em.R_OK and r != em.R_OK_SOME_LOST:
             rejected[r] += 1
             ei[j, DROPPED] += 1
             continue

@@ -649,7 +649,8 @@ def cmd_monitor(client: HostClient, args) -> int:
     from rich.console import Console
     from rich.live import Live
     from rich.table import Table
-    from joint_firmware.e2e import E2eMonitor, E2eResult
+    from joint_firmware.e2e import E2eResult
+    from joint_firmware.e2e_monitor import E2eMonitor
     monitors: dict[int, E2eMonitor] = {}
     counts: dict[int, int] = {}
     e2e_errors = {"CRC": 0, "counter": 0, "length": 0}

@@ -31,7 +31,8 @@ from . import protocol
 from .config import FirmwareConfig
 from .detection import Detection, Detector
 from . import wire
-from .e2e import E2eResult, monitor_bank
+from .e2e import E2eResult
+from .e2e_monitor import monitor_bank
 from .iso15066 import REGIONS
 from .estimator import VelocityEstimator
 from .observer import MomentumObserver

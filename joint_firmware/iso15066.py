@@ -8,17 +8,7 @@ m: effective mass of the body region (kg).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-
-from arm_description.jit import njit
-
-
-@njit
-def permissible_speed(force_transient_N, stiffness_N_m, region_mass_kg, robot_mass_kg):
-    """v = F_transient / sqrt(mu k), mu the reduced mass of robot and body region (Annex A.3)."""
-    mu = 1.0 / (1.0 / region_mass_kg + 1.0 / robot_mass_kg)
-    return force_transient_N / math.sqrt(mu * stiffness_N_m)
 
 
 @dataclass(frozen=True)
@@ -35,7 +25,10 @@ class BodyRegion:
         return 2.0 * self.force_qs_N if self.transient_allowed else self.force_qs_N
 
     def permissible_speed_m_s(self, robot_mass_kg: float) -> float:
-        """The permissible relative speed against this region for a robot's effective mass (permissible_speed)."""
+        """The permissible relative speed against this region for a robot's effective mass
+        (kernels.permissible_speed, which the speed limiter uses: this module stays free of compiled code,
+        the parameter table imports it)."""
+        from .kernels import permissible_speed
         return permissible_speed(self.force_transient_N, self.stiffness_N_m, self.mass_kg, float(robot_mass_kg))
 
 

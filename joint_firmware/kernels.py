@@ -12,11 +12,18 @@ import numpy as np
 from arm_description import rbd
 from arm_description.jit import njit
 
-from . import e2e, wire
-from .iso15066 import permissible_speed
+from . import e2e, e2e_monitor as em, wire
 from .trajectory import sample_profile
 from .faults import ENCODER_QUIET_TICKS, SG_PLAUSIBILITY_SAMPLES
 from .protocol import MOTOR_COUNTS_MODULO as MOTOR_MOD
+
+
+@njit
+def permissible_speed(force_transient_N, stiffness_N_m, region_mass_kg, robot_mass_kg):
+    """ISO/TS 15066 Annex A.3: v = F_transient / sqrt(mu k), mu the reduced mass of robot and body region."""
+    mu = 1.0 / (1.0 / region_mass_kg + 1.0 / robot_mass_kg)
+    return force_transient_N / math.sqrt(mu * stiffness_N_m)
+
 
 TWO_PI = 2.0 * math.pi
 MOTOR_HALF = MOTOR_MOD >> 1
@@ -266,10 +273,10 @@ def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff
         if ok != wire.OK:
             fs[FS_FRAMES_BAD] += 1
             fs[FS_REJECTED] = 1
-            e2e.monitor_report(mon, row, np.int64(e2e.R_CRC if ok == wire.BAD_CRC else e2e.R_LENGTH))
+            em.monitor_report(mon, row, np.int64(em.R_CRC if ok == wire.BAD_CRC else em.R_LENGTH))
             continue
-        result = e2e.monitor_accept(mon, row, int(phys[0]))
-        if result != e2e.R_OK and result != e2e.R_OK_SOME_LOST:  # counted by the monitor
+        result = em.monitor_accept(mon, row, int(phys[0]))
+        if result != em.R_OK and result != em.R_OK_SOME_LOST:  # counted by the monitor
             fs[FS_FRAMES_BAD] += 1
             fs[FS_REJECTED] = 1
             continue
@@ -313,7 +320,7 @@ def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff
         for j in range(n):
             ji[j, AUX_AGE] += 1
             if ji[j, AUX_AGE] > period + AUX_SLACK_TICKS:
-                e2e.monitor_report(mon, n + j, np.int64(e2e.R_MISSING))
+                em.monitor_report(mon, n + j, np.int64(em.R_MISSING))
                 fs[FS_REJECTED] = 1
                 ji[j, AUX_AGE] -= period
     fs[FS_MEASURED] = 1 if every else 0
@@ -352,10 +359,10 @@ def front(meta, blob, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff
     if suspect:
         for j in range(n):
             for row in (j, n + j):
-                if mon[row, e2e.M_CBAD]:
-                    code = e2e_codes[mon[row, e2e.M_LERR]]
+                if mon[row, em.M_CBAD]:
+                    code = e2e_codes[mon[row, em.M_LERR]]
                     _cause(causes, fs, code, j + 1)
-                    if mon[row, e2e.M_TRIP]:
+                    if mon[row, em.M_TRIP]:
                         _raise(fs, code, j + 1)
             if started and ji[j, MISSING] > 0:
                 _cause(causes, fs, codes[C_TIMEOUT], j + 1)

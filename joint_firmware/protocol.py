@@ -9,7 +9,7 @@ times faster (bench/bench_codec.py).
 
 Frames with a `CRC` signal are E2E-protected (see `e2e.py`): `encode` fills the
 CRC byte itself and `decode` checks it. The ALIVE counter is the sender's
-business (`e2e.AliveCounterTx`), its judgement the receiver's (`e2e.E2eMonitor`).
+business (`e2e.AliveCounterTx`), its judgement the receiver's (`e2e_monitor.E2eMonitor`).
 
 Errors are typed, all subclasses of `ProtocolError`, and say what was wrong:
 `UnknownFrameError`, `FrameLengthError`, `CrcError`, `SignalRangeError`,

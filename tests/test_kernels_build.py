@@ -112,7 +112,7 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
     from hil_sim.run import run_scenario
     from hil_sim.warmup import warm_all
     from arm_description import rbd
-    from joint_firmware import e2e, kernels as fk, wire
+    from joint_firmware import e2e_monitor as e2e, kernels as fk, wire
     from joint_firmware.trajectory import sample_profile
     warm_all()
     sc = scn.load("hand_impact", {"duration_s": "0.8"})

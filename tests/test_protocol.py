@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import arm_description
-from joint_firmware import e2e, protocol
+from joint_firmware import e2e, e2e_monitor, protocol
 from joint_firmware.protocol import (CrcError, FrameLengthError, SignalRangeError, SignalSetError,
                                      UnknownFrameError)
 
@@ -188,7 +188,7 @@ def test_wire_enums_come_from_the_dbc_value_tables():
 
 
 def test_e2e_monitor_rejects_repeated_and_skipped_counters_and_trips_after_the_limit():
-    mon = e2e.E2eMonitor(limit=3)
+    mon = e2e_monitor.E2eMonitor(limit=3)
     assert mon.accept_counter(14) is e2e.E2eResult.OK  # first frame synchronises
     assert mon.accept_counter(15) is e2e.E2eResult.OK
     assert mon.accept_counter(0) is e2e.E2eResult.OK  # wraps modulo 16
