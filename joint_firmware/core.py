@@ -1130,9 +1130,9 @@ class Firmware:
     # ---- 7. telemetry
     def _telemetry(self) -> None:
         ts, ph = self._tstate, self._tstate_phys
-        ph[:] = (int(self.sm.state), int(self.fault_code), self.fault_joint, self.collision_joint, self.det.contact_mask,
-                 int(self.accelerating), self.collision_latched_mask, int(self.strategy), self.isolated_link,
-                 self.tick & 0xFFFF)
+        ph[:] = (int(self.sm.state), int(self.fault_code), self.fault_joint, self.collision_joint,
+                 self.det.contact_mask, int(self.accelerating), self.collision_latched_mask, int(self.strategy),
+                 self.isolated_link, self.tick & 0xFFFF)
         clipped = wire.pack(ts.li, ts.lf, ts.length, ts.protected, ts.crc_state, ph, self._tstate_out[0])
         if clipped:
             self.counters["values_saturated"] += bin(clipped).count("1")  # one per signal that was clipped

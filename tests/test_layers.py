@@ -42,3 +42,15 @@ def test_no_two_simulator_modules_import_each_other():
             for p in (ROOT / "hil_sim").glob("*.py")}
     cycles = sorted({tuple(sorted((a, b))) for a, deps in mods.items() for b in deps if a in mods.get(b, ())})
     assert not cycles, cycles
+
+
+def test_jointctl_starts_without_numba_or_pinocchio():
+    """The host tool only builds and checks frames: importing its CLI loads neither the compiler (numba,
+    about 0.5 s) nor the dynamics library; `jointctl monitor` imports the compiled E2E monitors itself."""
+    import subprocess
+    import sys
+    code = ("import sys, host_tools.cli; "
+            "print(sorted(m for m in ('numba', 'pinocchio', 'llvmlite') if m in sys.modules))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]", p.stdout

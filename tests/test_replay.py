@@ -464,7 +464,8 @@ def test_can_utils_convert_a_hil_sim_log_and_its_round_trip_reruns_identical(raw
     rep = json.loads(p.stdout)
     # the report's first difference with the message: this failed once in a loaded full run (2026-12-22) and
     # passed alone and in 2 runs of this file beside it
-    assert p.returncode == 0 and rep["identical"] is True and rep["frames_ignored"] == 0, (p.stderr, p.stdout[:3000])
+    assert p.returncode == 0 and rep["identical"] is True and rep["frames_ignored"] == 0, \
+        (p.stderr, p.stdout[:3000])
 
 
 def test_an_asc_from_hil_sim_has_one_start_date_in_its_header_and_its_triggerblock(tmp_path):
