@@ -21,6 +21,7 @@ the directory complete.
 """
 from __future__ import annotations
 
+import atexit
 import hashlib
 import os
 import platform
@@ -125,8 +126,19 @@ def _compiled_in_this_process() -> bool:
     return False
 
 
-def ensure_compiled(warm, stream=None, split=None) -> float | None:
+def _say_if_compiled(stream) -> None:
+    if _compiled_in_this_process():
+        print("compiled simulation kernels again during this run (a source file's timestamp changed); the "
+              "next run loads them from the cache", file=stream or sys.stderr, flush=True)
+
+
+def ensure_compiled(warm, stream=None, split=None, preload: bool = True) -> float | None:
     """Compile (or load) every kernel before the first tick; say so when it is a compile.
+
+    preload False, for runs that are not paced by a clock (`hil-sim run`, a re-run): on a complete cache
+    nothing is loaded here, numba loads each kernel at its first call (a run calls 15 of the 46 signatures
+    the warm-up loads: 0.35 to 0.45 s less at every start, measured 2026-12-22); a recompile that a source's
+    changed timestamp makes numba do inside the run is said when the process ends.
 
     split: (warm_here, child_code) to compile on two cores: a child process runs child_code (warming the
     other part into the same cache) while this one runs warm_here; then warm() loads it all (and compiles
@@ -137,6 +149,9 @@ def ensure_compiled(warm, stream=None, split=None) -> float | None:
     if DISABLED:
         return None
     mark = CACHE_DIR / "complete"
+    if mark.exists() and not preload:
+        atexit.register(_say_if_compiled, stream)
+        return None
     if mark.exists():
         t0 = time.perf_counter()
         warm()  # loads from the cache: well under a second

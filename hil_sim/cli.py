@@ -395,7 +395,7 @@ def cmd_run(args) -> int:
         raise ConfigError(str(log), "", None, "a format that carries CAN FD frames (.log, .asc, .blf, .csv, .db) "
                                               "for this scenario's FD frames; .trc is classic CAN only here")
     from .warmup import ensure
-    ensure()  # compiles on the first run after an install, saying so on stderr
+    ensure(preload=False)  # compiles on the first run after an install, saying so; lockstep: loads lazily
     progress = None
     show_bar = sys.stderr.isatty() and not args.json and sc.duration_s > 1.0
     trace = None

@@ -372,7 +372,7 @@ def cmd_rerun(args) -> int:
     from .errors import ConfigError
     from .loop import firmware_config
     from .warmup import ensure
-    ensure()
+    ensure(preload=False)  # not paced by a clock: each kernel loads at its first call
     try:
         got, frames = select_frames(args.log, args.start, args.stop, args.ids, args.log_channel)
     except NothingSelected as e:

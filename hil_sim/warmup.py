@@ -1,5 +1,6 @@
 """Compile (or load from the cache) every kernel of the simulator and the firmware before a run:
-`hil-sim run` and `serve` call `ensure()`, which says so on stderr when it is a compile."""
+`hil-sim run` and `serve` call `ensure()`, which says so on stderr when it is a compile (on a complete cache
+`run` and re-runs load each kernel at its first call instead: `ensure(preload=False)`)."""
 from __future__ import annotations
 
 import numpy as np
@@ -137,5 +138,6 @@ _CHILD = ("from hil_sim.warmup import warm_bus, warm_plant, warm_electronics, wa
           "warm_bus(); warm_plant(); warm_electronics(); warm_sampling()")
 
 
-def ensure() -> float | None:
-    return jit.ensure_compiled(warm_all, split=(_warm_here, _CHILD))
+def ensure(preload: bool = True) -> float | None:
+    """preload False: on a complete cache, load each kernel at its first call (jit.ensure_compiled)."""
+    return jit.ensure_compiled(warm_all, split=(_warm_here, _CHILD), preload=preload)

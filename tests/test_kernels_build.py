@@ -148,7 +148,7 @@ def _dispatchers() -> dict[str, int]:
 
 @pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"), reason="no compiled signatures")
 def test_the_warm_up_leaves_nothing_to_compile_or_load_inside_any_shipped_scenario():
-    """After warm_all (what run and serve call before the first tick), running every shipped scenario gives no
+    """After warm_all (what serve calls before the first tick), running every shipped scenario gives no
     compiled function a signature it did not have: nothing is compiled, or loaded from the cache, inside a tick
     (in a served loop such a first call is a stall: the identification's fit, loaded at hand_impact's impact,
     was a 7.5 ms tick)."""
