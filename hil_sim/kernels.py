@@ -27,7 +27,7 @@ import numpy as np
 
 from arm_description import rbd
 from arm_description.jit import njit
-from joint_firmware import e2e_monitor as em, wire
+from joint_firmware import e2e_monitor as em, kernels as fk, wire
 from joint_firmware.kernels import FD_JOINTS
 
 from . import canbus as cb
@@ -354,6 +354,16 @@ def sample_frames(q, theta, dq, dtheta, ec, es, ei, ef, enc_noise, sg_noise, sen
 
 
 @njit
+def free_slots(pi):
+    """How many slots of the bus's pending table are free."""
+    free = 0
+    for s in range(pi.shape[0]):
+        if pi[s, cb.P_STATE] == cb.FREE:
+            free += 1
+    return free
+
+
+@njit
 def bus_run_sampling(t_end, sync_id, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data, ev, evt, ld_v,
                      ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd, ovw, cyc, wat,
                      q, theta, dq, dtheta, ec, es, ei, ef, enc_noise, sg_noise, send_aux, sens_li, sens_lf, aux_li,
@@ -374,11 +384,7 @@ def bus_run_sampling(t_end, sync_id, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, 
         if (status != cb.RUN_WATCH or sampled[0] != 0.0 or bi[cb.B_NEV] != 1 or ev[0, cb.EV_KIND] != cb.EV_DELIVER
                 or ev[0, cb.EV_FID] != sync_id or (ev[0, cb.EV_FLAGS] & cb.EF_EXT) != 0):
             return status
-        free = 0
-        for s in range(pi.shape[0]):
-            if pi[s, cb.P_STATE] == cb.FREE:
-                free += 1
-        if free < count:
+        if free_slots(pi) < count:
             return status  # the Python side grows the table
         slot = ev[0, cb.EV_A]
         pi[slot, cb.P_STATE] = cb.RESERVED if pi[slot, cb.P_BABBLE] >= 0 else cb.FREE  # the watcher's copy: done
@@ -561,3 +567,4 @@ def end_cycle(dt_s, act_s, ec, es, ei, ef, tau_out, brake_out):
             ei[j, F_OT] = 1
         tau_out[j] = i_mean * kt
         brake_out[j] = 1.0 if ei[j, BRAKE] != 0 else 0.0
+

@@ -30,11 +30,13 @@ import numpy as np
 from host_tools import builders
 from joint_firmware import params as fw_params
 from joint_firmware.config import FirmwareConfig
+from joint_firmware import core
 from joint_firmware.core import Firmware
 from joint_firmware import protocol
 
 from . import canbus
 from . import kernels as hk
+from . import lockstep
 from .canbus import NodeConfig, TimedBus
 from .electronics import JointElectronics
 from .errors import ConfigError
@@ -227,6 +229,11 @@ class Loop:
         # kernels.cycle_end) where nothing on the Python side needs to see in between; False: each step
         # from Python (the same kernels one by one: the tests compare the two)
         self.compiled_joins = True
+        # with the joins on, a quiet tick (the firmware's quiet path applies, no host command due) runs as one
+        # compiled call (kernels.lockstep_tick) when nothing on the Python side needs to see into it; False:
+        # the joins one by one. one_call_ticks counts the ticks that ran whole in that call.
+        self.one_call = True
+        self.one_call_ticks = 0
         self.k = 0
         self.sync_rx_s: float | None = None  # when this cycle's SYNC reached the joint modules
         self.late_frames = 0
@@ -273,6 +280,8 @@ class Loop:
                            np.full(1, self.fw.sync_len, dtype=np.int64))
         self._sync_t = np.zeros(1)
         self._tx_t = np.zeros(len(self.fw.tx_ids))
+        self._lt_status = np.zeros(2, dtype=np.int64)  # lockstep_tick's last bus status, the firmware's stage
+        self._bag_key, self._bags = None, {}  # lockstep_tick's bags, by aux, for one run_arrays() tuple
 
     @property
     def t_s(self) -> float:
@@ -299,24 +308,86 @@ class Loop:
             node = self._sender[m.arbitration_id]
             self.bus.send(node, m, t_rx + self.cfg[int(node[5:])].sample_to_send_s)
 
-    def _run_sampling(self, t_step: float) -> None:
+    def _run_sampling(self, t_step: float, inputs: tuple | None = None, status: int | None = None) -> None:
         """The cycle's first window with the modules' SYNC sampling compiled into the bus run
-        (kernels.bus_run_sampling); what it cannot do there (the SYNC with other events), _on_sync does."""
+        (kernels.bus_run_sampling); what it cannot do there (the SYNC with other events), _on_sync does.
+        inputs, status: go on after lockstep_tick's run returned status, with the noise draws it took."""
         bus, elec = self.bus, self.elec
-        enc, sg, aux = elec.sample_inputs()
+        enc, sg, aux = inputs if inputs is not None else elec.sample_inputs()
         mid, tail = self._sample_mid, self._sample_tail[aux]
         sampled = self._sampled
-        sampled[0] = 0.0
+        if status is None:
+            sampled[0] = 0.0
 
         def run(t_end: float) -> int:
             if self.sync_rx_s is not None:
                 sampled[0] = 1.0  # _on_sync sampled already: the rest of the window is a plain run
             return hk.bus_run_sampling(t_end, SYNC_ID, *bus.run_arrays(), *mid, enc, sg, aux, *tail)
 
-        bus.run_until(t_step, run)
+        if status is None or not bus.after_run(status)[0]:
+            bus.run_until(t_step, run)
         if sampled[0] and self.sync_rx_s is None:
             elec.commit_sample(aux)
             self.sync_rx_s = float(sampled[1])
+
+    def _one_call(self, k: int, t0: float, t_step: float, t_tx: float) -> int:
+        """The tick in one compiled call (lockstep.lockstep_tick) as far as it goes, with the Python side's
+        share of what it did; returns how far the tick got: LT_NONE (nothing done, not taken), LT_RAN (the
+        run to the deadline done), LT_FIRMWARE (the firmware stepped, its frames not yet sent), LT_SENT (sent,
+        the cycle's end to do the Python way) or LT_ALL."""
+        bus, fw = self.bus, self.fw
+        if bus.rules or not bus.sole_watcher(SYNC_ID):
+            return lockstep.LT_NONE
+        fw.tick = k
+        quiet = fw.quiet_kind()
+        if not quiet:
+            return lockstep.LT_NONE
+        bus.prepare_run()
+        fw.sync_row(k)
+        self._sync_t[0] = t0
+        enc, sg, aux = inputs = self.elec.sample_inputs()
+        self._sampled[0] = 0.0
+        hold = quiet == core.QUIET_HOLD
+        bad_before, varying, out = fw.quiet_varying(hold)
+        stage = lockstep.lockstep_tick(t0, t_step, t_tx, t0 + self.dt, fw.telemetry_tick(), fw.rx_cap, enc, sg,
+                                       *varying, self.plant.t_s, out, self._lockstep_bag(aux))
+        st = self._lt_status
+        if stage == lockstep.LT_RUN:
+            self._run_sampling(t_step, inputs, int(st[0]))
+            return lockstep.LT_RAN
+        if stage == lockstep.LT_NONE:
+            return stage
+        self.elec.commit_sample(aux)  # the kernel sampled at SYNC
+        self.sync_rx_s = float(self._sampled[1])
+        if stage >= lockstep.LT_FIRMWARE:
+            rbi, _, rbd = bus.row_arrays
+            fw.quiet_done(int(st[1]), rbi[self._ctl], rbd[self._ctl], None, bad_before, hold, (out[0], out[1], out[4]))
+        if stage >= lockstep.LT_SENT:
+            bus.after_run(int(st[0]))
+        if stage == lockstep.LT_ALL:
+            self.plant.ticked(self.dt)
+            self.one_call_ticks += 1
+        return stage
+
+    def _lockstep_bag(self, aux: bool):
+        """lockstep_tick's bag for this tick (aux: the modules send their aux frames), made again once the bus
+        has replaced an array (its run_arrays() tuple is then a new one): the participants' other arrays in
+        it are never replaced (the firmware's that may be go with each call: Firmware.quiet_varying)."""
+        ra = self.bus.run_arrays()
+        if ra is not self._bag_key:
+            self._bag_key, self._bags = ra, {}
+        bag = self._bags.get(aux)
+        if bag is None:
+            bag = self._bags[aux] = lockstep.make_bag(*self._bag_arrays(aux, ra))
+        return bag
+
+    def _bag_arrays(self, aux: bool, run_arrays: tuple) -> tuple:
+        """The bag's contents in lockstep.BAG_FIELDS' order."""
+        fw = self.fw
+        return (self._ctl, self._lt_status, *self._sync_send, fw.sync_rows, self._sync_t, *run_arrays, SYNC_ID,
+                *self._sample_mid, aux, *self._sample_tail[aux], self._is_sensor, self._late,
+                *lockstep.firmware_fixed(fw.quiet_args(False)[1]), self._tx_nodes, self._tx_t, *self._cycle_args,
+                _CMD_FD_ID, *self._end_rest, *self._end_tail)
 
     def _controller_rx(self) -> tuple[list[can.Message], list[can.Message]]:
         """(frames for this step, late ones): on a timed bus a sensor frame received outside this
@@ -348,10 +419,13 @@ class Loop:
                 bus.count_late(fid)
             self.late_frames += n_late
         fw.step_rows(count, rbi, rbd, late, k)
-        m = fw.tx_count
+
+    def _send_tx_rows(self, t_tx: float) -> None:
+        """The firmware's frames of this tick onto the bus as rows, from the controller at t_tx."""
+        fw, m = self.fw, self.fw.tx_count
         if m:
             self._tx_t[:m] = t_tx
-            bus.send_rows(m, self._tx_nodes, fw.tx_ids, fw.tx_fd, fw.tx_fd, fw.tx_len, fw.tx_data, self._tx_t)
+            self.bus.send_rows(m, self._tx_nodes, fw.tx_ids, fw.tx_fd, fw.tx_fd, fw.tx_len, fw.tx_data, self._tx_t)
 
     def _joints_rx_rows(self, t0: float) -> float:
         """_joints_rx on the modules' row inboxes."""
@@ -401,28 +475,35 @@ class Loop:
         t0 = k * dt
         self.sync_rx_s = None
         rows = self.timed and self._rows
-        if rows:
-            self.fw.sync_row(k)
-            self._sync_t[0] = t0
-            nodes, ids, fd, brs, lens = self._sync_send
-            bus.send_rows(1, nodes, ids, fd, brs, lens, self.fw.sync_rows, self._sync_t)
-        else:
-            bus.send(NODE_CONTROLLER, self.fw.sync(k), t0)
-        for m in self.host.due(t0):
-            bus.send(NODE_HOST, m, t0)
+        due = self.host.due(t0)
         t_step = t0 + (self.fw.pv["sensor_deadline_us"] * 1e-6 if self.timed else 0.0)
-        if rows and self.compiled_joins and bus.sole_watcher(SYNC_ID):
-            self._run_sampling(t_step)
-        else:
-            bus.run_until(t_step)
         t_tx = t_step + self.ctrl_cfg.compute_s if self.timed else t0
-        if rows:
-            self._step_rows(k, t_tx)
-        else:
-            rx, late = self._controller_rx()
-            for m in self.fw.step(rx, k, late):
-                bus.send(NODE_CONTROLLER, m, t_tx)
-        if not (rows and self.compiled_joins and self._cycle_end(t0 + dt, t0)):
+        joins = rows and self.compiled_joins
+        stage = self._one_call(k, t0, t_step, t_tx) if joins and self.one_call and not due else lockstep.LT_NONE
+        if stage == lockstep.LT_NONE:
+            if rows:
+                self.fw.sync_row(k)
+                self._sync_t[0] = t0
+                nodes, ids, fd, brs, lens = self._sync_send
+                bus.send_rows(1, nodes, ids, fd, brs, lens, self.fw.sync_rows, self._sync_t)
+            else:
+                bus.send(NODE_CONTROLLER, self.fw.sync(k), t0)
+            for m in due:
+                bus.send(NODE_HOST, m, t0)
+            if joins and bus.sole_watcher(SYNC_ID):
+                self._run_sampling(t_step)
+            else:
+                bus.run_until(t_step)
+        if stage <= lockstep.LT_RAN:
+            if rows:
+                self._step_rows(k, t_tx)
+            else:
+                rx, late = self._controller_rx()
+                for m in self.fw.step(rx, k, late):
+                    bus.send(NODE_CONTROLLER, m, t_tx)
+        if stage <= lockstep.LT_FIRMWARE and rows:
+            self._send_tx_rows(t_tx)
+        if stage < lockstep.LT_ALL and not (stage < lockstep.LT_SENT and joins and self._cycle_end(t0 + dt, t0)):
             bus.run_until(t0 + dt)
             delay = self._joints_rx_rows(t0) if rows else self._joints_rx(t0)
             tau, brake = self.elec.end_cycle(dt, self.plant.effective_delay_s(dt, delay))

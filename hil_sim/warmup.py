@@ -110,6 +110,19 @@ def warm_cycle_end() -> None:
     _timed_loop()._cycle_end(0.001, 0.0)
 
 
+def warm_lockstep() -> None:
+    """The quiet tick in one call (lockstep.lockstep_tick) and its bag's constructor, called with a real
+    loop's arguments (it stops at once on this loop's unready firmware: the call only compiles it)."""
+    from . import lockstep
+    lp = _timed_loop()
+    fw = lp.fw
+    enc, sg, aux = lp.elec.sample_inputs()
+    for hold in (False, True):
+        _, varying, out = fw.quiet_varying(hold)
+        lockstep.lockstep_tick(0.0, 0.0005, 0.0006, 0.001, fw.telemetry_tick(), fw.rx_cap, enc, sg, *varying,
+                               lp.plant.t_s, out, lp._lockstep_bag(aux))
+
+
 def warm_loop() -> None:
     """Two cycles of a 1-DoF loop on the timed bus: everything the loop joins, with a real run's types."""
     _timed_loop().run()
@@ -122,6 +135,7 @@ def warm_all() -> None:
     warm_electronics()
     warm_bus()
     warm_loop()  # last: what it joins is compiled (or loaded) by then
+    warm_lockstep()
 
 
 def _warm_here() -> None:
@@ -132,6 +146,7 @@ def _warm_here() -> None:
     from joint_firmware.warmup import warm_firmware
     warm_firmware()
     warm_cycle_end()
+    warm_lockstep()
 
 
 _CHILD = ("from hil_sim.warmup import warm_bus, warm_plant, warm_electronics, warm_sampling; "

@@ -690,7 +690,7 @@ class Firmware:
                   msgs: list[can.Message] | None) -> None:
         """The receive and the tick: in one compiled call when nothing is going on (kernels.quiet_tick),
         else, or from where that call stopped, step by step."""
-        quiet = self._quiet() if self.quiet_path else QUIET_NO
+        quiet = self.quiet_kind()
         if quiet:
             self._quiet_tick(count, rows, data, late, msgs, quiet == QUIET_HOLD)
         else:
@@ -721,31 +721,67 @@ class Firmware:
             return QUIET_MOVE
         return QUIET_NO
 
+    def quiet_kind(self) -> int:
+        """Which quiet tick (QUIET_MOVE, QUIET_HOLD) kernels.quiet_tick covers this tick, QUIET_NO for none
+        (or with the quiet path off)."""
+        return self._quiet() if self.quiet_path else QUIET_NO
+
     def _quiet_tick(self, count: int, rows: np.ndarray, data: np.ndarray, late: np.ndarray,
                     msgs: list[can.Message] | None, hold: bool = False) -> None:
         if count > self._rx_cap:
             self._grow_rx(count)
-        n, ob, fm, est, det = self.n, self.observer, self.observer.flat, self.estimator, self.detector
+        bad_before, args, outs = self.quiet_args(hold)
+        self.quiet_done(kernels.quiet_tick(count, rows, data, late, *args), rows, data, msgs, bad_before, hold, outs)
+
+    def quiet_args(self, hold: bool) -> tuple[int, tuple, tuple]:
+        """kernels.quiet_tick's arguments after the frames (count, rows, data, late), with what quiet_done
+        takes: (the bad-frame count before, the arguments, this tick's fresh output vectors). A caller that
+        runs the kernel inside a larger one (the loop's tick in one call) needs count <= rx_cap."""
+        ob, fm, est, det = self.observer, self.observer.flat, self.estimator, self.detector
+        bad_before, v, out = self.quiet_varying(hold)
+        (meta, blob, host, sg_a, sg_max, k_obs, timeout, c_thr, x_thr, debounce, iso, q0, q1, hold, hold_q, brake,
+         kp, kd, tau_prev, tau_max, dtau_max, pending) = v
+        q_ref, dq_ref, ddq_ref, target, tau = out
+        args = (self._stream_of, meta, blob, host, *self._front_args()[4:], est.F, est.K, est.x, self._z, self._pred,
+                sg_a, sg_max, self.K, self.D, self._est, fm.mi, fm.mf, fm.grav, k_obs, ob.fric, ob.dt,
+                *ob.work.arrays[:3], ob.M, ob.st, ob.ctq, timeout, c_thr, x_thr, debounce, iso, det.counters, det.out,
+                self.traj.tr, q0, q1, hold, hold_q, brake, q_ref, dq_ref, ddq_ref, kp, kd, *self._ctl_work.arrays[:3],
+                self._ctl_g, target, tau_prev, tau_max, dtau_max, pending, tau, self._cmd_alive, self.fd_bus,
+                self._cmd_li, self._cmd_lf, self._cmd_len, self._cmd_crc, self._cmd_phys, self._cmd_out, self._cmd_ids,
+                self.tx_ids, self.tx_len, self.tx_fd, self.tx_data, 0, self._cmd_flags)
+        return bad_before, args, (q_ref, dq_ref, tau)
+
+    def quiet_varying(self, hold: bool) -> tuple[int, tuple, np.ndarray]:
+        """The arguments of kernels.quiet_tick that change from tick to tick or may (a parameter write, a new
+        move, a HOLD, the receive buffers' growth), in their order there (quiet_args places them among the
+        others; hil_sim's lockstep_tick takes them beside its bag of the others): (the bad-frame count
+        before the tick, those arguments, the tick's five fresh output rows q_ref, dq_ref, ddq_ref, target,
+        tau)."""
+        pv, tr = self.pv, self.traj
         bad_before = self._front_settings()
         c_thr, x_thr = self._thresholds()
-        q_ref, dq_ref, ddq_ref, target, tau = np.empty((5, n))  # fresh each tick: the core keeps q_ref, tau_cmd
-        fl, tr = self._cmd_flags, self.traj
-        stage = kernels.quiet_tick(
-            count, rows, data, late, *self._front_args(), est.F, est.K, est.x, self._z, self._pred, self._sg_a,
-            self.pv["sg_fusion_max_Nm"], self.K, self.D, self._est,
-            fm.mi, fm.mf, fm.grav, ob.k, ob.fric, ob.dt, *ob.work.arrays[:3], ob.M, ob.st, ob.ctq,
-            int(self.pv["sensor_timeout_cycles"]), c_thr, x_thr, int(self.pv["debounce_samples"]),
-            float(self.pv["isolation_fraction"]), det.counters, det.out, tr.tr, tr.q0, tr.q1, hold, self.hold_q,
-            hold and self.brake_in_hold, q_ref, dq_ref, ddq_ref,
-            self._pj("kp_Nm_rad"), self._pj("kd_Nms_rad"), *self._ctl_work.arrays[:3], self._ctl_g, target,
-            self.tau_cmd, self._pj("tau_max_Nm"), self._pj("dtau_max_Nm_s"), self.brake_release_pending, tau,
-            self._cmd_alive, self.fd_bus, self._cmd_li, self._cmd_lf, self._cmd_len, self._cmd_crc, self._cmd_phys,
-            self._cmd_out, self._cmd_ids, self.tx_ids, self.tx_len, self.tx_fd, self.tx_data, 0, fl)
+        out = np.empty((5, self.n))  # fresh each tick: the core keeps q_ref, dq_ref, tau_cmd
+        return bad_before, (
+            self._meta, self._blob, self._host_rows, self._sg_a, pv["sg_fusion_max_Nm"], self.observer.k,
+            int(pv["sensor_timeout_cycles"]), c_thr, x_thr, int(pv["debounce_samples"]), float(pv["isolation_fraction"]),
+            tr.q0, tr.q1, hold, self.hold_q, hold and self.brake_in_hold, self._pj("kp_Nm_rad"), self._pj("kd_Nms_rad"),
+            self.tau_cmd, self._pj("tau_max_Nm"), self._pj("dtau_max_Nm_s"), self.brake_release_pending), out
+
+    @property
+    def rx_cap(self) -> int:
+        """How many received frames the receive buffers hold (quiet_args)."""
+        return self._rx_cap
+
+    def quiet_done(self, stage: int, rows: np.ndarray, data: np.ndarray, msgs: list[can.Message] | None,
+                   bad_before: int, hold: bool, outs: tuple) -> None:
+        """The tick after kernels.quiet_tick returned stage: the receive's counts, then from where it stopped
+        (the Python side), or what _tick does around those kernels on a quiet tick; the telemetry."""
         self._received(rows, data, msgs, bad_before)
         if stage != kernels.QT_DONE:  # the Python side goes on from where it stopped
             self._tick(sensed=stage >= kernels.QT_SENSED, detected=stage == kernels.QT_DETECTED)
             return
-        # what _tick does around these kernels on such a tick
+        q_ref, dq_ref, tau = outs
+        fl = self._cmd_flags
         self.module_reset = False
         _, self.causes = self._check_faults()
         self._sensed(self._q_meas.copy(), self._theta_meas.copy())
@@ -762,8 +798,12 @@ class Firmware:
             self.counters["values_saturated"] += 1
         self.tau_cmd = tau
         self.tx_count = int(fl[2])
-        if self.tick % int(self.pv["telemetry_period_ticks"]) == 0:
+        if self.telemetry_tick():
             self._telemetry()
+
+    def telemetry_tick(self) -> bool:
+        """Whether this tick sends the telemetry (every telemetry_period_ticks)."""
+        return self.tick % int(self.pv["telemetry_period_ticks"]) == 0
 
     def tx_messages(self) -> list[can.Message]:
         """This tick's frames as python-can messages (on an FD bus each goes as FD with bit-rate switch)."""
@@ -828,7 +868,7 @@ class Firmware:
         if self.event_tx:
             self._tx(self.event_tx)
             self.event_tx = []
-        if self.tick % int(self.pv["telemetry_period_ticks"]) == 0:
+        if self.telemetry_tick():
             self._telemetry()
 
     def _resolve_reset(self) -> list[can.Message]:

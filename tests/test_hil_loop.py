@@ -11,6 +11,7 @@ import time
 
 import can
 import cantools
+import numpy as np
 import pytest
 from netutil import free_port, wait_for_port
 
@@ -305,21 +306,28 @@ def test_the_compiled_joins_of_the_loop_send_what_the_python_steps_send(tmp_path
     """On the timed bus the loop joins the participants in compiled calls: the modules sample at SYNC inside
     the bus run (kernels.bus_run_sampling) when nothing but the loop watches the SYNC, and the cycle's end
     (bus, commands, modules, plant) is one call (kernels.cycle_end); the firmware's tick is one call
-    (kernels.quiet_tick) while nothing is going on. The same scenario three ways: joined; with a tap on the
-    SYNC (the SYNC goes to Python, where the loop's watcher samples; the rest stays joined); and with the
-    joins and the firmware's quiet path off (each step from Python). Every frame (ID, payload, time) the
-    same, the ground truth the same, and each compiled path taken at every tick where it is on and never
-    where not (the firmware's: on every tick of the enabled arm before the impact)."""
+    (kernels.quiet_tick) while nothing is going on, and such a tick is then all one call
+    (lockstep.lockstep_tick). The same scenario four ways: in one call; joined in three; with a tap on the
+    SYNC (the SYNC goes to Python, where the loop's watcher samples; the rest stays joined, no tick in one
+    call); and with the joins and the firmware's quiet path off (each step from Python). Every frame (ID,
+    payload, time) the same, the ground truth the same, and each compiled path taken at every tick where
+    it is on and never where not (the firmware's: on every tick of the enabled arm before the impact; the
+    tick in one call: on each of those but the telemetry ticks, where it stops after the firmware, and
+    the ticks a host command goes out)."""
+    from hil_sim import lockstep
     from hil_sim.loop import Loop, SYNC_ID
     from hil_sim.recorder import McapRecorder
     from joint_firmware import core, kernels as fk
     quiet, kernel = [], fk.quiet_tick
     monkeypatch.setattr(core.kernels, "quiet_tick", lambda *a: quiet.append(kernel(*a)) or quiet[-1])
+    whole, one_call = [], lockstep.lockstep_tick
+    monkeypatch.setattr(lockstep, "lockstep_tick", lambda *a: whole.append([one_call(*a), None]) or whole[-1][0])
     runs = []
-    for mode in ("joined", "sync tap", "python"):
+    for mode in ("one call", "joined", "sync tap", "python"):
         sc = scenario.load(name, {"duration_s": "0.5"})
         loop = Loop(sc)
         loop.compiled_joins = loop.fw.quiet_path = mode != "python"
+        loop.one_call = mode != "joined"
         rec = McapRecorder(tmp_path / f"{mode}.mcap", sc.robot.n, sc.firmware_params)
         loop.bus.add_row_tap(rec.frame_rows)
         if mode == "sync tap":
@@ -329,18 +337,61 @@ def test_the_compiled_joins_of_the_loop_send_what_the_python_steps_send(tmp_path
             loop._sampled[0] = 0.0
             loop._cycle_done[0] = 0
             loop.tick()
+            if whole and whole[-1][1] is None:
+                whole[-1][1] = int(loop._lt_status[1])  # the firmware's stage in that call (-1: not reached)
             sampled += int(loop._sampled[0])
             ended += int(loop._cycle_done[0])
         rec.close()
         ops = [t for t, s in loop.fw.sm.history if s.name == "OPERATIONAL"]
         enabled = 500 - ops[0] if ops else 0  # ticks of an enabled arm (bus_classic_overload faults at once)
-        runs.append(((sampled, ended, quiet.count(fk.QT_DONE)), loop.plant.x.copy(),
+        # the firmware's quiet ticks done: in Python's call of quiet_tick, or inside the one call
+        in_one = sum(1 for lt, stage in whole if lt >= lockstep.LT_FIRMWARE and stage == fk.QT_DONE)
+        runs.append(((sampled, ended, quiet.count(fk.QT_DONE) + in_one, loop.one_call_ticks), loop.plant.x.copy(),
                      (tmp_path / f"{mode}.mcap").read_bytes()))
+        if mode == "one call":
+            period = int(loop.fw.pv["telemetry_period_ticks"])
+            assert loop.one_call_ticks == sum(1 for lt, _ in whole if lt == lockstep.LT_ALL)
+            assert loop.one_call_ticks >= in_one * (1 - 1 / period) - len(sc.commands) - 2, (in_one, whole[-20:])
         quiet.clear()
-    assert [r[0][:2] for r in runs] == [(500, 500), (0, 500), (0, 0)]
-    assert runs[0][0][2] == runs[1][0][2] >= enabled - 5 and runs[2][0][2] == 0, (runs[0][0], enabled)
-    assert len(runs[0][2]) > 100_000 and runs[0][2] == runs[1][2] == runs[2][2]
-    assert runs[0][1].tolist() == runs[1][1].tolist() == runs[2][1].tolist()
+        whole.clear()
+    assert [r[0][:2] for r in runs] == [(500, 500), (500, 500), (0, 500), (0, 0)]
+    assert runs[0][0][2] == runs[1][0][2] == runs[2][0][2] >= enabled - 5 and runs[3][0][2] == 0, (runs[0][0], enabled)
+    assert [r[0][3] for r in runs[1:]] == [0, 0, 0] and (runs[0][0][3] > 0) == (enabled > 0)
+    assert len(runs[0][2]) > 100_000 and runs[0][2] == runs[1][2] == runs[2][2] == runs[3][2]
+    assert runs[0][1].tolist() == runs[1][1].tolist() == runs[2][1].tolist() == runs[3][1].tolist()
+
+
+def test_the_arrays_in_the_one_call_bag_stay_the_participants_own_through_a_whole_episode(monkeypatch):
+    """lockstep_tick takes most of its arrays in one bag, made once (again only when the bus replaces an
+    array of its own, when its run_arrays() tuple is new): so the firmware, the modules and the plant must
+    never replace one of those. Through a parameter write, moves, a collision with its reaction and HOLD,
+    the acknowledgement and a move after it, every array the bag holds is at every tick the object it was
+    at the first, and the bag was made no more often than the bus gave new arrays."""
+    from hil_sim import lockstep
+    from hil_sim.loop import Loop
+    from hil_sim.scenario import HostCommand
+    sc = scenario.load("hand_impact")
+    sc.commands = sorted([*sc.commands, HostCommand(0.02, "param", param="collision_nominal_Nm_j3", value=12.0),
+                          HostCommand(3.0, "move", q_rad=list(sc.q0_rad), duration_s=0.4)], key=lambda c: c.t_s)
+    loop = Loop(sc)
+    made, make = [], lockstep.make_bag
+    monkeypatch.setattr(lockstep, "make_bag", lambda *a: made.append(a) or make(*a))
+
+    def held() -> list:
+        ra = loop.bus.run_arrays()
+        return [a for aux in (False, True) for a in loop._bag_arrays(aux, ra) if isinstance(a, np.ndarray)]
+
+    first = held()
+    tuples, states = {id(loop.bus.run_arrays())}, set()
+    for _ in range(int(round(sc.duration_s / sc.dt_s))):
+        loop.tick()
+        now = held()
+        assert len(now) == len(first) and all(a is b for a, b in zip(now, first)), loop.k
+        tuples.add(id(loop.bus.run_arrays()))
+        states.add(loop.fw.state.name)
+    assert {"OPERATIONAL", "REACTION", "HOLD"} <= states and loop.fw.pv["collision_nominal_Nm_j3"] == 12.0
+    assert loop.one_call_ticks > 2000 and 0 < len(made) <= 2 * len(tuples)
+    assert all(len(a) == len(lockstep.BAG_FIELDS) for a in made)
 
 
 def test_a_recording_that_cannot_be_opened_fails_at_once_with_the_path_named(tmp_path):

@@ -107,7 +107,7 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
     """The Python side passes the same types every tick: after warm-up and a run of the 7-DoF loop with
     contacts on the timed bus, no entry kernel has a second compiled signature."""
     from hil_sim import canbus, canframe
-    from hil_sim import kernels as hk
+    from hil_sim import kernels as hk, lockstep
     from hil_sim import scenario as scn
     from hil_sim.run import run_scenario
     from hil_sim.warmup import warm_all
@@ -125,7 +125,8 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
                e2e.monitor_report, fk.pd_gravity, rbd.crba, rbd.gravity, rbd.placements, rbd.force_torques, canbus.bus_run,
                canbus.enqueue, canbus.enqueue_rows, canbus.take_inboxes, canbus.late_flags, fk.front_rows, wire.put_rows, canbus.load_at,
                hk.bus_run_sampling, hk.cycle_end, hk.effective_delay, hk.plant_inputs, fk.pfl_scale,
-               fk.quiet_tick, fk.identify_link, fk.point_force_along, sample_profile]
+               fk.quiet_tick, fk.identify_link, fk.point_force_along, sample_profile, lockstep.lockstep_tick,
+               lockstep._make_bag]
     for k in entries:
         assert len(k.signatures) == 1, f"{k.__name__}: {k.signatures}"
     # the frame length is also compiled into bus_run for a row of its payload table (a second, intended

@@ -113,6 +113,7 @@ def test_the_firmware_steps_the_same_on_rows_as_on_messages():
     from hil_sim.loop import firmware_config
     sc = scenario.load("hand_impact", {"duration_s": "0.8"})
     loop = Loop(sc)
+    loop.one_call = False  # the tick in one call does not go through step_rows (test_hil_loop.py has it)
     twin = Firmware(firmware_config(sc))
     compared = 0
     orig = loop.fw.step_rows
@@ -137,15 +138,22 @@ def test_the_firmware_steps_the_same_on_rows_as_on_messages():
 
 
 @pytest.mark.parametrize("strategy", ["REFLEX", "STOP"])  # STOP holds on the brakes
-def test_the_firmware_quiet_path_sends_what_its_step_by_step_path_sends_through_impact_reaction_and_hold(strategy):
+def test_the_firmware_quiet_path_sends_what_its_step_by_step_path_sends_through_impact_reaction_and_hold(
+        strategy, tmp_path):
     """Two cores on one closed loop's controller frames, one with the compiled quiet tick (kernels.quiet_tick),
     one without (each step from Python): identical frames and residuals tick by tick through enable, a move,
-    the impact, the reaction and the HOLD after it; the quiet path taken while moving and while holding."""
+    the impact, the reaction and the HOLD after it; the quiet path taken while moving and while holding.
+    Then the same loop with its quiet ticks in one call (lockstep.lockstep_tick, which does not go through
+    step_rows): every frame on the bus and the plant's state the same, most quiet ticks in that call."""
     from joint_firmware.core import QUIET_HOLD, QUIET_MOVE, Firmware
     from joint_firmware.protocol import Strategy
     from hil_sim.loop import firmware_config
+    from hil_sim.recorder import McapRecorder
     sc = scenario.load("hand_impact", {"duration_s": "1.6", "reflex_strategy": str(int(Strategy[strategy]))})
     loop = Loop(sc)
+    loop.one_call = False
+    rec = McapRecorder(tmp_path / "joined.mcap", sc.robot.n, sc.firmware_params)
+    loop.bus.add_row_tap(rec.frame_rows)
     twin = Firmware(firmware_config(sc))
     twin.quiet_path = False
     taken = {QUIET_MOVE: 0, QUIET_HOLD: 0}
@@ -166,10 +174,19 @@ def test_the_firmware_quiet_path_sends_what_its_step_by_step_path_sends_through_
 
     loop.fw.step_rows = both
     loop.run()
+    rec.close()
     states = [s.name for _, s in twin.sm.history]
     assert "REACTION" in states and states[-1] == "HOLD" and twin.counters == loop.fw.counters
     assert taken[QUIET_MOVE] > 300 and taken[QUIET_HOLD] > 400, taken
     assert twin.brake_in_hold is (strategy == "STOP")
+    one = Loop(sc)
+    rec = McapRecorder(tmp_path / "one.mcap", sc.robot.n, sc.firmware_params)
+    one.bus.add_row_tap(rec.frame_rows)
+    one.run()
+    rec.close()
+    assert (tmp_path / "one.mcap").read_bytes() == (tmp_path / "joined.mcap").read_bytes()
+    assert one.plant.x.tolist() == loop.plant.x.tolist() and one.fw.counters == loop.fw.counters
+    assert one.one_call_ticks > 0.8 * (taken[QUIET_MOVE] + taken[QUIET_HOLD]), (one.one_call_ticks, taken)
 
 
 def test_the_loop_runs_the_same_on_row_nodes_as_on_python_nodes():
