@@ -234,39 +234,44 @@ def _bag(values: tuple):
 
 def entry_figures() -> tuple[list[tuple[str, int, float, float]], float, float]:
     """[(entry, arguments, real call us, no-op with the same arguments us)], a no-op with one array, a
-    no-op with the quiet tick's arguments as one StructRef."""
-    from hil_sim import kernels as hk
+    no-op with the quiet tick's arguments as one StructRef. The three joins as the loop calls them with
+    its tick in one call off, then that one call (its per-tick arguments and its bag)."""
+    from hil_sim import kernels as hk, lockstep
     from hil_sim import scenario
     from hil_sim.loop import Loop
 
     loop = Loop(scenario.load("hand_impact"))
     loop.run(0.3)  # moving, nothing going on: the quiet tick covers the firmware's ticks
-    entries = [(hk, "bus_run_sampling", "bus run with the modules' SYNC sampling"),
-               (fk, "quiet_tick", "firmware quiet tick (receive to command frames)"),
-               (hk, "cycle_end", "cycle end (bus, modules' commands, plant tick)")]
+    entries = [(hk, "bus_run_sampling", "bus run with the modules' SYNC sampling", False),
+               (fk, "quiet_tick", "firmware quiet tick (receive to command frames)", False),
+               (hk, "cycle_end", "cycle end (bus, modules' commands, plant tick)", False),
+               (lockstep, "lockstep_tick", "the tick in one call (arguments + bag)", True)]
     took: dict[str, list] = {}
-    for mod, name, _ in entries:
-        real = getattr(mod, name)
+    for one_call in (False, True):
+        loop.one_call = one_call
+        here = [(mod, name) for mod, name, _, oc in entries if oc == one_call]
+        for mod, name in here:
+            real = getattr(mod, name)
 
-        def grab(*args, _real=real, _name=name):
-            t0 = time.perf_counter()
-            out = _real(*args)
-            took.setdefault(_name, []).append((time.perf_counter() - t0, args))
-            return out
-        setattr(mod, name, grab)
-    try:
-        loop.run(0.2)
-    finally:
-        for mod, name, _ in entries:
-            setattr(mod, name, getattr(mod, name).__kwdefaults__["_real"])
+            def grab(*args, _real=real, _name=name):
+                t0 = time.perf_counter()
+                out = _real(*args)
+                took.setdefault(_name, []).append((time.perf_counter() - t0, args))
+                return out
+            setattr(mod, name, grab)
+        try:
+            loop.run(0.2)
+        finally:
+            for mod, name in here:
+                setattr(mod, name, getattr(mod, name).__kwdefaults__["_real"])
     rows = []
-    for _, name, label in entries:
+    for _, name, label, _ in entries:
         calls = took[name]
         args = calls[-1][1]
         noop = _noop(len(args))
         noop(*args)
         best_noop = interleaved({"noop": lambda: noop(*args)}, 2000)["noop"]
-        real_us = min(t for t, _ in calls) * 1e6  # the best of its 200 calls in the loop (they change state)
+        real_us = min(t for t, _ in calls) * 1e6  # the best of its calls in the loop (they change state)
         rows.append((label, len(args), real_us, best_noop))
     one = _noop(1)
     x = np.zeros(7)

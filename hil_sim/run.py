@@ -21,7 +21,7 @@ from host_tools.replay import log_epoch_s, log_writer
 from joint_firmware import params as P
 from joint_firmware import protocol
 
-from .canbus import CycleLoad
+from .canbus import EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_FID, LG_FLAGS, LG_N, CycleLoad
 from .canframe import frame_time_s
 from .contacts import BodyRegionContact
 from .faults import FaultInjector
@@ -196,11 +196,21 @@ class RunCollector:
         result.series = {"t_r": [], "r": [], "t_state": [], "state": [], "t_f": [], "force": [], "accel": []}
         self._row: dict[int, float] = {}
         self._accel = False
+        self._ids = self.ids
 
     @property
     def ids(self) -> frozenset[int]:
         """The frames it reads (the bus calls it for these only; the frame count comes from the bus)."""
         return frozenset((self.ev_id, self.ts_id, self.ct_id, self.cf_id, *self.tj))
+
+    def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
+        """A timed bus's row-tap batch (TimedBus.add_row_tap): the frames it reads, as the message tap gets
+        them (a row tap makes no event for the bus's compiled runs to stop at)."""
+        ids = self._ids
+        for k, fid in enumerate(lgi[:count, LG_FID].tolist()):
+            if fid in ids and not lgi[k, LG_FLAGS] & (EF_EXT | EF_REMOTE | EF_ERROR):
+                n = int(lgi[k, LG_N])
+                self(protocol.message(fid, lgd[k, :n].tobytes(), float(lgt[k]), bool(lgi[k, LG_FLAGS] & EF_FD)), "")
 
     def __call__(self, msg: can.Message, sender: str) -> None:
         res = self.res
@@ -325,7 +335,10 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
     loop = Loop(sc)
     res = RunResult(sc.name, sc.seed, sc.duration_s)
     collector = RunCollector(sc, res)
-    loop.bus.add_tap(collector, collector.ids)
+    if hasattr(loop.bus, "add_row_tap"):
+        loop.bus.add_row_tap(collector.frame_rows)  # no message nor event per frame: the tick stays one call
+    else:
+        loop.bus.add_tap(collector, collector.ids)
     meter = loop.bus
     if loop.bus.model == "ideal":
         meter = IdealBusMeter(sc.bus.bitrate, sc.bus.data_bitrate, sc.dt_s)

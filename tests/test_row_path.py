@@ -229,3 +229,30 @@ def test_extended_and_remote_frames_reach_the_row_controller_as_foreign_never_as
     assert lp.fw.counters["frames_foreign"] - ref.fw.counters["frames_foreign"] == 30
     assert lp.fw.counters["frames_late"] == ref.fw.counters["frames_late"] and lp.late_frames == ref.late_frames
     assert lp.fw.state == ref.fw.state and lp.fw.counters["frames_bad"] == ref.fw.counters["frames_bad"]
+
+
+@pytest.mark.parametrize("name", ["hand_impact", "bus_off_joint"])
+def test_the_run_summary_reads_the_same_from_the_bus_frame_log_as_from_its_messages(name):
+    """`hil-sim run` reads its summary (detections with the identified contact, reflex states, faults, the
+    residual and state series) from the telemetry on the bus. On the timed bus it takes the frames from the
+    bus's frame log (a row tap: no message, no event per frame, so the tick stays one compiled call):
+    the same reading, field for field, as from the frames as python-can messages, on one run."""
+    from hil_sim.faults import FaultInjector
+    from hil_sim.run import RunCollector, RunResult
+    sc = scenario.load(name, {"duration_s": "1.5"})
+    loop = Loop(sc)
+    by_rows, by_msgs = RunResult(sc.name, sc.seed, sc.duration_s), RunResult(sc.name, sc.seed, sc.duration_s)
+    rows_c, msgs_c = RunCollector(sc, by_rows), RunCollector(sc, by_msgs)
+    loop.bus.add_row_tap(rows_c.frame_rows)
+    loop.bus.add_tap(msgs_c, msgs_c.ids)
+    injector = FaultInjector(loop, sc.faults)
+    for k in range(int(round(sc.duration_s / sc.dt_s))):
+        injector.before_tick(k * sc.dt_s)
+        loop.tick()
+    got = [(r.detections, r.reflex, r.faults, r.series) for r in (by_rows, by_msgs)]
+    assert got[0] == got[1]
+    assert len(by_rows.series["t_r"]) > 100 and len(by_rows.series["state"]) > 50
+    if name == "hand_impact":
+        assert by_rows.detections and "identified_link" in by_rows.detections[0] and len(by_rows.reflex) >= 2
+    else:
+        assert by_rows.faults
