@@ -56,9 +56,18 @@ import json, sys, time
 from websockets.sync.client import connect
 count, subscribed = 0, 0
 TOPICS = set(json.loads(sys.argv[3]))
-deadline = time.time() + float(sys.argv[2])
-with connect(sys.argv[1], subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=30,
-             max_size=None) as ws:
+start = time.time()
+deadline = start + float(sys.argv[2])
+while True:  # the server may still be starting (a throttled guest: imports, kernels, the recorder process)
+    try:
+        ws = connect(sys.argv[1], subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=30,
+                     max_size=None)
+        break
+    except ConnectionRefusedError:
+        if time.time() > start + 60:
+            raise
+        time.sleep(0.2)
+with ws:
     while time.time() < deadline:
         try:
             msg = ws.recv(timeout=1.0)
@@ -99,8 +108,13 @@ def serve(name: str, seconds: float, logger: bool, viewer: bool = False, record:
         if record:
             cmd += ["--out", str(Path(d) / "serve.mcap")]
         p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        if logger or viewer:
-            time.sleep(3.0)  # the server is up
+        head = ""
+        if logger or viewer:  # serve says where it serves once its servers are up: the clients start then
+            while not head.endswith("\n") or " Hz x" not in head.splitlines()[-1]:
+                line = p.stderr.readline()
+                if not line:
+                    break  # it ended: its error is reported below
+                head += line
         if logger:
             log = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "remote", "-c",
                                     f"ws://127.0.0.1:{port}/", "-f", str(Path(d) / "x.asc")],
@@ -110,6 +124,7 @@ def serve(name: str, seconds: float, logger: bool, viewer: bool = False, record:
                                      json.dumps(layout_topics())],
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         out, err = p.communicate(timeout=seconds * 3 + 120)
+        err = head + err
         if log is not None:
             log.send_signal(signal.SIGINT)
             log.wait(30)

@@ -3,8 +3,9 @@
 A compiled call costs mostly its entry: numba unboxes every array argument (docs/KERNELS.md, "Entering a
 compiled call"), and the tick in one call takes some 200. So the arrays that stay the same from tick to
 tick go into one numba StructRef, a `LockstepBag`, made once (Loop._lockstep_bag: again only when the
-bus replaces an array or the firmware grows its receive buffers), and the call takes the bag and the
-few values that change every tick.
+bus replaces an array of its own), and the call takes the bag and the values that change every tick or
+may (Firmware.quiet_varying: the per-joint parameters, the move's end points, the hold pose, the last
+torque, the receive buffers, which grow).
 
 The bag's constructor is a cached compiled function of our own (the one numba's define_proxy makes is
 compiled again in every process); with NUMBA_DISABLE_JIT=1 the bag is a plain namespace with the same
