@@ -52,6 +52,41 @@ def test_cold_compile_cache_load_and_plain_python_record_byte_identical_runs(tmp
     assert summary["bus"]["model"] == "timed" and summary["detections"]  # the timed bus, a detection
 
 
+ONE_CALL = """
+import hashlib, tempfile
+from pathlib import Path
+from hil_sim import scenario
+from hil_sim.loop import Loop
+from hil_sim.recorder import McapRecorder
+sc = scenario.load("sea_impact", {"duration_s": "0.5", "bus.model": "timed"})
+loop = Loop(sc)
+with tempfile.TemporaryDirectory() as d:
+    rec = McapRecorder(Path(d) / "x.mcap", sc.robot.n, sc.firmware_params)
+    loop.bus.add_row_tap(rec.frame_rows)  # a row tap: the quiet ticks run in the one call
+    loop.run()
+    rec.close()
+    digest = hashlib.sha256((Path(d) / "x.mcap").read_bytes()).hexdigest()
+print(loop.one_call_ticks, digest, repr(loop.plant.x.tolist()))
+"""
+
+
+def test_the_tick_in_one_call_records_the_same_as_plain_python():
+    """The lockstep loop's quiet tick in one call (lockstep.lockstep_tick, its arrays in a numba StructRef;
+    with NUMBA_DISABLE_JIT=1 a namespace of them) is the same source compiled and as plain Python: a
+    closed loop on the timed bus with only a row tap on it (so that the one call runs) records the same
+    MCAP bytes and ends in the same plant state both ways, nearly every tick of the enabled arm in the
+    one call."""
+    outs = []
+    for extra in ({}, {"NUMBA_DISABLE_JIT": "1"}):
+        env = dict(os.environ, PYTHONPATH=str(ROOT), **extra)  # compiled: the suite's own warm cache
+        p = subprocess.run([sys.executable, "-c", ONE_CALL], env=env, capture_output=True, text=True, timeout=600,
+                           cwd=ROOT)
+        assert p.returncode == 0, p.stderr
+        outs.append(p.stdout.split(" ", 2))
+    assert outs[0] == outs[1]
+    assert int(outs[0][0]) > 300, outs[0][0]  # of 500 ticks: enabled at 0.05 s, one in 10 a telemetry tick
+
+
 PROBE = """
 import numpy as np
 from arm_description import load_builtin, rbd
