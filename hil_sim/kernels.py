@@ -501,7 +501,8 @@ def cycle_end(t_end, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data,
         act = 0.0
     elif common:
         node, i = idx[0], todo[0, 1]
-        receive_command(True, rbd[node, i], rbi[node, i, cb.RB_N], -1, fd_li, fd_lf, fd_len, fd_crc, mon, ei, ef,
+        # typed values, not literals: a literal argument compiles receive_command once more
+        receive_command(np.bool_(True), rbd[node, i], rbi[node, i, cb.RB_N], np.int64(-1), fd_li, fd_lf, fd_len, fd_crc, mon, ei, ef,
                         overtemp_C, cphys, results, rejected)
     else:
         for k in range(count):
@@ -513,13 +514,13 @@ def cycle_end(t_end, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data,
             j = cmd_joint[fid]
             if j >= 0:
                 if j == p:
-                    receive_command(False, rbd[node, i], rbi[node, i, cb.RB_N], j, cmd_li, cmd_lf, cmd_len,
+                    receive_command(np.bool_(False), rbd[node, i], rbi[node, i, cb.RB_N], j, cmd_li, cmd_lf, cmd_len,
                                     cmd_crc[j], mon, ei, ef, overtemp_C, cphys, results, rejected)
             elif fid == fd_id:
-                receive_command(True, rbd[node, i], rbi[node, i, cb.RB_N], p, fd_li, fd_lf, fd_len, fd_crc, mon, ei,
+                receive_command(np.bool_(True), rbd[node, i], rbi[node, i, cb.RB_N], p, fd_li, fd_lf, fd_len, fd_crc, mon, ei,
                                 ef, overtemp_C, cphys, results, rejected)
     end_cycle(dt_s, effective_delay(dt_s, act, substeps), ec, es, ei, ef, tau, brake)
-    plant_inputs(u, sv, tau, brake, False, act)
+    plant_inputs(u, sv, tau, brake, np.bool_(False), act)
     plant_tick(mi, mf, grav, pj, pc, ci, cf, fi, ff, x, u, sv, t_s, dt_s, substeps, ws, fr, vec, mat, sc, wn, wf,
                truth_F, truth_mag, tau_ext)
     done[0] = 1

@@ -16,6 +16,7 @@ from __future__ import annotations
 import inspect
 from types import SimpleNamespace
 
+import numpy as np
 from numba import types
 from numba.experimental import structref
 
@@ -135,6 +136,7 @@ def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_no
     if count > rx_cap or cb.late_flags(count, rows, b.rbt[b.ctl], b.is_sensor, b.s_sampled[1], b.late) != 0:
         return LT_RAN
     b.ni[b.ctl, cb.N_RBN] = 0
+    # np.int64(0): typed, as the Python side passes it (a literal would compile quiet_tick once more)
     stage = fk.quiet_tick(count, rows, data, b.late, b.f_stream_of, f_meta, f_blob, f_host, b.f_g, b.f_sens_li,
                           b.f_sens_lf, b.f_aux_li, b.f_aux_lf, b.f_crc, b.f_mon, b.f_ji, b.f_jf, b.f_fs, b.f_ff,
                           b.f_codes, b.f_e2e_codes, b.f_q, b.f_dq, b.f_theta, b.f_dtheta, b.f_phys, b.f_q_meas,
@@ -145,7 +147,7 @@ def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_no
                           f_out[0], f_out[1], f_out[2], f_kp, f_kd, b.f_cfr, b.f_cvec, b.f_cmat, b.f_cg, f_out[3],
                           f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out[4], b.f_alive, b.f_fd, b.f_li, b.f_lf,
                           b.f_length, b.f_ccrc, b.f_cphys, b.f_cout, b.f_ids, b.f_tx_ids, b.f_tx_len, b.f_tx_fd,
-                          b.f_tx_data, 0, b.f_flags)
+                          b.f_tx_data, np.int64(0), b.f_flags)
     b.status[1] = stage
     m = b.f_flags[2]
     if stage != fk.QT_DONE or fw_stop or free_slots(b.pi) < m:

@@ -759,7 +759,8 @@ def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li,
                ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, phys, q_meas, theta_meas, causes)
     if g[G_HOST] != 0 or fs[FS_RAISED] != 0 or fs[FS_MEASURED] == 0:
         return QT_RECEIVED
-    sense(False, False, F, Kss, x, z, pred, q_meas, theta_meas, ji, jf, sg_alpha, sg_max, stiffness, damping, est,
+    # typed values, not literals, here and below: a literal argument compiles its callee once more
+    sense(np.bool_(False), np.bool_(False), F, Kss, x, z, pred, q_meas, theta_meas, ji, jf, sg_alpha, sg_max, stiffness, damping, est,
           mi, mf, grav, k_obs, fric, dt_s, fr, vec, mat, M, st, ctq)
     if fs[FS_MAX_MISSING] >= timeout:
         return QT_SENSED
@@ -773,9 +774,9 @@ def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li,
     else:
         flags[3] = 1 if sample_profile(tr, q0, q1, dt_s, q_ref, dq_ref, ddq_ref) else 0
     pd_gravity(mi, mf, grav, q_ref, dq_ref, theta, dtheta, stiffness, kp, kd, cfr, cvec, cmat, cg, target)
-    flags[2] = command_tick(target, True, brake, False, tau_prev, tau_max, dtau_max, dt_s, True, pending, tau_out,
-                            alive, fd, li, lf, length, ccrc, cphys, cout, ids, tx_ids, tx_len, tx_fd, tx_data, tx_count,
-                            flags)
+    flags[2] = command_tick(target, np.int64(1), np.int64(brake), np.int64(0), tau_prev, tau_max, dtau_max, dt_s,
+                            np.bool_(True), pending, tau_out, alive, fd, li, lf, length, ccrc, cphys, cout, ids, tx_ids,
+                            tx_len, tx_fd, tx_data, tx_count, flags)
     return QT_DONE
 
 

@@ -50,6 +50,16 @@ def test_cold_compile_cache_load_and_plain_python_record_byte_identical_runs(tmp
     assert len(runs["cold"][2]) > 20_000
     summary = json.loads(runs["cold"][3])
     assert summary["bus"]["model"] == "timed" and summary["detections"]  # the timed bus, a detection
+    # a kernel that both Python and other kernels call is compiled once, for the types Python passes: a
+    # literal argument at a call site in compiled code (True, 0) compiled its callee a second time (cold,
+    # quiet_tick, command_tick, sense, receive_command and plant_inputs twice or more: about 10 s of 55)
+    for pkg, kernel in (("joint_firmware", "kernels.quiet_tick"), ("joint_firmware", "kernels.sense"),
+                        ("joint_firmware", "kernels.command_tick"), ("joint_firmware", "kernels.limit_torque"),
+                        ("joint_firmware", "kernels.encode_commands"), ("hil_sim", "kernels.receive_command"),
+                        ("hil_sim", "kernels.plant_inputs"), ("hil_sim", "kernels.cycle_end"),
+                        ("hil_sim", "kernels.bus_run_sampling"), ("hil_sim", "kernels.plant_tick")):
+        compiled = sorted(cache.glob(f"numba-*/{pkg}_*/{kernel}-*.nbc"))
+        assert len(compiled) == 1, (kernel, [f.name for f in compiled])
 
 
 ONE_CALL = """
