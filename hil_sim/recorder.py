@@ -99,12 +99,12 @@ class McapRecorder(base.McapRecorder):
         """A timed bus's row-tap batch (TimedBus.add_row_tap): each frame as `frame` records it (the same
         bytes; no python-can message made)."""
         payloads, width = lgd[:count].tobytes(), lgd.shape[1]  # one copy, sliced per frame
-        for k, ((fid, flags, dlc, n, _), t) in enumerate(zip(lgi[:count].tolist(), lgt[:count].tolist())):
-            if flags & EF_ERROR:  # as python-can flags an error frame: ID 0, no data
-                self._record(t, 0, False, False, False, False, True, 0, b"", "hil")
-            else:
-                self._record(t, fid, bool(flags & EF_EXT), bool(flags & EF_FD), bool(flags & EF_BRS),
-                             bool(flags & EF_REMOTE), False, dlc, payloads[k * width:k * width + n], "hil")
+        # an error frame as python-can flags one: ID 0, no data
+        self.record_frames([(t, 0, False, False, False, False, True, 0, b"") if flags & EF_ERROR else
+                            (t, fid, flags & EF_EXT != 0, flags & EF_FD != 0, flags & EF_BRS != 0,
+                             flags & EF_REMOTE != 0, False, dlc, payloads[k * width:k * width + n])
+                            for k, ((fid, flags, dlc, n, _), t) in enumerate(zip(lgi[:count].tolist(),
+                                                                                  lgt[:count].tolist()))])
 
 
 # ---- the same recorder on the second core
@@ -173,7 +173,7 @@ class RecorderProcess:
             self._batch = []
 
     def frame(self, msg: can.Message, channel: str = "hil") -> None:
-        self._add((_FRAME, msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
+        self._add((_FRAME, msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_fd, bool(msg.bitrate_switch),
                    msg.is_remote_frame, msg.is_error_frame, msg.dlc, bytes(msg.data), channel))
 
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
@@ -219,8 +219,7 @@ def _apply(rec: McapRecorder, item: tuple) -> None:
     kind = item[0]
     if kind == _FRAME:
         _, t, fid, ext, fd, brs, rtr, err, dlc, data, channel = item
-        rec.frame(can.Message(timestamp=t, arbitration_id=fid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs,
-                              is_remote_frame=rtr, is_error_frame=err, dlc=dlc, data=data), channel)
+        rec.record_frames(((t, fid, ext, fd, brs, rtr, err, dlc, data),), channel)  # as rec.frame(message)
     elif kind == _FRAMES:
         _, count, lgi, lgt, lgd = item
         rec.frame_rows(count, np.frombuffer(lgi, dtype=np.int64).reshape(count, LG_COLS), np.frombuffer(lgt),

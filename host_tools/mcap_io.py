@@ -48,16 +48,19 @@ def frame_json(msg: can.Message, channel: str | None = None) -> str:
 def fields_json(t_s: float, arbitration_id: int, ext: bool, fd: bool, brs: bool, remote: bool, error: bool, dlc: int,
                 data: bytes, channel: str) -> str:
     """frame_json of a frame given as its fields (a recorder that keeps frames as rows)."""
-    ch = _CHANNEL_JSON.get(channel)
-    if ch is None:
-        ch = _CHANNEL_JSON[channel] = json.dumps(str(channel))
-    return ('{"timestamp":%r,"arbitration_id":%d,"is_extended_id":%s,"is_fd":%s,"bitrate_switch":%s,'
-            '"is_remote_frame":%s,"is_error_frame":%s,"dlc":%d,"data":"%s","channel":%s}' % (
-                t_s, arbitration_id, _B[ext], _B[fd], _B[brs], _B[remote], _B[error], dlc,
-                binascii.b2a_base64(data, newline=False).decode(), ch))
+    key = (arbitration_id, ext, fd, brs, remote, error, dlc, channel)
+    parts = _PARTS.get(key)
+    if parts is None:  # the text around the time and the data, made once per kind of frame
+        if len(_PARTS) >= 4096:
+            _PARTS.clear()  # a bus of random IDs (a babbler, a fuzzer) does not grow it without bound
+        parts = _PARTS[key] = (
+            ',"arbitration_id":%d,"is_extended_id":%s,"is_fd":%s,"bitrate_switch":%s,"is_remote_frame":%s,'
+            '"is_error_frame":%s,"dlc":%d,"data":"' % (arbitration_id, _B[ext], _B[fd], _B[brs], _B[remote],
+                                                       _B[error], dlc), '","channel":%s}' % json.dumps(str(channel)))
+    return '{"timestamp":%r%s%s%s' % (t_s, parts[0], binascii.b2a_base64(data, newline=False).decode(), parts[1])
 
 
-_CHANNEL_JSON: dict[str, str] = {}  # a channel name as JSON, made once per name
+_PARTS: dict[tuple, tuple[str, str]] = {}
 
 
 def json_frame(data: bytes) -> can.Message:

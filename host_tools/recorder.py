@@ -190,6 +190,7 @@ class McapRecorder:
                                                                      "TELEM_CONTACT_FORCE", "PARAM_REQ",
                                                                      "PARAM_RESP")}
         self.telem_joint = {protocol.joint_frame("TELEM_JOINT", j).frame_id: j - 1 for j in range(1, n_joints + 1)}
+        self._decoded = frozenset(self.telem_joint) | frozenset(self.ids.values())  # IDs with decoded topics
         self.messages = 0
 
     def add_channel(self, topic: str, message_encoding: str, schema) -> None:
@@ -215,15 +216,26 @@ class McapRecorder:
 
     # ---- the bus tap
     def frame(self, msg: can.Message, channel: str = "hil") -> None:
-        self._record(msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_fd, bool(msg.bitrate_switch),
-                     msg.is_remote_frame, msg.is_error_frame, msg.dlc, bytes(msg.data), channel)
+        self.record_frames(((msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_fd,
+                             bool(msg.bitrate_switch), msg.is_remote_frame, msg.is_error_frame, msg.dlc,
+                             bytes(msg.data)),), channel)
 
-    def _record(self, t: float, fid: int, ext: bool, fd: bool, brs: bool, remote: bool, error: bool, dlc: int,
-                data: bytes, channel: str) -> None:
-        if self.wants("/can", t):
-            self._put("/can", t, fields_json(float(t), fid, ext, fd, brs, remote, error, dlc, data, channel))
-        if ext or error or remote:
+    def record_frames(self, frames, channel: str = "hil") -> None:
+        """Frames given as their fields, (t_s, id, ext, fd, brs, remote, error, dlc, data) each, in order:
+        each into /can and its decoded topics, as `frame` records a python-can message. Whether /can goes
+        anywhere is asked once for the batch (a bus's run: under a millisecond of frames)."""
+        if not frames:
             return
+        can_wanted, decoded, put = self.wants("/can", frames[0][0]), self._decoded, self._put_bytes
+        for t, fid, ext, fd, brs, remote, error, dlc, data in frames:
+            if can_wanted:
+                put("/can", t, fields_json(float(t), fid, ext, fd, brs, remote, error, dlc, data, channel).encode())
+            if fid in decoded and not (ext or error or remote):
+                self._decode(t, fid, data)
+
+    def _decode(self, t: float, fid: int, data: bytes) -> None:
+        """The decoded topics of a standard data frame with one of the telemetry's or the parameter
+        service's IDs (self._decoded)."""
         try:
             if fid in self.telem_joint:
                 self._on_telem_joint(t, self.telem_joint[fid], protocol.codec_for_id(fid).decode(data))
