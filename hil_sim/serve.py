@@ -23,7 +23,9 @@ import math
 import logging
 import multiprocessing
 import os
+import queue
 import signal
+import struct
 import sys
 import threading
 import time
@@ -32,7 +34,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from .canbus import EF_ERROR, LG_COLS, LG_FLAGS, LG_SENDER, log_messages
+from .canbus import EF_BRS, EF_ERROR, EF_ESI, EF_EXT, EF_FD, EF_REMOTE, LG_COLS
 from .errors import ConfigError
 from .loop import Loop
 from .recorder import McapRecorder, RecorderProcess, parse_live_address
@@ -67,6 +69,36 @@ def make_locked_server(host: str, port: int, interface: str, channel: str):
             self.running = True
             self._send_tasks = {}
             self._send_thread = threading.Thread(target=self._send_to_client, daemon=True)
+            # the loop's frames come as one batch a tick (post), not through the virtual channel
+            self._batches: queue.SimpleQueue = queue.SimpleQueue()
+            self._batch_thread = threading.Thread(target=self._send_batches, daemon=True)
+
+        def post(self, frames: list[tuple], wire: bytes) -> None:
+            """A tick's frames for this client: as wire_frames' tuples and, encoded, the binary
+            protocol's WebSocket frames of them all (sent in one write)."""
+            if self.running:
+                self._batches.put((frames, wire))
+
+        def _send_batches(self):
+            ws = self._ws
+            try:
+                while self.running:
+                    try:
+                        frames, wire = self._batches.get(timeout=0.5)
+                    except queue.Empty:
+                        continue
+                    if self._use_binary:
+                        with ws._send_lock:  # as WebSocket.send_frame writes a frame: whole frames only
+                            if ws.closed:
+                                break
+                            ws.socket.sendall(wire)
+                    else:  # a can.json.v1 client: the library's own encoding, frame by frame
+                        for m in frames:
+                            self.send_msg(wire_message(m, time.time()))
+            except OSError as exc:
+                log.info("client gone: %s", exc)
+            finally:
+                self.running = False
 
         def _send_to_client(self):
             # the parent's loop dies with a traceback when a client goes away; end quietly instead
@@ -83,14 +115,16 @@ def make_locked_server(host: str, port: int, interface: str, channel: str):
 
         def run(self):
             self._send_thread.start()
+            self._batch_thread.start()
             try:
                 self._receive_from_client()
             except Exception as exc:  # noqa: BLE001 - a broken client connection, whatever its form
                 log.info("client connection ended: %s", exc)
             finally:
                 self.running = False
-                if self._send_thread.is_alive():
-                    self._send_thread.join(3)
+                for th in (self._send_thread, self._batch_thread):
+                    if th.is_alive():
+                        th.join(3)
 
     class LockedHandler(rs.ClientRequestHandler):
         def log_message(self, fmt, *args):  # keep the terminal for the loop's own reports
@@ -128,7 +162,59 @@ def make_locked_server(host: str, port: int, interface: str, channel: str):
         def handle_error(self, request, client_address):
             log.info("connection from %s ended with an error", client_address)
 
+        def broadcast(self, frames: list[tuple]) -> None:
+            """The loop's frames of a tick (wire_frames' tuples) to every client, stamped now (as the
+            virtual channel stamps what is sent on it), encoded once for all binary-protocol clients."""
+            clients = list(self.clients)
+            if frames and clients:
+                wire = wire_frames(frames, time.time())
+                for c in clients:
+                    c.post(frames, wire)
+
     return LockedServer()
+
+
+# python-can-remote's binary protocol (can.binary+json.v1), as its RemoteProtocolBase.send_msg writes a
+# message: type byte 1, then ">dIBB" (timestamp, ID, DLC, flags) and the data; one unmasked binary
+# WebSocket frame each (a server's frames are not masked), short enough for a one-byte length
+_WIRE_HEAD = struct.Struct(">BBBdIBB")
+_WIRE_FLAGS = ((EF_EXT, 0x1), (EF_REMOTE, 0x2), (EF_FD, 0x8), (EF_BRS, 0x10), (EF_ESI, 0x20))
+
+
+def row_frames(count: int, lgi: np.ndarray, lgd: np.ndarray, skip_sender: int) -> list[tuple]:
+    """A row-tap batch as (ID, bus-log flags, DLC, data) tuples: its error frames (statistics of the
+    timing model, not frames) and what came from sender skip_sender (the shared bus itself) left out."""
+    return [(fid, flags, dlc, lgd[k, :n].tobytes())
+            for k, (fid, flags, dlc, n, sender) in enumerate(lgi[:count].tolist())
+            if not flags & EF_ERROR and sender != skip_sender]
+
+
+def message_frame(fid: int, ext: bool, fd: bool, brs: bool, remote: bool, dlc: int, data: bytes) -> tuple:
+    """A python-can message's fields as row_frames' tuple."""
+    flags = (EF_EXT if ext else 0) | (EF_FD if fd else 0) | (EF_BRS if brs else 0) | (EF_REMOTE if remote else 0)
+    return fid, flags, dlc, data
+
+
+def wire_frames(frames: list[tuple], t_s: float) -> bytes:
+    """row_frames' tuples as the WebSocket frames python-can-remote's binary protocol sends, stamped t_s."""
+    out = bytearray()
+    for fid, flags, dlc, data in frames:
+        wf = 0
+        for ef, bit in _WIRE_FLAGS:
+            if flags & ef:
+                wf |= bit
+        out += _WIRE_HEAD.pack(0x82, 15 + len(data), 1, t_s, fid, dlc, wf)
+        out += data
+    return bytes(out)
+
+
+def wire_message(frame: tuple, t_s: float) -> can.Message:
+    """row_frames' tuple as a python-can message stamped t_s (a can.json.v1 client's frames)."""
+    fid, flags, dlc, data = frame
+    return can.Message(timestamp=t_s, arbitration_id=fid, is_extended_id=bool(flags & EF_EXT),
+                       is_remote_frame=bool(flags & EF_REMOTE), is_fd=bool(flags & EF_FD),
+                       bitrate_switch=bool(flags & EF_BRS), error_state_indicator=bool(flags & EF_ESI), dlc=dlc,
+                       data=data)
 
 
 class Durations:
@@ -204,8 +290,9 @@ class ServerProcess:
     A client that reads every frame (a logger) costs the server about as much Python per frame as the
     loop spends on it; in the loop's process that competes for the GIL with the ticks (with
     `can.logger -i remote` attached, 28,190 of 30,000 ticks overran before this). Here the loop hands
-    each tick's frames to the child in one batch over a pipe; the child puts them on its virtual
-    channel for its clients and sends what clients send back the same way. The child ignores
+    each tick's frames to the child in one batch over a pipe; the child writes them to each client's
+    connection in one write (LockedServer.broadcast), and sends what clients send, which they put on its
+    virtual channel, back the same way. The child ignores
     SIGINT/SIGTERM (the parent stops it) and ends when the pipe does (also if the parent is killed)."""
 
     def __init__(self, host: str, port: int):
@@ -298,18 +385,16 @@ def _server_child(conn, parent_end, host: str, port: int, channel: str) -> None:
                 if batch is None:
                     conn.send(("closed", rows_sent))
                     break
-                frames, row_batches = batch
-                for fid, ext, fd, brs, remote, dlc, data in frames:
-                    bus.send(can.Message(arbitration_id=fid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs,
-                                         is_remote_frame=remote, dlc=dlc, data=data))
-                for count, lgi, lgt, lgd, skip in row_batches:
-                    rows = np.frombuffer(lgi, dtype=np.int64).reshape(count, LG_COLS)
-                    keep = ((rows[:, LG_FLAGS] & EF_ERROR) == 0) & (rows[:, LG_SENDER] != skip)
-                    k = int(keep.sum())
-                    for m in log_messages(k, rows[keep], np.frombuffer(lgt)[keep],
-                                          np.frombuffer(lgd, dtype=np.uint8).reshape(count, 64)[keep]):
-                        bus.send(m)
-                    rows_sent += k
+                messages, row_batches = batch
+                frames = [message_frame(*m) for m in messages]
+                for count, lgi, _, lgd, skip in row_batches:
+                    got = row_frames(count, np.frombuffer(lgi, dtype=np.int64).reshape(count, LG_COLS),
+                                     np.frombuffer(lgd, dtype=np.uint8).reshape(count, 64), skip)
+                    frames += got
+                    rows_sent += len(got)
+                # straight to the clients' connections: through the virtual channel a frame cost the
+                # server a copy per client, a queue and a thread switch, then a write of its own
+                server.broadcast(frames)
             back = []
             while True:
                 m = bus.recv(timeout=0.0)

@@ -274,14 +274,15 @@ import can, sys, time
 bus = can.Bus(interface="remote", channel=sys.argv[1])
 time.sleep(0.3)
 bus.send(can.Message(arbitration_id=0x7AB, is_extended_id=False, data=bytes([1, 2, 3])))
-ids = {}
+ids, seq = {}, []
 t0 = time.time()
 while time.time() - t0 < 1.5:
     m = bus.recv(0.2)
     if m is not None:
         ids[m.arbitration_id] = ids.get(m.arbitration_id, 0) + 1
+        seq.append([m.arbitration_id, m.is_fd, m.bitrate_switch, bytes(m.data).hex()])
 bus.shutdown()
-print(__import__("json").dumps(ids))
+print(__import__("json").dumps({"ids": ids, "seq": seq}))
 """
 
 
@@ -299,7 +300,8 @@ def test_serve_on_the_timed_bus_gives_clients_and_the_recording_every_frame_once
         p = subprocess.run([sys.executable, "-c", ECHO_CLIENT, f"ws://127.0.0.1:{port}/"], capture_output=True,
                            text=True, timeout=60)
         assert p.returncode == 0, p.stderr
-        seen = {int(k): v for k, v in json.loads(p.stdout).items()}
+        got = json.loads(p.stdout)
+        seen = {int(k): v for k, v in got["ids"].items()}
         stdout, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
@@ -312,6 +314,13 @@ def test_serve_on_the_timed_bus_gives_clients_and_the_recording_every_frame_once
     recorded = [m for m in can.LogReader(str(out)) if not m.is_error_frame]
     assert sum(m.arbitration_id == 0x7AB for m in recorded) == 1 and stats["frames_from_shared_bus"] == 1
     assert stats["frames_to_shared_bus"] == len(recorded) - 1 > 10_000
+    # what the client got is a stretch of the recording, frame for frame, in the bus's order
+    rec = [[m.arbitration_id, m.is_fd, m.bitrate_switch, bytes(m.data).hex()] for m in recorded
+           if m.arbitration_id != 0x7AB]
+    seq = got["seq"]
+    assert len(seq) > 1000
+    starts = [i for i in range(len(rec) - len(seq) + 1) if rec[i] == seq[0] and rec[i:i + len(seq)] == seq]
+    assert len(starts) == 1
 
 
 def test_a_controller_gone_bus_off_leaves_every_module_braked_on_its_own_command_timeout():

@@ -545,6 +545,95 @@ def test_the_server_listens_on_loopback_only_and_a_client_cannot_choose_its_inte
         server.server_close()
 
 
+# one of each kind the loop sends: classic, FD with and without BRS, 64 bytes, extended, remote, ESI
+WIRE_CASES = [(0x080, False, False, False, False, False, 3, b"\x01\x02\x03"),
+              (0x111, False, True, True, False, False, 20, bytes(range(20))),
+              (0x100, False, True, False, False, False, 64, bytes(range(64))),
+              (0x1ABCDEF, True, False, False, False, False, 8, b"\xff" * 8),
+              (0x7AB, False, False, False, True, False, 4, b""),
+              (0x123, False, True, True, False, True, 12, b"\x5a" * 12)]
+
+
+def _wire_msg(fid, ext, fd, brs, remote, esi, dlc, data, t_s=0.0):
+    return can.Message(timestamp=t_s, arbitration_id=fid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs,
+                       is_remote_frame=remote, error_state_indicator=esi, dlc=dlc, data=data)
+
+
+def _wire_frame(fid, ext, fd, brs, remote, esi, dlc, data):
+    from hil_sim.canbus import EF_BRS, EF_ESI, EF_EXT, EF_FD, EF_REMOTE
+    return fid, (EF_EXT * ext) | (EF_FD * fd) | (EF_BRS * brs) | (EF_REMOTE * remote) | (EF_ESI * esi), dlc, data
+
+
+def test_the_loops_frames_go_to_a_client_in_the_bytes_python_can_remote_writes_and_reads():
+    """GIVEN one frame of each kind WHEN the server encodes them for a binary-protocol client (wire_frames,
+    all in one write) THEN the bytes are those python-can-remote's own send_msg writes, frame by frame,
+    and its own reader gives back the same messages."""
+    import socket
+    from can_remote.protocol import RemoteProtocolBase
+    from can_remote.websocket import WebSocket
+    from hil_sim.serve import wire_frames
+    t_s = 1766520000.123456
+    a, b = socket.socketpair()
+    try:
+        theirs = RemoteProtocolBase(WebSocket(None, "can.binary+json.v1", sock=a))
+        for case in WIRE_CASES:
+            theirs.send_msg(_wire_msg(*case, t_s=t_s))
+        expected = b""
+        while len(expected) < len(wire_frames([_wire_frame(*c) for c in WIRE_CASES], t_s)):
+            expected += b.recv(65536)
+        assert wire_frames([_wire_frame(*c) for c in WIRE_CASES], t_s) == expected
+        a.sendall(wire_frames([_wire_frame(*c) for c in WIRE_CASES], t_s))
+        reader = RemoteProtocolBase(WebSocket(None, "can.binary+json.v1", sock=b))
+        for case in WIRE_CASES:
+            got = reader.recv(2.0)
+            assert isinstance(got, can.Message) and got.equals(_wire_msg(*case, t_s=t_s), timestamp_delta=None)
+            assert got.timestamp == t_s and got.error_state_indicator == case[5]
+    finally:
+        a.close()
+        b.close()
+
+
+def test_the_server_broadcasts_a_ticks_frames_in_order_to_binary_and_json_clients_stamped_on_arrival():
+    """GIVEN the locked server with a python-can remote client (binary protocol) and a can.json.v1 client
+    WHEN the loop's side broadcasts two batches THEN each client gets every frame once, in order, with
+    its flags and data, stamped with the wall clock as the virtual channel stamps what it carries; and
+    what a client sends still reaches the served virtual channel."""
+    import threading
+    from can_remote.client import RemoteClientProtocol
+    from can_remote.websocket import WebSocket
+    from hil_sim.serve import make_locked_server
+    server = make_locked_server("127.0.0.1", 0, "virtual", "broadcast-test")
+    th = threading.Thread(target=server.serve_forever, daemon=True)
+    th.start()
+    inside = can.Bus(interface="virtual", channel="broadcast-test")
+    try:
+        url = f"ws://127.0.0.1:{server.server_port}/"
+        binary = can.Bus(interface="remote", channel=url)
+        json_client = RemoteClientProtocol({}, WebSocket(url, ["can.json.v1"]))
+        assert json_client._ws.protocol == "can.json.v1" and binary.remote_protocol._use_binary
+        deadline = time.time() + 5
+        while len(server.clients) < 2 and time.time() < deadline:
+            time.sleep(0.02)
+        t_before = time.time()
+        server.broadcast([_wire_frame(*c) for c in WIRE_CASES[:3]])
+        server.broadcast([_wire_frame(*c) for c in WIRE_CASES[3:]])
+        for client in (binary.remote_protocol, json_client):
+            got = [client.recv(3.0) for _ in WIRE_CASES]
+            for m, case in zip(got, WIRE_CASES):
+                assert isinstance(m, can.Message) and m.equals(_wire_msg(*case), timestamp_delta=None)
+                assert t_before <= m.timestamp <= time.time()
+            assert client.recv(0.3) is None  # each frame once
+        binary.send(can.Message(arbitration_id=0x7AC, is_extended_id=False, data=b"\x09"))
+        m = inside.recv(3.0)
+        assert m is not None and m.arbitration_id == 0x7AC and bytes(m.data) == b"\x09"
+        binary.shutdown()
+        json_client.close()
+    finally:
+        inside.shutdown()
+        server.shutdown()
+        server.server_close()
+
+
 @pytest.mark.parametrize("low_cpu", [False, True])
 def test_serve_paces_every_tick_busy_or_sleeping_between_them(low_cpu):
     # 0.4 s at a tenth of real time: 400 ticks of 10 ms wall each, room for this machine either way
