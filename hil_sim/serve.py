@@ -46,8 +46,14 @@ GIL_SWITCH_S = 100e-6  # the interpreter's thread switch interval while serving 
 log = logging.getLogger("hil_sim.serve")
 
 
-def make_locked_server(host: str, port: int, interface: str, channel: str):
-    """A python-can-remote server whose bus is exactly (interface, channel), whatever a client asks."""
+CLIENT_BACKLOG_BATCHES = 2000  # a client's unsent ticks (2 s at 1 kHz) before its frames are dropped
+
+
+def make_locked_server(host: str, port: int, interface: str, channel: str,
+                       backlog_batches: int = CLIENT_BACKLOG_BATCHES):
+    """A python-can-remote server whose bus is exactly (interface, channel), whatever a client asks.
+    The loop's frames reach each client through `broadcast`; a client that stops reading has at most
+    backlog_batches of them waiting, the rest dropped and counted (server.client_dropped)."""
     from can_remote import server as rs
     from can_remote.protocol import RemoteProtocolBase
 
@@ -72,12 +78,24 @@ def make_locked_server(host: str, port: int, interface: str, channel: str):
             # the loop's frames come as one batch a tick (post), not through the virtual channel
             self._batches: queue.SimpleQueue = queue.SimpleQueue()
             self._batch_thread = threading.Thread(target=self._send_batches, daemon=True)
+            self._behind = False  # said once that it fell behind
 
-        def post(self, frames: list[tuple], wire: bytes) -> None:
+        def post(self, frames: list[tuple], wire: bytes) -> int:
             """A tick's frames for this client: as wire_frames' tuples and, encoded, the binary
-            protocol's WebSocket frames of them all (sent in one write)."""
-            if self.running:
-                self._batches.put((frames, wire))
+            protocol's WebSocket frames of them all (sent in one write). Returns how many it dropped:
+            all of them while backlog_batches wait unsent (a client that stopped reading would
+            otherwise hold the server's memory without bound)."""
+            if not self.running:
+                return 0
+            if self._batches.qsize() >= backlog_batches:
+                if not self._behind:
+                    self._behind = True
+                    log.warning("a client fell %d ticks behind: its frames are dropped until it reads again",
+                                backlog_batches)
+                return len(frames)
+            self._behind = False
+            self._batches.put((frames, wire))
+            return 0
 
         def _send_batches(self):
             ws = self._ws
@@ -157,6 +175,7 @@ def make_locked_server(host: str, port: int, interface: str, channel: str):
             import http.server
             self.config = dict(locked)
             self.clients = []
+            self.client_dropped = 0  # the loop's frames dropped for clients that did not read them
             http.server.HTTPServer.__init__(self, (host, port), LockedHandler)
 
         def handle_error(self, request, client_address):
@@ -169,7 +188,7 @@ def make_locked_server(host: str, port: int, interface: str, channel: str):
             if frames and clients:
                 wire = wire_frames(frames, time.time())
                 for c in clients:
-                    c.post(frames, wire)
+                    self.client_dropped += c.post(frames, wire)
 
     return LockedServer()
 
@@ -303,6 +322,7 @@ class ServerProcess:
         self._proc.start()
         child.close()
         self.sent = self.received = self.dropped = 0
+        self.client_dropped = 0  # frames the server dropped for a client that stopped reading (at close)
         self._batch: list[tuple] = []
         self._rows: list[tuple] = []  # row-tap batches: (count, rows bytes, times bytes, payloads bytes)
         try:
@@ -355,6 +375,7 @@ class ServerProcess:
                 got = self._conn.recv()
                 if isinstance(got, tuple) and got[0] == "closed":
                     self.sent += got[1]
+                    self.client_dropped = got[2]
                     break
         except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
             pass
@@ -383,7 +404,7 @@ def _server_child(conn, parent_end, host: str, port: int, channel: str) -> None:
             if conn.poll(0.0005):
                 batch = conn.recv()
                 if batch is None:
-                    conn.send(("closed", rows_sent))
+                    conn.send(("closed", rows_sent, server.client_dropped))
                     break
                 messages, row_batches = batch
                 frames = [message_frame(*m) for m in messages]
@@ -648,6 +669,7 @@ def cmd_serve(args) -> int:
             bus.shutdown()
     if server is not None:
         stats["frames_to_shared_bus"] = server.sent  # with the row-tap frames, which the server process counts
+        stats["frames_dropped_for_slow_clients"] = server.client_dropped  # the server process's count, at close
     if args.json:
         print(json.dumps(stats, indent=2))
     else:
@@ -655,6 +677,9 @@ def cmd_serve(args) -> int:
               f"{stats['lateness_us']['median']:.0f} us, p99 {stats['lateness_us']['p99']:.0f} us; tick work median "
               f"{stats['tick_work_us']['median']:.0f} us, p99 {stats['tick_work_us']['p99']:.0f} us; "
               f"{stats['overruns']} overruns", file=sys.stderr)
+    if stats.get("frames_dropped_for_slow_clients"):
+        print(f"hil-sim serve: {stats['frames_dropped_for_slow_clients']} frames were dropped for clients that "
+              f"stopped reading (each may fall {CLIENT_BACKLOG_BATCHES} ticks behind)", file=sys.stderr)
     if stats["ticks"] and stats["overruns"] > 0.01 * stats["ticks"]:
         print(f"hil-sim serve: the loop could not keep up ({stats['overruns']} of {stats['ticks']} ticks overran); "
               f"{overrun_advice(stats['tick_work_us']['median'], rate, args.realtime_factor, args.rt_priority is not None)}",

@@ -314,6 +314,7 @@ def test_serve_on_the_timed_bus_gives_clients_and_the_recording_every_frame_once
     recorded = [m for m in can.LogReader(str(out)) if not m.is_error_frame]
     assert sum(m.arbitration_id == 0x7AB for m in recorded) == 1 and stats["frames_from_shared_bus"] == 1
     assert stats["frames_to_shared_bus"] == len(recorded) - 1 > 10_000
+    assert stats["frames_dropped_for_slow_clients"] == 0  # the server process's count, reported at its close
     # what the client got is a stretch of the recording, frame for frame, in the bus's order
     rec = [[m.arbitration_id, m.is_fd, m.bitrate_switch, bytes(m.data).hex()] for m in recorded
            if m.arbitration_id != 0x7AB]

@@ -634,6 +634,59 @@ def test_the_server_broadcasts_a_ticks_frames_in_order_to_binary_and_json_client
         server.server_close()
 
 
+def test_a_client_that_stops_reading_has_its_frames_dropped_not_queued_without_bound_and_gets_them_again():
+    """GIVEN the locked server (a backlog of 50 ticks a client) and a client that stops reading WHEN the
+    loop's side broadcasts until the client's connection is full THEN broadcast never waits for it, at
+    most 50 ticks wait unsent, the rest are dropped and counted; and once the client reads again it
+    gets what was sent before the drop in order, then the ticks broadcast after it."""
+    import socket
+    import threading
+    from can_remote.client import RemoteClientProtocol
+    from can_remote.websocket import WebSocket
+    from hil_sim.serve import make_locked_server
+    server = make_locked_server("127.0.0.1", 0, "virtual", "backlog-test", backlog_batches=50)
+    th = threading.Thread(target=server.serve_forever, daemon=True)
+    th.start()
+    try:
+        ws = WebSocket(f"ws://127.0.0.1:{server.server_port}/", ["can.binary+json.v1"])
+        ws.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        client = RemoteClientProtocol({}, ws)
+        deadline = time.time() + 5
+        while not server.clients and time.time() < deadline:
+            time.sleep(0.02)
+        served = server.clients[0]
+        served._ws.socket.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 8192)  # fills within a few ticks
+
+        def tick(k):  # one tick's frames, the tick's number in each
+            return [(0x111 + j, 2 | 4, 16, k.to_bytes(4, "big") + bytes(12)) for j in range(7)]
+
+        k, t0 = 0, time.time()
+        while server.client_dropped == 0 and k < 20_000:
+            server.broadcast(tick(k))
+            k += 1
+        assert server.client_dropped > 0 and time.time() - t0 < 5  # the broadcast did not wait for it
+        first_dropped = k - 1
+        for _ in range(100):
+            server.broadcast(tick(k))
+            k += 1
+        assert served._batches.qsize() <= 50 and server.client_dropped == 101 * 7
+        got = []
+        while True:
+            m = client.recv(1.0)
+            if m is None:
+                break
+            got.append(int.from_bytes(m.data[:4], "big"))
+        # every tick before the drops, in order, then nothing of the dropped ones
+        assert got == [n for n in range(first_dropped) for _ in range(7)]
+        server.broadcast(tick(k))  # it reads again: it gets the next tick
+        again = [client.recv(2.0) for _ in range(7)]
+        assert all(m is not None and int.from_bytes(m.data[:4], "big") == k for m in again)
+        client.close()
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
 @pytest.mark.parametrize("low_cpu", [False, True])
 def test_serve_paces_every_tick_busy_or_sleeping_between_them(low_cpu):
     # 0.4 s at a tenth of real time: 400 ticks of 10 ms wall each, room for this machine either way
