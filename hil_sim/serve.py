@@ -90,8 +90,8 @@ def make_locked_server(host: str, port: int, interface: str, channel: str,
             if self._batches.qsize() >= backlog_batches:
                 if not self._behind:
                     self._behind = True
-                    log.warning("a client fell %d ticks behind: its frames are dropped until it reads again",
-                                backlog_batches)
+                    print(f"hil-sim serve: a client fell {backlog_batches} ticks behind; its frames are dropped "
+                          "until it reads again", file=sys.stderr, flush=True)
                 return len(frames)
             self._behind = False
             self._batches.put((frames, wire))

@@ -669,15 +669,19 @@ def test_a_client_that_stops_reading_has_its_frames_dropped_not_queued_without_b
         for _ in range(100):
             server.broadcast(tick(k))
             k += 1
-        assert served._batches.qsize() <= 50 and server.client_dropped == 101 * 7
+        assert served._batches.qsize() <= 50 and server.client_dropped >= 7 * 50  # most of the 101 more
         got = []
         while True:
             m = client.recv(1.0)
             if m is None:
                 break
             got.append(int.from_bytes(m.data[:4], "big"))
-        # every tick before the drops, in order, then nothing of the dropped ones
-        assert got == [n for n in range(first_dropped) for _ in range(7)]
+        # every tick before the first drop, in order; after it only whole ticks, in order (the socket
+        # may take a few more as the kernel frees room); every frame either delivered or counted dropped
+        ticks = got[::7]
+        assert got == [n for n in ticks for _ in range(7)] and ticks == sorted(set(ticks))
+        assert ticks[:first_dropped] == list(range(first_dropped))
+        assert len(got) + server.client_dropped == 7 * k
         server.broadcast(tick(k))  # it reads again: it gets the next tick
         again = [client.recv(2.0) for _ in range(7)]
         assert all(m is not None and int.from_bytes(m.data[:4], "big") == k for m in again)
