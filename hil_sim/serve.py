@@ -33,6 +33,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+from can_remote import protocol as remote_wire
 
 from .canbus import EF_BRS, EF_ERROR, EF_ESI, EF_EXT, EF_FD, EF_REMOTE, LG_COLS
 from .errors import ConfigError
@@ -193,11 +194,15 @@ def make_locked_server(host: str, port: int, interface: str, channel: str,
     return LockedServer()
 
 
-# python-can-remote's binary protocol (can.binary+json.v1), as its RemoteProtocolBase.send_msg writes a
-# message: type byte 1, then ">dIBB" (timestamp, ID, DLC, flags) and the data; one unmasked binary
-# WebSocket frame each (a server's frames are not masked), short enough for a one-byte length
-_WIRE_HEAD = struct.Struct(">BBBdIBB")
-_WIRE_FLAGS = ((EF_EXT, 0x1), (EF_REMOTE, 0x2), (EF_FD, 0x8), (EF_BRS, 0x10), (EF_ESI, 0x20))
+# python-can-remote's binary protocol (can.binary+json.v1), in its own constants, as its
+# RemoteProtocolBase.send_msg writes a message: the message type, then BINARY_MSG_STRUCT (timestamp, ID,
+# DLC, flags) and the data; one unmasked binary WebSocket frame each (a server's frames are not masked),
+# short enough for a one-byte length
+_WIRE_HEAD = struct.Struct(">BBB" + remote_wire.BINARY_MSG_STRUCT.format.lstrip(">"))
+_WIRE_FLAGS = ((EF_EXT, remote_wire.IS_EXTENDED_ID), (EF_REMOTE, remote_wire.IS_REMOTE_FRAME),
+               (EF_FD, remote_wire.IS_FD), (EF_BRS, remote_wire.IS_BRS), (EF_ESI, remote_wire.IS_ESI))
+_WS_BINARY_FINAL = 0x82  # FIN and the binary opcode
+_WIRE_LEN0 = 1 + remote_wire.BINARY_MSG_STRUCT.size  # a message's length before its data
 
 
 def row_frames(count: int, lgi: np.ndarray, lgd: np.ndarray, skip_sender: int) -> list[tuple]:
@@ -222,7 +227,8 @@ def wire_frames(frames: list[tuple], t_s: float) -> bytes:
         for ef, bit in _WIRE_FLAGS:
             if flags & ef:
                 wf |= bit
-        out += _WIRE_HEAD.pack(0x82, 15 + len(data), 1, t_s, fid, dlc, wf)
+        out += _WIRE_HEAD.pack(_WS_BINARY_FINAL, _WIRE_LEN0 + len(data), remote_wire.BINARY_MESSAGE_TYPE, t_s, fid,
+                               dlc, wf)
         out += data
     return bytes(out)
 
@@ -324,7 +330,9 @@ class ServerProcess:
         self.sent = self.received = self.dropped = 0
         self.client_dropped = 0  # frames the server dropped for a client that stopped reading (at close)
         self._batch: list[tuple] = []
-        self._rows: list[tuple] = []  # row-tap batches: (count, rows bytes, times bytes, payloads bytes)
+        # row-tap batches: (count, rows bytes, payloads bytes, sender to skip); no times: a client's frames
+        # are stamped as they go out, as the virtual channel stamps them
+        self._rows: list[tuple] = []
         try:
             status = self._conn.recv()
         except EOFError:
@@ -344,7 +352,7 @@ class ServerProcess:
         """A timed bus's row-tap batch (TimedBus.add_row_tap), as its arrays' bytes: the child drops the error
         frames and what came from the shared bus (sender index skip_sender), and counts what it puts on
         the shared bus (`sent`, final after close); no python-can message and no filtering here."""
-        self._rows.append((count, lgi[:count].tobytes(), lgt[:count].tobytes(), lgd[:count].tobytes(), skip_sender))
+        self._rows.append((count, lgi[:count].tobytes(), lgd[:count].tobytes(), skip_sender))
 
     def flush(self) -> None:
         if self._batch or self._rows:
@@ -408,7 +416,7 @@ def _server_child(conn, parent_end, host: str, port: int, channel: str) -> None:
                     break
                 messages, row_batches = batch
                 frames = [message_frame(*m) for m in messages]
-                for count, lgi, _, lgd, skip in row_batches:
+                for count, lgi, lgd, skip in row_batches:
                     got = row_frames(count, np.frombuffer(lgi, dtype=np.int64).reshape(count, LG_COLS),
                                      np.frombuffer(lgd, dtype=np.uint8).reshape(count, 64), skip)
                     frames += got
