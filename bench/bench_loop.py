@@ -3,7 +3,8 @@
 Run: .venv/bin/python bench/bench_loop.py [--serve-seconds 60] [--rounds 3]
 - lockstep: simulated seconds per wall second of the whole loop (plant, electronics, firmware, bus,
   run collector), for the 1-DoF and 7-DoF shipped impact scenarios, without and with the MCAP
-  recording; best of interleaved rounds;
+  recording; best of interleaved rounds; and on the ideal bus (sea_impact, chest_impact) the loop's
+  message path, row path and row path in one call against each other;
 - serve: `hil-sim serve` in a subprocess (python-can-remote server included) for --serve-seconds of wall
   time at 1x, once alone and once with `python -m can.logger -i remote` attached as a client writing an
   ASC log, and once with the Foxglove live view on (--foxglove) and a WebSocket viewer (Python, on this
@@ -32,6 +33,27 @@ from pathlib import Path
 
 from hil_sim import scenario
 from hil_sim.run import run_scenario
+
+
+def ideal_path_rtf(name: str, rows: bool, one_call: bool) -> float:
+    """The real-time factor of an ideal-bus scenario, unrecorded, on the loop's message path (rows False),
+    its row path, or the row path with the quiet tick in one call (lockstep.ideal_tick)."""
+    from hil_sim import run as run_mod
+    from hil_sim.loop import Loop
+
+    class Chosen(Loop):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self.ideal_rows, self.one_call = self.ideal_rows and rows, one_call
+
+    sc = scenario.load(name)
+    run_mod.Loop = Chosen
+    try:
+        t0 = time.perf_counter()
+        run_mod.run_scenario(sc)
+        return sc.duration_s / (time.perf_counter() - t0)
+    finally:
+        run_mod.Loop = Loop
 
 
 def rtf(name: str, record: bool) -> float:
@@ -187,6 +209,17 @@ def main() -> None:
     print(f"{'scenario':<14} {'recording':<10} {'real-time factor':>16} {'us per tick':>12}")
     for (name, record), f in best.items():
         print(f"{name:<14} {'mcap' if record else 'none':<10} {f:16.2f} {1000.0 / f:12.0f}")
+    paths = {"messages": (False, False), "rows": (True, False), "rows, one call": (True, True)}
+    ideal: dict[tuple[str, str], float] = {}
+    for _ in range(args.rounds):
+        for name in ("sea_impact", "chest_impact"):
+            for label, (rows, one) in paths.items():
+                ideal[(name, label)] = max(ideal.get((name, label), 0.0), ideal_path_rtf(name, rows, one))
+    print(f"\nthe ideal bus's paths (unrecorded; the loop's default is rows, one call), best of {args.rounds} "
+          f"interleaved rounds")
+    print(f"{'scenario':<14} {'path':<16} {'real-time factor':>16} {'us per tick':>12} {'x messages':>11}")
+    for (name, label), f in ideal.items():
+        print(f"{name:<14} {label:<16} {f:16.2f} {1000.0 / f:12.0f} {f / ideal[(name, 'messages')]:11.2f}")
     cases = [(name, logger, viewer, record, rt) for rt in (None, RT_PRIORITY) for name, logger, viewer, record in (
         ("sea_impact", False, False, False), ("hand_impact", False, False, False), ("hand_impact", True, False, False),
         ("hand_impact", False, False, True), ("hand_impact", False, True, False)) if not (rt and name == "sea_impact")]

@@ -48,7 +48,7 @@ import numpy as np
 from arm_description.jit import njit
 from joint_firmware import protocol, wire
 
-from .canframe import ERROR_FRAME_BITS, IFS_BITS, TAIL_BITS, bits_of_frame
+from .canframe import ERROR_FRAME_BITS, IFS_BITS, TAIL_BITS, bits_of_frame, wire_dlc
 
 ERROR_PASSIVE_AT, BUS_OFF_ABOVE = 128, 255
 SUSPEND_BITS = 8
@@ -157,6 +157,43 @@ def _log(bi, lgi, lgt, lgd, pi, pdata, slot, t, error_node):
         for i in range(pi[slot, P_N]):
             lgd[k, i] = pdata[slot, i]
     bi[B_NLOG] = k + 1
+
+
+@njit
+def log_rows(bi, lgi, lgt, lgd, count, sender, fids, fd, lens, data, t):
+    """count standard data frames sent by `sender` at t, from rows (IDs, FD flags: an FD frame goes with
+    bit-rate switch, as protocol.message makes it; lengths, which are the DLC; payload rows), counted as
+    delivered and, with the log on (B_LOG), appended to the frame log: an ideal bus's frames (IdealBus),
+    whose every frame reaches every other node as it is sent. The caller leaves room for them."""
+    bi[B_DELIVERED] += count
+    if bi[B_LOG] == 0:
+        return
+    k = bi[B_NLOG]
+    for r in range(count):
+        n = lens[r]
+        lgt[k] = t
+        lgi[k, LG_FID], lgi[k, LG_DLC], lgi[k, LG_N], lgi[k, LG_SENDER] = fids[r], n, n, sender
+        lgi[k, LG_FLAGS] = (EF_FD | EF_BRS) if fd[r] != 0 else 0
+        for i in range(n):
+            lgd[k, i] = data[r, i]
+        k += 1
+    bi[B_NLOG] = k
+
+
+@njit
+def log_demand(count, lgi, lgt, lgd, bitrate, data_bitrate, ring_v, ring_k, tot, cycle_s):
+    """The bus time each frame of a frame log asks of its cycle (load_at), at the bit rates, no queuing:
+    an ideal bus's frames priced as a real bus would carry them (hil_sim.run.IdealBusMeter). LG_DLC is
+    the DLC on the wire (canframe.wire_dlc); an error frame asks nothing."""
+    for k in range(count):
+        flags = lgi[k, LG_FLAGS]
+        if flags & EF_ERROR:
+            continue
+        fd = flags & EF_FD != 0
+        nominal, fast = bits_of_frame(lgi[k, LG_FID], flags & EF_EXT != 0, flags & EF_REMOTE != 0, fd,
+                                      fd and flags & EF_BRS != 0, fd and flags & EF_ESI != 0,
+                                      0 if fd else lgi[k, LG_DLC], lgd[k], lgi[k, LG_N])
+        load_at(ring_v, ring_k, tot, int(lgt[k] / cycle_s + 1e-9), nominal / bitrate + fast / data_bitrate)
 
 
 @njit(inline="always")
@@ -928,6 +965,10 @@ class TimedBus:
             n = self.add_node(name, accept=frozenset())
         return n
 
+    def sender_index(self, name: str) -> int:
+        """The frame log's sender index of the named node (LG_SENDER; node() makes a sender-only one)."""
+        return self.node(name).index
+
     def add_tap(self, tap: Callable[[can.Message, str], None], ids: frozenset[int] | None = None) -> None:
         """Call tap(msg, sender) at each delivery, in bus order (and for each error frame, with a message
         flagged as one); ids: only the deliveries of these standard IDs (no error frames)."""
@@ -997,12 +1038,7 @@ class TimedBus:
         n = 0 if remote else len(data)
         if n > 64:
             raise ValueError(f"frame 0x{fid:X}: {n} data bytes, CAN FD carries at most 64")
-        if remote:
-            dlc = msg.dlc & 0xF
-        elif n == 8 and 8 < msg.dlc <= 15 and not msg.is_fd:
-            dlc = msg.dlc  # a classic DLC of 9 to 15 still means 8 data bytes: the wire carries the DLC sent
-        else:
-            dlc = n
+        dlc = wire_dlc(msg, n)
         key = (fid & 0x7FF) << 21 if not (ext or remote) else arbitration_int(msg)
         while True:
             slot = enqueue(self._pi, self._pf, self._pdata, self._ni, self._bi, self._ovw, key, node.index, cyclic,

@@ -152,6 +152,17 @@ def fd_length(n_bytes: int) -> int:
     raise ValueError(f"{n_bytes} data bytes: CAN FD carries at most 64")
 
 
+def wire_dlc(msg: can.Message, n: int) -> int:
+    """The DLC a frame of n data bytes carries on the wire: an FD frame's is its length's (bits_of_frame
+    codes it); a remote frame's is its own (4 bits); a classic DLC of 9 to 15 still means 8 data bytes
+    and goes as sent; else the length."""
+    if msg.is_remote_frame:
+        return msg.dlc & 0xF
+    if n == 8 and 8 < msg.dlc <= 15 and not msg.is_fd:
+        return msg.dlc
+    return n
+
+
 def frame_bits(msg: can.Message, esi: bool = False) -> tuple[int, int]:
     """(bits at the nominal rate, bits at the data rate) of one frame, SOF through intermission."""
     data = msg.data
@@ -163,14 +174,8 @@ def frame_bits(msg: can.Message, esi: bool = False) -> tuple[int, int]:
             fd_length(n)  # refuses it with a message
         return bits_of_frame(msg.arbitration_id, msg.is_extended_id, False, True, bool(msg.bitrate_switch),
                              bool(esi or msg.error_state_indicator), 0, data, n)
-    if msg.is_remote_frame:
-        dlc = msg.dlc & 0xF
-    elif n == 8 and 8 < msg.dlc <= 15:
-        dlc = msg.dlc  # a classic DLC of 9 to 15 still means 8 data bytes: the wire carries the DLC sent
-    else:
-        dlc = n
     return bits_of_frame(msg.arbitration_id, msg.is_extended_id, bool(msg.is_remote_frame), False, False, False,
-                         dlc, data, n)
+                         wire_dlc(msg, n), data, n)
 
 
 def frame_time_s(msg: can.Message, bitrate: float, data_bitrate: float | None = None, esi: bool = False) -> float:

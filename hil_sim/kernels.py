@@ -379,8 +379,10 @@ def bus_run_sampling(t_end, sync_id, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, 
     SYNC and no fault rule needs a decision."""
     count = fids.shape[0]
     while True:
-        status = cb.bus_run(t_end, False, False, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data, ev,
-                            evt, ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd)
+        # typed values, not literals: a literal argument compiles bus_run once more
+        status = cb.bus_run(t_end, np.bool_(False), np.bool_(False), pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i,
+                            tpl_data, ev, evt, ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi,
+                            lgt, lgd)
         if (status != cb.RUN_WATCH or sampled[0] != 0.0 or bi[cb.B_NEV] != 1 or ev[0, cb.EV_KIND] != cb.EV_DELIVER
                 or ev[0, cb.EV_FID] != sync_id or (ev[0, cb.EV_FLAGS] & cb.EF_EXT) != 0):
             return status
@@ -394,7 +396,8 @@ def bus_run_sampling(t_end, sync_id, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, 
                       aux_lf, crc_sens, crc_aux, phys, out)
         for r in range(count):
             t_rows[r] = t_rx + lag[r]
-        cb.enqueue_rows(pi, pf, pdata, ni, bi, ovw, cyc, wat, 0, count, nodes, fids, fd, brs, lens, out, t_rows)
+        cb.enqueue_rows(pi, pf, pdata, ni, bi, ovw, cyc, wat, np.int64(0), count, nodes, fids, fd, brs, lens, out,
+                        t_rows)
         sampled[0], sampled[1] = 1.0, t_rx
 
 
@@ -492,8 +495,9 @@ def cycle_end(t_end, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data,
     Python. done[0] = 1 once it all ran; a bus run that stops short (a watched delivery, a full buffer)
     returns its status at once, with nothing else done, for the Python side to go on as always."""
     done[0] = 0
-    status = cb.bus_run(t_end, False, False, pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i, tpl_data, ev, evt,
-                        ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd)
+    status = cb.bus_run(t_end, np.bool_(False), np.bool_(False), pi, pf, pdata, ni, nf, bs, bi, bab, bab_t, tpl_i,
+                        tpl_data, ev, evt, ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt,
+                        lgd)
     if status != cb.RUN_DONE:
         return status
     act, count, common = cb.take_inboxes(ni, idx, rbi, rbt, lag, t0, sync_id, fd_id, todo)

@@ -25,7 +25,8 @@ from arm_description.jit import njit
 from joint_firmware import kernels as fk
 
 from . import canbus as cb
-from .kernels import bus_run_sampling, cycle_end, free_slots
+from .kernels import (bus_run_sampling, cycle_end, effective_delay, end_cycle, free_slots, plant_inputs,
+                      plant_tick, receive_command, sample_frames)
 
 # how far lockstep_tick went: nothing done; the SYNC queued and the run to the deadline returned (status[0])
 # for the Python side to go on; that run done, the firmware not stepped; the firmware stepped (its stage in
@@ -97,6 +98,26 @@ def make_bag(*arrays):
     return _make_bag(*arrays)
 
 
+@njit(inline="always")
+def _quiet_tick(count, rows, data, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max, f_k_obs, f_timeout, f_c_thr, f_x_thr,
+                f_debounce, f_isolation_fraction, f_q0, f_q1, f_hold, f_hold_q, f_brake, f_kp, f_kd, f_tau_prev,
+                f_tau_max, f_dtau_max, f_pending, f_out, b):
+    """The firmware's quiet tick on the controller's count received rows, its fixed arrays from the bag b
+    and the per-tick ones given (both one calls' firmware step)."""
+    # np.int64(0): typed, as the Python side passes it (a literal would compile quiet_tick once more)
+    return fk.quiet_tick(count, rows, data, b.late, b.f_stream_of, f_meta, f_blob, f_host, b.f_g, b.f_sens_li,
+                          b.f_sens_lf, b.f_aux_li, b.f_aux_lf, b.f_crc, b.f_mon, b.f_ji, b.f_jf, b.f_fs, b.f_ff,
+                          b.f_codes, b.f_e2e_codes, b.f_q, b.f_dq, b.f_theta, b.f_dtheta, b.f_phys, b.f_q_meas,
+                          b.f_theta_meas, b.f_causes, b.f_F, b.f_Kss, b.f_x, b.f_z, b.f_pred, f_sg_alpha, f_sg_max,
+                          b.f_stiffness, b.f_damping, b.f_est, b.f_mi, b.f_mf, b.f_grav, f_k_obs, b.f_fric, b.f_dt_s,
+                          b.f_fr, b.f_vec, b.f_mat, b.f_M, b.f_st, b.f_ctq, f_timeout, f_c_thr, f_x_thr, f_debounce,
+                          f_isolation_fraction, b.f_det, b.f_det_out, b.f_tr, f_q0, f_q1, f_hold, f_hold_q, f_brake,
+                          f_out[0], f_out[1], f_out[2], f_kp, f_kd, b.f_cfr, b.f_cvec, b.f_cmat, b.f_cg, f_out[3],
+                          f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out[4], b.f_alive, b.f_fd, b.f_li, b.f_lf,
+                          b.f_length, b.f_ccrc, b.f_cphys, b.f_cout, b.f_ids, b.f_tx_ids, b.f_tx_len, b.f_tx_fd,
+                          b.f_tx_data, np.int64(0), b.f_flags)
+
+
 @njit
 def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_blob, f_host,
                   f_sg_alpha, f_sg_max, f_k_obs, f_timeout, f_c_thr, f_x_thr, f_debounce, f_isolation_fraction, f_q0,
@@ -120,8 +141,9 @@ def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_no
     b.status[0], b.status[1] = cb.RUN_DONE, -1
     if free_slots(b.pi) < 1:
         return LT_NONE
-    cb.enqueue_rows(b.pi, b.pf, b.pdata, b.ni, b.bi, b.ovw, b.cyc, b.wat, 0, 1, b.y_nodes, b.y_ids, b.y_fd, b.y_brs,
-                    b.y_lens, b.y_data, b.y_t)
+    # typed values, not literals (a literal argument compiles its callee once more)
+    cb.enqueue_rows(b.pi, b.pf, b.pdata, b.ni, b.bi, b.ovw, b.cyc, b.wat, np.int64(0), np.int64(1), b.y_nodes, b.y_ids,
+                    b.y_fd, b.y_brs, b.y_lens, b.y_data, b.y_t)
     run = bus_run_sampling(t_step, b.sync_id, b.pi, b.pf, b.pdata, b.ni, b.nf, b.bs, b.bi, b.bab, b.bab_t, b.tpl_i,
                            b.tpl_data, b.ev, b.evt, b.ld_v, b.ld_k, b.ld_tot, b.cycle_s, b.cnt, b.latmax, b.acc, b.pyn,
                            b.rbi, b.rbt, b.rbd, b.lgi, b.lgt, b.lgd, b.ovw, b.cyc, b.wat, b.s_q, b.s_theta, b.s_dq,
@@ -136,26 +158,17 @@ def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_no
     if count > rx_cap or cb.late_flags(count, rows, b.rbt[b.ctl], b.is_sensor, b.s_sampled[1], b.late) != 0:
         return LT_RAN
     b.ni[b.ctl, cb.N_RBN] = 0
-    # np.int64(0): typed, as the Python side passes it (a literal would compile quiet_tick once more)
-    stage = fk.quiet_tick(count, rows, data, b.late, b.f_stream_of, f_meta, f_blob, f_host, b.f_g, b.f_sens_li,
-                          b.f_sens_lf, b.f_aux_li, b.f_aux_lf, b.f_crc, b.f_mon, b.f_ji, b.f_jf, b.f_fs, b.f_ff,
-                          b.f_codes, b.f_e2e_codes, b.f_q, b.f_dq, b.f_theta, b.f_dtheta, b.f_phys, b.f_q_meas,
-                          b.f_theta_meas, b.f_causes, b.f_F, b.f_Kss, b.f_x, b.f_z, b.f_pred, f_sg_alpha, f_sg_max,
-                          b.f_stiffness, b.f_damping, b.f_est, b.f_mi, b.f_mf, b.f_grav, f_k_obs, b.f_fric, b.f_dt_s,
-                          b.f_fr, b.f_vec, b.f_mat, b.f_M, b.f_st, b.f_ctq, f_timeout, f_c_thr, f_x_thr, f_debounce,
-                          f_isolation_fraction, b.f_det, b.f_det_out, b.f_tr, f_q0, f_q1, f_hold, f_hold_q, f_brake,
-                          f_out[0], f_out[1], f_out[2], f_kp, f_kd, b.f_cfr, b.f_cvec, b.f_cmat, b.f_cg, f_out[3],
-                          f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out[4], b.f_alive, b.f_fd, b.f_li, b.f_lf,
-                          b.f_length, b.f_ccrc, b.f_cphys, b.f_cout, b.f_ids, b.f_tx_ids, b.f_tx_len, b.f_tx_fd,
-                          b.f_tx_data, np.int64(0), b.f_flags)
+    stage = _quiet_tick(count, rows, data, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max, f_k_obs, f_timeout, f_c_thr,
+                        f_x_thr, f_debounce, f_isolation_fraction, f_q0, f_q1, f_hold, f_hold_q, f_brake, f_kp, f_kd,
+                        f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out, b)
     b.status[1] = stage
     m = b.f_flags[2]
     if stage != fk.QT_DONE or fw_stop or free_slots(b.pi) < m:
         return LT_FIRMWARE
     for r in range(m):
         b.tx_t[r] = t_tx
-    cb.enqueue_rows(b.pi, b.pf, b.pdata, b.ni, b.bi, b.ovw, b.cyc, b.wat, 0, m, b.tx_nodes, b.f_tx_ids, b.f_tx_fd,
-                    b.f_tx_fd, b.f_tx_len, b.f_tx_data, b.tx_t)
+    cb.enqueue_rows(b.pi, b.pf, b.pdata, b.ni, b.bi, b.ovw, b.cyc, b.wat, np.int64(0), m, b.tx_nodes, b.f_tx_ids,
+                    b.f_tx_fd, b.f_tx_fd, b.f_tx_len, b.f_tx_data, b.tx_t)
     b.status[0] = cycle_end(t_end, b.pi, b.pf, b.pdata, b.ni, b.nf, b.bs, b.bi, b.bab, b.bab_t, b.tpl_i, b.tpl_data,
                             b.ev, b.evt, b.ld_v, b.ld_k, b.ld_tot, b.cycle_s, b.cnt, b.latmax, b.acc, b.pyn, b.rbi,
                             b.rbt, b.rbd, b.lgi, b.lgt, b.lgd, b.idx, b.lag, t0, b.sync_id, b.fd_id, b.e_todo,
@@ -166,3 +179,64 @@ def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_no
                             b.e_ws, b.e_fr, b.e_vec, b.e_mat, b.e_sc, b.e_wn, b.e_wf, b.e_truth_F, b.e_truth_mag,
                             b.e_tau_ext, b.e_done)
     return LT_ALL if b.e_done[0] != 0 else LT_SENT
+
+
+@njit
+def ideal_tick(t0, delay_s, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max,
+               f_k_obs, f_timeout, f_c_thr, f_x_thr, f_debounce, f_isolation_fraction, f_q0, f_q1, f_hold, f_hold_q,
+               f_brake, f_kp, f_kd, f_tau_prev, f_tau_max, f_dtau_max, f_pending, e_t_s, f_out, b):
+    """A quiet tick on the ideal bus in one call, as Loop._ideal_rows_tick runs it step by step: the SYNC
+    row (y_*, packed by the caller) and the modules' frames sampled at it (sample_frames, s_*) into the
+    frame log (canbus.log_rows; the bus's scalars in bi, its log in lgi, lgt, lgd) and into the controller's
+    inbox (rbi[0], rbd[0], laid out beforehand); the firmware's quiet tick on them (f_*, as lockstep_tick);
+    its frames into the log and the command frames to the modules (every module gets every frame); the
+    modules' cycle and the plant's tick, the commands acting delay_s after t0 (e_*). b: a LockstepBag whose
+    bus fields but those are placeholders.
+
+    Returns how far it got (LT_*): LT_NONE with no room in the frame log; LT_RAN with more frames than the
+    firmware's buffers hold (rx_cap); LT_FIRMWARE, its stage in status[1], for a stage other than QT_DONE
+    or fw_stop (a telemetry tick); else LT_ALL. The Python side goes on from there as always."""
+    b.status[0], b.status[1] = 0, -1
+    bi = b.bi
+    if bi[cb.B_LOG] != 0 and bi[cb.B_NLOG] + 1 + b.s_fids.shape[0] + b.f_tx_ids.shape[0] > b.lgi.shape[0]:
+        return LT_NONE
+    cb.log_rows(bi, b.lgi, b.lgt, b.lgd, np.int64(1), b.y_nodes[0], b.y_ids, b.y_fd, b.y_lens, b.y_data, t0)
+    count = sample_frames(b.s_q, b.s_theta, b.s_dq, b.s_dtheta, b.s_ec, b.s_es, b.s_ei, b.s_ef, s_enc_noise,
+                          s_sg_noise, b.s_send_aux, b.s_sens_li, b.s_sens_lf, b.s_aux_li, b.s_aux_lf, b.s_crc_sens,
+                          b.s_crc_aux, b.s_phys, b.s_out)
+    cb.log_rows(bi, b.lgi, b.lgt, b.lgd, count, b.s_nodes[0], b.s_fids, b.s_fd, b.s_lens, b.s_out, t0)
+    rows, data = b.rbi[0], b.rbd[0]
+    width = b.s_out.shape[1]
+    for r in range(count):
+        rows[r, cb.RB_FID] = b.s_fids[r]
+        for i in range(width):
+            data[r, i] = b.s_out[r, i]
+    b.s_sampled[0], b.s_sampled[1] = 1.0, t0
+    if count > rx_cap:
+        return LT_RAN
+    stage = _quiet_tick(count, rows, data, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max, f_k_obs, f_timeout, f_c_thr,
+                        f_x_thr, f_debounce, f_isolation_fraction, f_q0, f_q1, f_hold, f_hold_q, f_brake, f_kp, f_kd,
+                        f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out, b)
+    b.status[1] = stage
+    if stage != fk.QT_DONE or fw_stop:
+        return LT_FIRMWARE
+    m = b.f_flags[2]
+    cb.log_rows(bi, b.lgi, b.lgt, b.lgd, m, b.tx_nodes[0], b.f_tx_ids, b.f_tx_fd, b.f_tx_len, b.f_tx_data, t0)
+    for r in range(m):
+        fid = b.f_tx_ids[r]
+        j = b.e_cmd_joint[fid] if 0 <= fid < b.e_cmd_joint.shape[0] else -1
+        if j >= 0:
+            receive_command(np.bool_(False), b.f_tx_data[r], b.f_tx_len[r], j, b.e_cmd_li, b.e_cmd_lf, b.e_cmd_len,
+                            b.e_cmd_crc[j], b.e_mon, b.e_ei, b.e_ef, b.e_overtemp_C, b.e_cphys, b.e_results,
+                            b.e_rejected)
+        elif fid == b.fd_id:
+            receive_command(np.bool_(True), b.f_tx_data[r], b.f_tx_len[r], np.int64(-1), b.e_fd_li, b.e_fd_lf,
+                            b.e_fd_len, b.e_fd_crc, b.e_mon, b.e_ei, b.e_ef, b.e_overtemp_C, b.e_cphys, b.e_results,
+                            b.e_rejected)
+    end_cycle(b.e_dt_s, effective_delay(b.e_dt_s, delay_s, b.e_substeps), b.e_ec, b.e_es, b.e_ei, b.e_ef, b.e_tau,
+              b.e_brake)
+    plant_inputs(b.e_u, b.e_sv, b.e_tau, b.e_brake, np.bool_(False), delay_s)
+    plant_tick(b.e_mi, b.e_mf, b.e_grav, b.e_pj, b.e_pc, b.e_ci, b.e_cf, b.e_fi, b.e_ff, b.e_x, b.e_u, b.e_sv, e_t_s,
+               b.e_dt_s, b.e_substeps, b.e_ws, b.e_fr, b.e_vec, b.e_mat, b.e_sc, b.e_wn, b.e_wf, b.e_truth_F,
+               b.e_truth_mag, b.e_tau_ext)
+    return LT_ALL

@@ -32,12 +32,13 @@ from joint_firmware import params as fw_params
 from joint_firmware.config import FirmwareConfig
 from joint_firmware import core
 from joint_firmware.core import Firmware
-from joint_firmware import protocol
+from joint_firmware import protocol, wire
 
 from . import canbus
 from . import kernels as hk
 from . import lockstep
 from .canbus import NodeConfig, TimedBus
+from .canframe import wire_dlc
 from .electronics import JointElectronics
 from .errors import ConfigError
 from .plant import FlexibleJointPlant
@@ -77,11 +78,28 @@ class IdealBus:
         self.taps: list[Callable[[can.Message, str], None]] = []
         self._filtered: list[tuple[frozenset[int], Callable[[can.Message, str], None]]] = []
         self.watchers: dict[int, list[Callable[[can.Message, float], None]]] = {}
-        self.frames = 0
+        # the frame log for row taps (canbus' LG_* columns, as the timed bus keeps it); the sender column
+        # indexes `senders` (the nodes, then any other sender as it first sends: serve's "external"); the
+        # bus's counters in a timed bus's scalar layout (B_DELIVERED, B_LOG, B_NLOG): canbus.log_rows
+        self.row_taps: list[Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]] = []
+        self.senders = list(nodes)
+        self._bi = np.zeros(canbus.BI_LEN, dtype=np.int64)
+        self._lgi = np.zeros((canbus.LG_CAP, canbus.LG_COLS), dtype=np.int64)
+        self._lgt = np.zeros(canbus.LG_CAP)
+        self._lgd = np.zeros((canbus.LG_CAP, 64), dtype=np.uint8)
+
+    @property
+    def frames(self) -> int:
+        return int(self._bi[canbus.B_DELIVERED])
+
+    @property
+    def log_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(scalars, log rows, times, payloads), as canbus.log_rows takes them."""
+        return self._bi, self._lgi, self._lgt, self._lgd
 
     @property
     def delivered(self) -> int:
-        return self.frames
+        return int(self._bi[canbus.B_DELIVERED])
 
     def add_tap(self, tap, ids: frozenset[int] | None = None) -> None:
         """Call tap(msg, sender) for every frame sent (ids: only for these IDs)."""
@@ -90,13 +108,74 @@ class IdealBus:
         else:
             self._filtered.append((ids, tap))
 
+    def add_row_tap(self, tap: Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]) -> None:
+        """Call tap(count, rows, times, payloads) with every frame sent, in send order, in batches (rows of
+        canbus' LG_* columns, flags EF_*, valid during the call; at the latest at the end of each tick,
+        flush_rows): as TimedBus.add_row_tap, so a recorder takes either bus's frames the same way."""
+        self.row_taps.append(tap)
+        self._bi[canbus.B_LOG] = 1
+
     def watch(self, frame_id: int, callback) -> None:
         self.watchers.setdefault(frame_id, []).append(callback)
+
+    def rows_only(self) -> bool:
+        """True when no consumer needs a python-can message per frame: no message tap, no watcher but the
+        loop's own of SYNC, nothing waiting in an inbox (the loop's row path then moves the tick's frames
+        as rows: Loop._ideal_rows_tick)."""
+        w = self.watchers
+        return (not self.taps and not self._filtered and len(w.get(SYNC_ID, ())) <= 1 and len(w) <= 1
+                and (not w or SYNC_ID in w) and not any(self.inbox.values()))
+
+    def sender_index(self, sender: str) -> int:
+        """The frame log's index of a sender (a new one is appended)."""
+        try:
+            return self.senders.index(sender)
+        except ValueError:
+            self.senders.append(sender)
+            return len(self.senders) - 1
+
+    def room(self, count: int) -> None:
+        """Room for count more frames in the frame log (flushed to the row taps if it has not)."""
+        if self._bi[canbus.B_NLOG] + count > canbus.LG_CAP:
+            self.flush_rows()
+
+    def log_rows(self, count: int, sender: int, fids, fd, lens, data: np.ndarray, t_s: float) -> None:
+        """count standard data frames sent by sender (its log index) at t_s, as rows (canbus.log_rows)."""
+        self.room(count)
+        canbus.log_rows(self._bi, self._lgi, self._lgt, self._lgd, count, sender, fids, fd, lens, data, t_s)
+
+    def log_message(self, sender: str, msg: can.Message) -> None:
+        """One frame sent by sender, counted and logged for the row taps (send does this, and delivers)."""
+        bi = self._bi
+        bi[canbus.B_DELIVERED] += 1
+        if not bi[canbus.B_LOG]:
+            return
+        self.room(1)
+        k, lgi = int(bi[canbus.B_NLOG]), self._lgi
+        n = 0 if msg.is_remote_frame else min(len(msg.data or b""), 64)  # a longer one is no CAN frame
+        lgi[k, canbus.LG_FID], lgi[k, canbus.LG_DLC], lgi[k, canbus.LG_N] = msg.arbitration_id, wire_dlc(msg, n), n
+        lgi[k, canbus.LG_FLAGS] = canbus.EF_ERROR if msg.is_error_frame else (
+            (canbus.EF_EXT if msg.is_extended_id else 0) | (canbus.EF_FD if msg.is_fd else 0)
+            | (canbus.EF_BRS if msg.bitrate_switch else 0) | (canbus.EF_ESI if msg.error_state_indicator else 0)
+            | (canbus.EF_REMOTE if msg.is_remote_frame else 0))
+        lgi[k, canbus.LG_SENDER] = self.sender_index(sender)
+        self._lgt[k] = msg.timestamp
+        if n:
+            self._lgd[k, :n] = np.frombuffer(bytes(msg.data[:64]), dtype=np.uint8)
+        bi[canbus.B_NLOG] = k + 1
+
+    def flush_rows(self) -> None:
+        """Hand the frame log to the row taps (the loop calls it at the end of each tick)."""
+        count = int(self._bi[canbus.B_NLOG])
+        if count:
+            self._bi[canbus.B_NLOG] = 0
+            for tap in self.row_taps:
+                tap(count, self._lgi, self._lgt, self._lgd)
 
     def send(self, sender: str, msg: can.Message, t_s: float | None = None) -> None:
         if t_s is not None:
             msg.timestamp = t_s
-        self.frames += 1
+        self.log_message(sender, msg)
         for node, box in self.inbox.items():
             if node != sender:
                 box.append(msg)
@@ -225,6 +304,11 @@ class Loop:
             if self._rows:
                 self._setup_rows()
         self.bus.watch(SYNC_ID, self._on_sync)
+        # the ideal bus's row path: a tick's frames as rows between the participants and into the bus's frame
+        # log, no python-can message (taken while no consumer needs one: IdealBus.rows_only); False: messages
+        self._ideal = self.ideal_rows = isinstance(self.bus, IdealBus)
+        if self._ideal:
+            self._setup_ideal_rows()
         # the timed bus's row path joins the participants in compiled calls (kernels.bus_run_sampling,
         # kernels.cycle_end) where nothing on the Python side needs to see in between; False: each step
         # from Python (the same kernels one by one: the tests compare the two)
@@ -260,14 +344,7 @@ class Loop:
         self._sample_t = np.zeros(2 * n)
         self._sampled = np.zeros(2)  # bus_run_sampling's [sampled, SYNC reception time]
         self._cycle_args = (self._joint_idx, self._joint_lag)
-        ec, es, _, _, tau, brake = elec.cycle_arrays  # the modules' ei, ef come with the command arrays
-        self._end_args = (ec, es, tau, brake)
-        self._cmd_args = elec.command_arrays  # fixed arrays, and the settings as taken at construction
-        self._plant_args = pl = self.plant.tick_arrays
-        self._cycle_done = np.zeros(1, dtype=np.int64)
-        # cycle_end's arguments around (t0, the IDs) and the plant's clock: made once
-        self._end_rest = (self._todo, *self._cmd_args, self.dt, *self._end_args, *pl[:12])
-        self._end_tail = (self.plant.substeps, *pl[12:], self._cycle_done)
+        self._setup_cycle_end()
         # bus_run_sampling's arguments after the bus's own, but for the noise draws and the aux flag (made
         # once: the plant's state and the modules' arrays are never replaced)
         p = self.plant
@@ -282,6 +359,123 @@ class Loop:
         self._tx_t = np.zeros(len(self.fw.tx_ids))
         self._lt_status = np.zeros(2, dtype=np.int64)  # lockstep_tick's last bus status, the firmware's stage
         self._bag_key, self._bags = None, {}  # lockstep_tick's bags, by aux, for one run_arrays() tuple
+
+    def _setup_cycle_end(self) -> None:
+        """cycle_end's arguments around (t0, the IDs) and the plant's clock, made once (lockstep_tick's and
+        ideal_tick's end of the cycle too): the modules' command arrays (fixed, and the settings as taken at
+        construction), their cycle's, the plant's."""
+        ec, es, _, _, tau, brake = self.elec.cycle_arrays  # the modules' ei, ef come with the command arrays
+        pl = self.plant.tick_arrays
+        self._cycle_done = np.zeros(1, dtype=np.int64)
+        self._end_rest = (self._todo, *self.elec.command_arrays, self.dt, ec, es, tau, brake, *pl[:12])
+        self._end_tail = (self.plant.substeps, *pl[12:], self._cycle_done)
+
+    def _setup_ideal_rows(self) -> None:
+        """The ideal bus's row path's fixed arrays: the send rows of SYNC and of the modules' frames, the
+        controller's inbox rows (the modules' frames, then any host frame)."""
+        fw, elec, bus, n = self.fw, self.elec, self.bus, self.n
+        self._ideal_ctl = bus.sender_index(NODE_CONTROLLER)
+        self._ideal_joints = bus.sender_index(NODE_JOINTS)
+        self._ideal_host = bus.sender_index(NODE_HOST)
+        one_fd = np.full(1, 1 if fw.fd_bus else 0, dtype=np.uint8)
+        self._sync_send = (np.full(1, self._ideal_ctl, dtype=np.int64), np.full(1, SYNC_ID, dtype=np.int64), one_fd,
+                           one_fd, np.full(1, fw.sync_len, dtype=np.int64))
+        self._sync_t = np.zeros(1)
+        width = elec.frame_rows.shape[1]
+        fd = np.full(2 * n, 1 if elec.use_fd else 0, dtype=np.uint8)
+        self._sample_rows = {}
+        for aux in (False, True):
+            ids = elec.frame_ids(aux)
+            self._sample_rows[aux] = (len(ids), np.full(len(ids), self._ideal_joints, dtype=np.int64),
+                                      np.array(ids, dtype=np.int64), fd, fd, np.full(len(ids), width, dtype=np.int64),
+                                      np.zeros(len(ids)))
+        self._inbox_rows(2 * n + 16)
+        self._tx_nodes = np.full(len(fw.tx_ids), self._ideal_ctl, dtype=np.int64)
+        self._ideal_cmd_ids = frozenset((*elec.cmd_ids, elec.fd_id))
+        # ideal_tick's bag (lockstep.LockstepBag, the fields lockstep_tick's bus reads as placeholders of their
+        # types: an idle timed bus's arrays)
+        placeholder = TimedBus(self.sc.bus.bitrate, self.sc.bus.data_bitrate, self.dt, protocol.cyclic_ids())
+        self._placeholder_run = placeholder.run_arrays()
+        p = self.plant
+        self._ctl = 0  # the inbox's node (_ib has one)
+        self._lt_status = np.zeros(2, dtype=np.int64)
+        self._sample_t = np.zeros(2 * n)
+        self._sampled = np.zeros(2)
+        self._sample_mid = (*placeholder.row_queue_arrays, p.q, p.theta, p.dq, p.dtheta, *elec.module_arrays)
+        self._sample_tail = {aux: (*elec.pack_arrays, *self._sample_rows[aux][1:], self._sample_t, self._sampled)
+                             for aux in (False, True)}
+        self._is_sensor = np.zeros(canbus.N_STD_IDS, dtype=np.uint8)
+        self._tx_t = np.zeros(len(fw.tx_ids))
+        self._cycle_args = (np.zeros(n, dtype=np.int64), np.zeros(n))
+        self._todo = np.zeros((1, 2), dtype=np.int64)
+        self._setup_cycle_end()
+        self._bag_key, self._bags = None, {}
+
+    def _inbox_rows(self, cap: int) -> None:
+        """The controller's inbox on the ideal bus: cap rows laid out for the modules' frames."""
+        width = self.elec.frame_rows.shape[1]
+        fd = 1 if self.elec.use_fd else 0
+        rows = np.zeros((1, cap, wire.ROW_COLS), dtype=np.int64)  # one node's, as a timed bus keeps its inboxes
+        rows[0, :, wire.ROW_FD] = rows[0, :, wire.ROW_BRS] = fd
+        rows[0, :, wire.ROW_DLC] = rows[0, :, wire.ROW_N] = width
+        self._ib = (rows, np.zeros((1, cap), dtype=np.float64), np.zeros((1, cap, 64), dtype=np.uint8))
+        self._ib_late = self._late = np.zeros(cap, dtype=np.uint8)
+
+    def _ideal_rows_tick(self, k: int, t0: float, due: list[can.Message]) -> None:
+        """A tick on the ideal bus with its frames as rows, in the message path's order (SYNC, the modules'
+        frames sent at its reception, the host's, the controller's): the same frames reach the same
+        participants at the same times, through the same firmware step (step_rows) and command decoding."""
+        bus, fw, elec, p = self.bus, self.fw, self.elec, self.plant
+        self.sync_rx_s = t0
+        fw.sync_row(k)
+        _, ids, fd, _, lens = self._sync_send
+        bus.log_rows(1, self._ideal_ctl, ids, fd, lens, fw.sync_rows, t0)
+        _, aux = elec.sample(p.q, p.theta, p.dq, p.dtheta)
+        count, _, ids, fd, _, lens, _ = self._sample_rows[aux]
+        bus.log_rows(count, self._ideal_joints, ids, fd, lens, elec.frame_rows, t0)
+        if count + len(due) > self._ib_late.shape[0]:
+            self._inbox_rows(2 * (count + len(due)))
+        rows, data = self._ib[0][0], self._ib[2][0]
+        rows[:count, wire.ROW_FID] = ids
+        data[:count, :elec.frame_rows.shape[1]] = elec.frame_rows[:count]
+        self._ideal_step(k, t0, count, due)
+
+    def _ideal_step(self, k: int, t0: float, count: int, due: list[can.Message]) -> None:
+        """The rest of an ideal-bus row tick once the modules' count frames are in the inbox: the host's
+        frames after them, the firmware's step, its frames to the log and the modules, the cycle's end."""
+        bus, fw, elec = self.bus, self.fw, self.elec
+        rows, data = self._ib[0][0], self._ib[2][0]
+        total = count
+        for m in due:  # the scripted host's frames: well-formed standard data frames (host_tools.builders)
+            m.timestamp = t0
+            bus.log_message(NODE_HOST, m)
+            d = bytes(m.data or b"")
+            rows[total] = (m.arbitration_id, m.is_extended_id, m.is_fd, m.bitrate_switch, m.error_state_indicator,
+                           m.is_remote_frame, m.dlc, len(d), 0)
+            data[total, :len(d)] = np.frombuffer(d, dtype=np.uint8)
+            total += 1
+        fw.step_rows(total, rows, data, self._ib_late, k)
+        if due:  # the rows after the modules' take their layout back, for a tick with more of those
+            rows[count:total] = 0
+            rows[count:total, wire.ROW_FD] = rows[count:total, wire.ROW_BRS] = 1 if elec.use_fd else 0
+            rows[count:total, wire.ROW_DLC] = rows[count:total, wire.ROW_N] = elec.frame_rows.shape[1]
+            data[count:total] = 0
+        self._ideal_tail(t0)
+
+    def _ideal_tail(self, t0: float) -> None:
+        """The firmware's frames of this tick to the log and the modules (on an ideal bus every module gets
+        every frame), the modules' cycle and the plant's tick, commands acting command_delay_s after t0."""
+        bus, fw, elec, p, dt = self.bus, self.fw, self.elec, self.plant, self.dt
+        m = fw.tx_count
+        if m:
+            bus.log_rows(m, self._ideal_ctl, fw.tx_ids, fw.tx_fd, fw.tx_len, fw.tx_data, t0)
+            cmd = self._ideal_cmd_ids
+            for i, fid in enumerate(fw.tx_ids[:m].tolist()):
+                if fid in cmd:
+                    elec.on_command_row(fid, fw.tx_data[i], int(fw.tx_len[i]), None)
+        delay = self.command_delay_s
+        tau, brake = elec.end_cycle(dt, p.effective_delay_s(dt, delay))
+        p.step(dt, tau, brake, delay_s=delay)
 
     @property
     def t_s(self) -> float:
@@ -373,13 +567,56 @@ class Loop:
         """lockstep_tick's bag for this tick (aux: the modules send their aux frames), made again once the bus
         has replaced an array (its run_arrays() tuple is then a new one): the participants' other arrays in
         it are never replaced (the firmware's that may be go with each call: Firmware.quiet_varying)."""
-        ra = self.bus.run_arrays()
+        ra = self.bus.run_arrays() if self.timed else self._ideal_run_arrays()
         if ra is not self._bag_key:
             self._bag_key, self._bags = ra, {}
         bag = self._bags.get(aux)
         if bag is None:
             bag = self._bags[aux] = lockstep.make_bag(*self._bag_arrays(aux, ra))
         return bag
+
+    def _ideal_run_arrays(self) -> tuple:
+        """The bag's bus fields on the ideal bus: the placeholder's, but for the bus's scalars and frame log
+        and the controller's inbox (one tuple while the inbox is the same)."""
+        key = getattr(self, "_ideal_ra", None)
+        if key is None or key[0] is not self._ib:
+            ra = list(self._placeholder_run)
+            bi, lgi, lgt, lgd = self.bus.log_arrays
+            ra[6] = bi
+            ra[21:27] = (*self._ib, lgi, lgt, lgd)
+            self._ideal_ra = key = (self._ib, tuple(ra))
+        return key[1]
+
+    def _ideal_one_call(self, k: int, t0: float) -> bool:
+        """A quiet tick on the ideal bus in one compiled call (lockstep.ideal_tick) as far as it goes, the
+        Python side's share of what it did, and from where it stopped the rest the row path's way; False:
+        not taken (the firmware's quiet tick does not apply, or the frame log is full)."""
+        fw, elec = self.fw, self.elec
+        fw.tick = k
+        quiet = fw.quiet_kind()
+        if not quiet:
+            return False
+        fw.sync_row(k)
+        enc, sg, aux = elec.sample_inputs()
+        hold = quiet == core.QUIET_HOLD
+        bad_before, varying, out = fw.quiet_varying(hold)
+        stage = lockstep.ideal_tick(t0, self.command_delay_s, fw.telemetry_tick(), fw.rx_cap, enc, sg, *varying,
+                                    self.plant.t_s, out, self._lockstep_bag(aux))
+        if stage == lockstep.LT_NONE:
+            return False
+        elec.commit_sample(aux)
+        self.sync_rx_s = t0
+        if stage == lockstep.LT_RAN:
+            self._ideal_step(k, t0, self._sample_rows[aux][0], [])
+            return True
+        rows, data = self._ib[0][0], self._ib[2][0]
+        fw.quiet_done(int(self._lt_status[1]), rows, data, None, bad_before, hold, (out[0], out[1], out[4]))
+        if stage == lockstep.LT_FIRMWARE:
+            self._ideal_tail(t0)
+            return True
+        self.plant.ticked(self.dt)
+        self.one_call_ticks += 1
+        return True
 
     def _bag_arrays(self, aux: bool, run_arrays: tuple) -> tuple:
         """The bag's contents in lockstep.BAG_FIELDS' order."""
@@ -478,6 +715,13 @@ class Loop:
         due = self.host.due(t0)
         t_step = t0 + (self.fw.pv["sensor_deadline_us"] * 1e-6 if self.timed else 0.0)
         t_tx = t_step + self.ctrl_cfg.compute_s if self.timed else t0
+        if self.ideal_rows and self.bus.rows_only():
+            self.bus.room(canbus.LG_CAP // 2)  # a tick's frames fit (flushed at its end)
+            if not (self.one_call and not due and self._ideal_one_call(k, t0)):
+                self._ideal_rows_tick(k, t0, due)
+            self.bus.flush_rows()
+            self.k += 1
+            return
         joins = rows and self.compiled_joins
         stage = self._one_call(k, t0, t_step, t_tx) if joins and self.one_call and not due else lockstep.LT_NONE
         if stage == lockstep.LT_NONE:
@@ -509,6 +753,8 @@ class Loop:
             tau, brake = self.elec.end_cycle(dt, self.plant.effective_delay_s(dt, delay))
             self.plant.step(dt, tau, brake, delay_s=delay)
         bus.receive(NODE_HOST)  # the scripted host sends on time and reads no answer: drain its inbox
+        if self._ideal:
+            bus.flush_rows()
         self.k += 1
 
     def _cycle_end(self, t_end: float, t0: float) -> bool:

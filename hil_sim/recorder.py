@@ -96,7 +96,7 @@ class McapRecorder(base.McapRecorder):
         super().close()
 
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
-        """A timed bus's row-tap batch (TimedBus.add_row_tap): each frame as `frame` records it (the same
+        """A row-tap batch (TimedBus.add_row_tap, IdealBus.add_row_tap): each frame as `frame` records it (the same
         bytes; no python-can message made)."""
         payloads, width = lgd[:count].tobytes(), lgd.shape[1]  # one copy, sliced per frame
         # an error frame as python-can flags one: ID 0, no data
@@ -177,7 +177,7 @@ class RecorderProcess:
                    msg.is_remote_frame, msg.is_error_frame, msg.dlc, bytes(msg.data), channel))
 
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
-        """A row-tap batch (TimedBus.add_row_tap), sent as its arrays' bytes: no message per frame here."""
+        """A row-tap batch (either bus's add_row_tap), sent as its arrays' bytes: no message per frame here."""
         self._add((_FRAMES, count, lgi[:count].tobytes(), lgt[:count].tobytes(), lgd[:count].tobytes()))
 
     def truth(self, t_s: float, tau_ext_Nm, contacts, q_rad=None) -> None:

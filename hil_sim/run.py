@@ -21,7 +21,7 @@ from host_tools.replay import log_epoch_s, log_writer
 from joint_firmware import params as P
 from joint_firmware import protocol
 
-from .canbus import EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_FID, LG_FLAGS, LG_N, CycleLoad
+from .canbus import EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_FID, LG_FLAGS, LG_N, CycleLoad, log_demand
 from .canframe import frame_time_s
 from .contacts import BodyRegionContact
 from .faults import FaultInjector
@@ -52,6 +52,16 @@ class IdealBusMeter:
         self.frames += 1
         self.count_by_id[msg.arbitration_id] += 1
         self.load.add_demand(msg.timestamp, frame_time_s(msg, self.bitrate, self.data_bitrate))
+
+    def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
+        """A row-tap batch (IdealBus.add_row_tap), priced as the message tap prices each frame."""
+        self.frames += count
+        cbi = self.count_by_id
+        for fid in lgi[:count, LG_FID].tolist():
+            cbi[fid] += 1
+        ld = self.load
+        log_demand(count, lgi, lgt, lgd, float(self.bitrate), float(self.data_bitrate), ld.ring_v, ld.ring_k, ld.tot,
+                   float(ld.cycle_s))
 
     def stats(self, duration_s: float) -> dict:
         return {"model": self.model, "bitrate": self.bitrate, "data_bitrate": self.data_bitrate,
@@ -204,7 +214,7 @@ class RunCollector:
         return frozenset((self.ev_id, self.ts_id, self.ct_id, self.cf_id, *self.tj))
 
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
-        """A timed bus's row-tap batch (TimedBus.add_row_tap): the frames it reads, as the message tap gets
+        """A row-tap batch (TimedBus.add_row_tap, IdealBus.add_row_tap): the frames it reads, as the message tap gets
         them (a row tap makes no event for the bus's compiled runs to stop at)."""
         ids = self._ids
         for k, fid in enumerate(lgi[:count, LG_FID].tolist()):
@@ -335,14 +345,18 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
     loop = Loop(sc)
     res = RunResult(sc.name, sc.seed, sc.duration_s)
     collector = RunCollector(sc, res)
-    if hasattr(loop.bus, "add_row_tap"):
-        loop.bus.add_row_tap(collector.frame_rows)  # no message nor event per frame: the tick stays one call
+    rows = hasattr(loop.bus, "add_row_tap")  # either bus: no message nor event per frame, the tick stays rows
+    if rows:
+        loop.bus.add_row_tap(collector.frame_rows)
     else:
         loop.bus.add_tap(collector, collector.ids)
     meter = loop.bus
     if loop.bus.model == "ideal":
         meter = IdealBusMeter(sc.bus.bitrate, sc.bus.data_bitrate, sc.dt_s)
-        loop.bus.add_tap(meter)
+        if rows:
+            loop.bus.add_row_tap(meter.frame_rows)
+        else:
+            loop.bus.add_tap(meter)
     injector = FaultInjector(loop, sc.faults)
     stats_every = max(1, int(round(sc.bus.stats_period_ms * 1e-3 / sc.dt_s)))
     rec = None
@@ -352,7 +366,7 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
         if out is not None:
             rec = RecorderProcess(out, sc.robot.n, sc.firmware_params, metadata=run_metadata(sc),
                                   scene=Scene3D(sc.robot, sc.obstacles, sc.forces))
-            if hasattr(loop.bus, "add_row_tap"):
+            if rows:
                 loop.bus.add_row_tap(rec.frame_rows)  # no python-can message per frame in this process
             else:
                 loop.bus.add_tap(lambda m, s: rec.frame(m))

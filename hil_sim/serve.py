@@ -349,7 +349,7 @@ class ServerProcess:
                             msg.is_remote_frame, msg.dlc, bytes(msg.data)))
 
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray, skip_sender: int) -> None:
-        """A timed bus's row-tap batch (TimedBus.add_row_tap), as its arrays' bytes: the child drops the error
+        """A bus's row-tap batch (add_row_tap), as its arrays' bytes: the child drops the error
         frames and what came from the shared bus (sender index skip_sender), and counts what it puts on
         the shared bus (`sent`, final after close); no python-can message and no filtering here."""
         self._rows.append((count, lgi[:count].tobytes(), lgd[:count].tobytes(), skip_sender))
@@ -514,11 +514,11 @@ def serve(loop: Loop, shared: "SharedBus | ServerProcess", rate_hz: float, realt
           duration_s: float | None, stop: threading.Event, recorder: McapRecorder | RecorderProcess | None = None,
           low_cpu: bool = False, realtime: bool = False) -> dict:
     dt_wall = 1.0 / rate_hz / realtime_factor
-    # a timed bus hands every tick's frames over as arrays (its row tap): no python-can message per frame
+    # either bus hands every tick's frames over as arrays (its row tap): no python-can message per frame
     # in the paced process, for the server process and for the recorder
     rows = hasattr(loop.bus, "add_row_tap")
     if rows and isinstance(shared, ServerProcess):
-        external = loop.bus.node("external").index  # what clients send enters here
+        external = loop.bus.sender_index("external")  # what clients send enters here
         loop.bus.add_row_tap(lambda count, lgi, lgt, lgd: shared.frame_rows(count, lgi, lgt, lgd, external))
     else:
         loop.bus.add_tap(shared.publish)

@@ -123,6 +123,25 @@ def warm_lockstep() -> None:
                                lp.plant.t_s, out, lp._lockstep_bag(aux))
 
 
+def warm_ideal() -> None:
+    """The ideal bus's row path as the loop takes it: its frame log (canbus.log_rows) and meter
+    (canbus.log_demand) over two ticks, and the quiet tick in one call (lockstep.ideal_tick) with a real
+    loop's arguments (rx_cap -1 stops it after the sampling: the call only compiles it)."""
+    from . import lockstep, scenario
+    from .loop import Loop
+    from .run import IdealBusMeter
+
+    lp = Loop(scenario.parse('robot = "sea1"\nduration_s = 0.002\n'))
+    meter = IdealBusMeter(1_000_000, 5_000_000, lp.dt)
+    lp.bus.add_row_tap(meter.frame_rows)
+    lp.run()
+    fw = lp.fw
+    enc, sg, aux = lp.elec.sample_inputs()
+    _, varying, out = fw.quiet_varying(False)
+    lockstep.ideal_tick(0.0, 0.0005, fw.telemetry_tick(), -1, enc, sg, *varying, lp.plant.t_s, out,
+                        lp._lockstep_bag(aux))
+
+
 def warm_loop() -> None:
     """Two cycles of a 1-DoF loop on the timed bus: everything the loop joins, with a real run's types."""
     _timed_loop().run()
@@ -136,6 +155,7 @@ def warm_all() -> None:
     warm_bus()
     warm_loop()  # last: what it joins is compiled (or loaded) by then
     warm_lockstep()
+    warm_ideal()
 
 
 def _warm_here() -> None:
@@ -149,8 +169,9 @@ def _warm_here() -> None:
     warm_lockstep()
 
 
-_CHILD = ("from hil_sim.warmup import warm_bus, warm_plant, warm_electronics, warm_sampling; "
-          "warm_bus(); warm_plant(); warm_electronics(); warm_sampling()")
+# the ideal bus's one call last: by then this process has the firmware's kernels from the cache
+_CHILD = ("from hil_sim.warmup import warm_bus, warm_plant, warm_electronics, warm_sampling, warm_ideal; "
+          "warm_bus(); warm_plant(); warm_electronics(); warm_sampling(); warm_ideal()")
 
 
 def ensure(preload: bool = True) -> float | None:

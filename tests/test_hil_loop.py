@@ -813,9 +813,12 @@ def test_serve_runs_its_loop_under_sched_fifo_when_the_kernel_grants_it_and_name
 
 
 def test_serve_warns_while_it_overruns_and_advises_a_factor_from_its_own_figures():
-    """GIVEN serve at 10 kHz, more than this machine holds WHEN it runs THEN it warns while it runs, and the
-    closing advice is the factor at which the median tick work fills 70 % of the wall period."""
-    p = hil("serve", "sea_impact", "--port", "0", "--rate-hz", "10000", "--duration", "0.6", "--json", timeout=120)
+    """GIVEN serve at 10 kHz with 32 plant substeps a tick, more than this machine holds WHEN it runs for more
+    than a wall second THEN it warns while it runs, and the closing advice is the factor at which the median
+    tick work fills 70 % of the wall period. (The 1-DoF arm at its 2 substeps is now faster than 100 us a
+    tick on a quiet machine: the substeps keep the tick beyond the period.)"""
+    p = hil("serve", "sea_impact", "--port", "0", "--rate-hz", "10000", "--duration", "1.0", "--set", "substeps=32",
+            "--json", timeout=120)
     assert p.returncode == 0, p.stderr
     stats = json.loads(p.stdout)
     assert stats["overruns"] > 0.5 * stats["ticks"]

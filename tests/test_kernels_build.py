@@ -57,18 +57,21 @@ def test_cold_compile_cache_load_and_plain_python_record_byte_identical_runs(tmp
                         ("joint_firmware", "kernels.command_tick"), ("joint_firmware", "kernels.limit_torque"),
                         ("joint_firmware", "kernels.encode_commands"), ("hil_sim", "kernels.receive_command"),
                         ("hil_sim", "kernels.plant_inputs"), ("hil_sim", "kernels.cycle_end"),
-                        ("hil_sim", "kernels.bus_run_sampling"), ("hil_sim", "kernels.plant_tick")):
+                        ("hil_sim", "kernels.bus_run_sampling"), ("hil_sim", "kernels.plant_tick"),
+                        ("hil_sim", "canbus.log_rows"), ("hil_sim", "canbus.bus_run"),
+                        ("hil_sim", "canbus.enqueue_rows"), ("hil_sim", "kernels.sample_frames"),
+                        ("hil_sim", "kernels.end_cycle"), ("hil_sim", "kernels.effective_delay")):
         compiled = sorted(cache.glob(f"numba-*/{pkg}_*/{kernel}-*.nbc"))
         assert len(compiled) == 1, (kernel, [f.name for f in compiled])
 
 
 ONE_CALL = """
-import hashlib, tempfile
+import hashlib, sys, tempfile
 from pathlib import Path
 from hil_sim import scenario
 from hil_sim.loop import Loop
 from hil_sim.recorder import McapRecorder
-sc = scenario.load("sea_impact", {"duration_s": "0.5", "bus.model": "timed"})
+sc = scenario.load("sea_impact", {"duration_s": "0.5", "bus.model": sys.argv[1]})
 loop = Loop(sc)
 with tempfile.TemporaryDirectory() as d:
     rec = McapRecorder(Path(d) / "x.mcap", sc.robot.n, sc.firmware_params)
@@ -80,17 +83,18 @@ print(loop.one_call_ticks, digest, repr(loop.plant.x.tolist()))
 """
 
 
-def test_the_tick_in_one_call_records_the_same_as_plain_python():
-    """The lockstep loop's quiet tick in one call (lockstep.lockstep_tick, its arrays in a numba StructRef;
-    with NUMBA_DISABLE_JIT=1 a namespace of them) is the same source compiled and as plain Python: a
-    closed loop on the timed bus with only a row tap on it (so that the one call runs) records the same
-    MCAP bytes and ends in the same plant state both ways, nearly every tick of the enabled arm in the
-    one call."""
+@pytest.mark.parametrize("model", ["timed", "ideal"])
+def test_the_tick_in_one_call_records_the_same_as_plain_python(model):
+    """The lockstep loop's quiet tick in one call (lockstep.lockstep_tick on the timed bus, ideal_tick on
+    the ideal one; its arrays in a numba StructRef, with NUMBA_DISABLE_JIT=1 a namespace of them) is the
+    same source compiled and as plain Python: a closed loop with only a row tap on its bus (so that the one
+    call runs) records the same MCAP bytes and ends in the same plant state both ways, nearly every tick
+    of the enabled arm in the one call."""
     outs = []
     for extra in ({}, {"NUMBA_DISABLE_JIT": "1"}):
         env = dict(os.environ, PYTHONPATH=str(ROOT), **extra)  # compiled: the suite's own warm cache
-        p = subprocess.run([sys.executable, "-c", ONE_CALL], env=env, capture_output=True, text=True, timeout=600,
-                           cwd=ROOT)
+        p = subprocess.run([sys.executable, "-c", ONE_CALL, model], env=env, capture_output=True, text=True,
+                           timeout=600, cwd=ROOT)
         assert p.returncode == 0, p.stderr
         outs.append(p.stdout.split(" ", 2))
     assert outs[0] == outs[1]
@@ -164,6 +168,8 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
     res = run_scenario(sc, None, None, None)
     contact = res.to_json()["contacts"][0]
     assert contact["onset_s"] is not None and contact["peak_force_N"] > 10.0  # the contact happened
+    res = run_scenario(scn.load("chest_impact", {"duration_s": "0.8"}), None, None, None)  # and the ideal bus's
+    assert res.to_json()["bus"]["model"] == "ideal" and res.ticks == 800
     entries = [hk.plant_tick, hk.truth, hk.plant_derivative, hk.sample_frames, hk.receive_command, hk.end_cycle,
                fk.observer_step, fk.observer_reset, fk.estimator_step, fk.estimator_predict, fk.sense,
                fk.detect, fk.flange_wrench, fk.limit_torque, fk.encode_commands, fk.command_tick, fk.encode_telemetry, e2e.monitor_accept,
@@ -171,7 +177,7 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
                canbus.enqueue, canbus.enqueue_rows, canbus.take_inboxes, canbus.late_flags, fk.front_rows, wire.put_rows, canbus.load_at,
                hk.bus_run_sampling, hk.cycle_end, hk.effective_delay, hk.plant_inputs, fk.pfl_scale,
                fk.quiet_tick, fk.identify_link, fk.point_force_along, sample_profile, lockstep.lockstep_tick,
-               lockstep._make_bag]
+               lockstep._make_bag, lockstep.ideal_tick, canbus.log_rows, canbus.log_demand]
     for k in entries:
         assert len(k.signatures) == 1, f"{k.__name__}: {k.signatures}"
     # the frame length is also compiled into bus_run for a row of its payload table (a second, intended

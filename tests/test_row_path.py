@@ -256,3 +256,80 @@ def test_the_run_summary_reads_the_same_from_the_bus_frame_log_as_from_its_messa
         assert by_rows.detections and "identified_link" in by_rows.detections[0] and len(by_rows.reflex) >= 2
     else:
         assert by_rows.faults
+
+
+def _ideal_run(name: str, path, monkeypatch, rows: bool, one_call: bool):
+    """run_scenario of a scenario on the ideal bus with the loop's row path and one call on or off; the
+    recording's bytes, the summary, the loop (its bus's send() calls counted)."""
+    from hil_sim import run as run_mod
+
+    made = []
+
+    class Chosen(Loop):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self.ideal_rows = self.ideal_rows and rows
+            self.one_call = one_call
+            self.sends = 0
+            send = self.bus.send
+
+            def counted(*args, **kw):
+                self.sends += 1
+                return send(*args, **kw)
+            self.bus.send = counted
+            made.append(self)
+
+    monkeypatch.setattr(run_mod, "Loop", Chosen)
+    res = run_mod.run_scenario(scenario.load(name), path)
+    monkeypatch.undo()
+    return path.read_bytes(), res.to_json(), made[0]
+
+
+@pytest.mark.parametrize("name", ["sea_impact", "chest_impact"])
+def test_the_ideal_bus_runs_the_same_as_rows_in_one_call_as_rows_and_as_messages(name, tmp_path, monkeypatch):
+    """GIVEN a shipped scenario on the ideal bus (sea_impact: 1-DoF, classic command frames, aux frames, a
+    reflex, HOLD and the acknowledge; chest_impact: 7-DoF, one FD command frame for all modules) WHEN it
+    runs recorded with its frames as python-can messages, as rows, and as rows with the quiet tick in one
+    compiled call (lockstep.ideal_tick) THEN the three record the same MCAP bytes and the same summary
+    (detections, reflex, contacts, forces, the ideal bus's load priced from the rows as from the messages),
+    and the two row paths send no frame as a message but the scripted host's."""
+    runs = {}
+    for key in ((False, False), (True, False), (True, True)):
+        runs[key] = _ideal_run(name, tmp_path / f"{key[0]}{key[1]}.mcap", monkeypatch, *key)
+    (mcap, summary, msgs), (_, _, rows), (_, _, one) = runs[False, False], runs[True, False], runs[True, True]
+    for key in ((True, False), (True, True)):
+        assert runs[key][0] == mcap, key
+        assert runs[key][1] == summary, key
+    assert summary["detections"] and summary["bus"]["load_mean"] > 0.01 and summary["bus"]["frames"] > 10_000
+    ticks = summary["ticks"]
+    assert msgs.sends > 3 * ticks and rows.sends == one.sends == 0  # the host's frames go to the log, not send()
+    assert msgs.one_call_ticks == rows.one_call_ticks == 0 and one.one_call_ticks > 0.6 * ticks, one.one_call_ticks
+    assert np.array_equal(one.plant.x, msgs.plant.x) and one.fw.counters == msgs.fw.counters
+
+
+def test_the_ideal_bus_hands_its_row_taps_every_frame_its_message_taps_get():
+    """GIVEN an ideal-bus loop with a row tap and a message tap (a python-can log writer, say) WHEN it runs
+    THEN the message tap puts the loop on its message path and the row tap still gets every frame, in the
+    same order, with the same fields; and without the message tap (the row path) the row tap gets the same."""
+    sc = scenario.load("sea_impact", {"duration_s": "0.4"})
+
+    def rows_of(lp):
+        out = []
+
+        def tap(count, lgi, lgt, lgd):
+            out.extend((float(lgt[k]), *lgi[k].tolist(), bytes(lgd[k, :lgi[k, canbus.LG_N]])) for k in range(count))
+        lp.bus.add_row_tap(tap)
+        return out
+
+    both, alone = Loop(sc), Loop(sc)
+    got_both, got_alone, msgs = rows_of(both), rows_of(alone), []
+    both.bus.add_tap(lambda m, s: msgs.append((m.timestamp, m.arbitration_id, m.is_fd, bytes(m.data), s)))
+    both.run()
+    alone.run()
+    assert alone.one_call_ticks > 200 and both.one_call_ticks == 0
+    assert len(msgs) > 1000 and got_both == got_alone  # 1,328: SYNC, sensor, aux, command and telemetry frames
+    senders = alone.bus.senders
+    as_msgs = [(t, fid, bool(flags & canbus.EF_FD), data, senders[sender])
+               for t, fid, flags, dlc, n, sender, data in got_both]
+    assert as_msgs == msgs
+    assert {s for *_, s in msgs} == {"controller", "joints", "host"}
