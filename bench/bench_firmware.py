@@ -3,8 +3,8 @@
 Run: .venv/bin/python bench/bench_firmware.py
 The per-tick input frames (sensor, aux, host) are recorded from a lockstep run
 of a shipped scenario first, then replayed into a fresh firmware core: only
-`Firmware.step` (the ideal bus's messages) or `Firmware.step_rows` (the timed bus's frame rows, and
-`step` on the same frames as messages, its peer) is timed. Target (issue 15): 7 joints <= 25 us on
+`Firmware.step_rows` (the frame rows both buses' row paths hand it) and `step` on the same frames as
+messages, its peer, are timed. Target (issue 15): 7 joints <= 25 us on
 this 2-core machine (receive, fault checks, estimation, observer, detection, control law and frame
 packing are compiled; the state machine, the host service and, on `step`, the python-can Messages are
 Python).
@@ -25,10 +25,13 @@ from joint_firmware.core import Firmware
 
 
 def record(name: str, seconds: float) -> tuple[scenario.Scenario, list[tuple], bool]:
-    """Each tick's firmware input of a lockstep run: messages (the ideal bus: `step`) or rows (the timed
-    bus: `step_rows`), copied."""
+    """Each tick's firmware input of a lockstep run, as rows (`step_rows`: both buses' row paths) or, on a
+    loop on the message path, messages (`step`), copied. The loop's quiet tick in one call runs the
+    firmware's kernel inside a larger one, not through `step_rows`: it is off here, so every tick is
+    captured."""
     sc = scenario.load(name, {"duration_s": str(seconds)})
     loop = Loop(sc)
+    loop.one_call = False
     ticks: list[tuple] = []
     step, step_rows = loop.fw.step, loop.fw.step_rows
 
@@ -42,7 +45,7 @@ def record(name: str, seconds: float) -> tuple[scenario.Scenario, list[tuple], b
 
     loop.fw.step, loop.fw.step_rows = capture, capture_rows
     loop.run()
-    return sc, ticks, loop._rows if loop.timed else False
+    return sc, ticks, loop._rows if loop.timed else loop.ideal_rows
 
 
 def as_messages(tick: tuple) -> tuple[list, list]:
