@@ -21,7 +21,7 @@ from host_tools.replay import log_epoch_s, log_writer
 from joint_firmware import params as P
 from joint_firmware import protocol
 
-from .canbus import EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_FID, LG_FLAGS, LG_N, CycleLoad, log_demand
+from .canbus import EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_FID, LG_FLAGS, LG_N, CycleLoad, log_demand, log_messages
 from .canframe import frame_time_s
 from .contacts import BodyRegionContact
 from .faults import FaultInjector
@@ -338,6 +338,16 @@ def _stamped(msg: can.Message, epoch_s: float) -> can.Message:
     return m
 
 
+def log_rows_to(writer, epoch_s: float):
+    """A row tap that writes every frame of the bus's frame log to a python-can writer, stamped epoch_s plus
+    its bus time: what a tap of messages writes (canbus.log_messages makes the same messages)."""
+    def tap(count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
+        for m in log_messages(count, lgi, lgt, lgd):
+            m.timestamp = epoch_s + m.timestamp
+            writer.on_message_received(m)
+    return tap
+
+
 def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
                  progress=None, on_tick=None) -> RunResult:
     """Run lockstep to the end; write the MCAP (and a python-can log) and return the summary.
@@ -374,7 +384,10 @@ def run_scenario(sc: Scenario, out: Path | None = None, log: Path | None = None,
             # stamped from the wall clock, as a capture is (can-utils' log2asc and friends expect epochs)
             res.log_epoch_s = log_epoch_s()
             writer = log_writer(log, res.log_epoch_s)
-            loop.bus.add_tap(lambda m, s: writer.on_message_received(_stamped(m, res.log_epoch_s)))
+            if rows:  # a row tap: the loop stays on its row path; the messages are made here, for the writer
+                loop.bus.add_row_tap(log_rows_to(writer, res.log_epoch_s))
+            else:
+                loop.bus.add_tap(lambda m, s: writer.on_message_received(_stamped(m, res.log_epoch_s)))
         ticks = int(math.floor(sc.duration_s / sc.dt_s + 1e-9))
         watch = ContactWatch(loop, sc)
         truths = list(loop.plant.truth.values())

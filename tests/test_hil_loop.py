@@ -826,3 +826,32 @@ def test_serve_warns_while_it_overruns_and_advises_a_factor_from_its_own_figures
     fit = max(0.01, round(0.7e6 / (stats["tick_work_us"]["median"] * 10000.0), 2))
     assert f"could not keep up ({stats['overruns']} of {stats['ticks']} ticks overran)" in p.stderr
     assert f"try --realtime-factor {fit:g}" in p.stderr and fit < 1.0
+
+
+@pytest.mark.parametrize("name, suffix", [("hand_impact", ".asc"), ("bus_off_joint", ".log"), ("sea_impact", ".asc"),
+                                          ("sea_impact", ".log")])
+def test_the_python_can_log_written_from_the_frame_log_is_the_log_written_from_messages(name, suffix, tmp_path):
+    """GIVEN a loop on its bus (timed: hand_impact, and bus_off_joint with its error frames; ideal: sea_impact)
+    with two python-can log writers of the same start, one a tap of messages, one a row tap
+    (run.log_rows_to, what `hil-sim run --log` uses, so that the tick stays on the row path) WHEN it runs
+    THEN the two files are byte-identical, frame for frame."""
+    from hil_sim.faults import FaultInjector
+    from hil_sim.loop import Loop
+    from hil_sim.run import _stamped, log_rows_to
+    from host_tools.replay import log_writer
+    sc = scenario.load(name, {"duration_s": "0.7"})
+    loop = Loop(sc)
+    epoch = 1_798_000_000.0
+    by_msgs, by_rows = log_writer(tmp_path / f"m{suffix}", epoch), log_writer(tmp_path / f"r{suffix}", epoch)
+    loop.bus.add_tap(lambda m, s: by_msgs.on_message_received(_stamped(m, epoch)))
+    loop.bus.add_row_tap(log_rows_to(by_rows, epoch))
+    injector = FaultInjector(loop, sc.faults)  # bus_off_joint's CRC errors from 0.1 s, its bus-off at 0.6 s
+    for k in range(int(round(sc.duration_s / sc.dt_s))):
+        injector.before_tick(k * sc.dt_s)
+        loop.tick()
+    by_msgs.stop()
+    by_rows.stop()
+    m, r = (tmp_path / f"m{suffix}").read_bytes(), (tmp_path / f"r{suffix}").read_bytes()
+    assert len(m) > 100_000 and m == r
+    if name == "bus_off_joint":  # its error frames, as python-can's canutils writer flags them
+        assert m.count(b" 20000080#") > 10, m.count(b" 20000080#")
