@@ -5,7 +5,8 @@ compiled call"), and the tick in one call takes some 200. So the arrays that sta
 tick go into one numba StructRef, a `LockstepBag`, made once (Loop._lockstep_bag: again only when the
 bus replaces an array of its own), and the call takes the bag and the values that change every tick or
 may (Firmware.quiet_varying: the per-joint parameters, the move's end points, the hold pose, the last
-torque, the receive buffers, which grow).
+torque, the receive buffers, which grow). The firmware's own fixed arrays are one field of it, the
+firmware's QuietBag (joint_firmware/quietbag.py), which its quiet tick takes wherever it is called from.
 
 The bag's constructor is a cached compiled function of our own (the one numba's define_proxy makes is
 compiled again in every process); with NUMBA_DISABLE_JIT=1 the bag is a plain namespace with the same
@@ -14,15 +15,12 @@ field names, which the same kernel source reads as plain Python.
 from __future__ import annotations
 
 import inspect
-from types import SimpleNamespace
 
 import numpy as np
-from numba import types
 from numba.experimental import structref
 
-from arm_description import jit
 from arm_description.jit import njit
-from joint_firmware import kernels as fk
+from joint_firmware import kernels as fk, quietbag
 
 from . import canbus as cb
 from .kernels import (bus_run_sampling, cycle_end, effective_delay, end_cycle, free_slots, plant_inputs,
@@ -35,9 +33,8 @@ LT_NONE, LT_RUN, LT_RAN, LT_FIRMWARE, LT_SENT, LT_ALL = range(6)
 
 
 @structref.register
-class LockstepBagType(types.StructRef):
-    def preprocess_fields(self, fields):
-        return tuple((name, types.unliteral(typ)) for name, typ in fields)
+class LockstepBagType(quietbag.BagType):
+    pass
 
 
 class LockstepBag(structref.StructRefProxy):
@@ -49,95 +46,66 @@ def _make_bag(ctl, status, y_nodes, y_ids, y_fd, y_brs, y_lens, y_data, y_t, pi,
               bab_t, tpl_i, tpl_data, ev, evt, ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi,
               lgt, lgd, sync_id, ovw, cyc, wat, s_q, s_theta, s_dq, s_dtheta, s_ec, s_es, s_ei, s_ef, s_send_aux,
               s_sens_li, s_sens_lf, s_aux_li, s_aux_lf, s_crc_sens, s_crc_aux, s_phys, s_out, s_nodes, s_fids, s_fd,
-              s_brs, s_lens, s_lag, s_t_rows, s_sampled, is_sensor, late, f_stream_of, f_g, f_sens_li, f_sens_lf,
-              f_aux_li, f_aux_lf, f_crc, f_mon, f_ji, f_jf, f_fs, f_ff, f_codes, f_e2e_codes, f_q, f_dq, f_theta,
-              f_dtheta, f_phys, f_q_meas, f_theta_meas, f_causes, f_F, f_Kss, f_x, f_z, f_pred, f_stiffness,
-              f_damping, f_est, f_mi, f_mf, f_grav, f_fric, f_dt_s, f_fr, f_vec, f_mat, f_M, f_st, f_ctq, f_det,
-              f_det_out, f_tr, f_cfr, f_cvec, f_cmat, f_cg, f_alive, f_fd, f_li, f_lf, f_length, f_ccrc, f_cphys,
-              f_cout, f_ids, f_tx_ids, f_tx_len, f_tx_fd, f_tx_data, f_flags, tx_nodes, tx_t, idx, lag, fd_id, e_todo,
-              e_cmd_joint, e_cmd_li, e_cmd_lf, e_cmd_len, e_cmd_crc, e_fd_li, e_fd_lf, e_fd_len, e_fd_crc, e_mon,
-              e_ei, e_ef, e_overtemp_C, e_cphys, e_results, e_rejected, e_dt_s, e_ec, e_es, e_tau, e_brake, e_mi,
-              e_mf, e_grav, e_pj, e_pc, e_ci, e_cf, e_fi, e_ff, e_x, e_u, e_sv, e_substeps, e_ws, e_fr, e_vec, e_mat,
-              e_sc, e_wn, e_wf, e_truth_F, e_truth_mag, e_tau_ext, e_done):
+              s_brs, s_lens, s_lag, s_t_rows, s_sampled, is_sensor, late, fwb, tx_nodes, tx_t, idx, lag, fd_id,
+              e_todo, e_cmd_joint, e_cmd_li, e_cmd_lf, e_cmd_len, e_cmd_crc, e_fd_li, e_fd_lf, e_fd_len, e_fd_crc,
+              e_mon, e_ei, e_ef, e_overtemp_C, e_cphys, e_results, e_rejected, e_dt_s, e_ec, e_es, e_tau, e_brake,
+              e_mi, e_mf, e_grav, e_pj, e_pc, e_ci, e_cf, e_fi, e_ff, e_x, e_u, e_sv, e_substeps, e_ws, e_fr, e_vec,
+              e_mat, e_sc, e_wn, e_wf, e_truth_F, e_truth_mag, e_tau_ext, e_done):
     return LockstepBag(ctl, status, y_nodes, y_ids, y_fd, y_brs, y_lens, y_data, y_t, pi, pf, pdata, ni, nf, bs, bi,
                        bab, bab_t, tpl_i, tpl_data, ev, evt, ld_v, ld_k, ld_tot, cycle_s, cnt, latmax, acc, pyn, rbi,
                        rbt, rbd, lgi, lgt, lgd, sync_id, ovw, cyc, wat, s_q, s_theta, s_dq, s_dtheta, s_ec, s_es,
                        s_ei, s_ef, s_send_aux, s_sens_li, s_sens_lf, s_aux_li, s_aux_lf, s_crc_sens, s_crc_aux,
                        s_phys, s_out, s_nodes, s_fids, s_fd, s_brs, s_lens, s_lag, s_t_rows, s_sampled, is_sensor,
-                       late, f_stream_of, f_g, f_sens_li, f_sens_lf, f_aux_li, f_aux_lf, f_crc, f_mon, f_ji, f_jf,
-                       f_fs, f_ff, f_codes, f_e2e_codes, f_q, f_dq, f_theta, f_dtheta, f_phys, f_q_meas, f_theta_meas,
-                       f_causes, f_F, f_Kss, f_x, f_z, f_pred, f_stiffness, f_damping, f_est, f_mi, f_mf, f_grav,
-                       f_fric, f_dt_s, f_fr, f_vec, f_mat, f_M, f_st, f_ctq, f_det, f_det_out, f_tr, f_cfr, f_cvec,
-                       f_cmat, f_cg, f_alive, f_fd, f_li, f_lf, f_length, f_ccrc, f_cphys, f_cout, f_ids, f_tx_ids,
-                       f_tx_len, f_tx_fd, f_tx_data, f_flags, tx_nodes, tx_t, idx, lag, fd_id, e_todo, e_cmd_joint,
-                       e_cmd_li, e_cmd_lf, e_cmd_len, e_cmd_crc, e_fd_li, e_fd_lf, e_fd_len, e_fd_crc, e_mon, e_ei,
-                       e_ef, e_overtemp_C, e_cphys, e_results, e_rejected, e_dt_s, e_ec, e_es, e_tau, e_brake, e_mi,
-                       e_mf, e_grav, e_pj, e_pc, e_ci, e_cf, e_fi, e_ff, e_x, e_u, e_sv, e_substeps, e_ws, e_fr,
-                       e_vec, e_mat, e_sc, e_wn, e_wf, e_truth_F, e_truth_mag, e_tau_ext, e_done)
+                       late, fwb, tx_nodes, tx_t, idx, lag, fd_id, e_todo, e_cmd_joint, e_cmd_li, e_cmd_lf, e_cmd_len,
+                       e_cmd_crc, e_fd_li, e_fd_lf, e_fd_len, e_fd_crc, e_mon, e_ei, e_ef, e_overtemp_C, e_cphys,
+                       e_results, e_rejected, e_dt_s, e_ec, e_es, e_tau, e_brake, e_mi, e_mf, e_grav, e_pj, e_pc,
+                       e_ci, e_cf, e_fi, e_ff, e_x, e_u, e_sv, e_substeps, e_ws, e_fr, e_vec, e_mat, e_sc, e_wn, e_wf,
+                       e_truth_F, e_truth_mag, e_tau_ext, e_done)
 
 
 # the bag's fields, in the constructor's order: the loop's status array, the SYNC's send rows (y_), the bus's
-# arrays, the modules' sampling (s_), the late flags, the firmware's quiet tick (f_), the controller's send
+# arrays, the modules' sampling (s_), the late flags, the firmware's quiet bag (fwb: joint_firmware.quietbag), the controller's send
 # rows, the cycle's end (e_)
 BAG_FIELDS = tuple(inspect.signature(getattr(_make_bag, "py_func", _make_bag)).parameters)
 structref.define_proxy(LockstepBag, LockstepBagType, list(BAG_FIELDS))
 
 
-_QUIET_TICK_ARGS = tuple(inspect.signature(getattr(fk.quiet_tick, "py_func", fk.quiet_tick)).parameters)[4:]
-
-
-def firmware_fixed(quiet_args: tuple) -> list:
-    """Of the firmware's quiet_tick arguments after the frames (Firmware.quiet_args), those the bag holds."""
-    return [a for name, a in zip(_QUIET_TICK_ARGS, quiet_args, strict=True) if "f_" + name in BAG_FIELDS]
-
-
 def make_bag(*arrays):
     """A LockstepBag of `arrays` in BAG_FIELDS' order (a namespace of them with NUMBA_DISABLE_JIT=1)."""
-    if jit.DISABLED:
-        return SimpleNamespace(**dict(zip(BAG_FIELDS, arrays, strict=True)))
-    return _make_bag(*arrays)
+    return quietbag.bag(_make_bag, BAG_FIELDS, arrays)
 
 
 @njit(inline="always")
 def _quiet_tick(count, rows, data, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max, f_k_obs, f_timeout, f_c_thr, f_x_thr,
                 f_debounce, f_isolation_fraction, f_q0, f_q1, f_hold, f_hold_q, f_brake, f_kp, f_kd, f_tau_prev,
-                f_tau_max, f_dtau_max, f_pending, f_out, b):
-    """The firmware's quiet tick on the controller's count received rows, its fixed arrays from the bag b
-    and the per-tick ones given (both one calls' firmware step)."""
-    # np.int64(0): typed, as the Python side passes it (a literal would compile quiet_tick once more)
-    return fk.quiet_tick(count, rows, data, b.late, b.f_stream_of, f_meta, f_blob, f_host, b.f_g, b.f_sens_li,
-                          b.f_sens_lf, b.f_aux_li, b.f_aux_lf, b.f_crc, b.f_mon, b.f_ji, b.f_jf, b.f_fs, b.f_ff,
-                          b.f_codes, b.f_e2e_codes, b.f_q, b.f_dq, b.f_theta, b.f_dtheta, b.f_phys, b.f_q_meas,
-                          b.f_theta_meas, b.f_causes, b.f_F, b.f_Kss, b.f_x, b.f_z, b.f_pred, f_sg_alpha, f_sg_max,
-                          b.f_stiffness, b.f_damping, b.f_est, b.f_mi, b.f_mf, b.f_grav, f_k_obs, b.f_fric, b.f_dt_s,
-                          b.f_fr, b.f_vec, b.f_mat, b.f_M, b.f_st, b.f_ctq, f_timeout, f_c_thr, f_x_thr, f_debounce,
-                          f_isolation_fraction, b.f_det, b.f_det_out, b.f_tr, f_q0, f_q1, f_hold, f_hold_q, f_brake,
-                          f_out[0], f_out[1], f_out[2], f_kp, f_kd, b.f_cfr, b.f_cvec, b.f_cmat, b.f_cg, f_out[3],
-                          f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out[4], b.f_alive, b.f_fd, b.f_li, b.f_lf,
-                          b.f_length, b.f_ccrc, b.f_cphys, b.f_cout, b.f_ids, b.f_tx_ids, b.f_tx_len, b.f_tx_fd,
-                          b.f_tx_data, np.int64(0), b.f_flags)
+                f_tau_max, f_dtau_max, f_pending, f_out, f_telem, b):
+    """The firmware's quiet tick on the controller's count received rows, the loop's late flags and the
+    firmware's bag from the bag b, the per-tick values given (both one calls' firmware step)."""
+    return fk.quiet_tick(count, rows, data, b.late, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max, f_k_obs, f_timeout,
+                         f_c_thr, f_x_thr, f_debounce, f_isolation_fraction, f_q0, f_q1, f_hold, f_hold_q, f_brake, f_kp,
+                         f_kd, f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out, f_telem, b.fwb)
 
 
 @njit
 def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_blob, f_host,
                   f_sg_alpha, f_sg_max, f_k_obs, f_timeout, f_c_thr, f_x_thr, f_debounce, f_isolation_fraction, f_q0,
                   f_q1, f_hold, f_hold_q, f_brake, f_kp, f_kd, f_tau_prev, f_tau_max, f_dtau_max, f_pending, e_t_s,
-                  f_out, b):
+                  f_out, f_telem, b):
     """A quiet tick of the lockstep loop on the timed bus in one call, as Loop.tick runs it step by step: the
     controller's SYNC (y_*: its row, ready at t0) queued; the bus to the sensor deadline t_step with the
     modules' sampling at SYNC (bus_run_sampling, s_*); the controller's inbox (node ctl) to the firmware's
-    quiet tick (joint_firmware's quiet_tick, f_*: its arguments after the frames, the per-tick ones here,
-    f_out its five fresh output rows q_ref, dq_ref, ddq_ref, target, tau_out); its frames queued at t_tx
-    from the controller; the cycle's end (cycle_end, e_*: its arguments after t0, sync_id and fd_id). b:
-    the LockstepBag with everything else.
+    quiet tick (joint_firmware's quiet_tick, f_*: its per-tick arguments, f_out its five fresh output rows
+    q_ref, dq_ref, ddq_ref, target, tau_out, f_telem: the telemetry packed inside it; its bag in b.fwb);
+    its frames queued at t_tx from the controller; the cycle's end (cycle_end, e_*: its arguments after t0,
+    sync_id and fd_id). b: the LockstepBag with everything else.
 
     Each step needs the one before it done with nothing for the Python side in between; where one is not,
     it stops and returns how far it got (LT_*), for the Python side to go on from there as always: a full
     pending table, a run that returned short, with events (a Python node's delivery) or without the SYNC
     sampled, a late sensor frame or more frames than the firmware's buffers hold (rx_cap), a firmware
-    stage other than QT_DONE, fw_stop (a telemetry tick, which the Python side adds to). The caller takes
-    this path only when the firmware's quiet tick applies, no host command is due, no fault rule is set
-    and nothing but the loop watches the SYNC."""
+    stage other than QT_DONE, fw_stop (a telemetry tick that the Python side adds to:
+    Firmware.quiet_telemetry). The caller takes this path only when the firmware's quiet tick applies, no
+    host command is due, no fault rule is set and nothing but the loop watches the SYNC."""
     b.status[0], b.status[1] = cb.RUN_DONE, -1
     if free_slots(b.pi) < 1:
         return LT_NONE
@@ -160,15 +128,15 @@ def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_no
     b.ni[b.ctl, cb.N_RBN] = 0
     stage = _quiet_tick(count, rows, data, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max, f_k_obs, f_timeout, f_c_thr,
                         f_x_thr, f_debounce, f_isolation_fraction, f_q0, f_q1, f_hold, f_hold_q, f_brake, f_kp, f_kd,
-                        f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out, b)
+                        f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out, f_telem, b)
     b.status[1] = stage
-    m = b.f_flags[2]
+    m = b.fwb.flags[2]
     if stage != fk.QT_DONE or fw_stop or free_slots(b.pi) < m:
         return LT_FIRMWARE
     for r in range(m):
         b.tx_t[r] = t_tx
-    cb.enqueue_rows(b.pi, b.pf, b.pdata, b.ni, b.bi, b.ovw, b.cyc, b.wat, np.int64(0), m, b.tx_nodes, b.f_tx_ids,
-                    b.f_tx_fd, b.f_tx_fd, b.f_tx_len, b.f_tx_data, b.tx_t)
+    cb.enqueue_rows(b.pi, b.pf, b.pdata, b.ni, b.bi, b.ovw, b.cyc, b.wat, np.int64(0), m, b.tx_nodes, b.fwb.tx_ids,
+                    b.fwb.tx_fd, b.fwb.tx_fd, b.fwb.tx_len, b.fwb.tx_data, b.tx_t)
     b.status[0] = cycle_end(t_end, b.pi, b.pf, b.pdata, b.ni, b.nf, b.bs, b.bi, b.bab, b.bab_t, b.tpl_i, b.tpl_data,
                             b.ev, b.evt, b.ld_v, b.ld_k, b.ld_tot, b.cycle_s, b.cnt, b.latmax, b.acc, b.pyn, b.rbi,
                             b.rbt, b.rbd, b.lgi, b.lgt, b.lgd, b.idx, b.lag, t0, b.sync_id, b.fd_id, b.e_todo,
@@ -184,7 +152,7 @@ def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_no
 @njit
 def ideal_tick(t0, delay_s, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max,
                f_k_obs, f_timeout, f_c_thr, f_x_thr, f_debounce, f_isolation_fraction, f_q0, f_q1, f_hold, f_hold_q,
-               f_brake, f_kp, f_kd, f_tau_prev, f_tau_max, f_dtau_max, f_pending, e_t_s, f_out, b):
+               f_brake, f_kp, f_kd, f_tau_prev, f_tau_max, f_dtau_max, f_pending, e_t_s, f_out, f_telem, b):
     """A quiet tick on the ideal bus in one call, as Loop._ideal_rows_tick runs it step by step: the SYNC
     row (y_*, packed by the caller) and the modules' frames sampled at it (sample_frames, s_*) into the
     frame log (canbus.log_rows; the bus's scalars in bi, its log in lgi, lgt, lgd) and into the controller's
@@ -195,10 +163,10 @@ def ideal_tick(t0, delay_s, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_
 
     Returns how far it got (LT_*): LT_NONE with no room in the frame log; LT_RAN with more frames than the
     firmware's buffers hold (rx_cap); LT_FIRMWARE, its stage in status[1], for a stage other than QT_DONE
-    or fw_stop (a telemetry tick); else LT_ALL. The Python side goes on from there as always."""
+    or fw_stop (as lockstep_tick); else LT_ALL. The Python side goes on from there as always."""
     b.status[0], b.status[1] = 0, -1
     bi = b.bi
-    if bi[cb.B_LOG] != 0 and bi[cb.B_NLOG] + 1 + b.s_fids.shape[0] + b.f_tx_ids.shape[0] > b.lgi.shape[0]:
+    if bi[cb.B_LOG] != 0 and bi[cb.B_NLOG] + 1 + b.s_fids.shape[0] + b.fwb.tx_ids.shape[0] > b.lgi.shape[0]:
         return LT_NONE
     cb.log_rows(bi, b.lgi, b.lgt, b.lgd, np.int64(1), b.y_nodes[0], b.y_ids, b.y_fd, b.y_lens, b.y_data, t0)
     count = sample_frames(b.s_q, b.s_theta, b.s_dq, b.s_dtheta, b.s_ec, b.s_es, b.s_ei, b.s_ef, s_enc_noise,
@@ -216,21 +184,21 @@ def ideal_tick(t0, delay_s, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_
         return LT_RAN
     stage = _quiet_tick(count, rows, data, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max, f_k_obs, f_timeout, f_c_thr,
                         f_x_thr, f_debounce, f_isolation_fraction, f_q0, f_q1, f_hold, f_hold_q, f_brake, f_kp, f_kd,
-                        f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out, b)
+                        f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out, f_telem, b)
     b.status[1] = stage
     if stage != fk.QT_DONE or fw_stop:
         return LT_FIRMWARE
-    m = b.f_flags[2]
-    cb.log_rows(bi, b.lgi, b.lgt, b.lgd, m, b.tx_nodes[0], b.f_tx_ids, b.f_tx_fd, b.f_tx_len, b.f_tx_data, t0)
+    m = b.fwb.flags[2]
+    cb.log_rows(bi, b.lgi, b.lgt, b.lgd, m, b.tx_nodes[0], b.fwb.tx_ids, b.fwb.tx_fd, b.fwb.tx_len, b.fwb.tx_data, t0)
     for r in range(m):
-        fid = b.f_tx_ids[r]
+        fid = b.fwb.tx_ids[r]
         j = b.e_cmd_joint[fid] if 0 <= fid < b.e_cmd_joint.shape[0] else -1
         if j >= 0:
-            receive_command(np.bool_(False), b.f_tx_data[r], b.f_tx_len[r], j, b.e_cmd_li, b.e_cmd_lf, b.e_cmd_len,
+            receive_command(np.bool_(False), b.fwb.tx_data[r], b.fwb.tx_len[r], j, b.e_cmd_li, b.e_cmd_lf, b.e_cmd_len,
                             b.e_cmd_crc[j], b.e_mon, b.e_ei, b.e_ef, b.e_overtemp_C, b.e_cphys, b.e_results,
                             b.e_rejected)
         elif fid == b.fd_id:
-            receive_command(np.bool_(True), b.f_tx_data[r], b.f_tx_len[r], np.int64(-1), b.e_fd_li, b.e_fd_lf,
+            receive_command(np.bool_(True), b.fwb.tx_data[r], b.fwb.tx_len[r], np.int64(-1), b.e_fd_li, b.e_fd_lf,
                             b.e_fd_len, b.e_fd_crc, b.e_mon, b.e_ei, b.e_ef, b.e_overtemp_C, b.e_cphys, b.e_results,
                             b.e_rejected)
     end_cycle(b.e_dt_s, effective_delay(b.e_dt_s, delay_s, b.e_substeps), b.e_ec, b.e_es, b.e_ei, b.e_ef, b.e_tau,

@@ -543,8 +543,9 @@ class Loop:
         self._sampled[0] = 0.0
         hold = quiet == core.QUIET_HOLD
         bad_before, varying, out = fw.quiet_varying(hold)
-        stage = lockstep.lockstep_tick(t0, t_step, t_tx, t0 + self.dt, fw.telemetry_tick(), fw.rx_cap, enc, sg,
-                                       *varying, self.plant.t_s, out, self._lockstep_bag(aux))
+        tel = fw.quiet_telemetry()
+        stage = lockstep.lockstep_tick(t0, t_step, t_tx, t0 + self.dt, tel == core.TEL_PYTHON, fw.rx_cap, enc, sg,
+                                       *varying, self.plant.t_s, out, tel == core.TEL_KERNEL, self._lockstep_bag(aux))
         st = self._lt_status
         if stage == lockstep.LT_RUN:
             self._run_sampling(t_step, inputs, int(st[0]))
@@ -555,7 +556,8 @@ class Loop:
         self.sync_rx_s = float(self._sampled[1])
         if stage >= lockstep.LT_FIRMWARE:
             rbi, _, rbd = bus.row_arrays
-            fw.quiet_done(int(st[1]), rbi[self._ctl], rbd[self._ctl], None, bad_before, hold, (out[0], out[1], out[4]))
+            fw.quiet_done(int(st[1]), rbi[self._ctl], rbd[self._ctl], None, bad_before, hold, (out[0], out[1], out[4]),
+                          tel == core.TEL_KERNEL)
         if stage >= lockstep.LT_SENT:
             bus.after_run(int(st[0]))
         if stage == lockstep.LT_ALL:
@@ -600,8 +602,9 @@ class Loop:
         enc, sg, aux = elec.sample_inputs()
         hold = quiet == core.QUIET_HOLD
         bad_before, varying, out = fw.quiet_varying(hold)
-        stage = lockstep.ideal_tick(t0, self.command_delay_s, fw.telemetry_tick(), fw.rx_cap, enc, sg, *varying,
-                                    self.plant.t_s, out, self._lockstep_bag(aux))
+        tel = fw.quiet_telemetry()
+        stage = lockstep.ideal_tick(t0, self.command_delay_s, tel == core.TEL_PYTHON, fw.rx_cap, enc, sg, *varying,
+                                    self.plant.t_s, out, tel == core.TEL_KERNEL, self._lockstep_bag(aux))
         if stage == lockstep.LT_NONE:
             return False
         elec.commit_sample(aux)
@@ -610,7 +613,8 @@ class Loop:
             self._ideal_step(k, t0, self._sample_rows[aux][0], [])
             return True
         rows, data = self._ib[0][0], self._ib[2][0]
-        fw.quiet_done(int(self._lt_status[1]), rows, data, None, bad_before, hold, (out[0], out[1], out[4]))
+        fw.quiet_done(int(self._lt_status[1]), rows, data, None, bad_before, hold, (out[0], out[1], out[4]),
+                      tel == core.TEL_KERNEL)
         if stage == lockstep.LT_FIRMWARE:
             self._ideal_tail(t0)
             return True
@@ -623,7 +627,7 @@ class Loop:
         fw = self.fw
         return (self._ctl, self._lt_status, *self._sync_send, fw.sync_rows, self._sync_t, *run_arrays, SYNC_ID,
                 *self._sample_mid, aux, *self._sample_tail[aux], self._is_sensor, self._late,
-                *lockstep.firmware_fixed(fw.quiet_args(False)[1]), self._tx_nodes, self._tx_t, *self._cycle_args,
+                fw.quiet_bag, self._tx_nodes, self._tx_t, *self._cycle_args,
                 _CMD_FD_ID, *self._end_rest, *self._end_tail)
 
     def _controller_rx(self) -> tuple[list[can.Message], list[can.Message]]:

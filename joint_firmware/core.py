@@ -25,7 +25,7 @@ import can
 import numpy as np
 
 from arm_description import rbd
-from . import kernels
+from . import kernels, quietbag
 from . import params as P
 from . import protocol
 from .config import FirmwareConfig
@@ -55,6 +55,7 @@ TELEM_STATE_SIGNALS = ("STATE", "FAULT_CODE", "FAULT_JOINT", "COLLISION_JOINT", 
                        "COLLISION_MASK", "STRATEGY", "ISOLATED_LINK", "TICK")
 NO_DETECTION = Detection(0, 0, 0, 0)  # a quiet tick's (never mutated: each tick sets a new one)
 QUIET_NO, QUIET_MOVE, QUIET_HOLD = range(3)  # which tick kernels.quiet_tick covers (Firmware._quiet)
+TEL_NONE, TEL_KERNEL, TEL_PYTHON = range(3)  # a quiet tick's telemetry: none, inside it, after it (quiet_telemetry)
 MODULE_RESET_SLACK_TICKS = 3  # a module's answer to FAULT_RESET: its next sensor frame, its next aux frame
 # the fault a stream's last E2E error stands for (an OK result has no fault: E2E_CRC keeps the table total)
 E2E_FAULT = {E2eResult.CRC: FaultCode.E2E_CRC, E2eResult.COUNTER_REPEATED: FaultCode.E2E_COUNTER,
@@ -146,6 +147,7 @@ class Firmware:
         # a tick's frames as rows (wire.ROW_*): those received (step makes them of messages; step_rows gets
         # them from the bus), what gather sorts them into, and those sent (tx_*, read by tx_messages or the bus)
         self._rx_cap = 0
+        self._qbag = None  # kernels.quiet_tick's fixed arrays in one bag (quiet_bag)
         self._grow_rx(64)
         self._g = np.zeros(kernels.G_LEN, dtype=np.int64)
         self.tx_count = 0
@@ -164,7 +166,8 @@ class Firmware:
         self._cmd_alive = np.zeros(len(cmd), dtype=np.int64)
         self._cmd_phys = np.zeros(len(cmd[0].signals))
         self._cmd_out = np.zeros((len(cmd), cmd[0].length), dtype=np.uint8)
-        self._cmd_flags = np.zeros(4, dtype=np.int64)  # command_tick: release pending, torque clipped; quiet_tick: frames, accelerating
+        # command_tick: release pending, torque clipped; quiet_tick: frames, accelerating, telemetry signals clipped
+        self._cmd_flags = np.zeros(5, dtype=np.int64)
         tel = [wire.Layout.of(c.name, kernels.TELEM_TX) for c in self.telem_joint]
         self._tel = tel[0]
         self._tel_crc = np.array([x.crc_state for x in tel], dtype=np.int64)
@@ -730,33 +733,57 @@ class Firmware:
                     msgs: list[can.Message] | None, hold: bool = False) -> None:
         if count > self._rx_cap:
             self._grow_rx(count)
-        bad_before, args, outs = self.quiet_args(hold)
-        self.quiet_done(kernels.quiet_tick(count, rows, data, late, *args), rows, data, msgs, bad_before, hold, outs)
+        bad_before, varying, out = self.quiet_varying(hold)
+        telem = self.quiet_telemetry() == TEL_KERNEL
+        stage = kernels.quiet_tick(count, rows, data, late, *varying, out, telem, self.quiet_bag)
+        self.quiet_done(stage, rows, data, msgs, bad_before, hold, (out[0], out[1], out[4]), telem)
 
-    def quiet_args(self, hold: bool) -> tuple[int, tuple, tuple]:
-        """kernels.quiet_tick's arguments after the frames (count, rows, data, late), with what quiet_done
-        takes: (the bad-frame count before, the arguments, this tick's fresh output vectors). A caller that
-        runs the kernel inside a larger one (the loop's tick in one call) needs count <= rx_cap."""
-        ob, fm, est, det = self.observer, self.observer.flat, self.estimator, self.detector
-        bad_before, v, out = self.quiet_varying(hold)
-        (meta, blob, host, sg_a, sg_max, k_obs, timeout, c_thr, x_thr, debounce, iso, q0, q1, hold, hold_q, brake,
-         kp, kd, tau_prev, tau_max, dtau_max, pending) = v
-        q_ref, dq_ref, ddq_ref, target, tau = out
-        args = (self._stream_of, meta, blob, host, *self._front_args()[4:], est.F, est.K, est.x, self._z, self._pred,
-                sg_a, sg_max, self.K, self.D, self._est, fm.mi, fm.mf, fm.grav, k_obs, ob.fric, ob.dt,
-                *ob.work.arrays[:3], ob.M, ob.st, ob.ctq, timeout, c_thr, x_thr, debounce, iso, det.counters, det.out,
-                self.traj.tr, q0, q1, hold, hold_q, brake, q_ref, dq_ref, ddq_ref, kp, kd, *self._ctl_work.arrays[:3],
-                self._ctl_g, target, tau_prev, tau_max, dtau_max, pending, tau, self._cmd_alive, self.fd_bus,
-                self._cmd_li, self._cmd_lf, self._cmd_len, self._cmd_crc, self._cmd_phys, self._cmd_out, self._cmd_ids,
-                self.tx_ids, self.tx_len, self.tx_fd, self.tx_data, 0, self._cmd_flags)
-        return bad_before, args, (q_ref, dq_ref, tau)
+    def quiet_fixed(self) -> dict:
+        """kernels.quiet_tick's fixed arrays and scalars by their quietbag.FIELDS names, read from the core
+        now (the bag is made of them once: none is ever replaced)."""
+        ob, fm, est, det, ts, tl = self.observer, self.observer.flat, self.estimator, self.detector, self._tstate, self._tel
+        work, ctl = ob.work.arrays, self._ctl_work.arrays
+        return dict(
+            stream_of=self._stream_of, g=self._g, sens_li=self._sens_li, sens_lf=self._sens_lf, aux_li=self._aux_li,
+            aux_lf=self._aux_lf, crc=self._crc, mon=self._mon, ji=self._ji, jf=self._jf, fs=self._fs, ff=self._ff,
+            codes=_FRONT_CODES, e2e_codes=_E2E_CODES, q=self.q, dq=self.dq, theta=self.theta, dtheta=self.dtheta,
+            phys=self._phys, q_meas=self._q_meas, theta_meas=self._theta_meas, causes=self._causes, F=est.F,
+            Kss=est.K, x=est.x, z=self._z, pred=self._pred, stiffness=self.K, damping=self.D, est=self._est,
+            mi=fm.mi, mf=fm.mf, grav=fm.grav, fric=ob.fric, dt_s=ob.dt, fr=work[0], vec=work[1], mat=work[2],
+            M=ob.M, obs_st=ob.st, ctq=ob.ctq, det=det.counters, det_out=det.out, tr=self.traj.tr, cfr=ctl[0],
+            cvec=ctl[1], cmat=ctl[2], cg=self._ctl_g, alive=self._cmd_alive, fd=self.fd_bus, li=self._cmd_li,
+            lf=self._cmd_lf, length=self._cmd_len, ccrc=self._cmd_crc, cphys=self._cmd_phys, cout=self._cmd_out,
+            ids=self._cmd_ids, tx_ids=self.tx_ids, tx_len=self.tx_len, tx_fd=self.tx_fd, tx_data=self.tx_data,
+            flags=self._cmd_flags, ts_li=ts.li, ts_lf=ts.lf, ts_length=ts.length, ts_protected=ts.protected,
+            ts_crc=ts.crc_state, ts_phys=self._tstate_phys, ts_out=self._tstate_out, ts_ids=self._tstate_ids,
+            tl_li=tl.li, tl_lf=tl.lf, tl_length=tl.length, tl_protected=tl.protected, tl_crc=self._tel_crc,
+            tl_phys=self._tel_phys, tl_out=self._tel_out, tl_ids=self._tel_ids)
+
+    @property
+    def quiet_bag(self):
+        """kernels.quiet_tick's fixed arrays in one quietbag.QuietBag (made at the first quiet tick)."""
+        if self._qbag is None:
+            self._qbag = quietbag.make(self.quiet_fixed())
+        return self._qbag
+
+    def quiet_telemetry(self) -> int:
+        """Whether this quiet tick's telemetry is none (TEL_NONE), packed inside kernels.quiet_tick
+        (TEL_KERNEL: TELEM_STATE's values written here, but the acceleration phase, which the tick's control
+        sets), or left to the Python side (TEL_PYTHON: an identified contact's frames repeat with it, in HOLD
+        after a collision)."""
+        if not self.telemetry_tick():
+            return TEL_NONE
+        if self._contact_repeats():
+            return TEL_PYTHON
+        self._state_values(0)
+        return TEL_KERNEL
 
     def quiet_varying(self, hold: bool) -> tuple[int, tuple, np.ndarray]:
         """The arguments of kernels.quiet_tick that change from tick to tick or may (a parameter write, a new
-        move, a HOLD, the receive buffers' growth), in their order there (quiet_args places them among the
-        others; hil_sim's lockstep_tick takes them beside its bag of the others): (the bad-frame count
-        before the tick, those arguments, the tick's five fresh output rows q_ref, dq_ref, ddq_ref, target,
-        tau)."""
+        move, a HOLD, the receive buffers' growth), in their order there, before its output rows and its bag
+        of the others (quiet_bag; hil_sim's lockstep_tick takes them beside its bag, which holds that one):
+        (the bad-frame count before the tick, those arguments, the tick's five fresh output rows q_ref,
+        dq_ref, ddq_ref, target, tau)."""
         pv, tr = self.pv, self.traj
         bad_before = self._front_settings()
         c_thr, x_thr = self._thresholds()
@@ -773,9 +800,10 @@ class Firmware:
         return self._rx_cap
 
     def quiet_done(self, stage: int, rows: np.ndarray, data: np.ndarray, msgs: list[can.Message] | None,
-                   bad_before: int, hold: bool, outs: tuple) -> None:
+                   bad_before: int, hold: bool, outs: tuple, telem: bool) -> None:
         """The tick after kernels.quiet_tick returned stage: the receive's counts, then from where it stopped
-        (the Python side), or what _tick does around those kernels on a quiet tick; the telemetry."""
+        (the Python side), or what _tick does around those kernels on a quiet tick; the telemetry unless the
+        kernel packed it (telem)."""
         self._received(rows, data, msgs, bad_before)
         if stage != kernels.QT_DONE:  # the Python side goes on from where it stopped
             self._tick(sensed=stage >= kernels.QT_SENSED, detected=stage == kernels.QT_DETECTED)
@@ -794,11 +822,12 @@ class Firmware:
             self.pfl_scale = 1.0
             self.q_ref, self.dq_ref, self.accelerating = q_ref, dq_ref, bool(fl[3])
             self.brake_release_pending = bool(fl[0])
-        if fl[1]:
-            self.counters["values_saturated"] += 1
+        saturated = int(fl[1]) + (int(fl[4]) if telem else 0)
+        if saturated:
+            self.counters["values_saturated"] += saturated
         self.tau_cmd = tau
         self.tx_count = int(fl[2])
-        if self.telemetry_tick():
+        if self.telemetry_tick() and not telem:
             self._telemetry()
 
     def telemetry_tick(self) -> bool:
@@ -1168,24 +1197,31 @@ class Firmware:
         return self.tx_messages()
 
     # ---- 7. telemetry
+    def _state_values(self, contact_mask: int) -> None:
+        """TELEM_STATE's values of this tick into its phys row."""
+        self._tstate_phys[:] = (int(self.sm.state), int(self.fault_code), self.fault_joint, self.collision_joint,
+                                contact_mask, int(self.accelerating), self.collision_latched_mask, int(self.strategy),
+                                self.isolated_link, self.tick & 0xFFFF)
+
+    def _contact_repeats(self) -> bool:
+        """Whether the telemetry repeats the identified contact's frames (for a host that listens from now on)."""
+        return self._id_phase == ID_DONE and bool(self.collision_latched_mask or self.contact_flag
+                                                  or self.sm.state in (State.REACTION, State.HOLD))
+
     def _telemetry(self) -> None:
-        ts, ph = self._tstate, self._tstate_phys
-        ph[:] = (int(self.sm.state), int(self.fault_code), self.fault_joint, self.collision_joint,
-                 self.det.contact_mask, int(self.accelerating), self.collision_latched_mask, int(self.strategy),
-                 self.isolated_link, self.tick & 0xFFFF)
-        clipped = wire.pack(ts.li, ts.lf, ts.length, ts.protected, ts.crc_state, ph, self._tstate_out[0])
-        if clipped:
-            self.counters["values_saturated"] += bin(clipped).count("1")  # one per signal that was clipped
-        self._tx_block(self._tstate_ids, self._tstate_out, self.fd_bus)
-        tl = self._tel
-        clipped = kernels.encode_telemetry(self.r, self.tau_J, self.q, self.dq, self._ji, tl.li, tl.lf, tl.length,
-                                           tl.protected, self._tel_crc, self._tel_phys, self._tel_out)
-        if clipped:
-            self.counters["values_saturated"] += bin(clipped).count("1")  # one per signal that was clipped
-        self._tx_block(self._tel_ids, self._tel_out, self.fd_bus)
-        if self._id_phase == ID_DONE and (self.collision_latched_mask or self.contact_flag
-                                          or self.sm.state in (State.REACTION, State.HOLD)):
-            self._tx(self._contact_frames(repeat=True))  # for a host that listens from now on
+        """The state and joint telemetry (kernels.telemetry_frames, as the quiet tick packs it) into the tick's
+        rows; the identified contact's frames again after them while its episode lasts."""
+        self._state_values(self.det.contact_mask)
+        ts, tl = self._tstate, self._tel
+        self.tx_count = kernels.telemetry_frames(
+            ts.li, ts.lf, ts.length, ts.protected, ts.crc_state, self._tstate_phys, self._tstate_out,
+            self._tstate_ids, self.r, self.tau_J, self.q, self.dq, self._ji, tl.li, tl.lf, tl.length, tl.protected,
+            self._tel_crc, self._tel_phys, self._tel_out, self._tel_ids, self.tx_ids, self.tx_len, self.tx_fd,
+            self.tx_data, self.tx_count, 1 if self.fd_bus else 0, self._cmd_flags)
+        if self._cmd_flags[4]:
+            self.counters["values_saturated"] += int(self._cmd_flags[4])  # one per signal that was clipped
+        if self._contact_repeats():
+            self._tx(self._contact_frames(repeat=True))
 
     # ---- 3. host service
     def _host(self, msg: can.Message) -> can.Message | None:

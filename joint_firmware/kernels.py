@@ -738,45 +738,86 @@ QT_RECEIVED, QT_SENSED, QT_DETECTED, QT_DONE = range(4)
 
 
 @njit
-def quiet_tick(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
-               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, phys, q_meas, theta_meas, causes,
-               F, Kss, x, z, pred, sg_alpha, sg_max, stiffness, damping, est, mi, mf, grav, k_obs, fric, dt_s, fr,
-               vec, mat, M, st, ctq, timeout, c_thr, x_thr, debounce, isolation_fraction, det, det_out,
-               tr, q0, q1, hold, hold_q, brake, q_ref, dq_ref, ddq_ref, kp, kd, cfr, cvec, cmat, cg, target,
-               tau_prev, tau_max, dtau_max, pending, tau_out, alive, fd, li, lf, length, ccrc, cphys, cout, ids,
-               tx_ids, tx_len, tx_fd, tx_data, tx_count, flags):
+def _bits(mask):
+    """How many bits of mask are set."""
+    n = 0
+    while mask:
+        n += mask & 1
+        mask >>= 1
+    return n
+
+
+# TELEM_STATE's signals (core.TELEM_STATE_SIGNALS) of which the quiet tick writes the one its control sets
+TS_PHASE_ACCEL = 5
+
+
+@njit
+def telemetry_frames(ts_li, ts_lf, ts_length, ts_protected, ts_crc, ts_phys, ts_out, ts_ids, r, tau_J, q, dq, ji,
+                     tl_li, tl_lf, tl_length, tl_protected, tl_crc, tl_phys, tl_out, tl_ids, tx_ids, tx_len, tx_fd,
+                     tx_data, tx_count, fd, flags):
+    """The state telemetry (TELEM_STATE, its values in ts_phys) and the TELEM_JOINT_j frames (encode_telemetry)
+    appended to the tick's frame rows from row tx_count on; returns the new count, and leaves in flags[4] how
+    many signals went clipped (each counts as a saturated value)."""
+    clipped = _bits(wire.pack(ts_li, ts_lf, ts_length, ts_protected, ts_crc, ts_phys, ts_out[0]))
+    tx_count = wire.put_rows(tx_ids, tx_len, tx_fd, tx_data, tx_count, ts_ids, ts_out, fd)
+    clipped += _bits(encode_telemetry(r, tau_J, q, dq, ji, tl_li, tl_lf, tl_length, tl_protected, tl_crc, tl_phys,
+                                      tl_out))
+    flags[4] = clipped
+    return wire.put_rows(tx_ids, tx_len, tx_fd, tx_data, tx_count, tl_ids, tl_out, fd)
+
+
+@njit
+def quiet_tick(count, rows, data, late, meta, blob, host, sg_alpha, sg_max, k_obs, timeout, c_thr, x_thr, debounce,
+               isolation_fraction, q0, q1, hold, hold_q, brake, kp, kd, tau_prev, tau_max, dtau_max, pending, out,
+               telem, b):
     """The firmware's tick of a moving or standing arm on which nothing happens, in one call: the receive
     (front_rows), sensing and the observer (sense), detection (detect), the trajectory (sample_profile),
-    the PD with gravity (pd_gravity) and the command frames (command_tick), as Firmware._tick runs them one
-    by one. The caller takes this path only for an enabled arm (OPERATIONAL, CONTACT or HOLD) whose estimator
-    and observer run, with no episode open (no contact, collision or isolation), no reset pending and no
-    heartbeat due to lapse; it stops, returning how far it got, at whatever needs the Python side: a host
-    request, a fault raised, a tick without a measurement (QT_RECEIVED), the detection gated off by a
-    silent joint (QT_SENSED), a detection that found something (QT_DETECTED). QT_DONE: tx_count in
-    flags[2]. hold: the arm in HOLD, the PD holding hold_q (the trajectory's clock stands still), brake: the
-    brake engaged meanwhile (a STOP reaction's hold)."""
-    front_rows(count, rows, data, late, stream_of, meta, blob, host, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon,
-               ji, jf, fs, ff, codes, e2e_codes, q, dq, theta, dtheta, phys, q_meas, theta_meas, causes)
+    the PD with gravity (pd_gravity), the command frames (command_tick) and, with telem, the telemetry
+    (telemetry_frames, TELEM_STATE's values but the acceleration phase set beforehand), as Firmware._tick
+    runs them one by one. b: the fixed arrays (a quietbag.QuietBag); out: the tick's fresh rows q_ref,
+    dq_ref, ddq_ref, target, tau_out. The caller takes this path only for an enabled arm (OPERATIONAL,
+    CONTACT or HOLD) whose estimator and observer run, with no episode open (no contact, collision or
+    isolation), no reset pending and no heartbeat due to lapse; it stops, returning how far it got, at
+    whatever needs the Python side: a host request, a fault raised, a tick without a measurement
+    (QT_RECEIVED), the detection gated off by a silent joint (QT_SENSED), a detection that found something
+    (QT_DETECTED). QT_DONE: the tick's frame count in flags[2]. hold: the arm in HOLD, the PD holding hold_q
+    (the trajectory's clock stands still), brake: the brake engaged meanwhile (a STOP reaction's hold)."""
+    front_rows(count, rows, data, late, b.stream_of, meta, blob, host, b.g, b.sens_li, b.sens_lf, b.aux_li, b.aux_lf,
+               b.crc, b.mon, b.ji, b.jf, b.fs, b.ff, b.codes, b.e2e_codes, b.q, b.dq, b.theta, b.dtheta, b.phys,
+               b.q_meas, b.theta_meas, b.causes)
+    g, fs, flags = b.g, b.fs, b.flags
     if g[G_HOST] != 0 or fs[FS_RAISED] != 0 or fs[FS_MEASURED] == 0:
         return QT_RECEIVED
     # typed values, not literals, here and below: a literal argument compiles its callee once more
-    sense(np.bool_(False), np.bool_(False), F, Kss, x, z, pred, q_meas, theta_meas, ji, jf, sg_alpha, sg_max, stiffness, damping, est,
-          mi, mf, grav, k_obs, fric, dt_s, fr, vec, mat, M, st, ctq)
+    sense(np.bool_(False), np.bool_(False), b.F, b.Kss, b.x, b.z, b.pred, b.q_meas, b.theta_meas, b.ji, b.jf,
+          sg_alpha, sg_max, b.stiffness, b.damping, b.est, b.mi, b.mf, b.grav, k_obs, b.fric, b.dt_s, b.fr, b.vec,
+          b.mat, b.M, b.obs_st, b.ctq)
     if fs[FS_MAX_MISSING] >= timeout:
         return QT_SENSED
-    detect(st[ST_R], c_thr, x_thr, debounce, isolation_fraction, det, det_out)
+    det_out = b.det_out
+    detect(b.obs_st[ST_R], c_thr, x_thr, debounce, isolation_fraction, b.det, det_out)
     if det_out[0] != 0 or det_out[1] != 0 or det_out[2] != 0 or det_out[3] != 0:
         return QT_DETECTED
+    q_ref, dq_ref, ddq_ref, target, tau_out = out[0], out[1], out[2], out[3], out[4]
     if hold:
         for j in range(q_ref.shape[0]):
             q_ref[j], dq_ref[j], ddq_ref[j] = hold_q[j], 0.0, 0.0
         flags[3] = 0
     else:
-        flags[3] = 1 if sample_profile(tr, q0, q1, dt_s, q_ref, dq_ref, ddq_ref) else 0
-    pd_gravity(mi, mf, grav, q_ref, dq_ref, theta, dtheta, stiffness, kp, kd, cfr, cvec, cmat, cg, target)
-    flags[2] = command_tick(target, np.int64(1), np.int64(brake), np.int64(0), tau_prev, tau_max, dtau_max, dt_s,
-                            np.bool_(True), pending, tau_out, alive, fd, li, lf, length, ccrc, cphys, cout, ids, tx_ids,
-                            tx_len, tx_fd, tx_data, tx_count, flags)
+        flags[3] = 1 if sample_profile(b.tr, q0, q1, b.dt_s, q_ref, dq_ref, ddq_ref) else 0
+    pd_gravity(b.mi, b.mf, b.grav, q_ref, dq_ref, b.theta, b.dtheta, b.stiffness, kp, kd, b.cfr, b.cvec, b.cmat, b.cg,
+               target)
+    m = command_tick(target, np.int64(1), np.int64(brake), np.int64(0), tau_prev, tau_max, dtau_max, b.dt_s,
+                     np.bool_(True), pending, tau_out, b.alive, b.fd, b.li, b.lf, b.length, b.ccrc, b.cphys, b.cout,
+                     b.ids, b.tx_ids, b.tx_len, b.tx_fd, b.tx_data, np.int64(0), flags)
+    flags[4] = 0
+    if telem:
+        b.ts_phys[TS_PHASE_ACCEL] = flags[3]
+        m = telemetry_frames(b.ts_li, b.ts_lf, b.ts_length, b.ts_protected, b.ts_crc, b.ts_phys, b.ts_out, b.ts_ids,
+                             b.obs_st[ST_R], b.est[EST_TAU_J], b.est[EST_Q], b.est[EST_DQ], b.ji, b.tl_li, b.tl_lf,
+                             b.tl_length, b.tl_protected, b.tl_crc, b.tl_phys, b.tl_out, b.tl_ids, b.tx_ids, b.tx_len,
+                             b.tx_fd, b.tx_data, m, np.int64(1) if b.fd else np.int64(0), flags)
+    flags[2] = m
     return QT_DONE
 
 

@@ -363,8 +363,9 @@ def test_the_compiled_joins_of_the_loop_send_what_the_python_steps_send(tmp_path
 
 def test_the_arrays_in_the_one_call_bag_stay_the_participants_own_through_a_whole_episode(monkeypatch):
     """lockstep_tick takes most of its arrays in one bag, made once (again only when the bus replaces an
-    array of its own, when its run_arrays() tuple is new): so the firmware, the modules and the plant must
-    never replace one of those. Through a parameter write, moves, a collision with its reaction and HOLD,
+    array of its own, when its run_arrays() tuple is new), and the firmware's quiet tick its fixed ones in
+    another, made at its first quiet tick: so the firmware, the modules and the plant must never replace
+    one of those. Through a parameter write, moves, a collision with its reaction and HOLD,
     the acknowledgement and a move after it, every array the bag holds is at every tick the object it was
     at the first, and the bag was made no more often than the bus gave new arrays."""
     from hil_sim import lockstep
@@ -377,16 +378,19 @@ def test_the_arrays_in_the_one_call_bag_stay_the_participants_own_through_a_whol
     made, make = [], lockstep.make_bag
     monkeypatch.setattr(lockstep, "make_bag", lambda *a: made.append(a) or make(*a))
 
-    def held() -> list:
+    def held() -> list:  # the loop's bag's arrays, and those of the firmware's bag inside it, as read now
         ra = loop.bus.run_arrays()
-        return [a for aux in (False, True) for a in loop._bag_arrays(aux, ra) if isinstance(a, np.ndarray)]
+        return [a for aux in (False, True) for a in loop._bag_arrays(aux, ra) if isinstance(a, np.ndarray)] + [
+            a for a in loop.fw.quiet_fixed().values() if isinstance(a, np.ndarray)]
 
     first = held()
+    fw_bag = loop.fw.quiet_bag
     tuples, states = {id(loop.bus.run_arrays())}, set()
     for _ in range(int(round(sc.duration_s / sc.dt_s))):
         loop.tick()
         now = held()
         assert len(now) == len(first) and all(a is b for a, b in zip(now, first)), loop.k
+        assert loop.fw.quiet_bag is fw_bag
         tuples.add(id(loop.bus.run_arrays()))
         states.add(loop.fw.state.name)
     assert {"OPERATIONAL", "REACTION", "HOLD"} <= states and loop.fw.pv["collision_nominal_Nm_j3"] == 12.0

@@ -145,7 +145,7 @@ def test_the_firmware_quiet_path_sends_what_its_step_by_step_path_sends_through_
     the impact, the reaction and the HOLD after it; the quiet path taken while moving and while holding.
     Then the same loop with its quiet ticks in one call (lockstep.lockstep_tick, which does not go through
     step_rows): every frame on the bus and the plant's state the same, most quiet ticks in that call."""
-    from joint_firmware.core import QUIET_HOLD, QUIET_MOVE, Firmware
+    from joint_firmware.core import QUIET_HOLD, QUIET_MOVE, TEL_KERNEL, TEL_PYTHON, Firmware
     from joint_firmware.protocol import Strategy
     from hil_sim.loop import firmware_config
     from hil_sim.recorder import McapRecorder
@@ -158,6 +158,14 @@ def test_the_firmware_quiet_path_sends_what_its_step_by_step_path_sends_through_
     twin.quiet_path = False
     taken = {QUIET_MOVE: 0, QUIET_HOLD: 0}
     orig = loop.fw.step_rows
+    packed = {TEL_KERNEL: 0, TEL_PYTHON: 0}
+    telemetry = loop.fw.quiet_telemetry
+
+    def count_telemetry():
+        how = telemetry()
+        packed[how] = packed.get(how, 0) + 1
+        return how
+    loop.fw.quiet_telemetry = count_telemetry
 
     def both(count, rows, data, late, tick):
         twin.step_rows(count, rows, data, late, tick)
@@ -178,6 +186,9 @@ def test_the_firmware_quiet_path_sends_what_its_step_by_step_path_sends_through_
     states = [s.name for _, s in twin.sm.history]
     assert "REACTION" in states and states[-1] == "HOLD" and twin.counters == loop.fw.counters
     assert taken[QUIET_MOVE] > 300 and taken[QUIET_HOLD] > 400, taken
+    # the telemetry packed inside the quiet tick while moving and holding, by the Python side in HOLD while the
+    # identified contact's frames repeat with it
+    assert packed[TEL_KERNEL] > 30 and packed[TEL_PYTHON] > 30, packed
     assert twin.brake_in_hold is (strategy == "STOP")
     one = Loop(sc)
     rec = McapRecorder(tmp_path / "one.mcap", sc.robot.n, sc.firmware_params)
