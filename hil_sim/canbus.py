@@ -181,6 +181,20 @@ def log_rows(bi, lgi, lgt, lgd, count, sender, fids, fd, lens, data, t):
 
 
 @njit
+def log_pick(count, lgi, want, picked):
+    """The rows among a frame log's first count that are standard data frames (not remote, not error) whose
+    ID is marked in want (a flag per 11-bit ID), their indices left in picked; returns how many: what a
+    row tap that reads a few frame types looks at, found without a Python step per frame."""
+    m = 0
+    for k in range(count):
+        fid = lgi[k, LG_FID]
+        if lgi[k, LG_FLAGS] & (EF_EXT | EF_REMOTE | EF_ERROR) == 0 and 0 <= fid < want.shape[0] and want[fid] != 0:
+            picked[m] = k
+            m += 1
+    return m
+
+
+@njit
 def log_demand(count, lgi, lgt, lgd, bitrate, data_bitrate, ring_v, ring_k, tot, cycle_s):
     """The bus time each frame of a frame log asks of its cycle (load_at), at the bit rates, no queuing:
     an ideal bus's frames priced as a real bus would carry them (hil_sim.run.IdealBusMeter). LG_DLC is

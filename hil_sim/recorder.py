@@ -181,9 +181,10 @@ class RecorderProcess:
         self._add((_FRAMES, count, lgi[:count].tobytes(), lgt[:count].tobytes(), lgd[:count].tobytes()))
 
     def truth(self, t_s: float, tau_ext_Nm, contacts, q_rad=None) -> None:
-        self._add((_TRUTH, t_s, [float(x) for x in tau_ext_Nm], [
-            (c.name, c.link, [float(x) for x in c.force_N], c.force_mag_N, c.in_contact) for c in contacts],
-            None if q_rad is None else [float(x) for x in q_rad]))
+        # tolist(): the same Python floats as float() of each element, without a numpy scalar each
+        self._add((_TRUTH, t_s, np.asarray(tau_ext_Nm, dtype=float).tolist(), [
+            (c.name, c.link, np.asarray(c.force_N, dtype=float).tolist(), c.force_mag_N, c.in_contact)
+            for c in contacts], None if q_rad is None else np.asarray(q_rad, dtype=float).tolist()))
 
     def bus_stats(self, t_s: float, stats: dict) -> None:
         self._add((_STATS, t_s, stats))

@@ -21,7 +21,7 @@ from host_tools.replay import log_epoch_s, log_writer
 from joint_firmware import params as P
 from joint_firmware import protocol
 
-from .canbus import EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_FID, LG_FLAGS, LG_N, CycleLoad, log_demand, log_messages
+from .canbus import EF_FD, LG_FID, LG_N, CycleLoad, log_demand, log_messages, log_pick
 from .canframe import frame_time_s
 from .contacts import BodyRegionContact
 from .faults import FaultInjector
@@ -206,7 +206,10 @@ class RunCollector:
         result.series = {"t_r": [], "r": [], "t_state": [], "state": [], "t_f": [], "force": [], "accel": []}
         self._row: dict[int, float] = {}
         self._accel = False
-        self._ids = self.ids
+        self._n = sc.robot.n
+        self._want = np.zeros(2048, dtype=np.uint8)  # the IDs it reads, a flag each (canbus.log_pick)
+        self._want[list(self.ids)] = 1
+        self._picked = np.zeros(0, dtype=np.int64)
 
     @property
     def ids(self) -> frozenset[int]:
@@ -216,11 +219,12 @@ class RunCollector:
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
         """A row-tap batch (TimedBus.add_row_tap, IdealBus.add_row_tap): the frames it reads, as the message tap gets
         them (a row tap makes no event for the bus's compiled runs to stop at)."""
-        ids = self._ids
-        for k, fid in enumerate(lgi[:count, LG_FID].tolist()):
-            if fid in ids and not lgi[k, LG_FLAGS] & (EF_EXT | EF_REMOTE | EF_ERROR):
-                n = int(lgi[k, LG_N])
-                self(protocol.message(fid, lgd[k, :n].tobytes(), float(lgt[k]), bool(lgi[k, LG_FLAGS] & EF_FD)), "")
+        if self._picked.shape[0] < count:
+            self._picked = np.zeros(lgi.shape[0], dtype=np.int64)
+        m = log_pick(count, lgi, self._want, self._picked)
+        for k in self._picked[:m].tolist():
+            fid, flags, _, n = lgi[k, :LG_N + 1].tolist()  # LG_FID, LG_FLAGS, LG_DLC, LG_N
+            self(protocol.message(fid, lgd[k, :n].tobytes(), float(lgt[k]), bool(flags & EF_FD)), "")
 
     def __call__(self, msg: can.Message, sender: str) -> None:
         res = self.res
@@ -266,9 +270,9 @@ class RunCollector:
                         break
             elif fid in self.tj:
                 self._row[self.tj[fid]] = protocol.codec_for_id(fid).decode(msg.data)["RESIDUAL"]
-                if len(self._row) == self.sc.robot.n:
+                if len(self._row) == self._n:
                     res.series["t_r"].append(msg.timestamp)
-                    res.series["r"].append([self._row[j] for j in range(self.sc.robot.n)])
+                    res.series["r"].append([self._row[j] for j in range(self._n)])
                     res.series["accel"].append(self._accel)
                     self._row = {}
             elif fid == self.ts_id:
