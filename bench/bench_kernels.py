@@ -15,7 +15,8 @@ Figures are the best of interleaved rounds (this shared 2-core VM drifts by up t
   no-op compiled function taking the same arguments (what numba's dispatch and the unboxing of each
   argument cost, whatever the kernel does), a no-op with one array, and a no-op taking the quiet tick's
   arguments bundled into one numba StructRef (a remedy measured here, not used by the kernels yet);
-- compile: a cold compile of every kernel into an empty cache, then a process that loads them.
+- compile: a cold compile of every kernel into an empty cache, then a process that loads them all (serve),
+  and one that loads what a run of hand_impact calls, each at its first call (`hil-sim run`).
 Targets: plant 7-DoF <= 20 us without contact, <= 30 us with one; firmware tick <= 25 us (bench_firmware).
 """
 from __future__ import annotations
@@ -286,18 +287,27 @@ def entry_figures() -> tuple[list[tuple[str, int, float, float]], float, float]:
 
 WARM = "import time; t = time.perf_counter(); from hil_sim.warmup import ensure; ensure(); " \
        "print(time.perf_counter() - t)"
+# `hil-sim run`'s way on a complete cache: each kernel loaded at its first call (ensure(preload=False)); the
+# load is what the first 50 ticks of hand_impact take beyond the same 50 ticks run again in that process
+LAZY = ("import time; from hil_sim import scenario; from hil_sim.run import run_scenario; "
+        "from hil_sim.warmup import ensure; ensure(preload=False); "
+        "sc = scenario.load('hand_impact', {'duration_s': '0.05'}); t = time.perf_counter(); run_scenario(sc); "
+        "first = time.perf_counter() - t; t = time.perf_counter(); run_scenario(sc); "
+        "print(first - (time.perf_counter() - t))")
 
 
-def compile_figures() -> tuple[float, float]:
-    """(cold compile s, cache load s) of every kernel, each in a fresh process (the README's first run)."""
+def compile_figures() -> tuple[float, float, float]:
+    """(cold compile s, cache load s of every kernel, what `hil-sim run hand_impact` loads s), each in a fresh
+    process (the README's first run, then later ones: serve loads every kernel before its clock starts,
+    run loads each at its first call)."""
     with tempfile.TemporaryDirectory() as d:
         env = dict(os.environ, JCS_CACHE_DIR=d)
         env.pop("NUMBA_BOUNDSCHECK", None)
         out = []
-        for _ in range(2):
-            p = subprocess.run([sys.executable, "-c", WARM], env=env, capture_output=True, text=True, check=True)
+        for code in (WARM, WARM, LAZY):
+            p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
             out.append(float(p.stdout.strip().splitlines()[-1]))
-        return out[0], out[1]
+        return out[0], out[1], out[2]
 
 
 def main() -> None:
@@ -321,8 +331,9 @@ def main() -> None:
         print(f"{label:<52} {n_args:5d} {real_us:7.2f} {noop_us:7.2f}")
     print(f"a no-op with one array: {one_us:.2f} us; with the quiet tick's {rows[1][1]} arguments in one StructRef: "
           f"{bag_us:.2f} us")
-    cold, warm = compile_figures()
-    print(f"kernels: cold compile into an empty cache {cold:.1f} s; a later process loads them in {warm:.2f} s")
+    cold, warm, lazy = compile_figures()
+    print(f"kernels: cold compile into an empty cache {cold:.1f} s; a later process loads them all in {warm:.2f} s "
+          f"(serve's preload); `hil-sim run hand_impact` loads what it calls in {lazy:.2f} s (each at its first call)")
 
 
 if __name__ == "__main__":

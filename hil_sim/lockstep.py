@@ -86,13 +86,19 @@ def _quiet_tick(count, rows, data, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max,
                          f_kd, f_tau_prev, f_tau_max, f_dtau_max, f_pending, f_out, f_telem, b.fwb)
 
 
+@njit(inline="always")
+def _sync(tick, fb):
+    """The SYNC of cycle tick into the core's SYNC row (y_data is that row), as Firmware.sync_row packs it."""
+    fk.pack_sync(tick, fb.sy_li, fb.sy_lf, fb.sy_length, fb.sy_protected, fb.sy_crc, fb.sy_phys, fb.sy_out)
+
+
 @njit
-def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_blob, f_host,
+def lockstep_tick(tick, t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_blob, f_host,
                   f_sg_alpha, f_sg_max, f_k_obs, f_timeout, f_c_thr, f_x_thr, f_debounce, f_isolation_fraction, f_q0,
                   f_q1, f_hold, f_hold_q, f_brake, f_kp, f_kd, f_tau_prev, f_tau_max, f_dtau_max, f_pending, e_t_s,
                   f_out, f_telem, b):
     """A quiet tick of the lockstep loop on the timed bus in one call, as Loop.tick runs it step by step: the
-    controller's SYNC (y_*: its row, ready at t0) queued; the bus to the sensor deadline t_step with the
+    controller's SYNC of cycle `tick` (packed into y_data, its row, ready at t0) queued; the bus to the sensor deadline t_step with the
     modules' sampling at SYNC (bus_run_sampling, s_*); the controller's inbox (node ctl) to the firmware's
     quiet tick (joint_firmware's quiet_tick, f_*: its per-tick arguments, f_out its five fresh output rows
     q_ref, dq_ref, ddq_ref, target, tau_out, f_telem: the telemetry packed inside it; its bag in b.fwb);
@@ -109,6 +115,7 @@ def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_no
     b.status[0], b.status[1] = cb.RUN_DONE, -1
     if free_slots(b.pi) < 1:
         return LT_NONE
+    _sync(tick, b.fwb)
     # typed values, not literals (a literal argument compiles its callee once more)
     cb.enqueue_rows(b.pi, b.pf, b.pdata, b.ni, b.bi, b.ovw, b.cyc, b.wat, np.int64(0), np.int64(1), b.y_nodes, b.y_ids,
                     b.y_fd, b.y_brs, b.y_lens, b.y_data, b.y_t)
@@ -150,11 +157,11 @@ def lockstep_tick(t0, t_step, t_tx, t_end, fw_stop, rx_cap, s_enc_noise, s_sg_no
 
 
 @njit
-def ideal_tick(t0, delay_s, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max,
+def ideal_tick(tick, t0, delay_s, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_blob, f_host, f_sg_alpha, f_sg_max,
                f_k_obs, f_timeout, f_c_thr, f_x_thr, f_debounce, f_isolation_fraction, f_q0, f_q1, f_hold, f_hold_q,
                f_brake, f_kp, f_kd, f_tau_prev, f_tau_max, f_dtau_max, f_pending, e_t_s, f_out, f_telem, b):
     """A quiet tick on the ideal bus in one call, as Loop._ideal_rows_tick runs it step by step: the SYNC
-    row (y_*, packed by the caller) and the modules' frames sampled at it (sample_frames, s_*) into the
+    row of cycle `tick` (y_*, packed here) and the modules' frames sampled at it (sample_frames, s_*) into the
     frame log (canbus.log_rows; the bus's scalars in bi, its log in lgi, lgt, lgd) and into the controller's
     inbox (rbi[0], rbd[0], laid out beforehand); the firmware's quiet tick on them (f_*, as lockstep_tick);
     its frames into the log and the command frames to the modules (every module gets every frame); the
@@ -168,6 +175,7 @@ def ideal_tick(t0, delay_s, fw_stop, rx_cap, s_enc_noise, s_sg_noise, f_meta, f_
     bi = b.bi
     if bi[cb.B_LOG] != 0 and bi[cb.B_NLOG] + 1 + b.s_fids.shape[0] + b.fwb.tx_ids.shape[0] > b.lgi.shape[0]:
         return LT_NONE
+    _sync(tick, b.fwb)
     cb.log_rows(bi, b.lgi, b.lgt, b.lgd, np.int64(1), b.y_nodes[0], b.y_ids, b.y_fd, b.y_lens, b.y_data, t0)
     count = sample_frames(b.s_q, b.s_theta, b.s_dq, b.s_dtheta, b.s_ec, b.s_es, b.s_ei, b.s_ef, s_enc_noise,
                           s_sg_noise, b.s_send_aux, b.s_sens_li, b.s_sens_lf, b.s_aux_li, b.s_aux_lf, b.s_crc_sens,

@@ -537,14 +537,13 @@ class Loop:
         if not quiet:
             return lockstep.LT_NONE
         bus.prepare_run()
-        fw.sync_row(k)
         self._sync_t[0] = t0
         enc, sg, aux = inputs = self.elec.sample_inputs()
         self._sampled[0] = 0.0
         hold = quiet == core.QUIET_HOLD
         bad_before, varying, out = fw.quiet_varying(hold)
         tel = fw.quiet_telemetry()
-        stage = lockstep.lockstep_tick(t0, t_step, t_tx, t0 + self.dt, tel == core.TEL_PYTHON, fw.rx_cap, enc, sg,
+        stage = lockstep.lockstep_tick(k, t0, t_step, t_tx, t0 + self.dt, tel == core.TEL_PYTHON, fw.rx_cap, enc, sg,
                                        *varying, self.plant.t_s, out, tel == core.TEL_KERNEL, self._lockstep_bag(aux))
         st = self._lt_status
         if stage == lockstep.LT_RUN:
@@ -598,12 +597,11 @@ class Loop:
         quiet = fw.quiet_kind()
         if not quiet:
             return False
-        fw.sync_row(k)
         enc, sg, aux = elec.sample_inputs()
         hold = quiet == core.QUIET_HOLD
         bad_before, varying, out = fw.quiet_varying(hold)
         tel = fw.quiet_telemetry()
-        stage = lockstep.ideal_tick(t0, self.command_delay_s, tel == core.TEL_PYTHON, fw.rx_cap, enc, sg, *varying,
+        stage = lockstep.ideal_tick(k, t0, self.command_delay_s, tel == core.TEL_PYTHON, fw.rx_cap, enc, sg, *varying,
                                     self.plant.t_s, out, tel == core.TEL_KERNEL, self._lockstep_bag(aux))
         if stage == lockstep.LT_NONE:
             return False

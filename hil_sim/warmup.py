@@ -119,7 +119,7 @@ def warm_lockstep() -> None:
     enc, sg, aux = lp.elec.sample_inputs()
     for hold in (False, True):
         _, varying, out = fw.quiet_varying(hold)
-        lockstep.lockstep_tick(0.0, 0.0005, 0.0006, 0.001, False, fw.rx_cap, enc, sg, *varying, lp.plant.t_s, out,
+        lockstep.lockstep_tick(0, 0.0, 0.0005, 0.0006, 0.001, False, fw.rx_cap, enc, sg, *varying, lp.plant.t_s, out,
                                True, lp._lockstep_bag(aux))
 
 
@@ -138,7 +138,7 @@ def warm_ideal() -> None:
     fw = lp.fw
     enc, sg, aux = lp.elec.sample_inputs()
     _, varying, out = fw.quiet_varying(False)
-    lockstep.ideal_tick(0.0, 0.0005, False, -1, enc, sg, *varying, lp.plant.t_s, out, True, lp._lockstep_bag(aux))
+    lockstep.ideal_tick(0, 0.0, 0.0005, False, -1, enc, sg, *varying, lp.plant.t_s, out, True, lp._lockstep_bag(aux))
 
 
 def warm_loop() -> None:

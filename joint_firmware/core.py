@@ -390,9 +390,8 @@ class Firmware:
     # ---- SYNC
     def sync_row(self, tick: int) -> np.ndarray:
         """The SYNC payload opening cycle `tick` (wire.pack from the DBC's layout), in sync_out[:sync_len]."""
-        self._sync_phys[0] = tick & 0xFFFF
         sl = self._sync
-        wire.pack(sl.li, sl.lf, sl.length, sl.protected, sl.crc_state, self._sync_phys, self.sync_out)
+        kernels.pack_sync(tick, sl.li, sl.lf, sl.length, sl.protected, sl.crc_state, self._sync_phys, self.sync_out)
         return self.sync_out
 
     def sync(self, tick: int) -> can.Message:
@@ -741,7 +740,8 @@ class Firmware:
     def quiet_fixed(self) -> dict:
         """kernels.quiet_tick's fixed arrays and scalars by their quietbag.FIELDS names, read from the core
         now (the bag is made of them once: none is ever replaced)."""
-        ob, fm, est, det, ts, tl = self.observer, self.observer.flat, self.estimator, self.detector, self._tstate, self._tel
+        ob, fm, est, det = self.observer, self.observer.flat, self.estimator, self.detector
+        ts, tl, sy = self._tstate, self._tel, self._sync
         work, ctl = ob.work.arrays, self._ctl_work.arrays
         return dict(
             stream_of=self._stream_of, g=self._g, sens_li=self._sens_li, sens_lf=self._sens_lf, aux_li=self._aux_li,
@@ -757,7 +757,9 @@ class Firmware:
             flags=self._cmd_flags, ts_li=ts.li, ts_lf=ts.lf, ts_length=ts.length, ts_protected=ts.protected,
             ts_crc=ts.crc_state, ts_phys=self._tstate_phys, ts_out=self._tstate_out, ts_ids=self._tstate_ids,
             tl_li=tl.li, tl_lf=tl.lf, tl_length=tl.length, tl_protected=tl.protected, tl_crc=self._tel_crc,
-            tl_phys=self._tel_phys, tl_out=self._tel_out, tl_ids=self._tel_ids)
+            tl_phys=self._tel_phys, tl_out=self._tel_out, tl_ids=self._tel_ids, sy_li=sy.li, sy_lf=sy.lf,
+            sy_length=sy.length, sy_protected=sy.protected, sy_crc=sy.crc_state, sy_phys=self._sync_phys,
+            sy_out=self.sync_out)
 
     @property
     def quiet_bag(self):

@@ -752,6 +752,14 @@ TS_PHASE_ACCEL = 5
 
 
 @njit
+def pack_sync(tick, li, lf, length, protected, crc, phys, out):
+    """The SYNC payload opening cycle `tick` (SYNC_TICK, its low 16 bits, then the values already in phys) into
+    out: what the core sends first each cycle (Firmware.sync_row, and the loop's one calls)."""
+    phys[0] = tick & 0xFFFF
+    wire.pack(li, lf, length, protected, crc, phys, out)
+
+
+@njit
 def telemetry_frames(ts_li, ts_lf, ts_length, ts_protected, ts_crc, ts_phys, ts_out, ts_ids, r, tau_J, q, dq, ji,
                      tl_li, tl_lf, tl_length, tl_protected, tl_crc, tl_phys, tl_out, tl_ids, tx_ids, tx_len, tx_fd,
                      tx_data, tx_count, fd, flags):

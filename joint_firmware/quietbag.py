@@ -52,19 +52,20 @@ def _make(stream_of, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, 
           dtheta, phys, q_meas, theta_meas, causes, F, Kss, x, z, pred, stiffness, damping, est, mi, mf, grav, fric,
           dt_s, fr, vec, mat, M, obs_st, ctq, det, det_out, tr, cfr, cvec, cmat, cg, alive, fd, li, lf, length, ccrc,
           cphys, cout, ids, tx_ids, tx_len, tx_fd, tx_data, flags, ts_li, ts_lf, ts_length, ts_protected, ts_crc,
-          ts_phys, ts_out, ts_ids, tl_li, tl_lf, tl_length, tl_protected, tl_crc, tl_phys, tl_out, tl_ids):
+          ts_phys, ts_out, ts_ids, tl_li, tl_lf, tl_length, tl_protected, tl_crc, tl_phys, tl_out, tl_ids, sy_li,
+          sy_lf, sy_length, sy_protected, sy_crc, sy_phys, sy_out):
     return QuietBag(stream_of, g, sens_li, sens_lf, aux_li, aux_lf, crc, mon, ji, jf, fs, ff, codes, e2e_codes, q, dq,
                     theta, dtheta, phys, q_meas, theta_meas, causes, F, Kss, x, z, pred, stiffness, damping, est, mi,
                     mf, grav, fric, dt_s, fr, vec, mat, M, obs_st, ctq, det, det_out, tr, cfr, cvec, cmat, cg, alive, fd,
                     li, lf, length, ccrc, cphys, cout, ids, tx_ids, tx_len, tx_fd, tx_data, flags, ts_li, ts_lf,
                     ts_length, ts_protected, ts_crc, ts_phys, ts_out, ts_ids, tl_li, tl_lf, tl_length, tl_protected,
-                    tl_crc, tl_phys, tl_out, tl_ids)
+                    tl_crc, tl_phys, tl_out, tl_ids, sy_li, sy_lf, sy_length, sy_protected, sy_crc, sy_phys, sy_out)
 
 
 # the bag's fields, in the constructor's order: the receive (kernels.front_rows), the estimator and observer
 # (sense; obs_st: the observer's state rows, since define_proxy's constructor has a local named st), the
 # detection, the trajectory and the control law's scratch, the command encoder and the tick's frame rows
-# (command_tick), the state telemetry (ts_) and the joints' (tl_: telemetry_frames)
+# (command_tick), the state telemetry (ts_) and the joints' (tl_: telemetry_frames), the SYNC (sy_: pack_sync)
 FIELDS = tuple(inspect.signature(getattr(_make, "py_func", _make)).parameters)
 structref.define_proxy(QuietBag, QuietBagType, list(FIELDS))
 

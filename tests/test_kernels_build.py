@@ -56,6 +56,7 @@ def test_cold_compile_cache_load_and_plain_python_record_byte_identical_runs(tmp
     for pkg, kernel in (("joint_firmware", "kernels.quiet_tick"), ("joint_firmware", "kernels.sense"),
                         ("joint_firmware", "kernels.command_tick"), ("joint_firmware", "kernels.limit_torque"),
                         ("joint_firmware", "kernels.encode_commands"), ("joint_firmware", "kernels.telemetry_frames"),
+                        ("joint_firmware", "kernels.pack_sync"),
                         ("hil_sim", "kernels.receive_command"),
                         ("hil_sim", "kernels.plant_inputs"), ("hil_sim", "kernels.cycle_end"),
                         ("hil_sim", "kernels.bus_run_sampling"), ("hil_sim", "kernels.plant_tick"),
@@ -173,12 +174,13 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
     assert res.to_json()["bus"]["model"] == "ideal" and res.ticks == 800
     entries = [hk.plant_tick, hk.truth, hk.plant_derivative, hk.sample_frames, hk.receive_command, hk.end_cycle,
                fk.observer_step, fk.observer_reset, fk.estimator_step, fk.estimator_predict, fk.sense,
-               fk.detect, fk.flange_wrench, fk.limit_torque, fk.encode_commands, fk.command_tick, fk.telemetry_frames, e2e.monitor_accept,
+               fk.detect, fk.flange_wrench, fk.limit_torque, fk.encode_commands, fk.command_tick, fk.telemetry_frames, fk.pack_sync, e2e.monitor_accept,
                e2e.monitor_report, fk.pd_gravity, rbd.crba, rbd.gravity, rbd.placements, rbd.force_torques, canbus.bus_run,
                canbus.enqueue, canbus.enqueue_rows, canbus.take_inboxes, canbus.late_flags, fk.front_rows, wire.put_rows, canbus.load_at,
                hk.bus_run_sampling, hk.cycle_end, hk.effective_delay, hk.plant_inputs, fk.pfl_scale,
                fk.quiet_tick, fk.identify_link, fk.point_force_along, sample_profile, lockstep.lockstep_tick,
-               lockstep._make_bag, quietbag._make, lockstep.ideal_tick, canbus.log_rows, canbus.log_demand]
+               lockstep._make_bag, quietbag._make, lockstep.ideal_tick, canbus.log_rows, canbus.log_demand,
+               canbus.log_pick]
     for k in entries:
         assert len(k.signatures) == 1, f"{k.__name__}: {k.signatures}"
     # the frame length is also compiled into bus_run for a row of its payload table (a second, intended
