@@ -462,10 +462,12 @@ def test_can_utils_convert_a_hil_sim_log_and_its_round_trip_reruns_identical(raw
     assert p.returncode == 0, p.stderr
     p = jctl("replay", str(back), "--offline", "--json")
     rep = json.loads(p.stdout)
-    # the report's first difference with the message: this failed once in a loaded full run (2026-12-22) and
-    # passed alone and in 2 runs of this file beside it
+    # the report's first difference in the message, whole: this failed in two loaded full runs (2026-12-22,
+    # 2026-12-24: pytest cut the report short both times) and passed alone, under two CPU hogs, and in-process
+    # at 25 other epochs of the same log (the origin's estimate at 1.8e9 s is not it)
     assert p.returncode == 0 and rep["identical"] is True and rep["frames_ignored"] == 0, \
-        (p.stderr, p.stdout[:3000])
+        f"rc {p.returncode}, ignored {rep['frames_ignored']}, origin {rep.get('log_time_of_tick_0_s')!r}, " \
+        f"first difference {json.dumps(rep.get('first_difference'))}; {p.stderr}"
 
 
 def test_an_asc_from_hil_sim_has_one_start_date_in_its_header_and_its_triggerblock(tmp_path):
