@@ -124,16 +124,18 @@ def warm_lockstep() -> None:
 
 
 def warm_ideal() -> None:
-    """The ideal bus's row path as the loop takes it: its frame log (canbus.log_rows) and meter
-    (canbus.log_demand) over two ticks, and the quiet tick in one call (lockstep.ideal_tick) with a real
-    loop's arguments (rx_cap -1 stops it after the sampling: the call only compiles it)."""
+    """The ideal bus's row path as the loop takes it: its frame log (canbus.log_rows), meter
+    (canbus.log_demand) and the run summary's collector (canbus.log_pick) over two ticks, and the quiet
+    tick in one call (lockstep.ideal_tick) with a real loop's arguments (rx_cap -1 stops it after the
+    sampling: the call only compiles it)."""
     from . import lockstep, scenario
     from .loop import Loop
-    from .run import IdealBusMeter
+    from .run import IdealBusMeter, RunCollector, RunResult
 
     lp = Loop(scenario.parse('robot = "sea1"\nduration_s = 0.002\n'))
     meter = IdealBusMeter(1_000_000, 5_000_000, lp.dt)
     lp.bus.add_row_tap(meter.frame_rows)
+    lp.bus.add_row_tap(RunCollector(lp.sc, RunResult(lp.sc.name, lp.sc.seed, lp.sc.duration_s)).frame_rows)
     lp.run()
     fw = lp.fw
     enc, sg, aux = lp.elec.sample_inputs()

@@ -189,9 +189,16 @@ def test_each_entry_kernel_compiles_one_signature_over_a_closed_loop_run():
     assert len(from_python) == 1, canframe.bits_of_frame.signatures
 
 
-def _dispatchers() -> dict[str, int]:
-    """Every compiled function of the project's modules loaded so far: its number of compiled signatures."""
-    from numba.core.registry import CPUDispatcher
+WARM_THEN_RUN = """
+import json, sys
+from numba.core.registry import CPUDispatcher
+from hil_sim import scenario as scn
+from hil_sim.run import run_scenario
+from hil_sim.warmup import warm_all
+
+
+def dispatchers():
+    # every compiled function of the project's modules loaded so far: its number of compiled signatures
     out = {}
     for name, mod in list(sys.modules.items()):
         if mod is not None and name.split(".")[0] in ("joint_firmware", "hil_sim", "arm_description", "host_tools"):
@@ -201,21 +208,29 @@ def _dispatchers() -> dict[str, int]:
     return out
 
 
+warm_all()
+names = sorted(p.stem for p in scn.SCENARIOS_DIR.glob("*.toml") if p.stem != "free_motion_long")  # = free_motion's
+new = {}
+for name in names:
+    before = dispatchers()
+    assert run_scenario(scn.load(name, {})).ticks > 0
+    new[name] = {k: [before.get(k, 0), v] for k, v in dispatchers().items() if v != before.get(k, 0)}
+print(json.dumps(new))
+"""
+
+
 @pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"), reason="no compiled signatures")
 def test_the_warm_up_leaves_nothing_to_compile_or_load_inside_any_shipped_scenario():
-    """After warm_all (what serve calls before the first tick), running every shipped scenario gives no
-    compiled function a signature it did not have: nothing is compiled, or loaded from the cache, inside a tick
-    (in a served loop such a first call is a stall: the identification's fit, loaded at hand_impact's impact,
-    was a 7.5 ms tick)."""
-    from hil_sim import scenario as scn
-    from hil_sim.run import run_scenario
-    from hil_sim.warmup import warm_all
-    warm_all()
-    names = sorted(p.stem for p in scn.SCENARIOS_DIR.glob("*.toml") if p.stem != "free_motion_long")  # = free_motion's paths
-    assert len(names) >= 9
-    for name in names:
-        before = _dispatchers()
-        res = run_scenario(scn.load(name, {}))
-        assert res.ticks > 0
-        new = {k: (before.get(k, 0), v) for k, v in _dispatchers().items() if v != before.get(k, 0)}
-        assert not new, f"{name}: compiled or loaded inside the run: {new}"
+    """After warm_all (what serve calls before the first tick), running every shipped scenario (as
+    `hil-sim run` runs it: the summary's row taps too) gives no compiled function a signature it did not
+    have: nothing is compiled, or loaded from the cache, inside a tick (in a served loop such a first call
+    is a stall: the identification's fit, loaded at hand_impact's impact, was a 7.5 ms tick). In a fresh
+    interpreter: in this one, earlier tests may have loaded what the warm-up misses (canbus.log_pick, 1 s of
+    compile in a new cache's first run, went unseen so)."""
+    p = subprocess.run([sys.executable, "-c", WARM_THEN_RUN], capture_output=True, text=True, timeout=600,
+                       cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    new = json.loads(p.stdout.strip().splitlines()[-1])
+    assert len(new) >= 9
+    for name, compiled in new.items():
+        assert not compiled, f"{name}: compiled or loaded inside the run: {compiled}"
