@@ -304,10 +304,10 @@ def compile_figures() -> tuple[float, float, float]:
         env = dict(os.environ, JCS_CACHE_DIR=d)
         env.pop("NUMBA_BOUNDSCHECK", None)
         out = []
-        for code in (WARM, WARM, LAZY):
+        for code in (WARM, WARM, LAZY, LAZY, LAZY):
             p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
             out.append(float(p.stdout.strip().splitlines()[-1]))
-        return out[0], out[1], out[2]
+        return out[0], out[1], min(out[2:])  # the lazy load: best of 3 processes (its first after a compile is slower)
 
 
 def main() -> None:
@@ -333,7 +333,8 @@ def main() -> None:
           f"{bag_us:.2f} us")
     cold, warm, lazy = compile_figures()
     print(f"kernels: cold compile into an empty cache {cold:.1f} s; a later process loads them all in {warm:.2f} s "
-          f"(serve's preload); `hil-sim run hand_impact` loads what it calls in {lazy:.2f} s (each at its first call)")
+          f"(serve's preload); `hil-sim run hand_impact` loads what it calls in {lazy:.2f} s (each at its first call; "
+          "best of 3 processes)")
 
 
 if __name__ == "__main__":
