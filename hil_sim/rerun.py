@@ -400,6 +400,8 @@ def cmd_rerun(args) -> int:
              + (f" (shipped with {joints}: {', '.join(same)})" if same else ""))
         return EXIT_USAGE
     _say(f"re-running {args.log} with scenario {sc.name} ({source}; --scenario NAME|FILE for another)")
+    if got.note:
+        _say(got.note)
     rec = None
     try:
         if args.out:
@@ -417,6 +419,8 @@ def cmd_rerun(args) -> int:
         if rec is not None:
             rec.close()
     report["scenario"] = sc.name
+    if got.note:
+        report["log_note"] = got.note
     if got.error:
         report["error"] = got.error
     print(to_json(report) if args.json else "\n".join(summary_lines(report)))

@@ -802,6 +802,9 @@ def cmd_replay_bus(args, cfg) -> int:
         shutdown(bus)
     show(stats, final=True)
     doc = {"frames_read": len(got.frames), "frames_selected": len(frames), **stats.summary()}
+    if got.note:
+        doc["log_note"] = got.note
+        print(f"jointctl: {got.note}", file=sys.stderr)
     if got.error:
         doc["error"] = got.error
     print(json.dumps(doc, indent=2) if args.json else _replay_summary(doc, args))

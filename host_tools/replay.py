@@ -22,6 +22,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import sys
 import time
 from dataclasses import dataclass, field
@@ -46,7 +47,8 @@ class LogError(Exception):
 @dataclass
 class LogRead:
     frames: list[can.Message]
-    error: str | None = None
+    error: str | None = None  # what could not be read (a damaged part: the frames are what came before it)
+    note: str | None = None  # what was read other than as written, and how (every frame kept)
 
 
 def _suffix(path: Path) -> str:
@@ -69,15 +71,19 @@ def read_log(path: str | Path) -> LogRead:
     problems: list[str] = []
     reader = None
     cut_line = None
+    note = None
     try:
         if suffix == ".mcap":
             reader = McapCanReader(path)
-        elif suffix in _TEXT_READERS and not _ends_with_newline(path):
+        elif suffix == ".log" or (suffix in _TEXT_READERS and not _ends_with_newline(path)):
             # every writer ends its lines: a last line without its newline was cut off in the middle, and
             # python-can would read a shortened frame from it (a candump line keeps fewer data bytes)
             raw = path.read_bytes()
-            cut_line = raw[raw.rfind(b"\n") + 1:]
-            reader = _TEXT_READERS[suffix](io.StringIO(raw[: len(raw) - len(cut_line)].decode("utf-8")))
+            cut_line = raw[raw.rfind(b"\n") + 1:] if raw and not raw.endswith(b"\n") else None
+            text = raw[: len(raw) - len(cut_line or b"")].decode("utf-8")
+            if suffix == ".log":
+                text, note = _candump_stamps(path, text)
+            reader = _TEXT_READERS[suffix](io.StringIO(text))
         elif suffix in PYTHON_CAN_SUFFIXES or (suffix.endswith(".gz") and suffix[:-3] in PYTHON_CAN_SUFFIXES):
             reader = can.LogReader(str(path))
         else:
@@ -117,7 +123,31 @@ def read_log(path: str | Path) -> LogRead:
                 pass
     problems.append(_short_frames(path, frames))
     problems = [p for p in problems if p]
-    return LogRead(frames, "; ".join(problems) if problems else None)
+    return LogRead(frames, "; ".join(problems) if problems else None, note)
+
+
+# a candump line's time: (seconds.microseconds). can-utils' asc2log carries a microsecond sum into the
+# seconds only above 1000000 (calc_tv: tv_usec > 1000000), so a frame at a whole second of its epoch gets
+# "(S.1000000)", which a float reads as S + 0.1 s: 0.9 s early, before frames it followed
+_ASC2LOG_CARRY = re.compile(r"^\((\d+)\.1000000\)", re.MULTILINE)
+
+
+def _candump_stamps(path: Path, text: str) -> tuple[str, str | None]:
+    """A candump log's text with asc2log's uncarried whole seconds carried ((S.1000000) is (S+1.000000)),
+    and a note of them."""
+    fixed: list[str] = []
+
+    def carry(m: re.Match) -> str:
+        fixed.append(m.group(0))
+        return f"({int(m.group(1)) + 1}.000000)"
+
+    text = _ASC2LOG_CARRY.sub(carry, text)
+    if not fixed:
+        return text, None
+    first = fixed[0]
+    return text, (f"{path}: {len(fixed)} time{'s' if len(fixed) > 1 else ''} with 1000000 microseconds read as the "
+                  f"next whole second (the first: {first} as ({int(first[1:first.index('.')]) + 1}.000000); "
+                  f"can-utils' asc2log writes a whole second so)")
 
 
 def log_epoch_s() -> int:

@@ -443,6 +443,37 @@ def _can_utils(tool: str) -> str:
     return path
 
 
+def test_a_whole_second_that_asc2log_wrote_uncarried_is_read_as_that_second_and_the_rerun_is_identical(
+        raw_logs, tmp_path):
+    """can-utils' asc2log, on an ASC whose date it cannot read, stamps frames from the current time and
+    carries a microsecond sum into the seconds only above 1000000: a frame at a whole second gets
+    "(S.1000000)", which read as a float lies 0.9 s early, before the SYNC of its tick (the round-trip test
+    below failed so whenever the current time put a frame there: the re-run missed that sensor frame and
+    differed at the next command). GIVEN hand_impact's raw log moved so that a sensor frame falls on a whole
+    second, that frame's time written as asc2log writes it WHEN jointctl replays it offline THEN the time is
+    read as the whole second, stderr and the report say so, and the re-run is identical."""
+    lines = raw_logs["hand_impact"].read_text().splitlines(keepends=True)
+    k = next(i for i, line in enumerate(lines) if i > 1000 and " 116##" in line)
+    us = [int(line.split(" ", 1)[0].strip("()").replace(".", "")) for line in lines]
+    shift = (1_798_077_908_000_000 - us[k])  # frame k lands on 1798077908.000000
+    with open(tmp_path / "carry.log", "w") as f:
+        for i, (t, line) in enumerate(zip(us, lines)):
+            sec, usec = divmod(t + shift, 1_000_000)
+            stamp = f"({sec - 1}.1000000)" if i == k else f"({sec}.{usec:06d})"
+            assert i != k or usec == 0
+            f.write(stamp + " " + line.split(" ", 1)[1])
+    assert "(1798077907.1000000) " in (tmp_path / "carry.log").read_text()
+    p = jctl("replay", str(tmp_path / "carry.log"), "--offline", "--json")
+    rep = json.loads(p.stdout)
+    assert p.returncode == 0 and rep["identical"] is True and rep["frames_ignored"] == 0, rep.get("first_difference")
+    note = ("1 time with 1000000 microseconds read as the next whole second (the first: (1798077907.1000000) as "
+            "(1798077908.000000); can-utils' asc2log writes a whole second so)")
+    assert note in rep["log_note"] and note in p.stderr
+    # and python-can, which reads the time as written, puts that frame 0.9 s early: what the re-run had missed
+    frames = list(can.LogReader(str(tmp_path / "carry.log")))
+    assert abs(frames[k].timestamp - 1798077907.1) < 1e-6 and frames[k].timestamp < frames[k - 1].timestamp
+
+
 def test_can_utils_convert_a_hil_sim_log_and_its_round_trip_reruns_identical(raw_logs, tmp_path):
     """GIVEN hand_impact's raw .log WHEN can-utils' log2asc converts it THEN the ASC has one date header and
     its frames start at 0 s with the log's gaps; and asc2log's log of that ASC re-runs identical."""
@@ -462,9 +493,8 @@ def test_can_utils_convert_a_hil_sim_log_and_its_round_trip_reruns_identical(raw
     assert p.returncode == 0, p.stderr
     p = jctl("replay", str(back), "--offline", "--json")
     rep = json.loads(p.stdout)
-    # the report's first difference in the message, whole: this failed in two loaded full runs (2026-12-22,
-    # 2026-12-24: pytest cut the report short both times) and passed alone, under two CPU hogs, and in-process
-    # at 25 other epochs of the same log (the origin's estimate at 1.8e9 s is not it)
+    # the report's first difference in the message, whole: this failed in full runs until asc2log's
+    # uncarried whole second was read right (asc2log stamps from the current time: the test above)
     assert p.returncode == 0 and rep["identical"] is True and rep["frames_ignored"] == 0, \
         f"rc {p.returncode}, ignored {rep['frames_ignored']}, origin {rep.get('log_time_of_tick_0_s')!r}, " \
         f"first difference {json.dumps(rep.get('first_difference'))}; {p.stderr}"
