@@ -5,6 +5,7 @@ python-can message made) and the recorder process on the second core.
 from __future__ import annotations
 
 import atexit
+import binascii
 import json
 import math
 import multiprocessing
@@ -16,6 +17,7 @@ from types import SimpleNamespace
 import can
 import numpy as np
 from host_tools import recorder as base
+from host_tools.mcap_io import FRAME_FORMAT, frame_parts
 from host_tools.recorder import CHUNK_BYTES, SCHEMAS, read_messages  # noqa: F401 (the simulator's recorder API)
 
 from .canbus import EF_BRS, EF_ERROR, EF_EXT, EF_FD, EF_REMOTE, LG_COLS
@@ -42,6 +44,7 @@ class McapRecorder(base.McapRecorder):
         super().__init__(path, n_joints, param_values, chunk_size, metadata)
         self.scene = scene
         self.server = None
+        self._row_kinds: dict[tuple[int, int, int], tuple[bytes, bytes, bool]] = {}
         if scene is not None:
             import foxglove
             from .scene3d import DESCRIPTION_SCHEMA
@@ -68,6 +71,10 @@ class McapRecorder(base.McapRecorder):
 
     def wants(self, topic: str, t_s: float) -> bool:
         return self.w is not None or self._live_due(topic, t_s)
+
+    def _direct(self, topic: str):
+        # with a live view, each message goes through _put_bytes (the viewer's period)
+        return super()._direct(topic) if self._live_ctx is None and self.w is not None else None
 
     def _put_bytes(self, topic: str, t_s: float, payload: bytes) -> None:
         if self.w is not None:
@@ -97,14 +104,45 @@ class McapRecorder(base.McapRecorder):
 
     def frame_rows(self, count: int, lgi: np.ndarray, lgt: np.ndarray, lgd: np.ndarray) -> None:
         """A row-tap batch (TimedBus.add_row_tap, IdealBus.add_row_tap): each frame as `frame` records it (the same
-        bytes; no python-can message made)."""
+        bytes; no python-can message made). Where only the file takes /can, straight from the rows to its
+        channel (a recording's most frequent call: one per frame)."""
+        if not count:
+            return
         payloads, width = lgd[:count].tobytes(), lgd.shape[1]  # one copy, sliced per frame
-        # an error frame as python-can flags one: ID 0, no data
-        self.record_frames([(t, 0, False, False, False, False, True, 0, b"") if flags & EF_ERROR else
-                            (t, fid, flags & EF_EXT != 0, flags & EF_FD != 0, flags & EF_BRS != 0,
-                             flags & EF_REMOTE != 0, False, dlc, payloads[k * width:k * width + n])
-                            for k, ((fid, flags, dlc, n, _), t) in enumerate(zip(lgi[:count].tolist(),
-                                                                                  lgt[:count].tolist()))])
+        ts, rows = lgt[:count].tolist(), lgi[:count].tolist()
+        log = self._direct("/can") if self.wants("/can", ts[0]) else None
+        if log is None:  # /can goes nowhere or to a live view too: frame by frame
+            # an error frame as python-can flags one: ID 0, no data
+            self.record_frames([(t, 0, False, False, False, False, True, 0, b"") if flags & EF_ERROR else
+                                (t, fid, flags & EF_EXT != 0, flags & EF_FD != 0, flags & EF_BRS != 0,
+                                 flags & EF_REMOTE != 0, False, dlc, payloads[k * width:k * width + n])
+                                for k, ((fid, flags, dlc, n, _), t) in enumerate(zip(rows, ts))])
+            return
+        kinds, fmt, b64 = self._row_kinds, FRAME_FORMAT, binascii.b2a_base64
+        for k, (fid, flags, dlc, n, _) in enumerate(rows):
+            t = ts[k]
+            kind = kinds.get((fid, flags, dlc))
+            if kind is None:
+                kind = self._row_kind(fid, flags, dlc)
+            data = payloads[k * width:k * width + n]
+            log(fmt % (t, kind[0], b64(data, newline=False), kind[1]), int(round(t * 1e9)))
+            if kind[2]:
+                self._decode(t, fid, data)
+        self._logged(count)
+
+    def _row_kind(self, fid: int, flags: int, dlc: int) -> tuple[bytes, bytes, bool]:
+        """A frame log row's /can text around its time and data (mcap_io.frame_parts) and whether it has
+        decoded topics, by (ID, flags, DLC)."""
+        if len(self._row_kinds) >= 4096:
+            self._row_kinds.clear()  # random IDs (a babbler) do not grow it without bound
+        if flags & EF_ERROR:
+            parts = frame_parts(0, False, False, False, False, True, 0, "hil")
+        else:
+            parts = frame_parts(fid, flags & EF_EXT != 0, flags & EF_FD != 0, flags & EF_BRS != 0,
+                                flags & EF_REMOTE != 0, False, dlc, "hil")
+        kind = self._row_kinds[fid, flags, dlc] = (
+            *parts, fid in self._decoded and not flags & (EF_EXT | EF_ERROR | EF_REMOTE))
+        return kind
 
 
 # ---- the same recorder on the second core

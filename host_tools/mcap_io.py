@@ -38,29 +38,40 @@ class McapLogError(ValueError):
     """A damaged or foreign MCAP: names the file and the byte offset."""
 
 
-def frame_json(msg: can.Message, channel: str | None = None) -> str:
-    """The /can JSON of a frame (hand-formatted: it runs for every frame of a recording)."""
+def frame_json_bytes(msg: can.Message, channel: str | None = None) -> bytes:
+    """The /can JSON of a frame, as the bytes a writer takes."""
     ch = channel if channel is not None else (msg.channel if msg.channel is not None else "")
-    return fields_json(float(msg.timestamp), msg.arbitration_id, msg.is_extended_id, msg.is_fd,
-                       bool(msg.bitrate_switch), msg.is_remote_frame, msg.is_error_frame, msg.dlc, bytes(msg.data), ch)
+    return fields_json_bytes(float(msg.timestamp), msg.arbitration_id, msg.is_extended_id, msg.is_fd,
+                             bool(msg.bitrate_switch), msg.is_remote_frame, msg.is_error_frame, msg.dlc,
+                             bytes(msg.data), ch)
 
 
-def fields_json(t_s: float, arbitration_id: int, ext: bool, fd: bool, brs: bool, remote: bool, error: bool, dlc: int,
-                data: bytes, channel: str) -> str:
-    """frame_json of a frame given as its fields (a recorder that keeps frames as rows)."""
+def fields_json_bytes(t_s: float, arbitration_id: int, ext: bool, fd: bool, brs: bool, remote: bool, error: bool,
+                      dlc: int, data: bytes, channel: str) -> bytes:
+    """frame_json_bytes of a frame given as its fields (a recorder that keeps frames as rows; hand-formatted
+    bytes: it runs for every frame of a recording)."""
     key = (arbitration_id, ext, fd, brs, remote, error, dlc, channel)
     parts = _PARTS.get(key)
-    if parts is None:  # the text around the time and the data, made once per kind of frame
+    if parts is None:
         if len(_PARTS) >= 4096:
             _PARTS.clear()  # a bus of random IDs (a babbler, a fuzzer) does not grow it without bound
-        parts = _PARTS[key] = (
-            ',"arbitration_id":%d,"is_extended_id":%s,"is_fd":%s,"bitrate_switch":%s,"is_remote_frame":%s,'
-            '"is_error_frame":%s,"dlc":%d,"data":"' % (arbitration_id, _B[ext], _B[fd], _B[brs], _B[remote],
-                                                       _B[error], dlc), '","channel":%s}' % json.dumps(str(channel)))
-    return '{"timestamp":%r%s%s%s' % (t_s, parts[0], binascii.b2a_base64(data, newline=False).decode(), parts[1])
+        parts = _PARTS[key] = frame_parts(arbitration_id, ext, fd, brs, remote, error, dlc, channel)
+    return FRAME_FORMAT % (t_s, parts[0], binascii.b2a_base64(data, newline=False), parts[1])
 
 
-_PARTS: dict[tuple, tuple[str, str]] = {}
+def frame_parts(arbitration_id: int, ext: bool, fd: bool, brs: bool, remote: bool, error: bool, dlc: int,
+                channel: str) -> tuple[bytes, bytes]:
+    """The /can JSON around a frame's time and data, the same for every frame of its kind (made once per
+    kind): FRAME_FORMAT % (t_s, first, base64 of the data, second) is the frame's message."""
+    return ((',"arbitration_id":%d,"is_extended_id":%s,"is_fd":%s,"bitrate_switch":%s,"is_remote_frame":%s,'
+             '"is_error_frame":%s,"dlc":%d,"data":"' % (arbitration_id, _B[ext], _B[fd], _B[brs], _B[remote],
+                                                        _B[error], dlc)).encode(),
+            ('","channel":%s}' % json.dumps(str(channel))).encode())
+
+
+# %a of a float is its repr, as json writes it (the time: a Python float, never a numpy scalar)
+FRAME_FORMAT = b'{"timestamp":%a%s%s%s'
+_PARTS: dict[tuple, tuple[bytes, bytes]] = {}
 
 
 def json_frame(data: bytes) -> can.Message:
@@ -93,7 +104,7 @@ class McapCanWriter(MessageWriter):
 
     def on_message_received(self, msg: can.Message) -> None:
         t = int(round(msg.timestamp * 1e9))
-        self._w.add_message(self._ch, log_time=t, publish_time=t, data=frame_json(msg).encode(), sequence=self._seq)
+        self._w.add_message(self._ch, log_time=t, publish_time=t, data=frame_json_bytes(msg), sequence=self._seq)
         self._seq += 1
 
     def file_size(self) -> int:

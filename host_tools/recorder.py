@@ -34,7 +34,7 @@ import can
 from joint_firmware import params as P
 from joint_firmware import protocol
 
-from .mcap_io import CAN_SCHEMA, fields_json
+from .mcap_io import CAN_SCHEMA, fields_json_bytes
 
 CHUNK_BYTES = 32 * 1024
 
@@ -87,6 +87,23 @@ SCHEMAS = {
         "t_s": {"type": "number"}, "kind": {"type": "string"}, "target": {"type": "string"},
         "event": {"type": "string", "enum": ["start", "end"]}}},
 }
+
+def _floats(values, digits: int) -> bytes:
+    """Numbers to `digits` decimals, comma-separated, for a JSON list: each the decimal round(x, digits)
+    gives, written with its trailing zeros (one C-level format of the whole list: round() and repr() of
+    each number took most of a /sim/truth message's time); NaN and Infinity as json writes them."""
+    values = tuple(values)
+    fmt = _FORMATS.get((digits, len(values)))
+    if fmt is None:
+        fmt = _FORMATS[digits, len(values)] = b",".join([b"%%.%df" % digits] * len(values))
+    out = fmt % values
+    if b"n" in out:  # nan or inf (a digit, ".", "-" has no n): as json writes them
+        out = json.dumps([round(float(x), digits) for x in values], separators=(",", ":"))[1:-1].encode()
+    return out
+
+
+_FORMATS: dict[tuple[int, int], bytes] = {}
+
 
 _STATE = protocol.choices("TELEM_STATE", "STATE")
 _FAULT = protocol.choices("TELEM_STATE", "FAULT_CODE")
@@ -181,6 +198,7 @@ class McapRecorder:
             self.add_channel(topic, "json", foxglove.Schema(name=schema["title"], encoding="jsonschema",
                                                             data=json.dumps(schema, sort_keys=True).encode()))
         self.contact_limits: dict[str, tuple[float, float]] = {}  # name: (transient, quasi-static) N
+        self._truth_heads: dict[str, tuple[bytes, bytes]] = {}  # a contact's fixed text in /sim/truth, by name
         self.closed = False
         self._telem: dict[int, dict] = {}
         self._phase_accel = False
@@ -223,15 +241,36 @@ class McapRecorder:
     def record_frames(self, frames, channel: str = "hil") -> None:
         """Frames given as their fields, (t_s, id, ext, fd, brs, remote, error, dlc, data) each, in order:
         each into /can and its decoded topics, as `frame` records a python-can message. Whether /can goes
-        anywhere is asked once for the batch (a bus's run: under a millisecond of frames)."""
+        anywhere is asked once for the batch (a bus's run: under a millisecond of frames), and where only
+        the file takes it, each goes straight to the channel's writer (_direct)."""
         if not frames:
             return
-        can_wanted, decoded, put = self.wants("/can", frames[0][0]), self._decoded, self._put_bytes
+        can_wanted, decoded = self.wants("/can", frames[0][0]), self._decoded
+        log = self._direct("/can") if can_wanted else None
+        logged = 0
         for t, fid, ext, fd, brs, remote, error, dlc, data in frames:
             if can_wanted:
-                put("/can", t, fields_json(float(t), fid, ext, fd, brs, remote, error, dlc, data, channel).encode())
+                payload = fields_json_bytes(float(t), fid, ext, fd, brs, remote, error, dlc, data, channel)
+                if log is not None:
+                    log(payload, int(round(t * 1e9)))
+                    logged += 1
+                else:
+                    self._put_bytes("/can", t, payload)
             if fid in decoded and not (ext or error or remote):
                 self._decode(t, fid, data)
+        if logged:
+            self._logged(logged)
+
+    def _direct(self, topic: str):
+        """log(payload, log time ns) of topic's channel, for a batch that goes where _put_bytes would put
+        each of its messages; None: through _put_bytes one by one (a subclass with a sink of its own)."""
+        return self._log[topic]
+
+    def _logged(self, count: int) -> None:
+        """After count messages went straight to a channel (_direct): as _put_bytes after each."""
+        self.messages += count
+        if self._file is not None and self._file.error is not None:
+            raise self._file.error
 
     def _decode(self, t: float, fid: int, data: bytes) -> None:
         """The decoded topics of a standard data frame with one of the telemetry's or the parameter
@@ -308,19 +347,23 @@ class McapRecorder:
 
     # ---- ground truth from the plant
     def truth(self, t_s: float, tau_ext_Nm, contacts, q_rad=None) -> None:
+        """The tick's /sim/truth: forces and torques to the micro-unit (N, Nm), angles to the nano-radian.
+        Formatted by hand (it runs every tick): the JSON json.dumps would write, without its spaces."""
         if not self.wants("/sim/truth", t_s):
             return
-        entries = []
-        for c in contacts:
-            e = {"name": c.name, "link": c.link, "force_N": [round(float(x), 6) for x in c.force_N],
-                 "force_mag_N": round(c.force_mag_N, 6), "in_contact": c.in_contact}
-            if c.name in self.contact_limits:
-                e["limit_transient_N"], e["limit_quasi_static_N"] = self.contact_limits[c.name]
-            entries.append(e)
-        msg = {"t_s": t_s, "tau_ext_Nm": [round(float(x), 6) for x in tau_ext_Nm], "contacts": entries}
-        if q_rad is not None:
-            msg["q_rad"] = [round(float(x), 9) for x in q_rad]
-        self._put("/sim/truth", t_s, json.dumps(msg))
+        parts = [b'{"t_s":%a,"tau_ext_Nm":[%s],"contacts":[' % (float(t_s), _floats(tau_ext_Nm, 6))]
+        for i, c in enumerate(contacts):
+            head = self._truth_heads.get(c.name)
+            if head is None:
+                head = self._truth_heads[c.name] = (
+                    b'{"name":%s,"link":%d,"force_N":[' % (json.dumps(c.name).encode(), c.link),
+                    b'' if c.name not in self.contact_limits else b',"limit_transient_N":%s,"limit_quasi_static_N":%s'
+                    % tuple(json.dumps(float(x)).encode() for x in self.contact_limits[c.name]))
+            parts.append(b'%s%s%s],"force_mag_N":%s,"in_contact":%s%s}' % (
+                b',' if i else b'', head[0], _floats(c.force_N, 6), _floats((c.force_mag_N,), 6),
+                b'true' if c.in_contact else b'false', head[1]))
+        parts.append(b']}' if q_rad is None else b'],"q_rad":[%s]}' % _floats(q_rad, 9))
+        self._put_bytes("/sim/truth", t_s, b''.join(parts))
 
     def bus_stats(self, t_s: float, stats: dict) -> None:
         self._put("/bus/stats", t_s, json.dumps(dict(t_s=t_s, **stats)))

@@ -281,7 +281,10 @@ def test_the_recorder_process_writes_the_same_bytes_as_the_in_process_recorder(t
 
 def test_the_row_tap_records_the_same_bytes_as_a_tap_of_messages(tmp_path):
     """A faulted run (CRC errors: error frames in the log) recorded through the timed bus's row tap and,
-    in the same run, through a tap of python-can messages: the two MCAP files are the same bytes."""
+    in the same run, through a tap of python-can messages, and through the row tap of a recorder with a
+    live view (no viewer connected), whose frames go message by message (its own sink beside the file's),
+    where the others write straight from the rows or the frames to the file's channel: the three MCAP
+    files are the same bytes."""
     from hil_sim.loop import Loop
     from hil_sim.recorder import McapRecorder
     from hil_sim.faults import FaultInjector
@@ -290,15 +293,67 @@ def test_the_row_tap_records_the_same_bytes_as_a_tap_of_messages(tmp_path):
     injector = FaultInjector(loop, sc.faults)
     by_rows = McapRecorder(tmp_path / "rows.mcap", sc.robot.n, sc.firmware_params)
     by_msgs = McapRecorder(tmp_path / "msgs.mcap", sc.robot.n, sc.firmware_params)
+    with_live = McapRecorder(tmp_path / "live.mcap", sc.robot.n, sc.firmware_params, live=("127.0.0.1", 0))
+    assert by_rows._direct("/can") is not None and with_live._direct("/can") is None
     loop.bus.add_row_tap(by_rows.frame_rows)
+    loop.bus.add_row_tap(with_live.frame_rows)
     loop.bus.add_tap(lambda m, s: by_msgs.frame(m))
-    for k in range(int(round(sc.duration_s / sc.dt_s))):
-        injector.before_tick(k * sc.dt_s)
-        loop.tick()
+    try:
+        for k in range(int(round(sc.duration_s / sc.dt_s))):
+            injector.before_tick(k * sc.dt_s)
+            loop.tick()
+    finally:
+        with_live.close()
     by_rows.close()
     by_msgs.close()
     assert loop.bus.error_frames > 0 and by_rows.messages > 4000
+    assert by_rows.messages == by_msgs.messages == with_live.messages
     assert (tmp_path / "rows.mcap").read_bytes() == (tmp_path / "msgs.mcap").read_bytes()
+    assert (tmp_path / "rows.mcap").read_bytes() == (tmp_path / "live.mcap").read_bytes()
+
+
+def test_sim_truth_holds_each_value_rounded_as_documented_and_non_finite_ones_as_json_writes_them(tmp_path):
+    """/sim/truth is formatted by hand (it runs every tick): forces and torques rounded to 6 decimals,
+    angles to 9, as round() rounds them, NaN and infinities as json writes them; a body region's limits."""
+    import math
+    from types import SimpleNamespace
+    from hil_sim.recorder import McapRecorder, read_messages
+    rng = np.random.default_rng(7)
+    rec = McapRecorder(tmp_path / "t.mcap", 3)
+    rec.contact_limits["chest"] = (280.0, 140.0)
+    sent = []
+    for k in range(200):
+        vals = rng.standard_normal(11) * 10.0 ** rng.integers(-9, 4, 11)
+        if k == 5:
+            vals[[0, 4, 9]] = math.nan, math.inf, -math.inf
+        if k == 6:
+            vals[1] = -1e-8  # rounds to minus zero
+        contacts = [SimpleNamespace(name="chest", link=3, force_N=vals[3:6], force_mag_N=float(vals[6]),
+                                    in_contact=bool(k % 2)),
+                    SimpleNamespace(name='hand "left"', link=7, force_N=np.zeros(3), force_mag_N=0.0, in_contact=False)]
+        t = 0.001 * (k + 1)
+        rec.truth(t, vals[:3], contacts, vals[8:11] if k % 3 else None)
+        sent.append((t, vals.copy(), k % 3 != 0, bool(k % 2)))
+    rec.close()
+    got = [json.loads(data) for topic, _, data in read_messages(tmp_path / "t.mcap") if topic == "/sim/truth"]
+    assert len(got) == 200
+
+    def same(a, b):
+        return all((math.isnan(x) and math.isnan(y)) or (x == y and math.copysign(1, x) == math.copysign(1, y))
+                   for x, y in zip(a, b, strict=True))
+
+    for m, (t, vals, has_q, on) in zip(got, sent):
+        assert m["t_s"] == t and same(m["tau_ext_Nm"], [round(x, 6) for x in vals[:3]])
+        chest, hand = m["contacts"]
+        assert chest["name"] == "chest" and chest["link"] == 3 and chest["in_contact"] is on
+        assert same(chest["force_N"], [round(x, 6) for x in vals[3:6]]) and same([chest["force_mag_N"]], [round(vals[6], 6)])
+        assert (chest["limit_transient_N"], chest["limit_quasi_static_N"]) == (280.0, 140.0)
+        assert hand == {"name": 'hand "left"', "link": 7, "force_N": [0.0, 0.0, 0.0], "force_mag_N": 0.0,
+                        "in_contact": False}
+        assert ("q_rad" in m) is has_q and (not has_q or same(m["q_rad"], [round(x, 9) for x in vals[8:11]]))
+    assert math.isnan(got[5]["tau_ext_Nm"][0]) and got[5]["contacts"][0]["force_N"][1] == math.inf
+    assert got[5]["q_rad"][1] == -math.inf
+    assert math.copysign(1, got[6]["tau_ext_Nm"][1]) == -1
 
 
 @pytest.mark.parametrize("name", ["hand_impact", "bus_classic_overload"])
