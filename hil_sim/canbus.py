@@ -346,7 +346,7 @@ def _deliver(slot, eof, pi, pdata, ni, bi, ev, evt, acc, pyn, rbi, rbt, rbd, lgi
             ni[node, N_RXN] += 1
     bi[B_DELIVERED] += 1
     if bi[B_LOG] != 0:
-        _log(bi, lgi, lgt, lgd, pi, pdata, slot, eof, -1)
+        _log(bi, lgi, lgt, lgd, pi, pdata, slot, eof, np.int64(-1))
     if bi[B_TAPS] != 0 or not std or pyn[fid] != 0 or pi[slot, P_WATCHED] != 0:
         _emit_frame(bi, ev, evt, EV_DELIVER, slot, off, eof, eof, pi)
     if pi[slot, P_WATCHED] == 0:
@@ -495,7 +495,7 @@ def bus_run(t_end, need_decision, decision, pi, pf, pdata, ni, nf, bs, bi, bab, 
             bi[B_PICK] = slot
             bs[B_PICK_START] = start
             return RUN_DECIDE
-        if _transmit(start, slot, False, t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k, ld_tot, cycle_s,
+        if _transmit(start, slot, np.bool_(False), t_end, pi, pf, pdata, ni, nf, bs, bi, ev, evt, ld_v, ld_k, ld_tot, cycle_s,
                      cnt, latmax, acc, pyn, rbi, rbt, rbd, lgi, lgt, lgd) == RUN_WATCH:
             return RUN_WATCH
     if bi[B_INFL] < 0:

@@ -26,6 +26,7 @@ continues over the CRC. Part of the bus timing model's compiled hot path.
 from __future__ import annotations
 
 import can
+import numpy as np
 
 from arm_description.jit import njit
 
@@ -84,7 +85,8 @@ def bits_of_frame(fid, extended, remote, fd, brs, esi, dlc, data, n):
 
     data[:n] are the payload bytes (an FD payload is padded with 0x00 to its FD length; the padding
     value is the sender's choice); dlc is the classic frame's DLC as sent (9..15 mean 8 bytes)."""
-    last, run, crc, stuffed = 1, 0, 0, 0
+    # typed, not literals: a literal argument compiles the callee (_feed) once more for its literal type
+    last, run, crc, stuffed = np.int64(1), np.int64(0), np.int64(0), np.int64(0)
     if not fd:
         rtr = 1 if remote else 0
         if remote:
@@ -98,16 +100,16 @@ def bits_of_frame(fid, extended, remote, fd, brs, esi, dlc, data, n):
             head = ((fid & 0x7FF) << 7) | (rtr << 6) | dlc
             head_bits = 1 + 11 + 1 + 1 + 1 + 4
         for i in range(head_bits - 1, -1, -1):
-            last, run, crc, k = _feed((head >> i) & 1, last, run, crc, True)
+            last, run, crc, k = _feed((head >> i) & 1, last, run, crc, np.bool_(True))
             stuffed += k
         for b in range(n):
             byte = data[b]
             for i in range(7, -1, -1):
-                last, run, crc, k = _feed((byte >> i) & 1, last, run, crc, True)
+                last, run, crc, k = _feed((byte >> i) & 1, last, run, crc, np.bool_(True))
                 stuffed += k
         value = crc
         for i in range(14, -1, -1):  # the CRC's own bits are stuffed too
-            last, run, crc, k = _feed((value >> i) & 1, last, run, crc, False)
+            last, run, crc, k = _feed((value >> i) & 1, last, run, crc, np.bool_(False))
             stuffed += k
         return head_bits + 8 * n + 15 + stuffed + TAIL_BITS, 0
     length, code = fd_code(n)
@@ -120,7 +122,7 @@ def bits_of_frame(fid, extended, remote, fd, brs, esi, dlc, data, n):
         arb = ((fid & 0x7FF) << 4) | 2
         arb_bits = 1 + 11 + 4
     for i in range(arb_bits - 1, -1, -1):
-        last, run, crc, k = _feed((arb >> i) & 1, last, run, crc, False)
+        last, run, crc, k = _feed((arb >> i) & 1, last, run, crc, np.bool_(False))
         stuffed += k
     s_arb = stuffed
     # BRS, ESI, DLC, data: dynamically stuffed, but no stuff bit after the very last bit (the fixed
@@ -135,7 +137,7 @@ def bits_of_frame(fid, extended, remote, fd, brs, esi, dlc, data, n):
             q = p - 6
             byte = data[q >> 3] if (q >> 3) < n else 0
             bit = (byte >> (7 - (q & 7))) & 1
-        last, run, crc, k = _feed(bit, last, run, crc, False)
+        last, run, crc, k = _feed(bit, last, run, crc, np.bool_(False))
         s_rest += k
     crc_field = (4 + 17 + 6) if length <= 16 else (4 + 21 + 7)  # stuff count + CRC + fixed stuff bits
     if brs:
@@ -172,10 +174,12 @@ def frame_bits(msg: can.Message, esi: bool = False) -> tuple[int, int]:
     if msg.is_fd:
         if n > 64:
             fd_length(n)  # refuses it with a message
-        return bits_of_frame(msg.arbitration_id, msg.is_extended_id, False, True, bool(msg.bitrate_switch),
-                             bool(esi or msg.error_state_indicator), 0, data, n)
-    return bits_of_frame(msg.arbitration_id, msg.is_extended_id, bool(msg.is_remote_frame), False, False, False,
-                         wire_dlc(msg, n), data, n)
+        nominal, fast = bits_of_frame(msg.arbitration_id, msg.is_extended_id, False, True, bool(msg.bitrate_switch),
+                                      bool(esi or msg.error_state_indicator), 0, data, n)
+    else:
+        nominal, fast = bits_of_frame(msg.arbitration_id, msg.is_extended_id, bool(msg.is_remote_frame), False,
+                                      False, False, wire_dlc(msg, n), data, n)
+    return int(nominal), int(fast)  # Python ints also with NUMBA_DISABLE_JIT=1 (the kernel counts in np.int64)
 
 
 def frame_time_s(msg: can.Message, bitrate: float, data_bitrate: float | None = None, esi: bool = False) -> float:

@@ -328,7 +328,7 @@ def sample_frames(q, theta, dq, dtheta, ec, es, ei, ef, enc_noise, sg_noise, sen
         phys[6] = 1.0 if latched(ei, j) else 0.0
         phys[7] = ei[j, ALIVE_S]
         ei[j, ALIVE_S] = (ei[j, ALIVE_S] + 1) % 16
-        wire.pack(sens_li, sens_lf, 8, True, crc_sens[j], phys, out[rows])
+        wire.pack(sens_li, sens_lf, np.int64(8), np.bool_(True), crc_sens[j], phys, out[rows])
         rows += 1
         if send_aux:
             tau_true = ec[j, EK] * (theta[j] - q[j]) + ec[j, ED] * (dtheta[j] - dq[j]) + ef[j, X_SGOFFSET]
@@ -348,7 +348,7 @@ def sample_frames(q, theta, dq, dtheta, ec, es, ei, ef, enc_noise, sg_noise, sen
             phys[3], phys[4], phys[5], phys[6], phys[7] = ei[j, F_OC], ei[j, F_OT], 0.0, ei[j, F_TO], ei[j, F_GATE]
             phys[8] = ei[j, ALIVE_A]
             ei[j, ALIVE_A] = (ei[j, ALIVE_A] + 1) % 16
-            wire.pack(aux_li, aux_lf, 8, True, crc_aux[j], phys, out[rows])
+            wire.pack(aux_li, aux_lf, np.int64(8), np.bool_(True), crc_aux[j], phys, out[rows])
             rows += 1
     return rows
 

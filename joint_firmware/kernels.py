@@ -442,7 +442,7 @@ def encode_commands(tau, enable, brake, reset, alive, fd, li, lf, length, crc, p
             phys[3 * FD_JOINTS + j] = reset
         phys[4 * FD_JOINTS] = alive[0]
         alive[0] = (alive[0] + 1) % e2e.ALIVE_MODULO
-        return wire.pack(li, lf, length, True, crc[0], phys, out[0]) | (1 if en != enable else 0)
+        return wire.pack(li, lf, length, np.bool_(True), crc[0], phys, out[0]) | (1 if en != enable else 0)
     mask = 0 if en == enable else 1
     for j in range(n):
         phys[0] = tau[j] if en else 0.0
@@ -451,7 +451,7 @@ def encode_commands(tau, enable, brake, reset, alive, fd, li, lf, length, crc, p
         phys[3] = reset
         phys[4] = alive[j]
         alive[j] = (alive[j] + 1) % e2e.ALIVE_MODULO
-        mask |= wire.pack(li, lf, length, True, crc[j], phys, out[j])
+        mask |= wire.pack(li, lf, length, np.bool_(True), crc[j], phys, out[j])
     return mask
 
 
