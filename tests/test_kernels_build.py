@@ -52,19 +52,19 @@ def test_cold_compile_cache_load_and_plain_python_record_byte_identical_runs(tmp
     assert summary["bus"]["model"] == "timed" and summary["detections"]  # the timed bus, a detection
     # a kernel that both Python and other kernels call is compiled once, for the types Python passes: a
     # literal argument at a call site in compiled code (True, 0) compiled its callee a second time (cold,
-    # quiet_tick, command_tick, sense, receive_command and plant_inputs twice or more: about 10 s of 55)
-    for pkg, kernel in (("joint_firmware", "kernels.quiet_tick"), ("joint_firmware", "kernels.sense"),
-                        ("joint_firmware", "kernels.command_tick"), ("joint_firmware", "kernels.limit_torque"),
-                        ("joint_firmware", "kernels.encode_commands"), ("joint_firmware", "kernels.telemetry_frames"),
-                        ("joint_firmware", "kernels.pack_sync"),
-                        ("hil_sim", "kernels.receive_command"),
-                        ("hil_sim", "kernels.plant_inputs"), ("hil_sim", "kernels.cycle_end"),
-                        ("hil_sim", "kernels.bus_run_sampling"), ("hil_sim", "kernels.plant_tick"),
-                        ("hil_sim", "canbus.log_rows"), ("hil_sim", "canbus.bus_run"),
-                        ("hil_sim", "canbus.enqueue_rows"), ("hil_sim", "kernels.sample_frames"),
-                        ("hil_sim", "kernels.end_cycle"), ("hil_sim", "kernels.effective_delay")):
-        compiled = sorted(cache.glob(f"numba-*/{pkg}_*/{kernel}-*.nbc"))
-        assert len(compiled) == 1, (kernel, [f.name for f in compiled])
+    # quiet_tick, command_tick, sense, receive_command and plant_inputs twice or more: about 10 s of 55;
+    # later _transmit, wire.pack, the stuffer's _feed and crc15_step, _log: about 3 s of a serial 78 s).
+    # So every compiled function of the cold cache has one signature; only the frame length has a second
+    # one on purpose (from Python with a message's bytearray, in compiled code with a row of the payloads)
+    indexes = sorted(cache.glob("numba-*/*/*.nbi"))
+    assert len(indexes) > 60, [f.name for f in indexes]
+    # numba's files: <package>_<hash>/<module>.<function>-<line>.py311.nbi, one .nbc per signature
+    signatures = {f"{f.parent.name.rsplit('_', 1)[0]}.{f.name.split('-')[0]}":
+                  len(list(f.parent.glob(f"{f.name[:-len('.nbi')]}.*nbc"))) for f in indexes}
+    assert signatures.pop("hil_sim.canframe.bits_of_frame") == 2
+    assert {k: v for k, v in signatures.items() if v != 1} == {}
+    assert {"joint_firmware.kernels.quiet_tick", "hil_sim.canbus._transmit", "joint_firmware.wire.pack",
+            "hil_sim.canframe._feed", "hil_sim.lockstep.lockstep_tick", "arm_description.rbd.crba"} <= set(signatures)
 
 
 ONE_CALL = """
